@@ -1,0 +1,52 @@
+"""Frozen configuration dataclasses that refuse unknown keys.
+
+Every config in safecav is a frozen dataclass declared once. Overrides arrive as keyword
+arguments (from the Python API or the CLI); a misspelt key is an error that lists the valid
+ones, never a silent default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration key or value is not valid; the message names the field."""
+
+
+def replace_checked(config: T, **overrides: Any) -> T:
+    """Return `config` with `overrides` applied, rejecting keys the dataclass does not have."""
+    valid = [f.name for f in dataclasses.fields(config)]  # type: ignore[arg-type]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ConfigError(
+            f"unknown {type(config).__name__} key(s) {unknown}; valid keys: {', '.join(valid)}"
+        )
+    for name, value in overrides.items():
+        current = getattr(config, name)
+        if isinstance(current, bool) and not isinstance(value, bool):
+            raise ConfigError(f"{name} must be a bool, got {value!r}")
+        if isinstance(current, (int, float)) and not isinstance(current, bool):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{name} must be a number, got {value!r}")
+            if isinstance(current, int) and not isinstance(value, int):
+                raise ConfigError(f"{name} must be an integer, got {value!r}")
+    new = dataclasses.replace(config, **overrides)  # type: ignore[type-var]
+    check = getattr(new, "validate", None)
+    if check is not None:
+        check()
+    return new
+
+
+def require(condition: bool, field: str, message: str) -> None:
+    """Raise a ConfigError naming `field` unless `condition` holds."""
+    if not condition:
+        raise ConfigError(f"{field}: {message}")
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a (possibly nested) config dataclass."""
+    return dataclasses.asdict(config)

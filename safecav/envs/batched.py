@@ -1,0 +1,344 @@
+"""The batched multi-agent environment: B episodes of one scenario stepped together.
+
+`step` returns reward and cost as separate outputs (cost is a distance, see DESIGN), finished
+episodes reset themselves in place, and `info` carries the finished episodes' metrics.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from safecav.scenarios import Scenario, SpawnKeys
+from safecav.sim.actions import (
+    CHANGE_LANE_LEFT,
+    CHANGE_LANE_RIGHT,
+    KEEP_LANE_SPEED,
+    action_names,
+    make_action_table,
+    pedals_for_action,
+)
+from safecav.sim.control import (
+    idm_free_accel,
+    idm_interaction_accel,
+    junction_stop_gap,
+    lane_leaders,
+)
+from safecav.sim.observation import lane_nodes, observe
+from safecav.sim.road import SIGNAL_GREEN
+from safecav.sim.sensing import Knowledge, knowledge
+from safecav.sim.state import ROLE_CAV, ROLE_HAZV, WorldState
+from safecav.sim.vehicle import powertrain_accel, throttle_brake_for
+from safecav.sim.world import WorldConfig, physics_step
+
+Obs = dict[str, torch.Tensor]
+
+
+class BatchedEnv:
+    """B parallel episodes of `scenario`; agents are vehicle slots 0..A-1 (the CAVs)."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: WorldConfig,
+        num_envs: int = 1,
+        seed: int = 0,
+        comm: bool = True,
+        device: str | torch.device = "cpu",
+    ):
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if not isinstance(comm, bool):
+            raise ValueError(f"comm must be True or False, got {comm!r}")
+        self.scenario = scenario
+        self.config = config
+        self.num_envs = num_envs
+        self.comm = comm
+        self.device = torch.device(device)
+        self.seed = int(seed)
+        self.road = scenario.road_map().to(self.device)
+        self.signal_plan = scenario.signal_plan()
+        self.num_agents = scenario.num_agents
+        self.num_vehicles = scenario.num_vehicles
+        self.actions = make_action_table(config.k, config.hold_band, config.brake_band, self.device)
+        self.action_names = action_names(config.k)
+        self.num_actions = len(self.action_names)
+        self.emergency_stop = self.actions.emergency_stop
+        self._roles = scenario.roles().to(self.device)
+        self._lanes = lane_nodes(self.road)
+        self._lane_index = torch.arange(num_envs, device=self.device)
+        self._pass_s = scenario.pass_line()
+        weights = config.reward_weights
+        a = self.num_agents
+        if weights is None:
+            self._mu = torch.full((a, a), 1.0 / a, device=self.device)
+        else:
+            mu = torch.tensor(weights, dtype=torch.float32, device=self.device)
+            if mu.shape != (a, a) or (mu < 0).any():
+                raise ValueError(f"reward_weights must be a non-negative {a}x{a} matrix")
+            self._mu = mu
+        self.state: WorldState = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
+        self._stats = self._fresh_stats(num_envs)
+        self._knowledge: Knowledge | None = None
+
+    # --- spawning -------------------------------------------------------------------------
+    def _spawn(self, lanes: torch.Tensor, episode: torch.Tensor) -> WorldState:
+        keys = SpawnKeys(self.seed, lanes, episode)
+        sp = self.scenario.spawn(keys)
+        e, n = sp.s.shape
+        vp = self.config.vehicle
+        dev = self.device
+        d = self.road.lane_offset(sp.lane)
+        pos = self.road.cartesian(sp.s, d, sp.road)
+        role = self._roles.unsqueeze(0).expand(e, n).clone()
+        return WorldState(
+            pos=pos,
+            heading=self.road.heading[sp.road].clone(),
+            speed=sp.speed.clone(),
+            accel=torch.zeros(e, n, device=dev),
+            steering=torch.zeros(e, n, device=dev),
+            road=sp.road,
+            lane=sp.lane.clone(),
+            target_lane=sp.lane.clone(),
+            s=sp.s.clone(),
+            d=d,
+            length=torch.full((e, n), vp.length, device=dev),
+            width=torch.full((e, n), vp.width, device=dev),
+            role=role,
+            alive=torch.ones(e, n, dtype=torch.bool, device=dev),
+            crashed=torch.zeros(e, n, dtype=torch.bool, device=dev),
+            behavior=sp.behavior,
+            last_action=torch.where(role == ROLE_CAV, KEEP_LANE_SPEED, -1),
+            hazard_onset=sp.hazard_onset,
+            signal_offset=sp.signal_offset,
+            time=torch.zeros(e, device=dev),
+            step=torch.zeros(e, dtype=torch.long, device=dev),
+            episode=episode.clone(),
+        )
+
+    def _fresh_stats(self, e: int) -> dict[str, torch.Tensor]:
+        dev = self.device
+        return {
+            "return": torch.zeros(e, device=dev),
+            "cost": torch.zeros(e, device=dev),
+            "min_gap": torch.full((e,), math.inf, device=dev),
+            "time_to_pass": torch.full((e,), math.nan, device=dev),
+            "noncav_collision": torch.zeros(e, dtype=torch.bool, device=dev),
+            "hazard_started": torch.zeros(e, dtype=torch.bool, device=dev),
+        }
+
+    # --- public API -----------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> tuple[Obs, dict[str, Any]]:
+        """Start fresh episodes in every lane; a new `seed` restarts the episode counters."""
+        if seed is not None:
+            self.seed = int(seed)
+        self.state = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
+        self._stats = self._fresh_stats(self.num_envs)
+        obs = self._observe(self.state)
+        return obs, {"available_actions": self.available_actions(self.state)}
+
+    def reset_lanes(self, mask: torch.Tensor) -> None:
+        """Start the next episode in the lanes where `mask` [B] is True (partial reset)."""
+        idx = mask.nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return
+        fresh = self._spawn(idx, self.state.episode[idx] + 1)
+        self.state.assign(idx, fresh)
+        for key, value in self._fresh_stats(idx.numel()).items():
+            self._stats[key][idx] = value
+
+    def signal_state(self, state: WorldState) -> torch.Tensor:
+        """Signal state of every road's approach, [B, R] long (all green without a signal)."""
+        b, r = state.batch_size, self.road.num_roads
+        if self.signal_plan is None or self.road.signal_group is None:
+            return torch.full((b, r), SIGNAL_GREEN, dtype=torch.long, device=self.device)
+        t = (state.time + state.signal_offset).unsqueeze(1)
+        return self.signal_plan.state(t, self.road.signal_group.unsqueeze(0))
+
+    def available_actions(self, state: WorldState | None = None) -> torch.Tensor:
+        """Which actions each agent can carry out now, [B, A, K] bool.
+
+        A lane change needs a lane on that side, a finished previous lane change, and the car
+        outside the junction box; the other actions are always available.
+        """
+        st = self.state if state is None else state
+        a = self.num_agents
+        lane, tgt, road_id = st.lane[:, :a], st.target_lane[:, :a], st.road[:, :a]
+        settled = (lane == tgt) & (
+            (st.d[:, :a] - self.road.lane_offset(tgt)).abs() < self.config.lane_settled
+        )
+        free = settled & ~self.road.in_junction(st.pos[:, :a]) & st.alive[:, :a]
+        avail = torch.ones(st.batch_size, a, self.num_actions, dtype=torch.bool, device=self.device)
+        avail[..., CHANGE_LANE_LEFT] = free & (lane + 1 < self.road.num_lanes[road_id])
+        avail[..., CHANGE_LANE_RIGHT] = free & (lane > 0)
+        return avail
+
+    def knowledge(self, state: WorldState | None = None) -> Knowledge:
+        st = self.state if state is None else state
+        return knowledge(
+            st.pos, st.width, st.alive, self.num_agents, self.road, self.config.sensing, self.comm
+        )
+
+    def step(
+        self, actions: torch.Tensor
+    ) -> tuple[Obs, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict[str, Any]]:
+        """Apply `actions` [B, A] (long, in [0, K) or `emergency_stop`) for one decision step.
+
+        Returns obs, reward [B, A], cost [B, A], terminated [B], truncated [B], info.
+        """
+        st = self.state
+        actions = self._check_actions(actions, st)
+        throttle, brake, target_lane = self._controls(st, actions)
+        st.target_lane = target_lane
+        last_action = st.last_action.clone()
+        last_action[:, : self.num_agents] = actions
+        new = physics_step(st, self.road, self.config, throttle, brake)
+        new.last_action = last_action
+        new.time = st.time + self.config.dt
+        new.step = st.step + 1
+        know = self.knowledge(new)
+        reward = self._reward(new)
+        cost = self._cost(st, new, know)
+        a = self.num_agents
+        cav_crash = (new.crashed[:, :a]).any(1)
+        all_left = ~new.alive[:, :a].any(1)
+        terminated = cav_crash | all_left
+        truncated = (new.step >= self.config.horizon_steps) & ~terminated
+        self._update_stats(st, new, reward, cost)
+        done = terminated | truncated
+        self.state = new
+        info: dict[str, Any] = {}
+        if bool(done.any()):
+            idx = done.nonzero().squeeze(1)
+            final = new.select(idx)
+            info["final_index"] = idx
+            info["final_obs"] = self._observe(final)
+            info["episode"] = self._episode_metrics(idx, new)
+            self.reset_lanes(done)
+        obs = self._observe(self.state)
+        info["available_actions"] = self.available_actions(self.state)
+        return obs, reward, cost, terminated, truncated, info
+
+    # --- internals ------------------------------------------------------------------------
+    def _observe(self, state: WorldState) -> Obs:
+        know = self.knowledge(state)
+        return observe(
+            state, self.road, know, self.signal_state(state), self.num_agents, self.comm,
+            self.config.horizon, self._lanes,
+        )
+
+    def _check_actions(self, actions: torch.Tensor, st: WorldState) -> torch.Tensor:
+        b, a = self.num_envs, self.num_agents
+        if not isinstance(actions, torch.Tensor) or actions.dtype not in (torch.int64, torch.int32):
+            raise ValueError("actions must be an integer (long) tensor of shape [B, A]")
+        if tuple(actions.shape) != (b, a):
+            raise ValueError(f"actions must have shape [B, A] = [{b}, {a}], got {list(actions.shape)}")
+        actions = actions.to(device=self.device, dtype=torch.long)
+        if bool(((actions < 0) | (actions > self.emergency_stop)).any()):
+            raise ValueError(
+                f"actions must lie in 0..{self.num_actions - 1} ({', '.join(self.action_names)}) "
+                f"or {self.emergency_stop} (EMERGENCY_STOP)"
+            )
+        avail = self.available_actions(st)
+        avail = torch.cat([avail, torch.ones_like(avail[..., :1])], dim=-1)
+        ok = avail.gather(2, actions.unsqueeze(-1)).squeeze(-1) | ~st.alive[:, :a]
+        if not bool(ok.all()):
+            bad = (~ok).nonzero()[0].tolist()
+            raise ValueError(
+                f"action {self.action_names[actions[bad[0], bad[1]]]} of agent {bad[1]} in episode "
+                f"lane {bad[0]} is unavailable (see info['available_actions'])"
+            )
+        return actions
+
+    def _controls(
+        self, st: WorldState, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Throttle, brake and target lane of every vehicle, [B, N] each."""
+        vp, cp = self.config.vehicle, self.config.control
+        a = self.num_agents
+        # Unconnected behaviour: throttle level, limited by the gap rule and the signal.
+        gap, lead_v = lane_leaders(st.road, st.lane, st.target_lane, st.s, st.length, st.speed, st.alive)
+        role = st.role
+        hazard_now = st.time >= st.hazard_onset  # [B]
+        reckless = (role == ROLE_HAZV) & hazard_now.unsqueeze(1)
+        if self.road.has_junction:
+            signal = self.signal_state(st).gather(1, st.road)
+            stop_gap = junction_stop_gap(
+                self.road, cp, st.road, st.s, st.speed, st.length, st.alive, signal, reckless
+            )
+            stop_closer = stop_gap < gap
+            gap = torch.where(stop_closer, stop_gap, gap)
+            lead_v = torch.where(stop_closer, torch.zeros_like(lead_v), lead_v)
+        level = st.behavior
+        zero = torch.zeros_like(level)
+        a_level = powertrain_accel(vp, st.speed, level, zero)
+        desired = self.scenario.desired_speed(level)
+        a_rule = torch.minimum(
+            idm_free_accel(cp, st.speed, desired), idm_interaction_accel(cp, st.speed, gap, lead_v)
+        )
+        follow_thr, follow_brk = throttle_brake_for(vp, st.speed, a_rule)
+        limited = a_rule < a_level
+        throttle = torch.where(limited, follow_thr, level)
+        brake = torch.where(limited, follow_brk, zero)
+        # Hazard vehicle while its hazard is active.
+        keys = SpawnKeys(self.seed, self._lane_index, st.episode, st.step)
+        h_thr, h_brk, h_active = self.scenario.hazard_pedals(st, keys)
+        is_haz = (role == ROLE_HAZV) & h_active.unsqueeze(1) & torch.tensor(self.scenario.hazard)
+        throttle = torch.where(is_haz, h_thr.unsqueeze(1), throttle)
+        brake = torch.where(is_haz, h_brk.unsqueeze(1), brake)
+        # CAVs: the chosen actions.
+        cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
+        throttle[:, :a] = cav_thr
+        brake[:, :a] = cav_brk
+        target = st.target_lane.clone()
+        target[:, :a] = st.target_lane[:, :a] + self.actions.lane_delta[actions]
+        return throttle, brake, target
+
+    def _reward(self, new: WorldState) -> torch.Tensor:
+        """r_i = sum_j mu_ij ||v_j|| over the CAVs, [B, A]."""
+        return new.speed[:, : self.num_agents] @ self._mu.T
+
+    def _cost(self, old: WorldState, new: WorldState, know: Knowledge) -> torch.Tensor:
+        """Smallest distance, now or one step ahead, to another CAV or a known vehicle, [B, A]."""
+        a = self.num_agents
+        counted = know.known | ((new.role == ROLE_CAV) & new.alive).unsqueeze(1)
+        counted = counted & ~torch.eye(a, self.num_vehicles, dtype=torch.bool, device=self.device)
+        d_old = torch.cdist(old.pos[:, :a], old.pos)
+        d_new = torch.cdist(new.pos[:, :a], new.pos)
+        dist = torch.minimum(d_old, d_new)
+        dist = torch.where(counted, dist, torch.full_like(dist, self.config.cost_cap))
+        return dist.amin(-1).clamp(max=self.config.cost_cap)
+
+    def _update_stats(self, old: WorldState, new: WorldState, reward, cost) -> None:
+        a = self.num_agents
+        st = self._stats
+        st["return"] += reward.mean(1)
+        st["cost"] += cost.mean(1)
+        others = new.alive.unsqueeze(1) & ~torch.eye(a, self.num_vehicles, dtype=torch.bool, device=self.device)
+        dist = torch.cdist(new.pos[:, :a], new.pos)
+        dist = torch.where(others & new.alive[:, :a].unsqueeze(2), dist, torch.full_like(dist, math.inf))
+        st["min_gap"] = torch.minimum(st["min_gap"], dist.amin((1, 2)))
+        passed = (new.s[:, :a] >= self._pass_s).all(1)
+        first = passed & torch.isnan(st["time_to_pass"])
+        st["time_to_pass"] = torch.where(first, new.time, st["time_to_pass"])
+        noncav = new.role != ROLE_CAV
+        st["noncav_collision"] |= (new.crashed & noncav & ~old.crashed).any(1) & ~(new.crashed[:, :a].any(1))
+        st["hazard_started"] |= new.time >= new.hazard_onset
+
+    def _episode_metrics(self, idx: torch.Tensor, new: WorldState) -> dict[str, torch.Tensor]:
+        a = self.num_agents
+        st = self._stats
+        return {
+            "lane": idx,
+            "episode": new.episode[idx],
+            "collided": new.crashed[idx, :a].any(1),
+            "return": st["return"][idx].clone(),
+            "mean_cost": st["cost"][idx] / new.step[idx].to(torch.float32),
+            "min_gap": st["min_gap"][idx].clone(),
+            "time_to_pass": st["time_to_pass"][idx].clone(),
+            "length": new.step[idx].clone(),
+            "noncav_collision": st["noncav_collision"][idx].clone(),
+            "hazard_started": st["hazard_started"][idx].clone(),
+        }

@@ -1,0 +1,163 @@
+"""Highway: CAVs behind a hazard vehicle that brakes suddenly, on a straight multi-lane road.
+
+Layout of a spawn: the HAZV leads in a random lane at progress `front_s`; behind it a grid of
+`rows` x `num_lanes` slots spaced `row_spacing` apart. CAV 0 takes the slot right behind the HAZV
+(it is the one the hazard endangers first); the other CAVs and the UCVs take distinct random
+slots. All vehicles start near one common platoon speed, so that the spawn gaps (see
+docs/scenarios.md) are safe for a CAV that learns of the hazard in time and brakes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from safecav.config import require
+from safecav.scenarios.base import Spawn, SpawnKeys, distinct_slots
+from safecav.sim.road import RoadMap, SignalPlan
+from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
+
+# Random streams (any distinct integers).
+_S_FRONT, _S_LANE, _S_SLOTS, _S_JITTER, _S_SPEED, _S_VJIT, _S_BEHAV, _S_ONSET = range(10, 18)
+_S_BRAKE, _S_UCV_STEP = 30, 31
+
+
+@dataclass(frozen=True)
+class HighwayConfig:
+    """Spawn ranges and behaviours of the highway family."""
+
+    num_cavs: int = 3
+    """Number of CAV agents [-]."""
+    num_ucvs: int = 1
+    """Number of unconnected vehicles [-]."""
+    hazard: bool = True
+    """Whether the HAZV brakes hard (False: it drives like a UCV)."""
+    num_lanes: int = 3
+    """Lanes of the road [-]."""
+    lane_width: float = 3.5
+    """Lane width [m]."""
+    road_length: float = 1500.0
+    """Length of the road [m]."""
+    front_s: tuple[float, float] = (120.0, 160.0)
+    """Range of the HAZV's initial progress [m]."""
+    rows: int = 3
+    """Rows of spawn slots behind the HAZV [-]."""
+    row_spacing: float = 22.0
+    """Distance between spawn rows, centre to centre [m]."""
+    spawn_jitter: float = 2.0
+    """Random shift of each vehicle along the road, in +-[m]."""
+    platoon_speed: tuple[float, float] = (20.0, 25.0)
+    """Range of the common initial speed [m/s]."""
+    speed_jitter: float = 1.0
+    """Per-vehicle deviation from the platoon speed, in +-[m/s]."""
+    ucv_throttle: tuple[float, float] = (0.3, 0.7)
+    """Throttle band of unconnected vehicles [-]."""
+    ucv_desired_speed: tuple[float, float] = (24.0, 30.0)
+    """Free-road speed of UCVs, mapped from their throttle level [m/s]."""
+    hazard_onset: tuple[float, float] = (1.0, 6.0)
+    """Range of the time at which the HAZV starts braking [s]."""
+    hazard_brake: tuple[float, float] = (0.9, 1.0)
+    """Brake pedal of the braking HAZV, drawn each step [-]."""
+    pass_s: float = 450.0
+    """Progress at which a CAV has passed the scene [m]."""
+
+    def validate(self) -> None:
+        require(self.num_cavs >= 1, "num_cavs", "at least 1")
+        require(self.num_ucvs >= 0, "num_ucvs", "at least 0")
+        require(self.num_lanes >= 2, "num_lanes", "at least 2")
+        slots = self.rows * self.num_lanes - 1
+        require(
+            self.num_cavs - 1 + self.num_ucvs <= slots,
+            "rows",
+            f"{self.rows} rows x {self.num_lanes} lanes hold {slots} vehicles besides CAV 0; "
+            f"need {self.num_cavs - 1 + self.num_ucvs}",
+        )
+        require(self.row_spacing - 2 * self.spawn_jitter > 8.0, "row_spacing", "leave > 8 m")
+        for name in ("front_s", "platoon_speed", "ucv_throttle", "hazard_onset", "hazard_brake"):
+            lo, hi = getattr(self, name)
+            require(lo <= hi, name, "low must not exceed high")
+
+
+class Highway:
+    """The highway scenario family (`highway`, `highway-hard`, `highway-normal`)."""
+
+    def __init__(self, name: str, config: HighwayConfig):
+        config.validate()
+        self.name = name
+        self.config = config
+        self.num_agents = config.num_cavs
+        self.num_vehicles = config.num_cavs + config.num_ucvs + 1
+        self.hazard = config.hazard
+
+    def road_map(self) -> RoadMap:
+        c = self.config
+        return RoadMap(
+            origin=torch.tensor([[0.0, 0.0]]),
+            direction=torch.tensor([[1.0, 0.0]]),
+            num_lanes=torch.tensor([c.num_lanes]),
+            length=torch.tensor([c.road_length]),
+            lane_width=c.lane_width,
+        )
+
+    def roles(self) -> torch.Tensor:
+        c = self.config
+        return torch.tensor([ROLE_CAV] * c.num_cavs + [ROLE_UCV] * c.num_ucvs + [ROLE_HAZV])
+
+    def signal_plan(self) -> SignalPlan | None:
+        return None
+
+    def desired_speed(self, behavior: torch.Tensor) -> torch.Tensor:
+        c = self.config
+        lo, hi = c.ucv_throttle
+        frac = ((behavior - lo) / max(hi - lo, 1e-6)).clamp(0.0, 1.0)
+        return c.ucv_desired_speed[0] + frac * (c.ucv_desired_speed[1] - c.ucv_desired_speed[0])
+
+    def pass_line(self) -> float:
+        return self.config.pass_s
+
+    def spawn(self, keys: SpawnKeys) -> Spawn:
+        c = self.config
+        dev = keys.lane_index.device
+        e, n, a = keys.lane_index.shape[0], self.num_vehicles, self.num_agents
+        haz_lane = (keys.draw(_S_LANE) * c.num_lanes).long().clamp(max=c.num_lanes - 1)  # [E]
+        front = keys.draw_range(*c.front_s, _S_FRONT)
+        # Slot index = row * num_lanes + lane, rows 0.. behind the HAZV.
+        cav0_slot = haz_lane
+        others = distinct_slots(keys, _S_SLOTS, c.rows * c.num_lanes, cav0_slot, n - 2)
+        slots = torch.cat([cav0_slot.unsqueeze(1), others], dim=1)  # [E, N-1]
+        rows = torch.div(slots, c.num_lanes, rounding_mode="floor") + 1
+        lanes = torch.remainder(slots, c.num_lanes)
+        idx = torch.arange(n, device=dev)
+        jitter = keys.draw_range(-c.spawn_jitter, c.spawn_jitter, _S_JITTER, idx)  # [E, N]
+        # Vehicle order is CAVs, UCVs, HAZV; the HAZV sits at row 0.
+        s_all = torch.empty(e, n, device=dev)
+        lane_all = torch.empty(e, n, dtype=torch.long, device=dev)
+        s_all[:, : n - 1] = -rows.to(torch.float32) * c.row_spacing
+        lane_all[:, : n - 1] = lanes
+        s_all[:, n - 1] = 0.0
+        lane_all[:, n - 1] = haz_lane
+        s_all = s_all + front.unsqueeze(1) + jitter
+        v0 = keys.draw_range(*c.platoon_speed, _S_SPEED)
+        speed = v0.unsqueeze(1) + keys.draw_range(-c.speed_jitter, c.speed_jitter, _S_VJIT, idx)
+        behavior = keys.draw_range(*c.ucv_throttle, _S_BEHAV, idx)
+        onset = keys.draw_range(*c.hazard_onset, _S_ONSET)
+        if not c.hazard:
+            onset = torch.full_like(onset, float("inf"))
+        return Spawn(
+            road=torch.zeros(e, n, dtype=torch.long, device=dev),
+            lane=lane_all,
+            s=s_all,
+            speed=speed,
+            behavior=behavior,
+            hazard_onset=onset,
+            signal_offset=torch.zeros(e, device=dev),
+        )
+
+    def hazard_pedals(
+        self, state: WorldState, step_keys: SpawnKeys
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        c = self.config
+        active = state.time >= state.hazard_onset  # [B]
+        brake = step_keys.draw_range(*c.hazard_brake, _S_BRAKE)
+        return torch.zeros_like(brake), brake, active

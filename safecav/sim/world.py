@@ -1,0 +1,117 @@
+"""The pure batched physics step and the world-level configuration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from safecav.config import require
+from safecav.sim.collision import box_overlap
+from safecav.sim.control import ControlParams, pure_pursuit_steering
+from safecav.sim.road import RoadMap
+from safecav.sim.sensing import SensingParams
+from safecav.sim.state import ROLE_CAV, WorldState
+from safecav.sim.vehicle import VehicleParams, bicycle_step, powertrain_accel
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Settings shared by every scenario: timing, actions, sensing, reward and cost."""
+
+    dt: float = 0.1
+    """Decision (control) step [s]."""
+    substeps: int = 2
+    """Physics sub-steps per decision step (0.05 s each by default) [-]."""
+    horizon: float = 20.0
+    """Episode length limit [s]."""
+    k: int = 3
+    """Number of throttle bands; the action set has 4 + k actions [-]."""
+    hold_band: float = 0.5
+    """Acceleration band of the speed-holding controller (keep lane, lane changes) [m/s^2]."""
+    brake_band: tuple[float, float] = (0.0, 0.5)
+    """Brake pedal band of the BRAKE action [-]."""
+    lane_settled: float = 0.5
+    """A lane change is over once the lateral error is below this [m]."""
+    sensor_range: float = 50.0
+    """On-board detection range [m]."""
+    comm_range: float = 100.0
+    """V2V and infrastructure radio range [m]."""
+    vehicle_occlusion: bool = True
+    """Whether vehicles hide what lies behind them from on-board sensors."""
+    cost_cap: float = 100.0
+    """Cost (distance) reported when an agent knows of no other vehicle [m]."""
+    reward_weights: tuple[tuple[float, ...], ...] | None = None
+    """Weights mu_ij of agent i's reward on CAV j's speed, A x A; None: the team mean [-]."""
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    """Physical constants of all vehicles."""
+    control: ControlParams = field(default_factory=ControlParams)
+    """Gains of the low-level controllers."""
+
+    def validate(self) -> None:
+        require(self.dt > 0, "dt", "must be positive [s]")
+        require(self.substeps >= 1, "substeps", "at least 1")
+        require(self.horizon >= self.dt, "horizon", "at least one step [s]")
+        require(self.k >= 1, "k", "at least 1 throttle band")
+        lo, hi = self.brake_band
+        require(0 <= lo <= hi <= 1, "brake_band", "0 <= low <= high <= 1")
+        require(self.hold_band >= 0, "hold_band", "non-negative [m/s^2]")
+        require(self.sensor_range > 0 and self.comm_range > 0, "sensor_range", "ranges positive")
+        self.vehicle.validate()
+
+    @property
+    def horizon_steps(self) -> int:
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def sensing(self) -> SensingParams:
+        return SensingParams(
+            sensor_range=self.sensor_range,
+            comm_range=self.comm_range,
+            vehicle_occlusion=self.vehicle_occlusion,
+        )
+
+
+def physics_step(
+    state: WorldState,
+    road: RoadMap,
+    cfg: WorldConfig,
+    throttle: torch.Tensor,  # [B, N]
+    brake: torch.Tensor,  # [B, N]
+) -> WorldState:
+    """Advance every vehicle by one decision step; returns a new state (input untouched).
+
+    Steering comes from the path tracker towards each vehicle's target lane, recomputed at each
+    physics sub-step. Vehicles that left the scene or crashed do not move. Afterwards the
+    Frenet coordinates, lanes, scene exits and collisions (boxes, and CAVs leaving the
+    pavement) are updated.
+    """
+    vp, cp = cfg.vehicle, cfg.control
+    h = cfg.dt / cfg.substeps
+    moving = state.alive & ~state.crashed
+    x, y = state.pos[..., 0], state.pos[..., 1]
+    heading, speed, d = state.heading, state.speed, state.d
+    accel = torch.zeros_like(speed)
+    steer = state.steering
+    for _ in range(cfg.substeps):  # fixed count of sub-steps, not a loop over vehicles
+        steer = pure_pursuit_steering(road, vp, cp, state.road, d, heading, speed, state.target_lane)
+        accel = powertrain_accel(vp, speed, throttle, brake)
+        nx, ny, nh, nv = bicycle_step(vp, x, y, heading, speed, accel, steer, h)
+        x, y = torch.where(moving, nx, x), torch.where(moving, ny, y)
+        heading, speed = torch.where(moving, nh, heading), torch.where(moving, nv, speed)
+        _, d = road.frenet(torch.stack([x, y], -1), state.road)
+    pos = torch.stack([x, y], dim=-1)
+    s, d = road.frenet(pos, state.road)
+    new = WorldState(**{**state.__dict__})
+    new.pos, new.heading, new.s, new.d = pos, heading, s, d
+    new.speed = speed
+    new.accel = torch.where(moving, accel, torch.zeros_like(accel))
+    new.steering = torch.where(moving, steer, torch.zeros_like(steer))
+    new.lane = road.lane_of(d, state.road)
+    left = state.alive & (s - 0.5 * state.length > road.length[state.road])
+    new.alive = state.alive & ~left
+    hit = box_overlap(pos, heading, state.length, state.width, new.alive).any(-1)
+    offroad = (state.role == ROLE_CAV) & new.alive & ~road.on_pavement(pos)
+    new.crashed = state.crashed | hit | offroad
+    new.speed = torch.where(new.crashed, torch.zeros_like(speed), speed)
+    return new
