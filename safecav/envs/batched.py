@@ -81,7 +81,7 @@ class BatchedEnv:
             self._mu = mu
         self.state: WorldState = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
         self._stats = self._fresh_stats(num_envs)
-        self._knowledge: Knowledge | None = None
+        self._started = False
 
     # --- spawning -------------------------------------------------------------------------
     def _spawn(self, lanes: torch.Tensor, episode: torch.Tensor) -> WorldState:
@@ -131,23 +131,44 @@ class BatchedEnv:
 
     # --- public API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> tuple[Obs, dict[str, Any]]:
-        """Start fresh episodes in every lane; a new `seed` restarts the episode counters."""
+        """Start new episodes in every lane.
+
+        With a `seed`, episode counters restart, so `reset(seed=s)` replays the same episodes;
+        without one, every lane moves on to its next episode (the first call after construction
+        starts episode 0 of the constructor's seed).
+        """
         if seed is not None:
             self.seed = int(seed)
-        self.state = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
+            episode = torch.zeros_like(self._lane_index)
+        elif not self._started:
+            episode = torch.zeros_like(self._lane_index)
+        else:
+            episode = self.state.episode + 1
+        self._started = True
+        self.state = self._spawn(self._lane_index, episode)
         self._stats = self._fresh_stats(self.num_envs)
         obs = self._observe(self.state)
         return obs, {"available_actions": self.available_actions(self.state)}
+
+    def observe(self, state: WorldState | None = None) -> Obs:
+        """The observation dict of `state` (default: the current state)."""
+        return self._observe(self.state if state is None else state)
 
     def reset_lanes(self, mask: torch.Tensor) -> None:
         """Start the next episode in the lanes where `mask` [B] is True (partial reset)."""
         idx = mask.nonzero().squeeze(1)
         if idx.numel() == 0:
             return
-        fresh = self._spawn(idx, self.state.episode[idx] + 1)
-        self.state.assign(idx, fresh)
+        self.state = self._with_reset(self.state, idx)
         for key, value in self._fresh_stats(idx.numel()).items():
             self._stats[key][idx] = value
+
+    def _with_reset(self, state: WorldState, idx: torch.Tensor) -> WorldState:
+        """A copy of `state` whose lanes `idx` [E] hold their next episode's initial state."""
+        fresh = self._spawn(self._lane_index[idx], state.episode[idx] + 1)
+        out = state.clone()
+        out.assign(idx, fresh)
+        return out
 
     def signal_state(self, state: WorldState) -> torch.Tensor:
         """Signal state of every road's approach, [B, R] long (all green without a signal)."""
@@ -198,35 +219,51 @@ class BatchedEnv:
         new.last_action = last_action
         new.time = st.time + self.config.dt
         new.step = st.step + 1
-        know = self.knowledge(new)
         reward = self._reward(new)
-        cost = self._cost(st, new, know)
+        distances = self._distances(st, new)
         a = self.num_agents
-        cav_crash = (new.crashed[:, :a]).any(1)
-        all_left = ~new.alive[:, :a].any(1)
-        terminated = cav_crash | all_left
+        terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
-        self._update_stats(st, new, reward, cost)
         done = terminated | truncated
-        self.state = new
         info: dict[str, Any] = {}
-        if bool(done.any()):
-            idx = done.nonzero().squeeze(1)
+        idx = done.nonzero().squeeze(1)
+        # Knowledge is computed once for the post-reset batch and once for the finished lanes'
+        # final states; the lanes that go on are identical before and after the reset.
+        post = new
+        if idx.numel() > 0:
             final = new.select(idx)
+            final_know = self.knowledge(final)
             info["final_index"] = idx
-            info["final_obs"] = self._observe(final)
+            info["final_obs"] = self._observe(final, final_know)
+            post = self._with_reset(new, idx)
+        know = self.knowledge(post)
+        known_before_reset = know.known
+        if idx.numel() > 0:
+            known_before_reset = known_before_reset.clone()
+            known_before_reset[idx] = final_know.known
+        cost = self._cost(distances, new, known_before_reset)
+        self._update_stats(st, new, reward, cost)
+        if idx.numel() > 0:
             info["episode"] = self._episode_metrics(idx, new)
-            self.reset_lanes(done)
-        obs = self._observe(self.state)
-        info["available_actions"] = self.available_actions(self.state)
+            for key, value in self._fresh_stats(idx.numel()).items():
+                self._stats[key][idx] = value
+        self.state = post
+        obs = self._observe(post, know)
+        info["available_actions"] = self.available_actions(post)
         return obs, reward, cost, terminated, truncated, info
 
     # --- internals ------------------------------------------------------------------------
-    def _observe(self, state: WorldState) -> Obs:
-        know = self.knowledge(state)
+    def _observe(self, state: WorldState, know: Knowledge | None = None) -> Obs:
+        know = self.knowledge(state) if know is None else know
         return observe(
-            state, self.road, know, self.signal_state(state), self.num_agents, self.comm,
-            self.config.horizon, self._lanes,
+            state,
+            self.road,
+            know,
+            self.signal_state(state),
+            self.num_agents,
+            self.comm,
+            self.config.horizon,
+            self._lanes,
         )
 
     def _check_actions(self, actions: torch.Tensor, st: WorldState) -> torch.Tensor:
@@ -234,7 +271,9 @@ class BatchedEnv:
         if not isinstance(actions, torch.Tensor) or actions.dtype not in (torch.int64, torch.int32):
             raise ValueError("actions must be an integer (long) tensor of shape [B, A]")
         if tuple(actions.shape) != (b, a):
-            raise ValueError(f"actions must have shape [B, A] = [{b}, {a}], got {list(actions.shape)}")
+            raise ValueError(
+                f"actions must have shape [B, A] = [{b}, {a}], got {list(actions.shape)}"
+            )
         actions = actions.to(device=self.device, dtype=torch.long)
         if bool(((actions < 0) | (actions > self.emergency_stop)).any()):
             raise ValueError(
@@ -259,7 +298,9 @@ class BatchedEnv:
         vp, cp = self.config.vehicle, self.config.control
         a = self.num_agents
         # Unconnected behaviour: throttle level, limited by the gap rule and the signal.
-        gap, lead_v = lane_leaders(st.road, st.lane, st.target_lane, st.s, st.length, st.speed, st.alive)
+        gap, lead_v = lane_leaders(
+            st.road, st.lane, st.target_lane, st.s, st.length, st.speed, st.alive
+        )
         role = st.role
         hazard_now = st.time >= st.hazard_onset  # [B]
         reckless = (role == ROLE_HAZV) & hazard_now.unsqueeze(1)
@@ -300,15 +341,19 @@ class BatchedEnv:
         """r_i = sum_j mu_ij ||v_j|| over the CAVs, [B, A]."""
         return new.speed[:, : self.num_agents] @ self._mu.T
 
-    def _cost(self, old: WorldState, new: WorldState, know: Knowledge) -> torch.Tensor:
+    def _distances(self, old: WorldState, new: WorldState) -> torch.Tensor:
+        """Distance of each agent to each vehicle, the smaller of now and one step on, [B, A, N]."""
+        a = self.num_agents
+        return torch.minimum(
+            torch.cdist(old.pos[:, :a], old.pos), torch.cdist(new.pos[:, :a], new.pos)
+        )
+
+    def _cost(self, distances: torch.Tensor, new: WorldState, known: torch.Tensor) -> torch.Tensor:
         """Smallest distance, now or one step ahead, to another CAV or a known vehicle, [B, A]."""
         a = self.num_agents
-        counted = know.known | ((new.role == ROLE_CAV) & new.alive).unsqueeze(1)
+        counted = known | ((new.role == ROLE_CAV) & new.alive).unsqueeze(1)
         counted = counted & ~torch.eye(a, self.num_vehicles, dtype=torch.bool, device=self.device)
-        d_old = torch.cdist(old.pos[:, :a], old.pos)
-        d_new = torch.cdist(new.pos[:, :a], new.pos)
-        dist = torch.minimum(d_old, d_new)
-        dist = torch.where(counted, dist, torch.full_like(dist, self.config.cost_cap))
+        dist = torch.where(counted, distances, torch.full_like(distances, self.config.cost_cap))
         return dist.amin(-1).clamp(max=self.config.cost_cap)
 
     def _update_stats(self, old: WorldState, new: WorldState, reward, cost) -> None:
@@ -316,15 +361,21 @@ class BatchedEnv:
         st = self._stats
         st["return"] += reward.mean(1)
         st["cost"] += cost.mean(1)
-        others = new.alive.unsqueeze(1) & ~torch.eye(a, self.num_vehicles, dtype=torch.bool, device=self.device)
+        others = new.alive.unsqueeze(1) & ~torch.eye(
+            a, self.num_vehicles, dtype=torch.bool, device=self.device
+        )
         dist = torch.cdist(new.pos[:, :a], new.pos)
-        dist = torch.where(others & new.alive[:, :a].unsqueeze(2), dist, torch.full_like(dist, math.inf))
+        dist = torch.where(
+            others & new.alive[:, :a].unsqueeze(2), dist, torch.full_like(dist, math.inf)
+        )
         st["min_gap"] = torch.minimum(st["min_gap"], dist.amin((1, 2)))
         passed = (new.s[:, :a] >= self._pass_s).all(1)
         first = passed & torch.isnan(st["time_to_pass"])
         st["time_to_pass"] = torch.where(first, new.time, st["time_to_pass"])
         noncav = new.role != ROLE_CAV
-        st["noncav_collision"] |= (new.crashed & noncav & ~old.crashed).any(1) & ~(new.crashed[:, :a].any(1))
+        st["noncav_collision"] |= (new.crashed & noncav & ~old.crashed).any(1) & ~(
+            new.crashed[:, :a].any(1)
+        )
         st["hazard_started"] |= new.time >= new.hazard_onset
 
     def _episode_metrics(self, idx: torch.Tensor, new: WorldState) -> dict[str, torch.Tensor]:

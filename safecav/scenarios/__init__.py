@@ -32,7 +32,9 @@ def build_scenario(name: str, **overrides: Any) -> tuple[Scenario, WorldConfig]:
     An unknown name or key raises a ConfigError that lists the valid ones.
     """
     if name not in _PRESETS:
-        raise ConfigError(f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIO_NAMES)}")
+        raise ConfigError(
+            f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIO_NAMES)}"
+        )
     factory, scenario_cfg = _PRESETS[name]
     world_keys = {f.name for f in dataclasses.fields(WorldConfig)}
     scenario_keys = {f.name for f in dataclasses.fields(scenario_cfg)}
@@ -42,7 +44,9 @@ def build_scenario(name: str, **overrides: Any) -> tuple[Scenario, WorldConfig]:
             f"unknown override(s) {unknown} for scenario {name!r}; valid keys: "
             f"{', '.join(sorted(world_keys | scenario_keys))}"
         )
-    world = replace_checked(WorldConfig(), **{k: v for k, v in overrides.items() if k in world_keys})
+    world = replace_checked(
+        WorldConfig(), **{k: v for k, v in overrides.items() if k in world_keys}
+    )
     scenario_cfg = replace_checked(
         scenario_cfg, **{k: v for k, v in overrides.items() if k in scenario_keys}
     )

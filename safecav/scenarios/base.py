@@ -81,7 +81,9 @@ class SpawnKeys:
         return low + (high - low) * self.draw(stream, *extra)
 
 
-def distinct_slots(keys: SpawnKeys, stream: int, num_slots: int, excluded: torch.Tensor | None, count: int):
+def distinct_slots(
+    keys: SpawnKeys, stream: int, num_slots: int, excluded: torch.Tensor | None, count: int
+):
     """Pick `count` distinct slot indices per episode uniformly among `num_slots`, [E, count].
 
     `excluded` [E] long marks one slot per episode that must not be chosen.

@@ -119,7 +119,7 @@ class Highway:
     def spawn(self, keys: SpawnKeys) -> Spawn:
         c = self.config
         dev = keys.lane_index.device
-        e, n, a = keys.lane_index.shape[0], self.num_vehicles, self.num_agents
+        e, n = keys.lane_index.shape[0], self.num_vehicles
         haz_lane = (keys.draw(_S_LANE) * c.num_lanes).long().clamp(max=c.num_lanes - 1)  # [E]
         front = keys.draw_range(*c.front_s, _S_FRONT)
         # Slot index = row * num_lanes + lane, rows 0.. behind the HAZV.

@@ -83,13 +83,24 @@ class IntersectionConfig:
 
     def validate(self) -> None:
         require(1 <= self.num_cavs <= 2 * self.cav_rows, "num_cavs", f"1..{2 * self.cav_rows}")
-        for name in ("cav_first_distance", "cav_speed", "hazard_throttle", "hazard_speed",
-                     "hazard_distance", "ucv_throttle", "oncoming_distance", "waiting_distance"):
+        for name in (
+            "cav_first_distance",
+            "cav_speed",
+            "hazard_throttle",
+            "hazard_speed",
+            "hazard_distance",
+            "ucv_throttle",
+            "oncoming_distance",
+            "waiting_distance",
+        ):
             lo, hi = getattr(self, name)
             require(lo <= hi, name, "low must not exceed high")
         require(self.cav_row_spacing > 7.0, "cav_row_spacing", "more than 7 m")
-        require(self.hazard_distance[1] <= self.approach_length, "hazard_distance",
-                f"at most approach_length ({self.approach_length})")
+        require(
+            self.hazard_distance[1] <= self.approach_length,
+            "hazard_distance",
+            f"at most approach_length ({self.approach_length})",
+        )
 
 
 class Intersection:
@@ -117,8 +128,12 @@ class Intersection:
         length = c.approach_length + 2 * j + c.exit_length
         inner, outer = j + c.building_setback, far + c.building_setback
         buildings = torch.tensor(
-            [[inner, inner, outer, outer], [-outer, inner, -inner, outer],
-             [-outer, -outer, -inner, -inner], [inner, -outer, outer, -inner]]
+            [
+                [inner, inner, outer, outer],
+                [-outer, inner, -inner, outer],
+                [-outer, -outer, -inner, -inner],
+                [inner, -outer, outer, -inner],
+            ]
         )
         return RoadMap(
             origin=origin,
@@ -198,7 +213,9 @@ class Intersection:
         road[:, u1], lane[:, u1] = haz_road, 1 - haz_lane
         s[:, u1] = entry - 1.0 - keys.draw_range(*c.waiting_distance, _S_U1S) - half_len
         speed[:, u1] = keys.draw_range(0.0, 6.0, _S_U1, idx)[:, u1]
-        onset = torch.zeros(e, device=dev) if c.hazard else torch.full((e,), float("inf"), device=dev)
+        onset = (
+            torch.zeros(e, device=dev) if c.hazard else torch.full((e,), float("inf"), device=dev)
+        )
         return Spawn(
             road=road,
             lane=lane,

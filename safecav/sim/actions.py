@@ -94,8 +94,12 @@ def accel_band(
     hold_lo = torch.maximum(lo, a_min)
     hold_hi = torch.minimum(hi, a_max)
     hold_nom = torch.minimum(torch.maximum(nom, hold_lo), hold_hi)
-    low = torch.where(kind == KIND_HOLD, hold_lo, torch.where(kind == KIND_THROTTLE, thr_lo, brk_lo))
-    high = torch.where(kind == KIND_HOLD, hold_hi, torch.where(kind == KIND_THROTTLE, thr_hi, brk_hi))
+    low = torch.where(
+        kind == KIND_HOLD, hold_lo, torch.where(kind == KIND_THROTTLE, thr_lo, brk_lo)
+    )
+    high = torch.where(
+        kind == KIND_HOLD, hold_hi, torch.where(kind == KIND_THROTTLE, thr_hi, brk_hi)
+    )
     nominal = torch.where(
         kind == KIND_HOLD, hold_nom, torch.where(kind == KIND_THROTTLE, thr_nom, brk_nom)
     )
@@ -118,7 +122,9 @@ def pedals_for_action(
     nom = table.nominal[action]
     zero = torch.zeros_like(nom)
     hold_throttle, hold_brake = throttle_brake_for(p, speed, zero + nom * (kind == KIND_HOLD))
-    throttle = torch.where(kind == KIND_THROTTLE, nom, torch.where(kind == KIND_HOLD, hold_throttle, zero))
+    throttle = torch.where(
+        kind == KIND_THROTTLE, nom, torch.where(kind == KIND_HOLD, hold_throttle, zero)
+    )
     brake = torch.where(kind == KIND_BRAKE, nom, torch.where(kind == KIND_HOLD, hold_brake, zero))
     if accel_override is not None:
         throttle, brake = throttle_brake_for(p, speed, accel_override)

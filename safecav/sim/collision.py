@@ -14,32 +14,28 @@ def box_overlap(
 ) -> torch.Tensor:
     """Pairwise overlap of oriented boxes, [B, N, N] bool, False on the diagonal.
 
-    Two convex boxes are disjoint iff one of the four edge normals separates their projections.
+    Two convex boxes are disjoint iff one of the four edge normals (u_i, w_i, u_j, w_j) separates
+    their projections. With D = psi_j - psi_i, box j projects onto u_i with radius
+    l_j |cos D| + b_j |sin D| (l, b half length and half width), and so on for the other axes;
+    written out per component because tiny trailing dims are slow in torch.
     """
-    u = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)  # [B, N, 2]
-    w = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
-    half_l = (length / 2).unsqueeze(-1)  # [B, N, 1]
-    half_w = (width / 2).unsqueeze(-1)
-    axes = torch.stack([u, w], dim=-2)  # [B, N, 2 axes, 2]
-    delta = center.unsqueeze(1) - center.unsqueeze(2)  # [B, i, j, 2] from i to j
-
-    # Axes of box i, broadcast over j: [B, i, 1, 2, 2]; of box j, over i: [B, 1, j, 2, 2].
-    all_axes = torch.cat(
-        [axes.unsqueeze(2).expand(-1, -1, axes.shape[1], -1, -1),
-         axes.unsqueeze(1).expand(-1, axes.shape[1], -1, -1, -1)],
-        dim=-2,
-    )  # [B, i, j, 4, 2]
-    ui, wi = u.unsqueeze(2).unsqueeze(3), w.unsqueeze(2).unsqueeze(3)  # [B, i, 1, 1, 2]
-    uj, wj = u.unsqueeze(1).unsqueeze(3), w.unsqueeze(1).unsqueeze(3)  # [B, 1, j, 1, 2]
-    li, bi = half_l.unsqueeze(2).unsqueeze(3)[..., 0], half_w.unsqueeze(2).unsqueeze(3)[..., 0]
-    lj, bj = half_l.unsqueeze(1).unsqueeze(3)[..., 0], half_w.unsqueeze(1).unsqueeze(3)[..., 0]
-    r_i = li * (all_axes * ui).sum(-1).abs() + bi * (all_axes * wi).sum(-1).abs()  # [B,i,j,4]
-    r_j = lj * (all_axes * uj).sum(-1).abs() + bj * (all_axes * wj).sum(-1).abs()
-    dist = (all_axes * delta.unsqueeze(-2)).sum(-1).abs()
-    overlap = (dist <= r_i + r_j).all(-1)  # [B, i, j]
+    c, s = torch.cos(heading), torch.sin(heading)
+    hl, hw = length / 2, width / 2
+    dx = center[..., 0].unsqueeze(1) - center[..., 0].unsqueeze(2)  # [B, i, j]
+    dy = center[..., 1].unsqueeze(1) - center[..., 1].unsqueeze(2)
+    ci, si = c.unsqueeze(2), s.unsqueeze(2)
+    cj, sj = c.unsqueeze(1), s.unsqueeze(1)
+    cos_d = (ci * cj + si * sj).abs()  # |cos(psi_j - psi_i)|
+    sin_d = (ci * sj - si * cj).abs()
+    li, bi = hl.unsqueeze(2), hw.unsqueeze(2)
+    lj, bj = hl.unsqueeze(1), hw.unsqueeze(1)
+    on_ui = (dx * ci + dy * si).abs() <= li + lj * cos_d + bj * sin_d
+    on_wi = (-dx * si + dy * ci).abs() <= bi + lj * sin_d + bj * cos_d
+    on_uj = (dx * cj + dy * sj).abs() <= lj + li * cos_d + bi * sin_d
+    on_wj = (-dx * sj + dy * cj).abs() <= bj + li * sin_d + bi * cos_d
+    overlap = on_ui & on_wi & on_uj & on_wj
     n = center.shape[1]
-    eye = torch.eye(n, dtype=torch.bool, device=center.device)
-    overlap = overlap & ~eye
+    overlap = overlap & ~torch.eye(n, dtype=torch.bool, device=center.device)
     if valid is not None:
         overlap = overlap & valid.unsqueeze(1) & valid.unsqueeze(2)
     return overlap

@@ -86,7 +86,8 @@ def idm_interaction_accel(
     """IDM acceleration from the gap term alone, a (1 - (s*/s)^2) [m/s^2]; +a where gap is inf."""
     dv = speed - lead_speed
     s_star = cp.idm_min_gap + (
-        speed * cp.idm_time_headway + speed * dv / (2 * math.sqrt(cp.idm_accel * cp.idm_comfort_decel))
+        speed * cp.idm_time_headway
+        + speed * dv / (2 * math.sqrt(cp.idm_accel * cp.idm_comfort_decel))
     ).clamp(min=0.0)
     ratio = s_star / gap.clamp(min=0.1)
     return cp.idm_accel * (1.0 - ratio * ratio)

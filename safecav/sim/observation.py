@@ -13,18 +13,61 @@ from safecav.sim.sensing import Knowledge
 from safecav.sim.state import ROLE_CAV, WorldState
 
 EGO_FEATURES = (
-    "x", "y", "speed", "cos_heading", "sin_heading", "accel", "steering", "road", "lane",
-    "target_lane", "num_lanes", "s", "d", "signal", "dist_to_stop_line", "in_junction",
-    "alive", "time",
+    "x",
+    "y",
+    "speed",
+    "cos_heading",
+    "sin_heading",
+    "accel",
+    "steering",
+    "road",
+    "lane",
+    "target_lane",
+    "num_lanes",
+    "s",
+    "d",
+    "signal",
+    "dist_to_stop_line",
+    "in_junction",
+    "alive",
+    "time",
 )
 VEHICLE_FEATURES = (
-    "rel_x", "rel_y", "rel_vx", "rel_vy", "cos_rel_heading", "sin_rel_heading", "speed",
-    "accel", "accel_known", "length", "width", "connected", "road", "lane", "target_lane",
-    "s", "d", "in_junction", "x", "y", "heading",
+    "rel_x",
+    "rel_y",
+    "rel_vx",
+    "rel_vy",
+    "cos_rel_heading",
+    "sin_rel_heading",
+    "speed",
+    "accel",
+    "accel_known",
+    "length",
+    "width",
+    "connected",
+    "road",
+    "lane",
+    "target_lane",
+    "s",
+    "d",
+    "in_junction",
+    "x",
+    "y",
+    "heading",
 )
 MAP_FEATURES = (
-    "rel_x", "rel_y", "cos_rel_heading", "sin_rel_heading", "is_ego_lane", "is_target_lane",
-    "signal_green", "signal_yellow", "signal_red", "is_junction", "lane", "road",
+    "rel_x",
+    "rel_y",
+    "cos_rel_heading",
+    "sin_rel_heading",
+    "is_ego_lane",
+    "is_target_lane",
+    "signal_green",
+    "signal_yellow",
+    "signal_red",
+    "is_junction",
+    "lane",
+    "road",
 )
 EGO = {name: i for i, name in enumerate(EGO_FEATURES)}
 VEH = {name: i for i, name in enumerate(VEHICLE_FEATURES)}
@@ -82,12 +125,24 @@ def observe(
         stop = torch.full_like(ego_h, FAR)
     ego = torch.stack(
         [
-            ego_pos[..., 0], ego_pos[..., 1], state.speed[:, :a], cos_h, sin_h,
-            state.accel[:, :a], state.steering[:, :a], ego_road.to(f32),
-            state.lane[:, :a].to(f32), state.target_lane[:, :a].to(f32),
-            road.num_lanes[ego_road].to(f32), state.s[:, :a], state.d[:, :a],
-            signal[:, :a].to(f32), stop, in_junction[:, :a].to(f32),
-            state.alive[:, :a].to(f32), (state.time / time_scale).unsqueeze(1).expand(b, a),
+            ego_pos[..., 0],
+            ego_pos[..., 1],
+            state.speed[:, :a],
+            cos_h,
+            sin_h,
+            state.accel[:, :a],
+            state.steering[:, :a],
+            ego_road.to(f32),
+            state.lane[:, :a].to(f32),
+            state.target_lane[:, :a].to(f32),
+            road.num_lanes[ego_road].to(f32),
+            state.s[:, :a],
+            state.d[:, :a],
+            signal[:, :a].to(f32),
+            stop,
+            in_junction[:, :a].to(f32),
+            state.alive[:, :a].to(f32),
+            (state.time / time_scale).unsqueeze(1).expand(b, a),
         ],
         dim=-1,
     )
@@ -95,14 +150,17 @@ def observe(
     rel = state.pos.unsqueeze(1) - ego_pos.unsqueeze(2)  # [B, A, N, 2]
     c1, s1 = cos_h.unsqueeze(2), sin_h.unsqueeze(2)
     rel_e = _to_ego_frame(rel, c1, s1)
-    vel = state.speed.unsqueeze(-1) * torch.stack([torch.cos(state.heading), torch.sin(state.heading)], -1)
+    vel = state.speed.unsqueeze(-1) * torch.stack(
+        [torch.cos(state.heading), torch.sin(state.heading)], -1
+    )
     ego_vel = vel[:, :a]
     rel_v = _to_ego_frame(vel.unsqueeze(1) - ego_vel.unsqueeze(2), c1, s1)
     dh = state.heading.unsqueeze(1) - ego_h.unsqueeze(2)
     connected = (state.role == ROLE_CAV).unsqueeze(1).expand(b, a, n)
     accel_known = connected & torch.tensor(comm, device=dev)
     intention = torch.where(
-        accel_known & known, state.last_action.unsqueeze(1).expand(b, a, n),
+        accel_known & known,
+        state.last_action.unsqueeze(1).expand(b, a, n),
         torch.full((b, a, n), NO_INTENTION, dtype=torch.long, device=dev),
     )
     target_lane = torch.where(accel_known, state.target_lane.unsqueeze(1), state.lane.unsqueeze(1))
@@ -112,11 +170,27 @@ def observe(
 
     vehicles = torch.stack(
         [
-            rel_e[..., 0], rel_e[..., 1], rel_v[..., 0], rel_v[..., 1], torch.cos(dh), torch.sin(dh),
-            per(state.speed), per(state.accel) * accel_known, accel_known.to(f32),
-            per(state.length), per(state.width), connected.to(f32), per(state.road),
-            per(state.lane), target_lane.to(f32), per(state.s), per(state.d), per(in_junction),
-            per(state.pos[..., 0]), per(state.pos[..., 1]), per(state.heading),
+            rel_e[..., 0],
+            rel_e[..., 1],
+            rel_v[..., 0],
+            rel_v[..., 1],
+            torch.cos(dh),
+            torch.sin(dh),
+            per(state.speed),
+            per(state.accel) * accel_known,
+            accel_known.to(f32),
+            per(state.length),
+            per(state.width),
+            connected.to(f32),
+            per(state.road),
+            per(state.lane),
+            target_lane.to(f32),
+            per(state.s),
+            per(state.d),
+            per(in_junction),
+            per(state.pos[..., 0]),
+            per(state.pos[..., 1]),
+            per(state.heading),
         ],
         dim=-1,
     )
@@ -125,20 +199,32 @@ def observe(
     lane_road, lane_idx = lanes
     s_on = ((ego_pos.unsqueeze(2) - road.origin[lane_road]) * road.direction[lane_road]).sum(-1)
     s_on = torch.minimum(s_on.clamp(min=0.0), road.length[lane_road])  # [B, A, M]
-    pts = road.cartesian(s_on, road.lane_offset(lane_idx).expand_as(s_on), lane_road.expand_as(s_on))
+    pts = road.cartesian(
+        s_on, road.lane_offset(lane_idx).expand_as(s_on), lane_road.expand_as(s_on)
+    )
     pts_e = _to_ego_frame(pts - ego_pos.unsqueeze(2), c1, s1)
     lane_h = road.heading[lane_road] - ego_h.unsqueeze(2)
     is_ego = (lane_road == ego_road.unsqueeze(2)) & (lane_idx == state.lane[:, :a].unsqueeze(2))
-    is_tgt = (lane_road == ego_road.unsqueeze(2)) & (lane_idx == state.target_lane[:, :a].unsqueeze(2))
+    is_tgt = (lane_road == ego_road.unsqueeze(2)) & (
+        lane_idx == state.target_lane[:, :a].unsqueeze(2)
+    )
     lane_signal = road_signal[:, lane_road]  # [B, M]
     lane_signal = lane_signal.unsqueeze(1).expand(b, a, -1)
     m = lane_road.shape[0]
     zeros = torch.zeros(b, a, m, device=dev)
     map_nodes = torch.stack(
         [
-            pts_e[..., 0], pts_e[..., 1], torch.cos(lane_h), torch.sin(lane_h), is_ego.to(f32),
-            is_tgt.to(f32), (lane_signal == 0).to(f32), (lane_signal == 1).to(f32),
-            (lane_signal == 2).to(f32), zeros, lane_idx.to(f32).expand(b, a, m),
+            pts_e[..., 0],
+            pts_e[..., 1],
+            torch.cos(lane_h),
+            torch.sin(lane_h),
+            is_ego.to(f32),
+            is_tgt.to(f32),
+            (lane_signal == 0).to(f32),
+            (lane_signal == 1).to(f32),
+            (lane_signal == 2).to(f32),
+            zeros,
+            lane_idx.to(f32).expand(b, a, m),
             lane_road.to(f32).expand(b, a, m),
         ],
         dim=-1,

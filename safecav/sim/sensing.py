@@ -62,29 +62,32 @@ def own_detection(
     params: SensingParams,
 ) -> torch.Tensor:
     """Vehicles each agent's own sensors detect: in range, in line of sight; [B, A, N] bool."""
-    obs = pos[:, :num_agents]  # [B, A, 2]
-    rel = pos.unsqueeze(1) - obs.unsqueeze(2)  # [B, A, N, 2]
-    dist2 = (rel * rel).sum(-1)
+    a, n = num_agents, pos.shape[1]
+    px, py = pos[..., 0], pos[..., 1]
+    rx = px.unsqueeze(1) - px[:, :a].unsqueeze(2)  # [B, A, N] target minus observer
+    ry = py.unsqueeze(1) - py[:, :a].unsqueeze(2)
+    dist2 = rx * rx + ry * ry
     visible = (dist2 <= params.sensor_range**2) & alive.unsqueeze(1)
     if road.buildings is not None and road.buildings.numel() > 0:
-        p0 = obs.unsqueeze(2).expand_as(rel)
-        visible = visible & ~_segment_hits_boxes(p0, pos.unsqueeze(1).expand_as(rel), road.buildings)
+        obs = pos[:, :a].unsqueeze(2).expand(-1, -1, n, -1)
+        visible = visible & ~_segment_hits_boxes(
+            obs, pos.unsqueeze(1).expand_as(obs), road.buildings
+        )
     if params.vehicle_occlusion:
-        # Occluder k lies on the sight line a -> j when its projection falls strictly between
-        # them and its perpendicular distance is below its radius: [B, A, j, k].
-        occ_rel = rel.unsqueeze(2)  # [B, A, 1, k, 2] offsets of occluders from the observer
-        seg = rel.unsqueeze(3)  # [B, A, j, 1, 2]
-        seg_len2 = dist2.unsqueeze(3).clamp(min=1e-6)
-        t = (occ_rel * seg).sum(-1) / seg_len2
-        perp = occ_rel - t.unsqueeze(-1) * seg
-        perp2 = (perp * perp).sum(-1)
+        # Occluder k hides target j from observer a when its projection on the sight line falls
+        # strictly between them and it passes within its radius of the line: [B, A, j, k].
+        ox, oy = rx.unsqueeze(2), ry.unsqueeze(2)  # occluder offsets, [B, A, 1, k]
+        tx, ty = rx.unsqueeze(3), ry.unsqueeze(3)  # target offsets, [B, A, j, 1]
+        len2 = dist2.unsqueeze(3).clamp(min=1e-6)
+        dot = ox * tx + oy * ty
+        cross = ox * ty - oy * tx
         radius = (params.occluder_radius_factor * width).unsqueeze(1).unsqueeze(2)  # [B,1,1,k]
-        blocks = (t > 0) & (t < 1) & (perp2 < radius * radius) & alive.unsqueeze(1).unsqueeze(2)
-        n = pos.shape[1]
-        eye = torch.eye(n, dtype=torch.bool, device=pos.device)
-        blocks = blocks & ~eye.unsqueeze(0).unsqueeze(0)  # the target never hides itself
+        # perpendicular distance^2 = cross^2 / len2, compared without dividing
+        blocks = (dot > 0) & (dot < len2) & (cross * cross < radius * radius * len2)
+        blocks = blocks & alive.unsqueeze(1).unsqueeze(2)
+        blocks = blocks & ~torch.eye(n, dtype=torch.bool, device=pos.device)  # j never hides j
         visible = visible & ~blocks.any(-1)
-    self_mask = torch.eye(num_agents, pos.shape[1], dtype=torch.bool, device=pos.device)
+    self_mask = torch.eye(a, n, dtype=torch.bool, device=pos.device)
     return visible & ~self_mask
 
 

@@ -49,11 +49,15 @@ class WorldState:
         return int(self.pos.shape[1])
 
     def clone(self) -> WorldState:
-        return WorldState(**{f.name: getattr(self, f.name).clone() for f in dataclasses.fields(self)})
+        return WorldState(
+            **{f.name: getattr(self, f.name).clone() for f in dataclasses.fields(self)}
+        )
 
     def select(self, index: torch.Tensor) -> WorldState:
         """The episodes at `index` [E] (a copy)."""
-        return WorldState(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
+        return WorldState(
+            **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)}
+        )
 
     def assign(self, index: torch.Tensor, other: WorldState) -> None:
         """Overwrite the episodes at `index` [E] with `other` (batch E), in place."""

@@ -94,7 +94,9 @@ def physics_step(
     accel = torch.zeros_like(speed)
     steer = state.steering
     for _ in range(cfg.substeps):  # fixed count of sub-steps, not a loop over vehicles
-        steer = pure_pursuit_steering(road, vp, cp, state.road, d, heading, speed, state.target_lane)
+        steer = pure_pursuit_steering(
+            road, vp, cp, state.road, d, heading, speed, state.target_lane
+        )
         accel = powertrain_accel(vp, speed, throttle, brake)
         nx, ny, nh, nv = bicycle_step(vp, x, y, heading, speed, accel, steer, h)
         x, y = torch.where(moving, nx, x), torch.where(moving, ny, y)
@@ -108,7 +110,7 @@ def physics_step(
     new.accel = torch.where(moving, accel, torch.zeros_like(accel))
     new.steering = torch.where(moving, steer, torch.zeros_like(steer))
     new.lane = road.lane_of(d, state.road)
-    left = state.alive & (s - 0.5 * state.length > road.length[state.road])
+    left = state.alive & (s > road.length[state.road])  # centre past the road's end
     new.alive = state.alive & ~left
     hit = box_overlap(pos, heading, state.length, state.width, new.alive).any(-1)
     offroad = (state.role == ROLE_CAV) & new.alive & ~road.on_pavement(pos)

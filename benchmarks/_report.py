@@ -1,0 +1,72 @@
+"""Write one benchmark's section into docs/benchmarks.md, leaving the other sections alone.
+
+Each benchmark owns the text between `<!-- NAME:start -->` and `<!-- NAME:end -->`; a section
+that is not there yet is appended. The file is replaced atomically (temp file + os.replace),
+so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from pathlib import Path
+
+DOC_PATH = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
+"""Default Markdown file the benchmarks report into."""
+
+HEADER = (
+    "# Benchmarks\n\n"
+    "Throughput and latency measurements of safecav, run by hand with the scripts in\n"
+    "`benchmarks/`. Each section is written by its script (between its markers); the figures\n"
+    "depend on the machine and its load, which every section records.\n"
+)
+
+_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+def markers(name: str) -> tuple[str, str]:
+    """Start and end marker lines of section `name`."""
+    if not _NAME.match(name):
+        raise ValueError(f"section name must match [a-z][a-z0-9_]*, got {name!r}")
+    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+
+
+def replace_section(text: str, name: str, body: str) -> str:
+    """`text` with section `name` set to `body` (appended at the end if absent)."""
+    start, end = markers(name)
+    block = f"{start}\n{body.strip()}\n{end}"
+    n_start, n_end = text.count(start), text.count(end)
+    if n_start == 0 and n_end == 0:
+        return text.rstrip("\n") + "\n\n" + block + "\n"
+    i, j = text.find(start), text.find(end)
+    if n_start != 1 or n_end != 1 or j < i:
+        raise ValueError(
+            f"section {name!r} markers are malformed in the document: expected one {start} "
+            f"followed by one {end}, found {n_start} and {n_end}"
+        )
+    return text[:i] + block + text[j + len(end) :]
+
+
+def write_section(name: str, body: str, path: Path | str = DOC_PATH) -> Path:
+    """Replace section `name` of the Markdown file `path` by `body`; returns the path.
+
+    Creates the file (with the "# Benchmarks" heading and intro) when it does not exist.
+    """
+    path = Path(path)
+    text = path.read_text(encoding="utf-8") if path.exists() else HEADER
+    new = replace_section(text, name, body)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(new)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

@@ -1,0 +1,229 @@
+"""PettingZoo `ParallelEnv` over one episode lane of a safecav scenario.
+
+Agents are the CAVs `cav_0 .. cav_{A-1}`. Each observation is one agent's slice of the batched
+observation dict plus `action_mask` [K] int8 (the available actions), so that mask-aware
+samplers (PettingZoo's API test, masked policies) never draw an action the simulator refuses.
+Unavailable actions are not replaced: they raise ValueError exactly as `BatchedEnv.step` does.
+Cost is a separate output of the batched step (OmniSafe style); here it is `infos[agent]["cost"]`.
+
+An agent whose vehicle has left the scene is terminated and removed from `agents`; when the lane's
+episode ends (CAV collision, all CAVs gone, or the horizon) every remaining agent is terminated or
+truncated, the returned observation is the episode's final state (never the next episode's start,
+which the batched env has already spawned), and `agents` stays empty until `reset`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pettingzoo
+import torch
+from gymnasium import spaces
+
+import safecav
+from safecav.sim.actions import KEEP_LANE_SPEED
+from safecav.sim.observation import EGO
+from safecav.sim.sensing import SOURCE_INFRA
+
+AgentObs = dict[str, np.ndarray]
+
+_FLOAT_KEYS = ("ego", "vehicles", "map")
+_BINARY_KEYS = ("known", "map_mask")
+_INT_KEYS = ("source", "intention")
+
+
+class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
+    """One episode lane of scenario `name` as a PettingZoo parallel environment.
+
+    `overrides` are those of `safecav.make` (scenario / world config keys, `comm`, `device`).
+    Episode e after `reset(seed=s)` is the same episode as lane 0, episode e of
+    `safecav.make(name, num_envs=1, seed=s)`; `reset()` without a seed starts the next episode.
+    """
+
+    metadata = {"name": "safecav_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, name: str, seed: int = 0, render_mode: str | None = None, **overrides: Any):
+        if render_mode is not None:
+            raise ValueError(
+                f"render_mode must be None (allowed render modes: "
+                f"{self.metadata['render_modes'] or 'none yet'}), got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self.env = safecav.make(name, num_envs=1, seed=seed, **overrides)
+        self.name = name
+        a = self.env.num_agents
+        self.possible_agents: list[str] = [f"cav_{i}" for i in range(a)]
+        self.agents: list[str] = []
+        self.action_names = self.env.action_names
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        # Built once: the API expects the very same space object on every call.
+        obs_space = self._make_observation_space()
+        self.observation_spaces = {agent: obs_space for agent in self.possible_agents}
+        self.action_spaces = {
+            agent: spaces.Discrete(self.env.num_actions) for agent in self.possible_agents
+        }
+        # The batched env spawns episode 0 on construction; the first reset() hands it out.
+        self._fresh_pending = True
+        self._avail: torch.Tensor | None = None  # [A, K] bool, the current step's mask
+
+    # --- spaces ---------------------------------------------------------------------------
+    def _make_observation_space(self) -> spaces.Dict:
+        env = self.env
+        # BatchedEnv exposes no observation shapes; read them off the freshly spawned state.
+        probe = {key: tuple(v.shape[2:]) for key, v in env._observe(env.state).items()}
+        n, k = env.num_vehicles, env.num_actions
+        inf = np.inf
+        fields: dict[str, spaces.Space] = {}
+        for key in _FLOAT_KEYS:
+            fields[key] = spaces.Box(-inf, inf, shape=probe[key], dtype=np.float32)
+        for key in _BINARY_KEYS:
+            fields[key] = spaces.MultiBinary(probe[key][0])
+        fields["source"] = spaces.Box(0, SOURCE_INFRA, shape=(n,), dtype=np.int64)
+        # Intention: -1 (none) .. K (emergency stop is also a valid last action).
+        fields["intention"] = spaces.Box(-1, env.emergency_stop, shape=(n,), dtype=np.int64)
+        fields["action_mask"] = spaces.MultiBinary(k)
+        return spaces.Dict(fields)
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        """One agent's observation space (a Dict of Boxes / MultiBinary)."""
+        return self.observation_spaces[self._check_agent(agent)]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        """Discrete(K); `step` also accepts K (= env.emergency_stop, full brake)."""
+        return self.action_spaces[self._check_agent(agent)]
+
+    def _check_agent(self, agent: str) -> str:
+        if agent not in self._index:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+        return agent
+
+    # --- API --------------------------------------------------------------------------------
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, AgentObs], dict[str, dict[str, Any]]]:
+        """Start an episode; `seed` restarts the episode sequence of that seed (reproducible)."""
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+        env = self.env
+        if seed is not None:
+            obs, info = env.reset(seed=int(seed))
+            avail = info["available_actions"]
+        else:
+            if not self._fresh_pending:
+                env.reset_lanes(torch.ones(1, dtype=torch.bool, device=env.device))
+            # BatchedEnv has no public observe(): reset() would restart at episode 0.
+            obs = env._observe(env.state)
+            avail = env.available_actions()
+        self._fresh_pending = False
+        self.agents = list(self.possible_agents)
+        self._avail = avail[0]
+        observations = self._split_obs(obs, self._avail)
+        infos = {ag: {"action_mask": observations[ag]["action_mask"].copy()} for ag in self.agents}
+        return observations, infos
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Apply one action per live agent -> obs, rewards, terminations, truncations, infos."""
+        if not self.agents:
+            raise ValueError("no live agents: the episode has ended (or never began); call reset()")
+        act = self._action_tensor(actions)
+        env = self.env
+        obs, reward, cost, terminated, truncated, info = env.step(act)
+        done = bool(terminated[0] or truncated[0])
+        if done:
+            # The lane has already been re-spawned: report the final state instead.
+            obs = info["final_obs"]
+            avail = env.available_actions(env.state.select(info["final_index"]))
+            self._fresh_pending = True
+        else:
+            avail = info["available_actions"]
+        self._avail = avail[0]
+        alive = obs["ego"][0, :, EGO["alive"]] > 0.5  # [A]
+        live = self.agents
+        observations = self._split_obs(obs, self._avail, live)
+        rewards = {ag: float(reward[0, self._index[ag]]) for ag in live}
+        if done:
+            term = {ag: bool(terminated[0]) for ag in live}
+            trunc = {ag: bool(truncated[0]) for ag in live}
+        else:
+            term = {ag: not bool(alive[self._index[ag]]) for ag in live}
+            trunc = dict.fromkeys(live, False)
+        infos: dict[str, dict[str, Any]] = {}
+        for ag in live:
+            infos[ag] = {
+                "cost": float(cost[0, self._index[ag]]),
+                "action_mask": observations[ag]["action_mask"].copy(),
+            }
+        if done:
+            metrics = _python_metrics(info["episode"])
+            for ag in live:
+                infos[ag]["episode"] = dict(metrics)
+        self.agents = [ag for ag in live if not (term[ag] or trunc[ag])]
+        return observations, rewards, term, trunc, infos
+
+    def render(self) -> None:
+        """No render mode yet; `safecav.experiments` draws episodes from BatchedEnv states."""
+        raise NotImplementedError("SafeCAVParallelEnv has no render mode")
+
+    def close(self) -> None:
+        self.agents = []
+
+    def state(self) -> np.ndarray:
+        """A global state for centralised critics: all agents' ego features, [A * F_e] float32."""
+        obs = self.env._observe(self.env.state)
+        return obs["ego"][0].reshape(-1).cpu().numpy().astype(np.float32)
+
+    # --- conversions ------------------------------------------------------------------------
+    def _split_obs(
+        self, obs: dict[str, torch.Tensor], avail: torch.Tensor, agents: list[str] | None = None
+    ) -> dict[str, AgentObs]:
+        """Per-agent numpy slices of a batch-1 observation dict (obs[key] [1, A, ...])."""
+        agents = self.agents if agents is None else agents
+        keys = (*_FLOAT_KEYS, *_BINARY_KEYS, *_INT_KEYS)
+        host = {key: obs[key][0].detach().cpu() for key in keys}
+        arrays = {key: host[key].to(torch.float32).numpy() for key in _FLOAT_KEYS}
+        arrays.update({key: host[key].to(torch.int8).numpy() for key in _BINARY_KEYS})
+        arrays.update({key: host[key].to(torch.int64).numpy() for key in _INT_KEYS})
+        arrays["action_mask"] = avail.detach().cpu().to(torch.int8).numpy()
+        out: dict[str, AgentObs] = {}
+        for ag in agents:  # a dict per agent is what the PettingZoo API hands out
+            i = self._index[ag]
+            out[ag] = {key: value[i].copy() for key, value in arrays.items()}
+        return out
+
+    def _action_tensor(self, actions: dict[str, Any]) -> torch.Tensor:
+        """Check the actions dict against the live agents; [1, A] long for BatchedEnv.step."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> int, got {type(actions).__name__}")
+        live = set(self.agents)
+        missing = [ag for ag in self.agents if ag not in actions]
+        extra = sorted(set(actions) - live)
+        if missing:
+            raise ValueError(
+                f"actions is missing live agent(s) {missing}; live agents: {self.agents}"
+            )
+        if extra:
+            raise ValueError(
+                f"actions given for agent(s) {extra} that are not live; live agents: {self.agents}"
+            )
+        values = [KEEP_LANE_SPEED] * len(self.possible_agents)  # departed agents: ignored
+        for ag, a in actions.items():
+            arr = np.asarray(a)
+            if arr.shape != () or not np.issubdtype(arr.dtype, np.integer):
+                raise ValueError(f"action of {ag} must be one integer, got {a!r}")
+            values[self._index[ag]] = int(arr)
+        return torch.tensor([values], dtype=torch.long, device=self.env.device)
+
+
+def _python_metrics(episode: dict[str, torch.Tensor]) -> dict[str, float | int | bool]:
+    """Lane 0's episode metrics as python scalars (bool stays bool, integers stay int)."""
+    out: dict[str, float | int | bool] = {}
+    for key, value in episode.items():
+        v = value[0]
+        if v.dtype == torch.bool:
+            out[key] = bool(v)
+        elif v.dtype.is_floating_point:
+            out[key] = float(v)
+        else:
+            out[key] = int(v)
+    return out

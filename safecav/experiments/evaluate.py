@@ -1,0 +1,83 @@
+"""Evaluate a policy over a fixed number of seeded episodes and summarise with intervals."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from safecav.experiments.stats import mean_interval, wilson_interval
+
+Policy = Callable[[dict[str, torch.Tensor], dict[str, Any]], torch.Tensor]
+
+
+@dataclass
+class EvalResult:
+    """Per-episode outcomes and their summary."""
+
+    collided: torch.Tensor  # [E] bool
+    returns: torch.Tensor  # [E]
+    metrics: dict[
+        str, torch.Tensor
+    ]  # every per-episode metric, [E] each, ordered by (lane, episode)
+
+    @property
+    def episodes(self) -> int:
+        return int(self.collided.numel())
+
+    def summary(self) -> dict[str, Any]:
+        free = int((~self.collided).sum())
+        n = self.episodes
+        mean, lo, hi = mean_interval(self.returns)
+        return {
+            "collision_free_rate": free / n if n else float("nan"),
+            "collision_free_ci": list(wilson_interval(free, n)),
+            "mean_return": mean,
+            "return_ci": [lo, hi],
+            "episodes": n,
+        }
+
+
+def run_episodes(env, policy: Policy, episodes: int, progress: bool | None = None) -> EvalResult:
+    """Run exactly `episodes` episodes spread over the env's lanes and collect their metrics.
+
+    Each lane b contributes a fixed quota of episodes (its first ones), decided before running,
+    so the sample is not biased towards short episodes. Lanes past their quota keep stepping
+    (the batch moves together) but their extra episodes are discarded.
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    b = env.num_envs
+    quota = torch.full((b,), episodes // b, dtype=torch.long)
+    quota[: episodes % b] += 1
+    done = torch.zeros(b, dtype=torch.long)
+    rows: list[dict[str, torch.Tensor]] = []
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = None
+    if show:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", desc=env.scenario.name, leave=False)
+    obs, info = env.reset()
+    while bool((done < quota).any()):
+        actions = policy(obs, info)
+        obs, _, _, _, _, info = env.step(actions)
+        if "episode" in info:
+            ep = {k: v.cpu() for k, v in info["episode"].items()}
+            lanes = ep["lane"]
+            keep = done[lanes] < quota[lanes]
+            done.index_add_(0, lanes[keep], torch.ones_like(lanes[keep]))
+            rows.append({k: v[keep] for k, v in ep.items()})
+            if bar is not None:
+                bar.update(int(keep.sum()))
+                free = torch.cat([~r["collided"] for r in rows]).float().mean()
+                bar.set_postfix(collision_free=f"{float(free):.3f}")
+    if bar is not None:
+        bar.close()
+    metrics = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
+    order = torch.argsort(metrics["lane"] * (1 << 32) + metrics["episode"])
+    metrics = {k: v[order] for k, v in metrics.items()}
+    return EvalResult(collided=metrics["collided"], returns=metrics["return"], metrics=metrics)

@@ -1,0 +1,180 @@
+"""The PettingZoo wrapper: API compliance, seeding, final observations and input errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import safecav
+from safecav.config import ConfigError
+from safecav.sim.actions import KEEP_LANE_SPEED
+from safecav.sim.observation import EGO
+
+SHORT = 3.0  # horizon [s] that keeps every episode within a few dozen steps
+
+
+def masked_actions(env, obs, rng: np.random.Generator) -> dict[str, int]:
+    """A random available action per live agent."""
+    out = {}
+    for agent in env.agents:
+        choices = np.flatnonzero(obs[agent]["action_mask"])
+        out[agent] = int(rng.choice(choices))
+    return out
+
+
+def run_episode(env, seed: int, action_seed: int):
+    """Observations, rewards and costs of one episode under seeded random available actions."""
+    rng = np.random.default_rng(action_seed)
+    obs, _ = env.reset(seed=seed)
+    trace = [obs]
+    while env.agents:
+        obs, rew, term, trunc, infos = env.step(masked_actions(env, obs, rng))
+        trace.append((obs, rew, {a: i["cost"] for a, i in infos.items()}, term, trunc))
+    return trace
+
+
+def same(x, y) -> bool:
+    """Deep equality of nested dicts / tuples of arrays and scalars (NaN equals NaN)."""
+    if isinstance(x, dict):
+        return isinstance(y, dict) and x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+    if isinstance(x, (tuple, list)):
+        return len(x) == len(y) and all(same(a, b) for a, b in zip(x, y, strict=True))
+    return np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+
+
+@pytest.mark.parametrize("name", safecav.SCENARIO_NAMES)
+def test_parallel_api(name):
+    env = safecav.parallel_env(name, seed=0, horizon=SHORT)
+    parallel_api_test(env, num_cycles=40)
+
+
+@pytest.mark.parametrize("name", safecav.SCENARIO_NAMES)
+def test_parallel_seed_test(name):
+    # PettingZoo's seed test samples without the action mask and stops after one step, so this
+    # relies on its seeded draws being available at spawn; a failure names the action refused.
+    parallel_seed_test(lambda: safecav.parallel_env(name, seed=0, horizon=SHORT), num_cycles=5)
+
+
+@pytest.mark.parametrize("name", ["intersection", "highway-hard"])
+def test_spaces_contain_observations(name):
+    env = safecav.parallel_env(name, seed=1, horizon=SHORT)
+    a = env.env.num_agents
+    assert env.possible_agents == [f"cav_{i}" for i in range(a)]
+    assert env.action_space("cav_0").n == env.env.num_actions
+    assert env.observation_space("cav_0") is env.observation_space("cav_0")
+    rng = np.random.default_rng(0)
+    obs, infos = env.reset(seed=1)
+    steps = 0
+    while env.agents:
+        for agent, o in obs.items():
+            assert env.observation_space(agent).contains(o), agent
+            assert o["ego"].dtype == np.float32 and o["action_mask"].dtype == np.int8
+        obs, rew, term, trunc, infos = env.step(masked_actions(env, obs, rng))
+        steps += 1
+        for agent in obs:
+            assert isinstance(rew[agent], float) and isinstance(infos[agent]["cost"], float)
+            assert np.array_equal(infos[agent]["action_mask"], obs[agent]["action_mask"])
+    for agent, o in obs.items():
+        assert env.observation_space(agent).contains(o), agent
+    episode = infos["cav_0"]["episode"]
+    assert episode["length"] == steps
+    assert isinstance(episode["collided"], bool) and isinstance(episode["return"], float)
+
+
+def test_same_seed_same_trajectory_and_different_seed_differs():
+    env1 = safecav.parallel_env("highway", seed=0, horizon=SHORT)
+    env2 = safecav.parallel_env("highway", seed=0, horizon=SHORT)
+    t1 = run_episode(env1, seed=5, action_seed=11)
+    t2 = run_episode(env2, seed=5, action_seed=11)
+    assert len(t1) > 2
+    assert same(t1, t2)
+    # The same env replays the episode after reset(seed=5), whatever ran in between.
+    env1.reset(seed=9)
+    assert same(run_episode(env1, seed=5, action_seed=11), t1)
+    t3 = run_episode(env2, seed=6, action_seed=11)
+    assert not same(t3[0], t1[0])
+
+
+def test_reset_without_seed_starts_next_episode():
+    env = safecav.parallel_env("intersection", seed=4)
+    first, _ = env.reset(seed=4)
+    second, _ = env.reset()
+    assert not same(first, second)
+    again, _ = env.reset(seed=4)
+    assert same(again, first)
+    # A fresh env's first unseeded reset is its constructor seed's first episode.
+    fresh, _ = safecav.parallel_env("intersection", seed=4).reset()
+    assert same(fresh, first)
+
+
+@pytest.mark.parametrize(
+    ("name", "seed", "expect_terminated"),
+    [("intersection", 0, True), ("highway-normal", 0, False)],
+)
+def test_final_observation_is_terminal_state(name, seed, expect_terminated):
+    horizon = 20.0 if expect_terminated else 2.0
+    env = safecav.parallel_env(name, seed=seed, horizon=horizon)
+    obs, _ = env.reset(seed=seed)
+    steps = 0
+    while env.agents:
+        obs, _, term, trunc, infos = env.step({a: KEEP_LANE_SPEED for a in env.agents})
+        steps += 1
+    assert all(term.values()) == expect_terminated
+    assert all(trunc.values()) != expect_terminated
+    assert env.agents == []
+    t = obs["cav_0"]["ego"][EGO["time"]]
+    assert t == pytest.approx(steps * env.env.config.dt / horizon, rel=1e-4)
+    assert t > 0
+    assert infos["cav_0"]["episode"]["collided"] == expect_terminated
+    with pytest.raises(ValueError, match="reset"):
+        env.step({})
+    # The batched lane already holds the next episode; the wrapper must not have shown it.
+    nxt, _ = env.reset()
+    assert nxt["cav_0"]["ego"][EGO["time"]] == 0.0
+
+
+def test_departed_agent_is_removed_and_others_continue():
+    env = safecav.parallel_env("highway-normal", seed=0, horizon=SHORT)
+    env.reset(seed=0)
+    env.step({a: KEEP_LANE_SPEED for a in env.agents})
+    # Stand-in for a CAV leaving the scene (the batched env clears `alive` when it does).
+    env.env.state.alive[0, 1] = False
+    _, _, term, trunc, _ = env.step({a: KEEP_LANE_SPEED for a in env.agents})
+    assert term == {"cav_0": False, "cav_1": True, "cav_2": False}
+    assert not any(trunc.values())
+    assert env.agents == ["cav_0", "cav_2"]
+    obs, *_ = env.step({"cav_0": KEEP_LANE_SPEED, "cav_2": KEEP_LANE_SPEED})
+    assert sorted(obs) == ["cav_0", "cav_2"]
+    with pytest.raises(ValueError, match="cav_1"):
+        env.step({a: KEEP_LANE_SPEED for a in env.possible_agents})
+
+
+def test_unknown_scenario_lists_names():
+    with pytest.raises(ConfigError) as err:
+        safecav.parallel_env("motorway")
+    for name in safecav.SCENARIO_NAMES:
+        assert name in str(err.value)
+
+
+def test_bad_actions_raise():
+    env = safecav.parallel_env("highway", seed=0)
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match="missing.*cav_2"):
+        env.step({"cav_0": KEEP_LANE_SPEED, "cav_1": KEEP_LANE_SPEED})
+    with pytest.raises(ValueError, match="integer"):
+        env.step({a: 0.5 for a in env.agents})
+    with pytest.raises(ValueError, match="unknown agent"):
+        env.action_space("cav_9")
+    # An unavailable action is refused, not replaced (a lane change off the road edge).
+    blocked = [
+        (a, int(np.flatnonzero(o["action_mask"] == 0)[0]))
+        for a, o in obs.items()
+        if (o["action_mask"] == 0).any()
+    ]
+    assert blocked, "some CAV should start on an edge lane"
+    agent, action = blocked[0]
+    acts = {a: KEEP_LANE_SPEED for a in env.agents}
+    acts[agent] = action
+    with pytest.raises(ValueError, match="unavailable"):
+        env.step(acts)

@@ -1,0 +1,167 @@
+"""Sensing with occlusion and V2X, and oriented-box collisions against a slow reference."""
+
+import math
+
+import pytest
+import torch
+
+import safecav
+from safecav.sim.collision import box_overlap
+from safecav.sim.sensing import SOURCE_INFRA, SOURCE_OWN, SOURCE_V2V, SensingParams, knowledge
+
+
+def _place(env, positions, roads):
+    """Put the vehicles of lane 0 at `positions` on `roads` (heading along each road)."""
+    st = env.state
+    pos = torch.tensor(positions, dtype=torch.float32).unsqueeze(0)
+    road = torch.tensor(roads).unsqueeze(0)
+    st.pos[:1] = pos
+    st.road[:1] = road
+    st.heading[:1] = env.road.heading[road]
+    return env.knowledge(st.select(torch.tensor([0])))
+
+
+def test_vehicle_behind_building_needs_communication():
+    # CAVs northbound 40-60 m before the junction; HAZV on the eastbound approach hidden by the
+    # south-west building; radar at the junction sees it.
+    positions = [
+        [5.25, -45.0],
+        [5.25, -60.0],
+        [1.75, -52.0],
+        [-5.25, 80.0],
+        [-45.0, 5.25],
+        [-35.0, -5.25],
+    ]
+    roads = [0, 0, 0, 3, 2, 1]
+    hazv = 5
+    for comm, expect in ((False, False), (True, True)):
+        env = safecav.make("intersection", num_envs=1, seed=0, comm=comm)
+        env.reset()
+        know = _place(env, positions, roads)
+        assert bool(know.own[0, 0, hazv]) is False, "the building must hide the HAZV"
+        assert bool(know.known[0, 0, hazv]) is expect
+        if comm:
+            assert int(know.source[0, 0, hazv]) == SOURCE_INFRA
+            assert int(know.source[0, 0, 1]) in (SOURCE_OWN, SOURCE_V2V)
+
+
+def test_clear_line_of_sight_within_range_is_detected_without_comm():
+    env = safecav.make("intersection", num_envs=1, seed=0, comm=False)
+    env.reset()
+    positions = [
+        [5.25, -10.0],
+        [5.25, -60.0],
+        [1.75, -80.0],
+        [-5.25, 80.0],
+        [-45.0, 5.25],
+        [-20.0, -5.25],
+    ]
+    know = _place(env, positions, [0, 0, 0, 3, 2, 1])
+    assert bool(know.own[0, 0, 5])  # near the junction the cross street is in view
+    assert not bool(know.known[0, 0, 3])  # 90 m away: out of sensor range
+    assert not bool(know.known[0, 0, 0])  # never itself
+
+
+def test_vehicle_hides_the_one_behind_it():
+    env = safecav.make("highway-normal", num_envs=1, seed=0, comm=False)
+    env.reset()
+    # CAV 0, a car 15 m ahead in the same lane, the HAZV 30 m ahead in the same lane.
+    pos = [[0.0, 0.0], [-30.0, 3.5], [-60.0, 7.0], [15.0, 0.0], [30.0, 0.0]]
+    know = _place(env, pos, [0] * 5)
+    assert bool(know.own[0, 0, 3]) and not bool(know.own[0, 0, 4])
+    env_c = safecav.make("highway-normal", num_envs=1, seed=0, comm=True)
+    env_c.reset()
+    know_c = _place(env_c, pos, [0] * 5)
+    assert not bool(know_c.known[0, 0, 4]), "no CAV sees it either, so comm cannot help"
+    pos2 = [[0.0, 0.0], [25.0, 3.5], [-60.0, 7.0], [15.0, 0.0], [30.0, 0.0]]
+    know_c = _place(env_c, pos2, [0] * 5)
+    assert bool(know_c.known[0, 0, 4]), "CAV 1 in the next lane sees it and shares it"
+
+
+def test_communication_range_limits_v2v():
+    params = SensingParams(sensor_range=50.0, comm_range=100.0, vehicle_occlusion=False)
+    env = safecav.make("highway-normal", num_envs=1, seed=0)
+    pos = torch.tensor([[[0.0, 0.0], [99.0, 3.5], [150.0, 7.0], [400.0, 0.0], [500.0, 0.0]]])
+    width = torch.full((1, 5), 2.0)
+    alive = torch.ones(1, 5, dtype=torch.bool)
+    know = knowledge(pos, width, alive, 3, env.road, params, comm=True)
+    assert bool(know.known[0, 0, 1]) and not bool(know.known[0, 0, 2])
+
+
+def _corners(c, h, length, width):
+    dx, dy = math.cos(h), math.sin(h)
+    out = []
+    for sl, sw in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
+        out.append(
+            (
+                c[0] + sl * length / 2 * dx - sw * width / 2 * dy,
+                c[1] + sl * length / 2 * dy + sw * width / 2 * dx,
+            )
+        )
+    return out
+
+
+def _segments_cross(p1, p2, q1, q2):
+    def orient(a, b, c):
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
+    return (d1 * d2 < 0) and (d3 * d4 < 0)
+
+
+def _inside(p, poly):
+    signs = []
+    for i in range(4):
+        a, b = poly[i], poly[(i + 1) % 4]
+        signs.append((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]) > 0)
+    return all(signs) or not any(signs)
+
+
+def _reference_overlap(a, b):
+    """Polygon test: edges cross, or one polygon contains a corner of the other."""
+    if any(
+        _segments_cross(a[i], a[(i + 1) % 4], b[j], b[(j + 1) % 4])
+        for i in range(4)
+        for j in range(4)
+    ):
+        return True
+    return any(_inside(p, b) for p in a) or any(_inside(p, a) for p in b)
+
+
+def test_box_overlap_matches_polygon_reference():
+    gen = torch.Generator().manual_seed(0)
+    n = 400
+    centers = torch.rand(n, 2, 2, generator=gen) * 8.0
+    heads = (torch.rand(n, 2, generator=gen) - 0.5) * 2 * math.pi
+    lengths = 3.0 + torch.rand(n, 2, generator=gen) * 3.0
+    widths = 1.5 + torch.rand(n, 2, generator=gen) * 1.0
+    got = box_overlap(centers, heads, lengths, widths)[:, 0, 1]
+    want = torch.tensor(
+        [
+            _reference_overlap(
+                _corners(
+                    centers[i, 0].tolist(),
+                    float(heads[i, 0]),
+                    float(lengths[i, 0]),
+                    float(widths[i, 0]),
+                ),
+                _corners(
+                    centers[i, 1].tolist(),
+                    float(heads[i, 1]),
+                    float(lengths[i, 1]),
+                    float(widths[i, 1]),
+                ),
+            )
+            for i in range(n)
+        ]
+    )
+    assert want.any() and (~want).any()
+    assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("gap,hit", [(4.7, True), (4.9, False)])
+def test_rear_end_boxes(gap, hit):
+    c = torch.tensor([[[0.0, 0.0], [gap, 0.0]]])
+    out = box_overlap(c, torch.zeros(1, 2), torch.full((1, 2), 4.8), torch.full((1, 2), 2.0))
+    assert bool(out[0, 0, 1]) is hit and bool(out[0, 1, 0]) is hit and not out[0, 0, 0]
