@@ -234,6 +234,7 @@ class BatchedEnv:
             final = new.select(idx)
             final_know = self.knowledge(final)
             info["final_index"] = idx
+            info["final_state"] = final
             info["final_obs"] = self._observe(final, final_know)
             post = self._with_reset(new, idx)
         know = self.knowledge(post)

@@ -71,7 +71,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
     def _make_observation_space(self) -> spaces.Dict:
         env = self.env
         # BatchedEnv exposes no observation shapes; read them off the freshly spawned state.
-        probe = {key: tuple(v.shape[2:]) for key, v in env._observe(env.state).items()}
+        probe = {key: tuple(v.shape[2:]) for key, v in env.observe().items()}
         n, k = env.num_vehicles, env.num_actions
         inf = np.inf
         fields: dict[str, spaces.Space] = {}
@@ -113,7 +113,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             if not self._fresh_pending:
                 env.reset_lanes(torch.ones(1, dtype=torch.bool, device=env.device))
             # BatchedEnv has no public observe(): reset() would restart at episode 0.
-            obs = env._observe(env.state)
+            obs = env.observe()
             avail = env.available_actions()
         self._fresh_pending = False
         self.agents = list(self.possible_agents)
@@ -170,7 +170,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
 
     def state(self) -> np.ndarray:
         """A global state for centralised critics: all agents' ego features, [A * F_e] float32."""
-        obs = self.env._observe(self.env.state)
+        obs = self.env.observe()
         return obs["ego"][0].reshape(-1).cpu().numpy().astype(np.float32)
 
     # --- conversions ------------------------------------------------------------------------
