@@ -21,8 +21,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import safecav  # noqa: E402
 from _report import write_section  # noqa: E402
+
+import safecav  # noqa: E402
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "scenarios.md"
 
@@ -104,15 +105,14 @@ def highway(episodes: int, seed: int) -> dict[str, float]:
         tag = "comm" if comm else "no_comm"
         out[f"{tag}_rear_known"] = float(rear_known.sum() / rear_total.sum().clamp(min=1))
         out["rear_in_lane"] = float(rear_total.sum())
-        hazard_decel = (
-            env.scenario.config.hazard_brake[1] * vp.max_brake_decel + vp.rolling_resistance * 9.81
-        )
+        roll = vp.rolling_resistance * 9.81
+        hazard_decel = env.scenario.config.hazard_brake[1] * vp.max_brake_decel + roll
         for reaction in (0.1, 0.5, 1.0):
             need = stop_distance(v_c, vp.max_decel, reaction) - v_h * v_h / (2 * hazard_decel)
             margin = gap - need
             out[f"margin_min_{reaction}"] = float(margin.min())
             out[f"unavoidable_{reaction}"] = float((margin < 0).float().mean())
-        brake_only = env.config.brake_band[1] * vp.max_brake_decel + vp.rolling_resistance * 9.81
+        brake_only = env.config.brake_band[1] * vp.max_brake_decel + roll
         need = stop_distance(v_c, brake_only, 0.1) - v_h * v_h / (2 * hazard_decel)
         out["unavoidable_brake_action"] = float((gap - need < 0).float().mean())
         out["captured"] = float(captured.float().mean())
@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{it['no_comm_known_at_start']:.1%} |",
             f"| CAVs that can still stop before the junction when they first know the HAZV | "
             f"{it['comm_can_stop']:.1%} | {it['no_comm_can_stop']:.1%} |",
-            f"| keep-lane episodes ending in a CAV-HAZV collision | {it['comm_hazard_collision']:.1%} | "
+            "| keep-lane episodes ending in a CAV-HAZV collision | "
+            f"{it['comm_hazard_collision']:.1%} | "
             f"{it['no_comm_hazard_collision']:.1%} |",
             "",
             "| highway, at the hazard onset | value |",
