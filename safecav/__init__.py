@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from safecav.config import ConfigError
+from safecav.config import ConfigError, replace_checked
 from safecav.scenarios import SCENARIO_NAMES, build_scenario
 
 __version__ = "0.1.0"
@@ -20,17 +20,40 @@ def make(
     seed: int = 0,
     comm: bool = True,
     device: str = "cpu",
+    shield: str = "off",
     **overrides: Any,
 ):
     """A batched environment of scenario `name` with `num_envs` parallel episodes.
 
-    `overrides` set fields of the scenario's config or of `WorldConfig` (e.g. `horizon=15.0`);
-    an unknown scenario or key raises `ConfigError` listing the valid ones.
+    `shield` is "off", "mask" (the paper: unsafe actions leave the safe set) or "filter" (also
+    apply the CBF-QP's corrected acceleration). `overrides` set fields of the scenario's config,
+    of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig` (e.g. `c1=0.5`); an unknown
+    scenario or key raises `ConfigError` listing the valid ones.
     """
-    from safecav.envs.batched import BatchedEnv
+    import dataclasses
 
-    scenario, world = build_scenario(name, **overrides)
-    return BatchedEnv(scenario, world, num_envs=num_envs, seed=seed, comm=comm, device=device)
+    from safecav.envs.batched import SHIELD_MODES, BatchedEnv
+    from safecav.safety import ShieldConfig
+
+    if shield not in SHIELD_MODES:
+        raise ConfigError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
+    shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
+    shield_overrides = {k: v for k, v in overrides.items() if k in shield_keys}
+    rest = {k: v for k, v in overrides.items() if k not in shield_keys}
+    if shield_overrides and shield == "off":
+        raise ConfigError(f"shield settings {sorted(shield_overrides)} given with shield='off'")
+    scenario, world = build_scenario(name, extra_keys=shield_keys, **rest)
+    shield_config = replace_checked(ShieldConfig(), **shield_overrides)
+    return BatchedEnv(
+        scenario,
+        world,
+        num_envs=num_envs,
+        seed=seed,
+        comm=comm,
+        device=device,
+        shield=shield,
+        shield_config=shield_config,
+    )
 
 
 def parallel_env(name: str, seed: int = 0, **overrides: Any):

@@ -12,3 +12,8 @@ def random_actions(info, gen):
 
 def make(name, **kw):
     return safecav.make(name, **kw)
+
+
+# The suite runs on 2 shared cores: small tensor ops are fastest (and least disturbed by
+# other processes) on one intra-op thread.
+torch.set_num_threads(1)

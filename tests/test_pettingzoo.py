@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import safecav
@@ -108,11 +109,23 @@ def test_reset_without_seed_starts_next_episode():
     assert same(fresh, first)
 
 
+def _first_colliding_seed(name: str) -> int:
+    """A seed whose first episode ends in a collision under keep-lane (found, not assumed)."""
+    env = safecav.make(name, num_envs=1)
+    for seed in range(50):
+        env.reset(seed=seed)
+        for _ in range(env.config.horizon_steps):
+            *_, term, _, _ = env.step(torch.zeros(1, env.num_agents, dtype=torch.long))
+            if bool(term.any()):
+                return seed
+    raise AssertionError("no colliding keep-lane episode in 50 seeds")
+
+
 @pytest.mark.parametrize(
-    ("name", "seed", "expect_terminated"),
-    [("intersection", 0, True), ("highway-normal", 0, False)],
+    ("name", "expect_terminated"), [("intersection", True), ("highway-normal", False)]
 )
-def test_final_observation_is_terminal_state(name, seed, expect_terminated):
+def test_final_observation_is_terminal_state(name, expect_terminated):
+    seed = _first_colliding_seed(name) if expect_terminated else 0
     horizon = 20.0 if expect_terminated else 2.0
     env = safecav.parallel_env(name, seed=seed, horizon=horizon)
     obs, _ = env.reset(seed=seed)

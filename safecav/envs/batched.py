@@ -35,6 +35,10 @@ from safecav.sim.world import WorldConfig, physics_step
 
 Obs = dict[str, torch.Tensor]
 
+SHIELD_MODES = ("off", "mask", "filter")
+"""off: no shield; mask: the paper, unsafe actions are removed; filter: also apply the QP's
+corrected acceleration."""
+
 
 class BatchedEnv:
     """B parallel episodes of `scenario`; agents are vehicle slots 0..A-1 (the CAVs)."""
@@ -47,7 +51,11 @@ class BatchedEnv:
         seed: int = 0,
         comm: bool = True,
         device: str | torch.device = "cpu",
+        shield: str = "off",
+        shield_config: Any = None,
     ):
+        if shield not in SHIELD_MODES:
+            raise ValueError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(comm, bool):
@@ -82,6 +90,13 @@ class BatchedEnv:
         self.state: WorldState = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
         self._stats = self._fresh_stats(num_envs)
         self._started = False
+        self.shield_mode = shield
+        self.shield = None
+        if shield != "off":
+            from safecav.safety import Shield, ShieldConfig
+
+            self.shield = Shield(shield_config or ShieldConfig(), self)
+        self._shield_result = None
 
     # --- spawning -------------------------------------------------------------------------
     def _spawn(self, lanes: torch.Tensor, episode: torch.Tensor) -> WorldState:
@@ -127,6 +142,9 @@ class BatchedEnv:
             "time_to_pass": torch.full((e,), math.nan, device=dev),
             "noncav_collision": torch.zeros(e, dtype=torch.bool, device=dev),
             "hazard_started": torch.zeros(e, dtype=torch.bool, device=dev),
+            "shield_interventions": torch.zeros(e, device=dev),
+            "emergency_stops": torch.zeros(e, device=dev),
+            "min_barrier": torch.full((e,), math.inf, device=dev),
         }
 
     # --- public API -----------------------------------------------------------------------
@@ -148,7 +166,7 @@ class BatchedEnv:
         self.state = self._spawn(self._lane_index, episode)
         self._stats = self._fresh_stats(self.num_envs)
         obs = self._observe(self.state)
-        return obs, {"available_actions": self.available_actions(self.state)}
+        return obs, self._action_info(obs, self.state)
 
     def observe(self, state: WorldState | None = None) -> Obs:
         """The observation dict of `state` (default: the current state)."""
@@ -160,6 +178,7 @@ class BatchedEnv:
         if idx.numel() == 0:
             return
         self.state = self._with_reset(self.state, idx)
+        self._shield_result = None
         for key, value in self._fresh_stats(idx.numel()).items():
             self._stats[key][idx] = value
 
@@ -211,6 +230,7 @@ class BatchedEnv:
         """
         st = self.state
         actions = self._check_actions(actions, st)
+        self._shield_stats(st, actions)
         throttle, brake, target_lane = self._controls(st, actions)
         st.target_lane = target_lane
         last_action = st.last_action.clone()
@@ -250,10 +270,25 @@ class BatchedEnv:
                 self._stats[key][idx] = value
         self.state = post
         obs = self._observe(post, know)
-        info["available_actions"] = self.available_actions(post)
+        info.update(self._action_info(obs, post))
         return obs, reward, cost, terminated, truncated, info
 
     # --- internals ------------------------------------------------------------------------
+    def _action_info(self, obs: Obs, state: WorldState) -> dict[str, Any]:
+        """Available actions, and with a shield the safe ones, [B, A, K] each."""
+        avail = self.available_actions(state)
+        if self.shield is None:
+            self._shield_result = None
+            return {"available_actions": avail, "safe_actions": avail}
+        result = self.shield.solve(obs, avail)
+        self._shield_result = result
+        return {
+            "available_actions": avail,
+            "safe_actions": result.safe,
+            "emergency": result.emergency,
+            "shield": result,
+        }
+
     def _observe(self, state: WorldState, know: Knowledge | None = None) -> Obs:
         know = self.knowledge(state) if know is None else know
         return observe(
@@ -290,7 +325,24 @@ class BatchedEnv:
                 f"action {self.action_names[actions[bad[0], bad[1]]]} of agent {bad[1]} in episode "
                 f"lane {bad[0]} is unavailable (see info['available_actions'])"
             )
+        if self.shield is not None:
+            result = self._current_shield(st)
+            safe = torch.cat([result.safe, torch.ones_like(result.safe[..., :1])], dim=-1)
+            ok = safe.gather(2, actions.unsqueeze(-1)).squeeze(-1) | ~st.alive[:, :a]
+            if not bool(ok.all()):
+                bad = (~ok).nonzero()[0].tolist()
+                raise ValueError(
+                    f"action {self.action_names[actions[bad[0], bad[1]]]} of agent {bad[1]} in "
+                    f"episode lane {bad[0]} is not in the shield's safe set (see "
+                    "info['safe_actions']; EMERGENCY_STOP is always allowed)"
+                )
         return actions
+
+    def _current_shield(self, st: WorldState):
+        """The shield's result for the current state (recomputed after a manual reset)."""
+        if self._shield_result is None:
+            self._action_info(self._observe(st), st)
+        return self._shield_result
 
     def _controls(
         self, st: WorldState, actions: torch.Tensor
@@ -332,6 +384,16 @@ class BatchedEnv:
         brake = torch.where(is_haz, h_brk.unsqueeze(1), brake)
         # CAVs: the chosen actions.
         cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
+        if self.shield_mode == "filter":
+            u = self._current_shield(st).u  # [B, A, K] corrected accelerations
+            policy_action = actions < self.num_actions
+            chosen = u.gather(2, actions.clamp(max=self.num_actions - 1).unsqueeze(-1)).squeeze(-1)
+            use = policy_action & torch.isfinite(chosen)
+            f_thr, f_brk = pedals_for_action(
+                self.actions, vp, actions, st.speed[:, :a], torch.where(use, chosen, 0.0)
+            )
+            cav_thr = torch.where(use, f_thr, cav_thr)
+            cav_brk = torch.where(use, f_brk, cav_brk)
         throttle[:, :a] = cav_thr
         brake[:, :a] = cav_brk
         target = st.target_lane.clone()
@@ -379,6 +441,19 @@ class BatchedEnv:
         )
         st["hazard_started"] |= new.time >= new.hazard_onset
 
+    def _shield_stats(self, st: WorldState, actions: torch.Tensor) -> None:
+        """Per-episode shield statistics of the decision just taken."""
+        stats = self._stats
+        alive = st.alive[:, : self.num_agents]
+        stats["emergency_stops"] += ((actions == self.emergency_stop) & alive).sum(1)
+        if self.shield is None:
+            return
+        result = self._current_shield(st)
+        removed = self.available_actions(st) & ~result.safe
+        stats["shield_interventions"] += (removed & alive.unsqueeze(-1)).sum((1, 2))
+        h = torch.where(alive, result.h_min, torch.full_like(result.h_min, math.inf))
+        stats["min_barrier"] = torch.minimum(stats["min_barrier"], h.amin(1))
+
     def _episode_metrics(self, idx: torch.Tensor, new: WorldState) -> dict[str, torch.Tensor]:
         a = self.num_agents
         st = self._stats
@@ -393,4 +468,7 @@ class BatchedEnv:
             "length": new.step[idx].clone(),
             "noncav_collision": st["noncav_collision"][idx].clone(),
             "hazard_started": st["hazard_started"][idx].clone(),
+            "shield_interventions": st["shield_interventions"][idx].clone(),
+            "emergency_stops": st["emergency_stops"][idx].clone(),
+            "min_barrier": st["min_barrier"][idx].clone(),
         }

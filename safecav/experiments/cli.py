@@ -6,10 +6,12 @@ import argparse
 import json
 import sys
 
+from safecav.algo.cmaa2c import METHODS
 from safecav.config import ConfigError
 from safecav.scenarios import SCENARIO_NAMES
 
 POLICIES = ("random", "keep-lane")
+SHIELD_MODES = ("off", "mask", "filter")
 
 
 def _positive_int(text: str) -> int:
@@ -29,11 +31,25 @@ def _parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="collision-free rate and mean return of a policy")
     ev.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
     ev.add_argument("--policy", default="random", choices=POLICIES)
+    ev.add_argument("--checkpoint", default=None, help="RUN_DIR of a trained policy")
     ev.add_argument("--episodes", type=_positive_int, default=100)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--num-envs", type=_positive_int, default=64, help="parallel episodes")
     ev.add_argument("--no-comm", action="store_true", help="own sensing only (no V2X)")
+    ev.add_argument(
+        "--shield", default="off", choices=SHIELD_MODES, help="CBF-QP safety shield mode"
+    )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+
+    tr = sub.add_parser("train", help="train CMAA2C agents into a run folder")
+    tr.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
+    tr.add_argument("--method", required=True, choices=tuple(METHODS))
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--steps", type=_positive_int, default=None, help="environment transitions")
+    tr.add_argument("--num-envs", type=_positive_int, default=None, help="parallel episodes")
+    tr.add_argument("--no-comm", action="store_true")
+    tr.add_argument("--out", default=None, help="run folder (default runs/SCENARIO-METHOD-sSEED)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
 
     rd = sub.add_parser("render", help="top-down PNG of a scene or GIF of an episode")
     rd.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
@@ -43,6 +59,22 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--no-comm", action="store_true")
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
     return p
+
+
+def _train(args: argparse.Namespace) -> int:
+    from safecav.algo.cmaa2c import method_config
+    from safecav.experiments.train import train
+
+    overrides = {"scenario": args.scenario, "seed": args.seed, "comm": not args.no_comm}
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    if args.num_envs is not None:
+        overrides["num_envs"] = args.num_envs
+    cfg = method_config(args.method, **overrides)
+    out = args.out or f"runs/{args.scenario}-{args.method}-s{args.seed}"
+    trainer = train(cfg, out, resume=args.resume)
+    print(f"trained {trainer.steps} transitions in {trainer.cycles} cycles; run folder {out}")
+    return 0
 
 
 def _policy(name: str, env, seed: int):
@@ -56,8 +88,17 @@ def _evaluate(args: argparse.Namespace) -> int:
     from safecav.experiments.evaluate import run_episodes
 
     num_envs = min(args.num_envs, args.episodes)
-    env = safecav.make(args.scenario, num_envs=num_envs, seed=args.seed, comm=not args.no_comm)
-    result = run_episodes(env, _policy(args.policy, env, args.seed), args.episodes)
+    env = safecav.make(
+        args.scenario, num_envs=num_envs, seed=args.seed, comm=not args.no_comm, shield=args.shield
+    )
+    if args.checkpoint:
+        from safecav.experiments.train import trained_policy
+
+        policy = trained_policy(args.checkpoint, env, seed=args.seed)
+        args.policy = f"checkpoint {args.checkpoint}"
+    else:
+        policy = _policy(args.policy, env, args.seed)
+    result = run_episodes(env, policy, args.episodes)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))
@@ -101,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             return _evaluate(args)
         if args.command == "render":
             return _render(args)
+        if args.command == "train":
+            return _train(args)
     except (ConfigError, FileExistsError, ValueError) as err:
         print(f"safecav: error: {err}", file=sys.stderr)
         return 2

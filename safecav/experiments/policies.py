@@ -11,25 +11,50 @@ from typing import Any
 
 import torch
 
-from safecav.sim.actions import KEEP_LANE_SPEED
+from safecav.sim.actions import (
+    BRAKE,
+    CHANGE_LANE_LEFT,
+    CHANGE_LANE_RIGHT,
+    FIRST_THROTTLE,
+    KEEP_LANE_SPEED,
+)
 
 Policy = Callable[[dict[str, torch.Tensor], dict[str, Any]], torch.Tensor]
 """(obs, info) -> actions [B, A] long."""
 
 
+def _safe_set(info: dict[str, Any]) -> torch.Tensor:
+    """The actions a policy may pick: the shield's safe set, or the available ones without it."""
+    return info["safe_actions"] if "safe_actions" in info else info["available_actions"]
+
+
 def keep_lane_policy(env) -> Policy:
-    """Every agent keeps its lane and speed (KEEP_LANE_SPEED) at every step."""
+    """Every agent keeps its lane and speed (KEEP_LANE_SPEED).
+
+    With a shield, an agent whose KEEP_LANE_SPEED is unsafe takes the first safe action in the
+    order BRAKE, THROTTLE_1..k, lane changes, and the emergency stop when none is safe.
+    """
     shape = (env.num_envs, env.num_agents)
     device = env.device
+    k = env.num_actions
+    order = [KEEP_LANE_SPEED, BRAKE, *range(FIRST_THROTTLE, k), CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT]
+    # score: higher for earlier preference, so argmax over safe actions picks the first one
+    preference = torch.zeros(k, device=device)
+    preference[torch.tensor(order, device=device)] = torch.arange(k, 0, -1, device=device).float()
 
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
-        return torch.full(shape, KEEP_LANE_SPEED, dtype=torch.long, device=device)
+        if env.shield is None:
+            return torch.full(shape, KEEP_LANE_SPEED, dtype=torch.long, device=device)
+        safe = _safe_set(info)
+        choice = torch.where(safe, preference, torch.zeros_like(preference)).argmax(-1)
+        return torch.where(safe.any(-1), choice, env.emergency_stop)
 
     return act
 
 
 def random_policy(env, seed: int) -> Policy:
-    """Each agent picks uniformly among its available actions (info["available_actions"]).
+    """Each agent picks uniformly among its safe actions (info["safe_actions"], which without
+    a shield are the available ones); an agent with no safe action makes an emergency stop.
 
     Draws come from a private generator seeded with `seed`, so a rollout is reproducible and
     does not disturb torch's global random state.
@@ -43,16 +68,17 @@ def random_policy(env, seed: int) -> Policy:
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
         if "available_actions" not in info:
             raise ValueError("random_policy needs info['available_actions'] ([B, A, K] bool)")
-        avail = info["available_actions"]  # [B, A, K]
-        if tuple(avail.shape) != (b, a, k):
+        safe = _safe_set(info)  # [B, A, K]
+        if tuple(safe.shape) != (b, a, k):
             raise ValueError(
-                f"info['available_actions'] must have shape [B, A, K] = [{b}, {a}, {k}], "
-                f"got {list(avail.shape)}"
+                f"info['safe_actions'] must have shape [B, A, K] = [{b}, {a}, {k}], "
+                f"got {list(safe.shape)}"
             )
-        weights = avail.reshape(b * a, k).to(torch.float32)
-        # multinomial rejects all-zero rows; keep-lane is the harmless choice for such an agent.
+        weights = safe.reshape(b * a, k).to(torch.float32)
+        # multinomial rejects all-zero rows; those agents get the emergency stop below.
         empty = weights.sum(1) == 0
         weights[:, KEEP_LANE_SPEED] += empty.to(torch.float32)
-        return torch.multinomial(weights, 1, generator=gen).view(b, a)
+        choice = torch.multinomial(weights, 1, generator=gen).view(b, a)
+        return torch.where(empty.view(b, a), env.emergency_stop, choice)
 
     return act

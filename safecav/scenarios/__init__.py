@@ -14,7 +14,10 @@ from safecav.sim.world import WorldConfig
 
 _PRESETS: dict[str, tuple[Callable[..., Any], Any]] = {
     "intersection": (Intersection, IntersectionConfig()),
-    "intersection-normal": (Intersection, IntersectionConfig(hazard=False)),
+    "intersection-normal": (
+        Intersection,
+        IntersectionConfig(hazard=False, hazard_distance=(30.0, 50.0)),
+    ),
     "highway": (Highway, HighwayConfig()),
     "highway-hard": (
         Highway,
@@ -26,10 +29,13 @@ _PRESETS: dict[str, tuple[Callable[..., Any], Any]] = {
 SCENARIO_NAMES: tuple[str, ...] = tuple(_PRESETS)
 
 
-def build_scenario(name: str, **overrides: Any) -> tuple[Scenario, WorldConfig]:
+def build_scenario(
+    name: str, extra_keys: set[str] = frozenset(), **overrides: Any
+) -> tuple[Scenario, WorldConfig]:
     """The scenario `name` and world config, with `overrides` routed to whichever owns each key.
 
-    An unknown name or key raises a ConfigError that lists the valid ones.
+    An unknown name or key raises a ConfigError that lists the valid ones (plus `extra_keys`,
+    which the caller handles itself).
     """
     if name not in _PRESETS:
         raise ConfigError(
@@ -42,7 +48,7 @@ def build_scenario(name: str, **overrides: Any) -> tuple[Scenario, WorldConfig]:
     if unknown:
         raise ConfigError(
             f"unknown override(s) {unknown} for scenario {name!r}; valid keys: "
-            f"{', '.join(sorted(world_keys | scenario_keys))}"
+            f"{', '.join(sorted(world_keys | scenario_keys | set(extra_keys)))}"
         )
     world = replace_checked(
         WorldConfig(), **{k: v for k, v in overrides.items() if k in world_keys}

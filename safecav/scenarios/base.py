@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import torch
 
-from safecav.sim.rng import uniform
+from safecav.sim.rng import hash_keys, uniform
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import WorldState
 
@@ -65,17 +65,23 @@ class SpawnKeys:
     lane_index: torch.Tensor  # [E] long, which batch lane
     episode: torch.Tensor  # [E] long, episode count of that lane
     step: torch.Tensor | None = None  # [E] long, decision step (for per-step draws)
+    _prefix: torch.Tensor | None = field(default=None, repr=False)
+
+    def prefix(self) -> torch.Tensor:
+        """Hash of (seed, lane, episode[, step]) [E], computed once and shared by all streams."""
+        if self._prefix is None:
+            keys: list[torch.Tensor | int] = [self.seed, self.lane_index, self.episode]
+            if self.step is not None:
+                keys.append(self.step)
+            self._prefix = hash_keys(*keys)
+        return self._prefix
 
     def draw(self, stream: int, *extra: torch.Tensor | int) -> torch.Tensor:
         """Uniform [0, 1) per episode (and per extra key), from a named stream."""
-        keys: list[torch.Tensor | int] = [self.seed, self.lane_index, self.episode]
-        if self.step is not None:
-            keys.append(self.step)
-        keys.append(stream)
+        prefix = self.prefix()
         if extra:
-            keys = [k.unsqueeze(-1) if isinstance(k, torch.Tensor) else k for k in keys]
-            return uniform(*keys, *extra).to(self.lane_index.device)
-        return uniform(*keys).to(self.lane_index.device)
+            return uniform(prefix.unsqueeze(-1), stream, *extra)
+        return uniform(prefix, stream)
 
     def draw_range(self, low: float, high: float, stream: int, *extra) -> torch.Tensor:
         return low + (high - low) * self.draw(stream, *extra)

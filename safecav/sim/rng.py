@@ -31,18 +31,23 @@ def _mix(x: torch.Tensor) -> torch.Tensor:
 def hash_keys(*keys: torch.Tensor | int) -> torch.Tensor:
     """Hash broadcastable integer keys into uniform 32-bit integers (int64 tensor)."""
     h: torch.Tensor | None = None
+    device = next((k.device for k in keys if isinstance(k, torch.Tensor)), None)
     for k in keys:
-        kt = k if isinstance(k, torch.Tensor) else torch.tensor(k, dtype=torch.int64)
+        kt = k if isinstance(k, torch.Tensor) else torch.tensor(k, dtype=torch.int64, device=device)
         kt = kt.to(torch.int64) & _MASK32
         h = _mix(kt + _GOLDEN) if h is None else _mix(h ^ _mix(kt + _GOLDEN))
     assert h is not None, "hash_keys needs at least one key"
     return h
 
 
-def uniform(*keys: torch.Tensor | int, device: torch.device | str = "cpu") -> torch.Tensor:
-    """Uniform floats in [0, 1) from integer keys; shape is the broadcast of the keys."""
+def uniform(*keys: torch.Tensor | int) -> torch.Tensor:
+    """Uniform floats in [0, 1) from integer keys; shape is the broadcast of the keys.
+
+    The result lies on the device of the first tensor key.
+    """
     h = hash_keys(*keys)
-    return (h.to(torch.float64) / float(1 << 32)).to(torch.float32).to(device)
+    # 24 random bits: exactly representable in float32, so the value stays below 1.
+    return (h >> 8).to(torch.float32) * (1.0 / (1 << 24))
 
 
 def uniform_range(

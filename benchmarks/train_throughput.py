@@ -1,0 +1,70 @@
+"""Training throughput of CMAA2C: agent-steps per second, rollout and updates included.
+
+Run: python benchmarks/train_throughput.py [--cycles 12] [--num-envs 256]
+Writes its section into docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import write_section  # noqa: E402
+
+from safecav.algo.cmaa2c import Trainer, method_config  # noqa: E402
+
+
+def measure(method: str, scenario: str, num_envs: int, cycles: int, threads: int) -> float:
+    cfg = method_config(
+        method,
+        scenario=scenario,
+        num_envs=num_envs,
+        threads=threads,
+        total_steps=num_envs * 16 * (cycles + 2),
+    )
+    trainer = Trainer(cfg)
+    trainer.cycle()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(cycles):
+        trainer.cycle()
+    dt = time.perf_counter() - t0
+    return cycles * cfg.rollout_steps * num_envs * trainer.env.num_agents / dt
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cycles", type=int, default=12)
+    ap.add_argument("--num-envs", type=int, default=256)
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    rows = []
+    for method in ("gt-ca2c", "fc-ca2c", "gt-ca2c-noss"):
+        for threads in (1, 2):
+            sps = measure(method, "highway", args.num_envs, args.cycles, threads)
+            rows.append((method, threads, sps))
+            print(f"{method:14s} threads {threads}: {sps:8.0f} agent-steps/s")
+    torch.set_num_threads(1)
+    body = "\n".join(
+        [
+            f"Measured by `python benchmarks/train_throughput.py --cycles {args.cycles} "
+            f"--num-envs {args.num_envs}`: `highway` (3 agents), B = {args.num_envs}, one "
+            "training cycle every 16 steps, rollout, graph building, shield and updates all "
+            "included. Goal: at least 5,000 agent-steps/s for gt-ca2c.",
+            "",
+            "| method | torch threads | agent-steps / s |",
+            "| --- | ---: | ---: |",
+            *(f"| {m} | {t} | {s:,.0f} |" for m, t, s in rows),
+        ]
+    )
+    if not args.no_write:
+        write_section("train_throughput", body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,388 @@
+"""Constrained multi-agent advantage actor-critic (CMAA2C), the paper's Algorithms 1-3.
+
+Read top to bottom: config -> setup -> rollout of `rollout_steps` decisions over B parallel
+episodes (policy renormalised over the shield's safe set, epsilon-greedy) -> n-step returns for
+reward and cost -> per-agent losses -> consensus with gradient tracking -> projected dual step.
+
+Each agent i owns one network (encoder + actor + critic + cost critic), its parameters stacked
+with the other agents' (`PerAgent`), a gradient tracker vartheta_i and a dual lambda_i >= 0.
+The cost is a distance with a lower-bound constraint J^C_i >= zeta_i (DESIGN "Sign note"), so
+the policy ascends J^R + lambda (J^C - zeta) and lambda grows while the constraint is violated.
+
+Deviations, each for a stated reason:
+- The whole per-agent network (shared encoder and all three heads) is the consensus variable
+  theta_i: the critics sit on the same encoder as the actor, so their gradients cannot be kept
+  apart without doubling the encoder. Gradient tracking then runs on the summed loss.
+- The tracked direction vartheta_i is applied through Adam (one per agent) instead of a plain
+  step -sigma vartheta_i: plain SGD on these losses learns orders of magnitude slower within the
+  CPU budget, and Adam keeps the fixed point of consensus + tracking unchanged.
+- g_i is evaluated at the parameters that collected the cycle's data (on-policy), i.e. one
+  consensus step before the paper's g_i(theta^{tau+1}); the tracking identity (mean of vartheta
+  equals the mean of the latest gradients) is unchanged.
+- A truncated episode (horizon) bootstraps from the value of its last state before the reset
+  instead of its final state's value: the final window would need a second history.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+import safecav
+from safecav.algo.consensus import GradientTracker, uniform_weights
+from safecav.algo.dual import DualVariable
+from safecav.config import ConfigError, require
+from safecav.models import (
+    GraphHistory,
+    ModelConfig,
+    PerAgent,
+    build_model,
+    gather_windows,
+    masked_distribution,
+    window_index,
+)
+from safecav.models.graph import Graph
+from safecav.models.history import FrameStack
+from safecav.scenarios import SCENARIO_NAMES
+
+METHODS: dict[str, dict[str, str]] = {
+    "gt-ca2c": {"encoder": "gt", "shield": "mask"},
+    "fc-ca2c": {"encoder": "fc", "shield": "mask"},
+    "gt-ca2c-noss": {"encoder": "gt", "shield": "off"},
+}
+"""The paper's methods, each a preset of TrainConfig, not a code path of its own."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on; written to the run folder as config.json."""
+
+    scenario: str = "highway"
+    """Scenario to train on (one of safecav.SCENARIO_NAMES)."""
+    method: str = "gt-ca2c"
+    """Method preset (gt-ca2c, fc-ca2c, gt-ca2c-noss); sets encoder and shield."""
+    encoder: str = "gt"
+    """Encoder kind: "gt" GCN-Transformer or "fc" fully connected."""
+    shield: str = "mask"
+    """Safety shield mode during training: "mask", "filter" or "off"."""
+    comm: bool = True
+    """Whether CAVs communicate (V2V and infrastructure)."""
+    seed: int = 0
+    """Seed of the environment episodes, the initial weights and the action sampling."""
+    total_steps: int = 200_000
+    """Environment transitions to train for (decision steps x parallel episodes) [-]."""
+    num_envs: int = 64
+    """B, parallel episodes."""
+    rollout_steps: int = 16
+    """Decision steps per training cycle (the paper trains every 16 steps)."""
+    gamma_r: float = 0.99
+    """Discount of the reward."""
+    gamma_c: float = 0.9
+    """Discount of the cost."""
+    zeta: float = 10.0
+    """Lower bound zeta_i of every agent's discounted cost return J^C_i [m]."""
+    lr: float = 3e-4
+    """Step size sigma of the consensus / gradient-tracking update (through Adam)."""
+    dual_lr: float = 0.01
+    """Step size rho of the dual update."""
+    dual_decay: float = 0.0
+    """Regularising gamma of the dual update (1 - rho gamma^tau) lambda; 0: plain projection."""
+    consensus_self_weight: float = 0.5
+    """Diagonal of the doubly stochastic consensus matrix W (rest shared evenly)."""
+    epsilon_start: float = 0.2
+    """Epsilon-greedy exploration over the safe set at the start."""
+    epsilon_end: float = 0.02
+    """Epsilon at the end of the decay."""
+    epsilon_decay: float = 0.5
+    """Fraction of total_steps over which epsilon decays linearly."""
+    value_coef: float = 0.5
+    """Weight of the critic and cost-critic losses in each agent's loss."""
+    entropy_coef: float = 0.01
+    """Weight of the policy entropy bonus."""
+    reward_scale: float = 0.01
+    """Multiplier of the reward before the critic sees it (speeds of ~20 m/s) [s/m]."""
+    cost_scale: float = 0.01
+    """Multiplier of the cost before the cost critic sees it (distances of ~10-100 m) [1/m]."""
+    max_grad_norm: float = 1.0
+    """Clip of each agent's tracked direction norm before the Adam step."""
+    num_frames: int = 5
+    """T, frames of history the encoder sees."""
+    max_vehicles: int = 10
+    """Vehicle slots of the model (trained on highway, runs on highway-hard)."""
+    max_map_nodes: int = 9
+    """Map node slots of the model."""
+    checkpoint_every: int = 50
+    """Training cycles between checkpoints."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default; 1 is faster when other processes load the cores)."""
+    device: str = "cpu"
+    """Torch device."""
+    model: dict[str, Any] = field(default_factory=dict)
+    """Extra ModelConfig fields (e.g. {"gcn_hidden": 64})."""
+
+    def validate(self) -> None:
+        require(self.scenario in SCENARIO_NAMES, "scenario", f"one of {', '.join(SCENARIO_NAMES)}")
+        require(self.method in METHODS, "method", f"one of {', '.join(METHODS)}")
+        require(self.encoder in ("gt", "fc"), "encoder", "gt or fc")
+        require(self.shield in ("mask", "filter", "off"), "shield", "mask, filter or off")
+        require(self.total_steps >= 1 and self.num_envs >= 1, "total_steps", "positive")
+        require(self.rollout_steps >= 1, "rollout_steps", "at least 1")
+        for name in ("gamma_r", "gamma_c"):
+            require(0.0 <= getattr(self, name) < 1.0, name, "in [0, 1)")
+        for name in ("epsilon_start", "epsilon_end", "epsilon_decay", "consensus_self_weight"):
+            require(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
+        require(self.lr > 0 and self.dual_lr > 0, "lr", "learning rates must be positive")
+        require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
+
+
+def method_config(method: str, **overrides: Any) -> TrainConfig:
+    """The preset of `method` with `overrides` (unknown keys are an error listing valid ones)."""
+    from safecav.config import replace_checked
+
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    return replace_checked(TrainConfig(method=method, **METHODS[method]), **overrides)
+
+
+def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
+    from safecav.config import replace_checked
+
+    base = ModelConfig(
+        kind=cfg.encoder,
+        num_frames=cfg.num_frames,
+        num_actions=num_actions,
+        max_vehicles=cfg.max_vehicles,
+        max_map_nodes=cfg.max_map_nodes,
+    )
+    return replace_checked(base, **cfg.model).validate()
+
+
+def n_step_returns(
+    rewards: torch.Tensor,  # [S, B, A]
+    dones: torch.Tensor,  # [S, B] bool, episode ended after step s
+    truncated: torch.Tensor,  # [S, B] bool, ended by the horizon
+    values: torch.Tensor,  # [S, B, A] value of each step's state
+    bootstrap: torch.Tensor,  # [B, A] value of the state after the last step
+    gamma: float,
+) -> torch.Tensor:
+    """Discounted n-step returns R_s = r_s + gamma R_{s+1}, cut at episode ends, [S, B, A].
+
+    A terminated episode adds nothing after its end; a truncated one bootstraps from the value
+    of its last state (see module doc).
+    """
+    out = torch.empty_like(rewards)
+    ret = bootstrap
+    for s in range(rewards.shape[0] - 1, -1, -1):  # over the 16 steps of a cycle
+        cut = dones[s].unsqueeze(-1)
+        tail = torch.where(truncated[s].unsqueeze(-1), values[s], torch.zeros_like(ret))
+        ret = rewards[s] + gamma * torch.where(cut, tail, ret)
+        out[s] = ret
+    return out
+
+
+class Trainer:
+    """State of one CMAA2C run; `cycle()` runs one rollout and one training update."""
+
+    def __init__(self, cfg: TrainConfig):
+        cfg.validate()
+        self.cfg = cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.env = safecav.make(
+            cfg.scenario,
+            num_envs=cfg.num_envs,
+            seed=cfg.seed,
+            comm=cfg.comm,
+            device=cfg.device,
+            shield=cfg.shield,
+        )
+        a = self.env.num_agents
+        self.model_cfg = model_config(cfg, self.env.num_actions)
+        self.agents = PerAgent(build_model(self.model_cfg), a).to(cfg.device)
+        self.optimizers = [torch.optim.Adam([p for p in self.agents.stacked], lr=cfg.lr)]
+        self.num_params = sum(p[0].numel() for p in self.agents.stacked)
+        self.tracker = GradientTracker(
+            uniform_weights(a, cfg.consensus_self_weight), self.num_params
+        )
+        self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay)
+        self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
+        self.graphs = GraphHistory(self.model_cfg)
+        self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
+        self.steps = 0  # environment transitions so far
+        self.cycles = 0
+        obs, info = self.env.reset()
+        self._start(obs, info)
+
+    # --- acting ----------------------------------------------------------------------------
+    def _start(self, obs: dict[str, torch.Tensor], info: dict[str, Any]) -> None:
+        self.obs, self.info = obs, info
+        frame = self.graphs.push(obs, torch.ones(self.cfg.num_envs, dtype=torch.bool))
+        self.tokens.push({"tok": self._encode(frame)}, torch.ones_like(self._all_lanes()))
+
+    def _all_lanes(self) -> torch.Tensor:
+        return torch.ones(self.cfg.num_envs, dtype=torch.bool, device=self.cfg.device)
+
+    def _encode(self, frame: Graph) -> torch.Tensor:
+        with torch.no_grad():
+            return self.agents.call("encoder.encode_frames", frame, agent_dim=1)
+
+    def epsilon(self) -> float:
+        c = self.cfg
+        frac = min(1.0, self.steps / max(1.0, c.epsilon_decay * c.total_steps))
+        return c.epsilon_start + frac * (c.epsilon_end - c.epsilon_start)
+
+    def act(self, safe: torch.Tensor, emergency: torch.Tensor, epsilon: float) -> torch.Tensor:
+        """Sample actions [B, A] from the policy over the safe set; emergency stop where empty."""
+        with torch.no_grad():
+            logits, _, _ = self.agents.call("from_tokens", self.tokens.window()["tok"])
+        dist = masked_distribution(logits, safe, epsilon)
+        u = torch.rand(logits.shape[:-1], generator=self.gen, device=logits.device)
+        cdf = dist.probs.cumsum(-1)
+        action = (u.unsqueeze(-1) > cdf).sum(-1).clamp(max=logits.shape[-1] - 1)
+        return torch.where(emergency, self.env.emergency_stop, action)
+
+    # --- one training cycle ----------------------------------------------------------------
+    def cycle(self) -> dict[str, float]:
+        """Collect `rollout_steps` decisions over all lanes, then update; returns metrics."""
+        c, env = self.cfg, self.env
+        s_len, b, a = c.rollout_steps, c.num_envs, env.num_agents
+        eps = self.epsilon()
+        start = self.graphs.window()  # Graph [B, A, T, ...]: the first T-1 frames are context
+        context = [Graph(*(x[:, :, i] for x in start)) for i in range(c.num_frames - 1)]
+        frames = list(context) + [Graph(*(x[:, :, -1] for x in start))]
+        actions, safes, rewards, costs, dones, truncs, resets = [], [], [], [], [], [], []
+        episodes: list[dict[str, torch.Tensor]] = []
+        interventions = 0.0
+        for s in range(s_len):
+            safe = self.info["safe_actions"]
+            emergency = self.info.get("emergency", ~safe.any(-1))
+            action = self.act(safe, emergency, eps)
+            obs, reward, cost, term, trunc, info = env.step(action)
+            done = term | trunc
+            if "shield" in self.info:
+                interventions += float((self.info["available_actions"] & ~safe).sum())
+            actions.append(action)
+            safes.append(safe & ~emergency.unsqueeze(-1))
+            rewards.append(reward)
+            costs.append(cost)
+            dones.append(done)
+            truncs.append(trunc)
+            resets.append(done)
+            if "episode" in info:
+                episodes.append(info["episode"])
+            self.obs, self.info = obs, info
+            frame = self.graphs.push(obs, done)
+            self.tokens.push({"tok": self._encode(frame)}, done)
+            if s < s_len - 1:
+                frames.append(frame)
+        self.steps += s_len * b
+        metrics = self._update(
+            frames,
+            torch.stack(resets[:-1]) if s_len > 1 else None,
+            torch.stack(actions),
+            torch.stack(safes),
+            torch.stack(rewards),
+            torch.stack(costs),
+            torch.stack(dones),
+            torch.stack(truncs),
+        )
+        self.refresh_tokens()
+        self.cycles += 1
+        metrics.update(self._episode_metrics(episodes))
+        metrics["charts/epsilon"] = eps
+        metrics["charts/shield_interventions"] = interventions / (s_len * b * a)
+        return metrics
+
+    def _update(self, frames, resets, actions, safes, rewards, costs, dones, truncs):
+        """Losses, consensus with gradient tracking, dual step; metrics of the update."""
+        c = self.cfg
+        s_len, b, a = actions.shape
+        t = c.num_frames
+        # Step s's window = frames[s .. s + T - 1], cut at episode restarts inside the rollout.
+        step_resets = torch.zeros(s_len, b, dtype=torch.bool, device=actions.device)
+        if resets is not None:
+            step_resets[1:] = resets
+        index = window_index(step_resets, t)  # [S, B, T]
+        stacked = Graph(*(torch.stack(parts) for parts in zip(*frames, strict=True)))  # [L, B, A..]
+        tokens = self.agents.call("encoder.encode_frames", stacked, agent_dim=2)  # [L, B, A, D]
+        windows = gather_windows(tokens, index)  # [S, B, A, T, D]
+        flat = windows.reshape(s_len * b, a, t, -1)
+        logits, values, cost_values = self.agents.call("from_tokens", flat)
+        logits = logits.view(s_len, b, a, -1)
+        values, cost_values = values.view(s_len, b, a), cost_values.view(s_len, b, a)
+        with torch.no_grad():
+            _, boot_v, boot_c = self.agents.call("from_tokens", self.tokens.window()["tok"])
+            ret_r = n_step_returns(
+                rewards * c.reward_scale, dones, truncs, values.detach(), boot_v, c.gamma_r
+            )
+            ret_c = n_step_returns(
+                costs * c.cost_scale, dones, truncs, cost_values.detach(), boot_c, c.gamma_c
+            )
+            lam = self.dual.value.to(actions.device)  # [A]
+            adv = (ret_r - values) + lam * (ret_c - cost_values)  # ascend J^R + lam (J^C - zeta)
+            valid = safes.any(-1)  # emergency stops are not the policy's choice
+            mean = adv[valid].mean() if valid.any() else adv.mean()
+            std = adv[valid].std() if valid.sum() > 1 else adv.new_tensor(1.0)
+            adv = (adv - mean) / (std + 1e-8)
+        dist = masked_distribution(logits, safes, 0.0)
+        logp = dist.log_prob(actions.clamp(max=logits.shape[-1] - 1))
+        w = valid.to(logp.dtype)
+        n_valid = w.sum((0, 1)).clamp(min=1.0)  # per agent
+        actor = -((logp * adv * w).sum((0, 1)) / n_valid)  # [A]
+        entropy = (dist.entropy() * w).sum((0, 1)) / n_valid
+        critic = ((ret_r - values) ** 2).mean((0, 1))
+        cost_critic = ((ret_c - cost_values) ** 2).mean((0, 1))
+        loss = actor - c.entropy_coef * entropy + c.value_coef * (critic + cost_critic)
+        grads = torch.autograd.grad(loss.sum(), list(self.agents.stacked))
+        new_grad = torch.cat([g.reshape(a, -1) for g in grads], dim=1)  # [A, P]
+        # Consensus: theta <- W theta, then the tracked direction through Adam.
+        self.agents.mix_(self.tracker.weights.to(new_grad))
+        tracked = self.tracker.tracker.to(new_grad)
+        norms = tracked.norm(dim=1, keepdim=True).clamp(min=1e-12)
+        tracked = tracked * (c.max_grad_norm / norms).clamp(max=1.0)
+        offset = 0
+        for p in self.agents.stacked:
+            n = p[0].numel()
+            p.grad = tracked[:, offset : offset + n].reshape(p.shape).clone()
+            offset += n
+        self.optimizers[0].step()
+        self.optimizers[0].zero_grad(set_to_none=True)
+        # Gradient tracking with this cycle's gradient (paper: the gradient at the new theta).
+        self.tracker.track(new_grad.detach())
+        # Dual step from each agent's measured discounted cost return J^C_i [m].
+        measured = (ret_c / c.cost_scale).mean((0, 1))
+        lam = self.dual.update(measured)
+        return {
+            "losses/actor": float(actor.mean().detach()),
+            "losses/critic": float(critic.mean().detach()),
+            "losses/cost_critic": float(cost_critic.mean().detach()),
+            "losses/entropy": float(entropy.mean().detach()),
+            "charts/cost_return": float(measured.mean()),
+            "charts/lambda": float(lam.mean()),
+            "charts/step_reward": float(rewards.mean()),
+            "charts/step_cost": float(costs.mean()),
+            "consensus/param_spread": self.agents.spread(),
+        }
+
+    def refresh_tokens(self) -> None:
+        """Recompute the cached frame tokens with the current parameters."""
+        with torch.no_grad():
+            window = self.graphs.window()
+            self.tokens.load(
+                {"tok": self.agents.call("encoder.encode_frames", window, agent_dim=1)}
+            )
+
+    @staticmethod
+    def _episode_metrics(episodes: list[dict[str, torch.Tensor]]) -> dict[str, float]:
+        if not episodes:
+            return {}
+        collided = torch.cat([e["collided"] for e in episodes]).float()
+        returns = torch.cat([e["return"] for e in episodes])
+        return {
+            "charts/episodes": float(collided.numel()),
+            "charts/collision_free_rate": float(1.0 - collided.mean()),
+            "charts/return": float(returns.mean()),
+        }

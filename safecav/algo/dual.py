@@ -1,0 +1,41 @@
+"""The per-agent dual variable of the lower-bound cost constraint J^C_i >= zeta_i."""
+
+from __future__ import annotations
+
+import torch
+
+
+class DualVariable:
+    """lambda_i >= 0, fed the measured cost return J^C_i once per training cycle.
+
+    lambda <- max(0, (1 - rho decay^tau) lambda + rho (zeta - J^C)): the constraint is a lower
+    bound (the cost is a distance), so lambda grows while J^C < zeta and shrinks to 0 once the
+    constraint holds with room to spare. `decay` in [0, 1) is the paper's regularising gamma;
+    0 gives the plain projected update (0^0 = 1 at tau = 0 is avoided: tau counts from 1).
+    """
+
+    def __init__(self, num_agents: int, zeta: float, step_size: float, decay: float = 0.0):
+        if step_size <= 0:
+            raise ValueError(f"dual step_size rho must be positive, got {step_size!r}")
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"dual decay must be in [0, 1), got {decay!r}")
+        self.zeta = float(zeta)
+        self.step_size = float(step_size)
+        self.decay = float(decay)
+        self.value = torch.zeros(num_agents)
+        self.updates = 0
+
+    def update(self, measured_cost: torch.Tensor) -> torch.Tensor:
+        """One projected dual step from J^C_i [A]; returns the new lambda [A]."""
+        self.updates += 1
+        shrink = 1.0 - self.step_size * self.decay**self.updates
+        grad = self.zeta - measured_cost.detach().to(self.value)
+        self.value = (shrink * self.value + self.step_size * grad).clamp(min=0.0)
+        return self.value
+
+    def state_dict(self) -> dict[str, torch.Tensor | int]:
+        return {"value": self.value, "updates": torch.tensor(self.updates)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.value = state["value"].clone()
+        self.updates = int(state["updates"])

@@ -1,0 +1,100 @@
+"""Actor, critic and cost-critic heads on an encoder, and the shield-masked policy.
+
+`ActorCriticCost(encoder, num_actions)` maps a Graph window [B, A, T, ...] to logits [B, A, K],
+V [B, A] and V^C [B, A] (paper Fig. 2: the encoder output feeds the actor, critic and cost
+networks). `masked_distribution` turns logits and the shield's safe set into the behaviour
+policy: renormalised over the safe actions, mixed with epsilon-greedy exploration over them.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.distributions import Categorical
+
+from safecav.models.config import ModelConfig
+from safecav.models.encoders import FCEncoder, GCNTransformerEncoder, make_encoder
+from safecav.models.graph import Graph
+
+ACTOR_INIT_GAIN = 0.01
+"""Scale of the actor's output layer at init, so the first policy is close to uniform."""
+
+
+def mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
+    """Linear -> ReLU -> Linear."""
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, d_out))
+
+
+class ActorCriticCost(nn.Module):
+    """Shared encoder with three MLP heads: actor logits, critic V, cost critic V^C."""
+
+    def __init__(
+        self, encoder: GCNTransformerEncoder | FCEncoder, num_actions: int, hidden: int = 64
+    ):
+        super().__init__()
+        if not isinstance(num_actions, int) or num_actions < 1:
+            raise ValueError(f"num_actions must be a positive integer, got {num_actions!r}")
+        self.encoder = encoder
+        self.num_actions = num_actions
+        d = encoder.embed_dim
+        self.actor = mlp(d, hidden, num_actions)
+        self.critic = mlp(d, hidden, 1)
+        self.cost_critic = mlp(d, hidden, 1)
+        with torch.no_grad():
+            self.actor[-1].weight.mul_(ACTOR_INIT_GAIN)
+            self.actor[-1].bias.zero_()
+
+    def heads(self, emb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Embedding [*, D] -> (logits [*, K], value [*], cost_value [*])."""
+        return self.actor(emb), self.critic(emb).squeeze(-1), self.cost_critic(emb).squeeze(-1)
+
+    def from_tokens(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Frame tokens [*, T, token_dim] (encoder.encode_frames) -> (logits, value, cost)."""
+        return self.heads(self.encoder.encode_sequence(tokens))
+
+    def forward(self, graph: Graph) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Graph window (x [B, A, T, Nn, F], ...) -> logits [B, A, K], V [B, A], V^C [B, A]."""
+        return self.heads(self.encoder(graph))
+
+
+def build_model(cfg: ModelConfig) -> ActorCriticCost:
+    """The encoder `cfg.kind` names with actor, critic and cost heads of width head_hidden."""
+    return ActorCriticCost(make_encoder(cfg), cfg.num_actions, cfg.head_hidden)
+
+
+def masked_distribution(
+    logits: torch.Tensor, safe_mask: torch.Tensor, epsilon: float | torch.Tensor = 0.0
+) -> Categorical:
+    """Policy over the safe set with epsilon-greedy exploration inside it.
+
+    logits [*, K], safe_mask [*, K] bool, epsilon in [0, 1] (a float or a tensor broadcastable
+    to [*]). Where a row has safe actions: p = (1 - eps) softmax(logits | safe) + eps / |safe|
+    on safe actions and exactly 0 (log-prob -inf) on unsafe ones. A row with no safe action is
+    the caller's business (the shield's emergency stop): it gets the uniform distribution over
+    all K actions, carries no gradient, and its samples must be overridden.
+
+    Gradients are finite everywhere: unsafe logits are replaced by a finite floor before the
+    softmax and only set to -inf after, so no NaN comes back through the masked branches.
+    """
+    if isinstance(epsilon, (int, float)) and not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+    if safe_mask.shape != logits.shape:
+        raise ValueError(
+            f"safe_mask shape {tuple(safe_mask.shape)} must equal logits shape "
+            f"{tuple(logits.shape)}"
+        )
+    safe = safe_mask.to(torch.bool)
+    none_safe = ~safe.any(-1, keepdim=True)
+    safe = safe | none_safe
+    floor = torch.finfo(logits.dtype).min / 4
+    z = torch.where(none_safe, torch.zeros_like(logits), logits)  # no gradient on those rows
+    log_pi = torch.log_softmax(torch.where(safe, z, torch.full_like(z, floor)), dim=-1)
+    eps = torch.as_tensor(epsilon, dtype=logits.dtype, device=logits.device)
+    eps = torch.where(none_safe.squeeze(-1), torch.ones_like(eps), eps).unsqueeze(-1)
+    n_safe = safe.sum(-1, keepdim=True).to(logits.dtype)
+    # log((1 - eps) pi + eps / n), finite for eps in [0, 1]: log1p/log of 0 only where unused.
+    log_keep = torch.log1p(-eps.clamp(max=1.0 - 1e-7)) + log_pi
+    log_keep = torch.where(eps < 1.0, log_keep, torch.full_like(log_keep, floor))
+    log_explore = torch.where(eps > 0.0, eps.clamp(min=1e-30).log(), torch.full_like(eps, floor))
+    log_p = torch.logaddexp(log_keep, log_explore - n_safe.log())
+    return Categorical(logits=torch.where(safe, log_p, torch.full_like(log_p, -torch.inf)))

@@ -1,0 +1,342 @@
+"""The CBF-QP safety shield (paper Section IV.B, Algorithm 2), batched over [B, A, K].
+
+For every agent and candidate action: the admissible accelerations of the action's band, the
+barrier rows of the action's relevant vehicles (`relevant.py`), the discrete CBF condition as
+linear rows (`barriers.py`) and the exact scalar QP (`qp.py`). An action is safe when its QP is
+feasible and the action is available; an agent with no safe action makes an emergency stop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from safecav.config import require
+from safecav.safety.bands import BandTable, action_bands
+from safecav.safety.barriers import BIG, BarrierParams, band_terms, block_slopes, row_terms
+from safecav.safety.qp import RowBounds, solve_bounds
+from safecav.safety.relevant import Geometry, Setting, all_rows
+from safecav.sim.observation import EGO
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Constants of the shield (defaults chosen by benchmarks/shield_sweep.py)."""
+
+    c1: float = 0.5
+    """Reaction-time coefficient of the safety distances, c1 v [s]."""
+    c2: float = 1.0
+    """Weight of the hard-braking term (difference of braking distances) [-]."""
+    buffer: float = 2.0
+    """Constant buffer D of the safety distances, between bumpers [m]."""
+    gamma: float = 1.0
+    """Class-K gain: h may shrink by at most gamma * dt * h per step [1/s]; gamma * dt <= 1."""
+    far_lane: bool = True
+    """Lane changes also check the vehicles of the lane beyond the target (the paper)."""
+    phantoms: bool = True
+    """At a junction, assume a vehicle at the nearest unseen point of every crossing lane."""
+    phantom_speed: float = 15.0
+    """Speed of the assumed hidden vehicles, towards the junction [m/s]."""
+    phantom_spacing: float = 2.0
+    """Spacing of the points where hidden vehicles are looked for along each lane [m]."""
+    trust_red_stop: bool = True
+    """An unconnected crossing vehicle standing before its stop line at red stays there."""
+    stopped_speed: float = 0.5
+    """Speed below which a vehicle counts as standing [m/s]."""
+    drift_offset: float = 0.3
+    """How far a body must reach into a lane to occupy it (the ego: come within) [m]."""
+    drift_time: float = 2.0
+    """Horizon of the lateral sweep that shows a vehicle moving into the next lane [s]."""
+    tol: float = 1e-6
+    """Tolerance of the QP's feasibility test [m/s^2]."""
+
+    def validate(self) -> None:
+        for name in (
+            "c1",
+            "c2",
+            "buffer",
+            "gamma",
+            "phantom_speed",
+            "phantom_spacing",
+            "stopped_speed",
+            "drift_offset",
+            "drift_time",
+            "tol",
+        ):
+            value = getattr(self, name)
+            require(
+                isinstance(value, (int, float)) and not isinstance(value, bool),
+                name,
+                f"must be a number, got {value!r}",
+            )
+        for name in ("c1", "c2", "buffer", "phantom_speed", "stopped_speed", "drift_time", "tol"):
+            require(getattr(self, name) >= 0, name, "must be non-negative")
+        for name in ("gamma", "phantom_spacing", "drift_offset"):
+            require(getattr(self, name) > 0, name, "must be positive")
+        for name in ("far_lane", "phantoms", "trust_red_stop"):
+            require(isinstance(getattr(self, name), bool), name, "must be True or False")
+
+
+@dataclass
+class ShieldResult:
+    """The shield's verdict for one step; K = the policy actions (emergency stop excluded)."""
+
+    feasible: torch.Tensor  # [B, A, K] bool, the action's CBF-QP is feasible
+    safe: torch.Tensor  # [B, A, K] bool, feasible and available
+    u: torch.Tensor  # [B, A, K] optimal acceleration [m/s^2], nan where infeasible
+    binding: torch.Tensor  # [B, A, K] long, binding (or emptying) row; -1: none / a bound
+    emergency: torch.Tensor  # [B, A] bool, no safe action: emergency stop
+    h_min: torch.Tensor  # [B, A] smallest h over the agent's relevant vehicles now [m] (inf: none)
+    interventions: torch.Tensor  # [B, A] long, available actions the shield removed
+    u_nominal: torch.Tensor  # [B, A, K] the action's nominal acceleration [m/s^2]
+    nominal_safe: torch.Tensor  # [B, A, K] bool, safe and its nominal control meets every row
+    emergency_feasible: torch.Tensor  # [B, A] bool, even full braking meets every row
+
+
+class Shield:
+    """Batched CBF-QP safety checking for a `BatchedEnv` (reads only what obs tells an agent)."""
+
+    def __init__(self, config: ShieldConfig, env: Any):
+        config.validate()
+        dt = env.config.dt
+        require(config.gamma * dt <= 1.0, "gamma", f"gamma * dt must be <= 1, i.e. <= {1 / dt:g}")
+        self.config = config
+        self.env = env
+        vp = env.config.vehicle
+        n = env.config.substeps
+        self.params = BarrierParams(
+            c1=config.c1,
+            c2=config.c2,
+            buffer=config.buffer,
+            a_max=vp.max_decel,
+            dt=dt,
+            kappa=(n - 1) / (2 * n),
+        )
+        dev = env.device
+        k = env.num_actions
+        self.num_actions = k
+        self._actions = torch.arange(k + 1, device=dev)  # policy actions and the emergency stop
+        self._group = torch.remainder(env.actions.lane_delta, 3)  # 0 keep, 1 left, 2 right
+        self._perm = torch.argsort(self._group, stable=True)
+        self._inverse = torch.argsort(self._perm)
+        counts = torch.bincount(self._group, minlength=3).tolist()
+        self._chunks = [(g, c) for g, c in enumerate(counts) if c > 0]
+        self._geometry = Geometry.build(env.road, config.phantom_spacing)
+        self._bands = BandTable.build(env.actions, vp)
+
+    def _setting(self) -> Setting:
+        env, c = self.env, self.config
+        return Setting(
+            road=env.road,
+            vehicle=env.config.vehicle,
+            params=self.params,
+            gamma_dt=c.gamma * env.config.dt,
+            substeps=env.config.substeps,
+            sensor_range=env.config.sensor_range,
+            comm_range=env.config.comm_range,
+            comm=bool(env.comm),
+            far_lane=c.far_lane,
+            phantoms=c.phantoms,
+            phantom_speed=c.phantom_speed,
+            trust_red_stop=c.trust_red_stop,
+            stopped_speed=c.stopped_speed,
+            drift_offset=c.drift_offset,
+            drift_time=c.drift_time,
+            geometry=self._geometry,
+        )
+
+    def qp_data(self, obs: dict[str, torch.Tensor]) -> dict[str, Any]:
+        """The QPs of every agent and action incl. the emergency stop (index K).
+
+        Tensors are laid out with the lane-change group G or the action K+1 first (broadcasts
+        over a leading dimension are cheap on a CPU). All rows of a block share their
+        coefficient of u for a given action, so each block's rows reduce to their smallest
+        right-hand side per group before the actions are looked at: the rows of every action
+        are never built (`export_qps` builds them). Keys: front, rear (`Rows` blocks,
+        broadcastable to [G, B, A, J]), terms_front, terms_rear (`RowTerms` [G, B, A, J]),
+        lb, ub, u_nom, slope, t0, delta ([K+1, B, A]) and `sol` (`IntervalSolution` [K+1, B, A]).
+        """
+        front, rear = all_rows(obs, self._setting())
+        v = obs["ego"][..., EGO["speed"]]  # [B, A]
+        p = self.params
+        vb = v.unsqueeze(0).unsqueeze(-1)  # [1, B, A, 1]
+        t_front = row_terms(front, vb, p, front=True)
+        t_rear = row_terms(rear, vb, p, front=False)
+        vp, dt = self.env.config.vehicle, p.dt
+        low, high, nominal = action_bands(self._bands, vp, v)  # [K+1, B, A]
+        # Speed cannot go negative: anything below -v/dt stops the car within the step, which
+        # the QP's variable (the step's mean acceleration) expresses as -v/dt.
+        lb = torch.maximum(low, -v / dt)
+        ub = torch.maximum(high, lb)
+        u_nom = torch.minimum(torch.maximum(nominal, lb), ub)
+        slope, t0, delta = band_terms(v, lb, ub, dt)
+        g_front, g_rear, g_gap_front, g_gap_rear = block_slopes(slope, p)
+        cq = p.c2 / (2.0 * p.a_max)
+        j = t_front.c.shape[-1]
+        grp = self._group
+
+        def per_action(x: torch.Tensor) -> torch.Tensor:  # [G, B, A] -> [K+1, B, A]
+            return x.index_select(0, grp)
+
+        c_f, row_f = t_front.c.min(-1)  # [G, B, A]
+        c_r, row_r = t_rear.c.min(-1)
+        gap_f, gap_row_f = t_front.h_gap.min(-1)
+        gap_r, gap_row_r = t_rear.h_gap.min(-1)
+        upper = (per_action(c_f) - cq * (t0 + delta)) / g_front  # [K+1, B, A]
+        lower = (per_action(c_r) + cq * t0) / g_rear
+        gap_upper = per_action(gap_f) / g_gap_front
+        gap_lower = per_action(gap_r) / g_gap_rear
+        bounds = RowBounds(
+            lower=torch.maximum(lower, gap_lower),
+            lower_row=torch.where(
+                gap_lower > lower, per_action(gap_row_r) + 3 * j, per_action(row_r) + j
+            ),
+            upper=torch.minimum(upper, gap_upper),
+            upper_row=torch.where(
+                gap_upper < upper, per_action(gap_row_f) + 2 * j, per_action(row_f)
+            ),
+            zero_ok=None,
+            zero_row=None,
+        )
+        sol = solve_bounds(bounds, lb, ub, u_nom, self.config.tol)
+        return {
+            "front": front,
+            "rear": rear,
+            "terms_front": t_front,
+            "terms_rear": t_rear,
+            "lb": lb,
+            "ub": ub,
+            "u_nom": u_nom,
+            "slope": slope,
+            "t0": t0,
+            "delta": delta,
+            "sol": sol,
+        }
+
+    def row_labels(self) -> list[str]:
+        """What each of the 4J exported rows (and `binding` index) stands for."""
+        road = self.env.road
+        block = [f"vehicle {i}" for i in range(self.env.num_vehicles)]
+        if road.has_junction:
+            block += [f"crossing vehicle {i}" for i in range(self.env.num_vehicles)]
+            if self.config.phantoms:
+                geo = self._geometry
+                block += [
+                    f"phantom on road {int(r)} lane {int(lane)}"
+                    for r, lane in zip(geo.lane_road, geo.lane_index, strict=True)
+                ]
+        return [
+            f"{barrier} {role} {what}"
+            for barrier in ("paper", "gap")
+            for role in ("front", "rear")
+            for what in block
+        ]
+
+    def solve(self, obs: dict[str, torch.Tensor], available: torch.Tensor) -> ShieldResult:
+        """Safety checking (Algorithm 2) for `obs` and `available` [B, A, K] bool."""
+        data = self.qp_data(obs)
+        sol = data["sol"]
+        k = self.num_actions
+
+        def out(x: torch.Tensor) -> torch.Tensor:  # [K+1, B, A] -> [B, A, K]
+            return x[:k].permute(1, 2, 0).contiguous()
+
+        alive = obs["ego"][..., EGO["alive"]] > 0.5
+        feasible = out(sol.feasible)
+        available = available.to(torch.bool)
+        safe = feasible & available
+        u = out(sol.u)
+        u_nom = out(data["u_nom"])
+        nominal_ok = (u - u_nom).abs() <= self.config.tol  # u = u_nom clipped; nan: infeasible
+        # Smallest barrier over the keep-lane group's real vehicles (penalties mark the others).
+        h_min = None
+        for block in ("front", "rear"):
+            rows, terms = data[block], data["terms_" + block]
+            h = torch.minimum(terms.h_now, terms.h_gap_now) + rows.pen + BIG * rows.phantom
+            h = h[0].amin(-1)
+            h_min = h if h_min is None else torch.minimum(h_min, h)
+        h_min = torch.where(h_min < 0.5 * BIG, h_min, float("inf"))
+        return ShieldResult(
+            feasible=feasible,
+            safe=safe,
+            u=u,
+            binding=out(sol.binding),
+            emergency=alive & ~safe.any(-1),
+            h_min=h_min,
+            interventions=(available & ~safe).sum(-1),
+            u_nominal=u_nom,
+            nominal_safe=safe & nominal_ok,
+            emergency_feasible=sol.feasible[k],
+        )
+
+
+def export_qps(
+    env_or_shield: Any, obs: dict[str, torch.Tensor] | None = None
+) -> dict[str, torch.Tensor]:
+    """The CBF-QPs of the current states in qpsolvers' conventions, leading dims [B, A, K].
+
+    min 0.5 x'Px + q'x  s.t.  Gx <= h, lb <= x <= ub with x the ego acceleration [m/s^2]:
+    P [B, A, K, 1, 1], q [B, A, K, 1], G [B, A, K, 4J, 1] and h [B, A, K, 4J] (the rows, in the
+    order `Shield.row_labels()`: the paper barrier of each front then each rear row, then their
+    gap barriers; unused rows G = 0, h = +inf), lb and ub [B, A, K, 1]; plus the batched
+    solver's "feasible", "u" and "binding" (a row index, -1 none) [B, A, K]. Pass a BatchedEnv
+    (default ShieldConfig, obs of env.state) or a Shield.
+    """
+    shield = (
+        env_or_shield
+        if isinstance(env_or_shield, Shield)
+        else Shield(ShieldConfig(), env_or_shield)
+    )
+    env = shield.env
+    if obs is None:
+        obs = env._observe(env.state)
+    k = shield.num_actions
+    data = shield.qp_data(obs)
+    sol = data["sol"]
+    p = shield.params
+    cq = p.c2 / (2.0 * p.a_max)
+    grp = shield._group[:k]
+    slope, t0, delta = (data[key][:k].unsqueeze(-1) for key in ("slope", "t0", "delta"))
+    g_front, g_rear, g_gap_front, g_gap_rear = block_slopes(slope, p)  # [K, B, A, 1]
+    tf, tr = data["terms_front"], data["terms_rear"]
+    valid_f = data["front"].valid.expand_as(tf.c).index_select(0, grp)  # [K, B, A, J]
+    valid_r = data["rear"].valid.expand_as(tr.c).index_select(0, grp)
+    zero = torch.zeros(valid_f.shape, dtype=slope.dtype, device=slope.device)
+    g = torch.cat(
+        [
+            torch.where(valid_f, g_front + zero, zero),
+            torch.where(valid_r, g_rear + zero, zero),
+            torch.where(valid_f, g_gap_front + zero, zero),
+            torch.where(valid_r, g_gap_rear + zero, zero),
+        ],
+        -1,
+    )
+    h = torch.cat(
+        [
+            tf.c.index_select(0, grp) - cq * (t0 + delta),
+            tr.c.index_select(0, grp) + cq * t0,
+            tf.h_gap.index_select(0, grp) + zero,
+            tr.h_gap.index_select(0, grp) + zero,
+        ],
+        -1,
+    )
+    h = torch.where(torch.cat([valid_f, valid_r, valid_f, valid_r], -1), h, float("inf"))
+
+    def out(x: torch.Tensor) -> torch.Tensor:  # [K(+1), B, A, ...] -> [B, A, K, ...]
+        x = x[:k]
+        return x.permute(1, 2, 0, *range(3, x.dim()))
+
+    u_nom = out(data["u_nom"])
+    return {
+        "P": torch.ones_like(u_nom).unsqueeze(-1).unsqueeze(-1),
+        "q": (-u_nom).unsqueeze(-1),
+        "G": out(g).unsqueeze(-1),
+        "h": out(h),
+        "lb": out(data["lb"]).unsqueeze(-1),
+        "ub": out(data["ub"]).unsqueeze(-1),
+        "feasible": out(sol.feasible),
+        "u": out(sol.u),
+        "binding": out(sol.binding),
+    }

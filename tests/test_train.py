@@ -1,0 +1,124 @@
+"""Training runs: the run folder, resume after a kill, evaluation of a checkpoint, learning."""
+
+import csv
+import json
+
+import pytest
+import torch
+
+import safecav
+from safecav.algo.cmaa2c import method_config
+from safecav.experiments.cli import main
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.train import train, trained_policy
+
+
+def _cfg(**kw):
+    base = dict(scenario="highway", num_envs=8, total_steps=8 * 16 * 4, checkpoint_every=1)
+    base.update(kw)
+    return method_config("gt-ca2c", **base)
+
+
+def _rows(run):
+    with open(run / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r.pop("perf/agent_steps_per_s")
+    return rows
+
+
+def test_run_folder_and_refusal_to_overwrite(tmp_path):
+    run = tmp_path / "run"
+    train(_cfg(total_steps=8 * 16 * 2), run, progress=False)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["method"] == "gt-ca2c" and cfg["shield"] == "mask"
+    assert len(_rows(run)) == 2
+    assert (run / "checkpoint.pt").exists() and any((run / "tb").iterdir())
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(_cfg(total_steps=8 * 16 * 2), run, progress=False)
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert int(state["cycles"]) == 2
+
+
+def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(tmp_path):
+    whole = train(_cfg(), tmp_path / "whole", progress=False)
+    train(_cfg(), tmp_path / "split", progress=False, stop_after_cycles=2)
+    assert len(_rows(tmp_path / "split")) == 2
+    resumed = train(_cfg(), tmp_path / "split", resume=True, progress=False)
+    assert resumed.cycles == whole.cycles == 4
+    for a, b in zip(whole.agents.stacked, resumed.agents.stacked, strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(whole.env.state.pos, resumed.env.state.pos)
+    assert _rows(tmp_path / "whole") == _rows(tmp_path / "split")
+
+
+def test_resume_with_other_options_is_refused(tmp_path):
+    train(_cfg(total_steps=8 * 16), tmp_path / "r", progress=False)
+    with pytest.raises(Exception, match="differ"):
+        train(_cfg(total_steps=8 * 16, seed=3), tmp_path / "r", resume=True, progress=False)
+
+
+def test_cli_train_then_evaluate_checkpoint(tmp_path, capsys):
+    run = tmp_path / "cli"
+    assert (
+        main(
+            [
+                "train",
+                "--scenario",
+                "highway",
+                "--method",
+                "fc-ca2c",
+                "--steps",
+                "256",
+                "--num-envs",
+                "8",
+                "--out",
+                str(run),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "evaluate",
+                "--scenario",
+                "highway-hard",
+                "--checkpoint",
+                str(run),
+                "--shield",
+                "mask",
+                "--episodes",
+                "4",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["episodes"] == 4 and 0.0 <= out["collision_free_rate"] <= 1.0
+
+
+def test_short_training_improves_return_on_highway(tmp_path):
+    cfg = method_config(
+        "gt-ca2c",
+        scenario="highway",
+        num_envs=32,
+        total_steps=32 * 16 * 60,
+        seed=1,
+        checkpoint_every=1000,
+    )
+    env = safecav.make("highway", num_envs=40, seed=999, shield="mask")
+    untrained = tmp_path / "untrained"
+    train(
+        method_config(
+            "gt-ca2c", scenario="highway", num_envs=32, total_steps=32 * 16, seed=1, lr=1e-12
+        ),
+        untrained,
+        progress=False,
+    )
+    before = run_episodes(env, trained_policy(untrained, env), 80, progress=False).summary()
+    trained = tmp_path / "trained"
+    train(cfg, trained, progress=False)
+    after = run_episodes(env, trained_policy(trained, env), 80, progress=False).summary()
+    assert after["mean_return"] > before["mean_return"] * 1.05, (before, after)
