@@ -191,3 +191,12 @@ def test_bad_actions_raise():
     acts[agent] = action
     with pytest.raises(ValueError, match="unavailable"):
         env.step(acts)
+
+
+def test_shielded_env_masks_unsafe_actions():
+    env = safecav.parallel_env("highway", seed=1, shield="mask", horizon=3.0)
+    parallel_api_test(env, num_cycles=40)
+    obs, infos = env.reset(seed=1)
+    safe = env.env.current()[1]["safe_actions"][0]
+    for i, agent in enumerate(env.possible_agents):
+        assert (obs[agent]["action_mask"] == safe[i].numpy()).all()

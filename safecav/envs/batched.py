@@ -172,6 +172,11 @@ class BatchedEnv:
         """The observation dict of `state` (default: the current state)."""
         return self._observe(self.state if state is None else state)
 
+    def current(self) -> tuple[Obs, dict[str, Any]]:
+        """Observation and action info (available, safe actions) of the current state."""
+        obs = self._observe(self.state)
+        return obs, self._action_info(obs, self.state)
+
     def reset_lanes(self, mask: torch.Tensor) -> None:
         """Start the next episode in the lanes where `mask` [B] is True (partial reset)."""
         idx = mask.nonzero().squeeze(1)

@@ -108,13 +108,13 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         env = self.env
         if seed is not None:
             obs, info = env.reset(seed=int(seed))
-            avail = info["available_actions"]
+            avail = info["safe_actions"]
         else:
             if not self._fresh_pending:
                 env.reset_lanes(torch.ones(1, dtype=torch.bool, device=env.device))
-            # BatchedEnv has no public observe(): reset() would restart at episode 0.
-            obs = env.observe()
-            avail = env.available_actions()
+            # reset() would restart at episode 0: read the lane's next episode as it is.
+            obs, info = env.current()
+            avail = info["safe_actions"]
         self._fresh_pending = False
         self.agents = list(self.possible_agents)
         self._avail = avail[0]
@@ -136,7 +136,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             avail = env.available_actions(env.state.select(info["final_index"]))
             self._fresh_pending = True
         else:
-            avail = info["available_actions"]
+            avail = info["safe_actions"]
         self._avail = avail[0]
         alive = obs["ego"][0, :, EGO["alive"]] > 0.5  # [A]
         live = self.agents
@@ -212,7 +212,11 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             if arr.shape != () or not np.issubdtype(arr.dtype, np.integer):
                 raise ValueError(f"action of {ag} must be one integer, got {a!r}")
             values[self._index[ag]] = int(arr)
-        return torch.tensor([values], dtype=torch.long, device=self.env.device)
+        out = torch.tensor([values], dtype=torch.long, device=self.env.device)
+        # With a shield, an agent whose safe set is empty makes the shield's emergency stop
+        # (Algorithm 2); its mask is all zero, so no action of the space was meant.
+        none_safe = ~self._avail.any(-1).unsqueeze(0)
+        return torch.where(none_safe, self.env.emergency_stop, out)
 
 
 def _python_metrics(episode: dict[str, torch.Tensor]) -> dict[str, float | int | bool]:

@@ -57,6 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", required=True, help="FILE.png (initial scene) or FILE.gif (episode)")
     rd.add_argument("--policy", default="keep-lane", choices=POLICIES)
     rd.add_argument("--no-comm", action="store_true")
+    rd.add_argument("--shield", default="off", choices=SHIELD_MODES)
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
     return p
 
@@ -122,13 +123,16 @@ def _render(args: argparse.Namespace) -> int:
     import safecav
     from safecav.experiments.render import save_gif, save_png
 
-    env = safecav.make(args.scenario, num_envs=1, seed=args.seed, comm=not args.no_comm)
-    env.reset()
+    env = safecav.make(
+        args.scenario, num_envs=1, seed=args.seed, comm=not args.no_comm, shield=args.shield
+    )
+    obs, info = env.reset()
     out = args.out
     if out.lower().endswith(".png"):
         path = save_png(env, out, overwrite=args.overwrite)
     elif out.lower().endswith(".gif"):
-        path = save_gif(env, _policy(args.policy, env, args.seed), out, overwrite=args.overwrite)
+        policy = _policy(args.policy, env, args.seed)
+        path = save_gif(env, policy, out, overwrite=args.overwrite, obs=obs, info=info)
     else:
         raise ConfigError(f"--out must end in .png or .gif, got {out!r}")
     print(f"wrote {path}")

@@ -431,9 +431,9 @@ def save_png(env, path, lane: int = 0, overwrite: bool = False, dpi: int = 120, 
 
 
 def _current_obs(env) -> tuple[dict, dict]:
-    # BatchedEnv exposes observations only through reset/step; recompute them for the state
-    # the caller's reset left, so that save_gif does not start a new episode.
-    return env.observe(), {"available_actions": env.available_actions(env.state)}
+    # Recompute them for the state the caller's reset left, so that save_gif does not start a
+    # new episode.
+    return env.current()
 
 
 def _terminal_state(env, info: dict, row: torch.Tensor, before: WorldState):

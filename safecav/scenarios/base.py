@@ -98,3 +98,12 @@ def distinct_slots(
     if excluded is not None:
         scores = scores.scatter(1, excluded.unsqueeze(1), 2.0)
     return scores.argsort(dim=1)[:, :count]
+
+
+def desired_speed_of(
+    behavior: torch.Tensor, throttle_band: tuple[float, float], speed_band: tuple[float, float]
+) -> torch.Tensor:
+    """Free-road speed [m/s] of a UCV: its throttle level mapped linearly onto `speed_band`."""
+    lo, hi = throttle_band
+    frac = ((behavior - lo) / max(hi - lo, 1e-6)).clamp(0.0, 1.0)
+    return speed_band[0] + frac * (speed_band[1] - speed_band[0])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from safecav.config import require
-from safecav.scenarios.base import Spawn, SpawnKeys, distinct_slots
+from safecav.scenarios.base import Spawn, SpawnKeys, desired_speed_of, distinct_slots
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
 from safecav.sim.vehicle import VehicleParams, powertrain_accel
@@ -157,9 +157,7 @@ class Intersection:
 
     def desired_speed(self, behavior: torch.Tensor) -> torch.Tensor:
         c = self.config
-        lo, hi = c.ucv_throttle
-        frac = ((behavior - lo) / max(hi - lo, 1e-6)).clamp(0.0, 1.0)
-        return c.ucv_desired_speed[0] + frac * (c.ucv_desired_speed[1] - c.ucv_desired_speed[0])
+        return desired_speed_of(behavior, c.ucv_throttle, c.ucv_desired_speed)
 
     def pass_line(self) -> float:
         c = self.config
