@@ -37,13 +37,27 @@ def plot(run: Path, scenario: str, out: Path) -> None:
     with (run / "metrics.csv").open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["charts/return"]]
     steps = [int(r["step"]) for r in rows]
+    episodes = torch.tensor([float(r["charts/episodes"]) for r in rows])
+
+    def smooth(key: str, window: int = 25) -> list[float]:
+        # episode-weighted moving average: a cycle ends only a few episodes
+        x = torch.tensor([float(r[key]) for r in rows]) * episodes
+        k = torch.ones(1, 1, window)
+        num = torch.nn.functional.conv1d(x.view(1, 1, -1), k, padding=window - 1)[0, 0]
+        den = torch.nn.functional.conv1d(episodes.view(1, 1, -1), k, padding=window - 1)[0, 0]
+        return (num / den.clamp(min=1e-9))[: len(rows)].tolist()
+
     fig = Figure(figsize=(8, 3.2))
     FigureCanvasAgg(fig)
     ax1, ax2 = fig.subplots(1, 2)
-    ax1.plot(steps, [float(r["charts/return"]) for r in rows], lw=1)
+    ax1.plot(steps, smooth("charts/return"), lw=1.2)
     ax1.set(xlabel="environment transitions", ylabel="episode return", title=scenario)
-    ax2.plot(steps, [float(r["charts/collision_free_rate"]) for r in rows], lw=1)
+    ax2.plot(steps, smooth("charts/collision_free_rate"), lw=1.2)
     ax2.set(xlabel="environment transitions", ylabel="collision-free rate (training)")
+    ax2.set_ylim(0.0, 1.02)
+    fig.suptitle(
+        "moving average over 25 training cycles, weighted by finished episodes", fontsize=8
+    )
     fig.tight_layout()
     fig.savefig(out, dpi=110)
 

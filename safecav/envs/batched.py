@@ -357,7 +357,16 @@ class BatchedEnv:
         a = self.num_agents
         # Unconnected behaviour: throttle level, limited by the gap rule and the signal.
         gap, lead_v = lane_leaders(
-            st.road, st.lane, st.target_lane, st.s, st.length, st.speed, st.alive
+            st.road,
+            st.lane,
+            st.target_lane,
+            st.s,
+            st.length,
+            st.speed,
+            st.alive,
+            st.d,
+            st.width,
+            self.road.lane_width,
         )
         role = st.role
         hazard_now = st.time >= st.hazard_onset  # [B]

@@ -1,7 +1,16 @@
 """The CBF-QP safety shield: which actions of every CAV are safe, batched over [B, A, K].
 
-`Shield(ShieldConfig(), env).solve(obs, info["available_actions"])` returns a `ShieldResult`;
-`export_qps(env)` returns the QPs in qpsolvers' conventions for checking with any solver.
+    shield = Shield(ShieldConfig(), env)
+    res = shield.solve(obs, info["available_actions"])   # a ShieldResult
+    # mask mode (the paper): choose among res.safe, env.emergency_stop where res.emergency;
+    #   res.nominal_safe also demands that the action's nominal control meets every row.
+    # filter mode: apply res.u of the chosen action (pedals_for_action(..., accel_override)).
+    qp = export_qps(env)  # the same QPs in qpsolvers' conventions, for any solver
+
+Modules: `shield` (config, result, Safety_Checking), `relevant` and `junction` (which vehicles
+each action must respect, as barrier rows, from the observation only), `barriers` (the paper's
+safety distances and the discrete CBF rows), `bands` (admissible accelerations), `qp` (the
+exact batched scalar QP solver).
 """
 
 from safecav.safety.barriers import following_distance, leading_distance

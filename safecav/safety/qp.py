@@ -44,20 +44,6 @@ def row_bounds(g: torch.Tensor, h: torch.Tensor, tol: float = 1e-6, offset: int 
     )
 
 
-def merge_bounds(a: RowBounds, b: RowBounds) -> RowBounds:
-    """Bounds of the union of two row blocks (same batch shape)."""
-    take_lo = b.lower > a.lower
-    take_hi = b.upper < a.upper
-    return RowBounds(
-        torch.where(take_lo, b.lower, a.lower),
-        torch.where(take_lo, b.lower_row, a.lower_row),
-        torch.where(take_hi, b.upper, a.upper),
-        torch.where(take_hi, b.upper_row, a.upper_row),
-        a.zero_ok & b.zero_ok,
-        torch.where(a.zero_ok, b.zero_row, a.zero_row),
-    )
-
-
 @dataclass
 class IntervalSolution:
     """Solution of a batch of scalar QPs, every field shaped like the batch (e.g. [B, A, K])."""

@@ -29,7 +29,7 @@ class ShieldConfig:
     """Reaction-time coefficient of the safety distances, c1 v [s]."""
     c2: float = 1.0
     """Weight of the hard-braking term (difference of braking distances) [-]."""
-    buffer: float = 2.0
+    buffer: float = 1.0
     """Constant buffer D of the safety distances, between bumpers [m]."""
     gamma: float = 1.0
     """Class-K gain: h may shrink by at most gamma * dt * h per step [1/s]; gamma * dt <= 1."""
@@ -96,7 +96,12 @@ class ShieldResult:
 
 
 class Shield:
-    """Batched CBF-QP safety checking for a `BatchedEnv` (reads only what obs tells an agent)."""
+    """Batched CBF-QP safety checking for a `BatchedEnv`.
+
+    Reads the road, the action table, the vehicle and sensing constants of `env` once, and
+    `env.comm` at every call (it decides whether the roadside radar's view counts); about the
+    other vehicles it uses only the agents' observations.
+    """
 
     def __init__(self, config: ShieldConfig, env: Any):
         config.validate()
@@ -114,15 +119,10 @@ class Shield:
             dt=dt,
             kappa=(n - 1) / (2 * n),
         )
-        dev = env.device
-        k = env.num_actions
-        self.num_actions = k
-        self._actions = torch.arange(k + 1, device=dev)  # policy actions and the emergency stop
-        self._group = torch.remainder(env.actions.lane_delta, 3)  # 0 keep, 1 left, 2 right
-        self._perm = torch.argsort(self._group, stable=True)
-        self._inverse = torch.argsort(self._perm)
-        counts = torch.bincount(self._group, minlength=3).tolist()
-        self._chunks = [(g, c) for g, c in enumerate(counts) if c > 0]
+        self.num_actions = env.num_actions
+        # Lane-change group of every action and of the emergency stop (index K): 0 keep lane,
+        # 1 left, 2 right; an action's rows are its group's.
+        self._group = torch.remainder(env.actions.lane_delta, 3)
         self._geometry = Geometry.build(env.road, config.phantom_spacing)
         self._bands = BandTable.build(env.actions, vp)
 
@@ -177,26 +177,23 @@ class Shield:
         j = t_front.c.shape[-1]
         grp = self._group
 
-        def per_action(x: torch.Tensor) -> torch.Tensor:  # [G, B, A] -> [K+1, B, A]
-            return x.index_select(0, grp)
-
         c_f, row_f = t_front.c.min(-1)  # [G, B, A]
         c_r, row_r = t_rear.c.min(-1)
         gap_f, gap_row_f = t_front.h_gap.min(-1)
         gap_r, gap_row_r = t_rear.h_gap.min(-1)
-        upper = (per_action(c_f) - cq * (t0 + delta)) / g_front  # [K+1, B, A]
-        lower = (per_action(c_r) + cq * t0) / g_rear
-        gap_upper = per_action(gap_f) / g_gap_front
-        gap_lower = per_action(gap_r) / g_gap_rear
+        # From groups to actions in one gather per dtype: [G, 4, B, A] -> [K+1, 4, B, A].
+        vals = torch.stack([c_f, c_r, gap_f, gap_r], 1).index_select(0, grp)
+        rows = torch.stack([row_f, row_r + j, gap_row_f + 2 * j, gap_row_r + 3 * j], 1)
+        rows = rows.index_select(0, grp)
+        upper = (vals[:, 0] - cq * (t0 + delta)) / g_front  # [K+1, B, A]
+        lower = (vals[:, 1] + cq * t0) / g_rear
+        gap_upper = vals[:, 2] * (1.0 / g_gap_front)
+        gap_lower = vals[:, 3] * (1.0 / g_gap_rear)
         bounds = RowBounds(
             lower=torch.maximum(lower, gap_lower),
-            lower_row=torch.where(
-                gap_lower > lower, per_action(gap_row_r) + 3 * j, per_action(row_r) + j
-            ),
+            lower_row=torch.where(gap_lower > lower, rows[:, 3], rows[:, 1]),
             upper=torch.minimum(upper, gap_upper),
-            upper_row=torch.where(
-                gap_upper < upper, per_action(gap_row_f) + 2 * j, per_action(row_f)
-            ),
+            upper_row=torch.where(gap_upper < upper, rows[:, 2], rows[:, 0]),
             zero_ok=None,
             zero_row=None,
         )
@@ -254,8 +251,10 @@ class Shield:
         h_min = None
         for block in ("front", "rear"):
             rows, terms = data[block], data["terms_" + block]
-            h = torch.minimum(terms.h_now, terms.h_gap_now) + rows.pen + BIG * rows.phantom
-            h = h[0].amin(-1)
+            h = torch.minimum(terms.h_now[0], terms.h_gap_now[0]) + rows.pen[0]
+            if not isinstance(rows.phantom, float):
+                h = h + BIG * rows.phantom[0]
+            h = h.amin(-1)
             h_min = h if h_min is None else torch.minimum(h_min, h)
         h_min = torch.where(h_min < 0.5 * BIG, h_min, float("inf"))
         return ShieldResult(

@@ -63,14 +63,20 @@ def lane_leaders(
     length: torch.Tensor,  # [B, N]
     speed: torch.Tensor,  # [B, N]
     alive: torch.Tensor,  # [B, N]
+    d: torch.Tensor,  # [B, N] lateral offset [m]
+    width: torch.Tensor,  # [B, N] [m]
+    lane_width: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bumper gap [m] and speed [m/s] of each vehicle's leader in its own lane, [B, N] each.
 
-    A vehicle changing lanes occupies both its lane and its target lane. No leader: gap inf.
+    A vehicle occupies its target lane and every lane its body reaches into (a car stopped
+    half-way through a lane change blocks both lanes). No leader: gap inf.
     """
     same_road = road_id.unsqueeze(2) == road_id.unsqueeze(1)  # [B, i, j]
     li = lane.unsqueeze(2)
-    occupies = (lane.unsqueeze(1) == li) | (target_lane.unsqueeze(1) == li)
+    centre = li.to(d.dtype) * lane_width  # [B, i, 1] centre of i's lane
+    reach = (d.unsqueeze(1) - centre).abs() < 0.5 * (lane_width + width.unsqueeze(1)) - 0.1
+    occupies = reach | (lane.unsqueeze(1) == li) | (target_lane.unsqueeze(1) == li)
     ahead = s.unsqueeze(1) > s.unsqueeze(2)
     cand = same_road & occupies & ahead & alive.unsqueeze(1)
     gap = s.unsqueeze(1) - s.unsqueeze(2) - 0.5 * (length.unsqueeze(1) + length.unsqueeze(2))

@@ -1,0 +1,188 @@
+"""Shield latency: the whole batched shield per step, and per QP against OSQP one by one.
+
+- Whole shield: `Shield.solve(obs, available)` for B = 512 episodes of `highway-hard` (5 agents,
+  7 actions, 17,920 QPs per step), timed on 20 states a shielded random policy reaches (the
+  median of 5 repetitions per state, then the median and best over states), with 1 and 2
+  intra-op threads; optionally (`--compile`) the same under torch.compile.
+- Per QP: the same step's exported QPs (`export_qps`) solved by the batched closed form alone
+  (`solve_interval_qp`), and a random sample of them solved one by one with OSQP through
+  qpsolvers (dense matrices, rows with h = +inf dropped, default settings), side by side.
+
+Goals (issue 3): whole shield under 5 ms per step; at least 100x faster per QP than OSQP.
+Writes its section into docs/benchmarks.md.
+
+    python benchmarks/shield_latency.py            # full run, writes docs/benchmarks.md
+    python benchmarks/shield_latency.py --quick    # smoke run, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+import warnings
+
+import numpy as np
+import torch
+
+import safecav
+from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
+
+try:  # run as a script, benchmarks/ is on sys.path
+    from _report import write_section
+except ImportError:  # run as a module from the repository root
+    from benchmarks._report import write_section
+
+SECTION = "shield_latency"
+SCENARIO = "highway-hard"
+
+
+def states(batch: int, count: int, seed: int = 0):
+    """`count` (env, obs, available) snapshots of a shielded random policy, 5 steps apart."""
+    env = safecav.make(SCENARIO, num_envs=batch, seed=seed)
+    shield = Shield(ShieldConfig(), env)
+    obs, info = env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for t in range(5 * count):
+        res = shield.solve(obs, info["available_actions"])
+        if t % 5 == 4:
+            out.append((obs, info["available_actions"]))
+        score = torch.rand(res.safe.shape, generator=gen).masked_fill(~res.safe, -1.0)
+        act = torch.where(res.emergency, env.emergency_stop, score.argmax(-1))
+        obs, _, _, _, _, info = env.step(act)
+    return env, shield, out
+
+
+def time_calls(fn, snaps, repeats: int) -> tuple[float, float]:
+    """(median over states of the per-state median, best) wall time of fn(obs, avail) [ms]."""
+    per_state = []
+    for obs, avail in snaps:
+        fn(obs, avail)  # warm caches for this state
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(obs, avail)
+            ts.append(time.perf_counter() - t0)
+        per_state.append(statistics.median(ts))
+    return 1e3 * statistics.median(per_state), 1e3 * min(per_state)
+
+
+def osqp_per_qp(qp: dict[str, torch.Tensor], sample: int, seed: int = 0) -> tuple[float, int]:
+    """Seconds per QP for `sample` exported QPs solved one by one with OSQP; agreement count."""
+    import qpsolvers
+
+    flat = {k: v.flatten(0, 2) for k, v in qp.items()}
+    n = flat["u"].shape[0]
+    idx = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:sample]
+    d = {k: v.double().numpy() for k, v in flat.items() if k not in ("feasible", "binding")}
+    agree = 0
+    warnings.simplefilter("ignore")  # OSQP warns on every infeasible QP
+    t0 = time.perf_counter()
+    for i in idx.tolist():
+        keep = np.isfinite(d["h"][i])
+        x = qpsolvers.solve_qp(
+            d["P"][i],
+            d["q"][i],
+            d["G"][i][keep],
+            d["h"][i][keep],
+            lb=d["lb"][i],
+            ub=d["ub"][i],
+            solver="osqp",
+        )
+        agree += int((x is not None) == bool(flat["feasible"][i]))
+    return (time.perf_counter() - t0) / len(idx), agree
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--batch", type=int, default=512)
+    ap.add_argument("--states", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--osqp-sample", type=int, default=2000)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile(solve)")
+    ap.add_argument("--quick", action="store_true", help="small run, prints only")
+    args = ap.parse_args()
+    if args.quick:
+        args.batch, args.states, args.repeats, args.osqp_sample = 64, 3, 2, 100
+    load0 = os.getloadavg()[0]
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    torch.set_num_threads(1)
+    env, shield, snaps = states(args.batch, args.states)
+    b, a, k = snaps[0][1].shape
+    n_qp = b * a * k
+    rows = []
+    with torch.inference_mode():
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            med, best = time_calls(shield.solve, snaps, args.repeats)
+            rows.append((f"eager, {threads} thread(s)", med, best))
+        if args.compile:
+            torch.set_num_threads(1)
+            t0 = time.perf_counter()
+            compiled = torch.compile(shield.solve, dynamic=False)
+            compiled(*snaps[0])
+            compile_s = time.perf_counter() - t0
+            med, best = time_calls(compiled, snaps, args.repeats)
+            rows.append((f"torch.compile, 1 thread (compiling took {compile_s:.0f} s)", med, best))
+    torch.set_num_threads(1)
+    qp = export_qps(shield, snaps[-1][0])
+    g, h = qp["G"][..., 0], qp["h"]
+    lb, ub, u_nom = qp["lb"][..., 0], qp["ub"][..., 0], -qp["q"][..., 0]
+    ts = []
+    for _ in range(10 * args.repeats):
+        t0 = time.perf_counter()
+        solve_interval_qp(g, h, lb, ub, u_nom)
+        ts.append(time.perf_counter() - t0)
+    closed = statistics.median(ts) / n_qp
+    per_osqp, agree = osqp_per_qp(qp, args.osqp_sample)
+    whole = min(r[1] for r in rows[:2]) * 1e-3 / n_qp
+    load1 = os.getloadavg()[0]
+    shield_ms = min(r[1] for r in rows[:2])
+    speedup = per_osqp / whole
+    lines = [
+        "## Shield latency",
+        "",
+        f"Command: `python benchmarks/shield_latency.py`; run {started}. Machine: "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
+        f"{platform.python_version()}, torch {torch.__version__}; 1-minute load {load0:.2f} "
+        f"before, {load1:.2f} after (other processes share the cores when above zero).",
+        "",
+        f"Whole shield (`Shield.solve`), `{SCENARIO}`, B = {b}, A = {a}, K = {k} ({n_qp:,} QPs "
+        f"per step), {len(snaps)} states of a shielded random policy, median of "
+        f"{args.repeats} calls per state:",
+        "",
+        "| variant | median over states [ms] | best state [ms] |",
+        "| --- | ---: | ---: |",
+    ]
+    lines += [f"| {name} | {med:.2f} | {best:.2f} |" for name, med, best in rows]
+    lines += [
+        "",
+        "Per QP, the same step's exported QPs:",
+        "",
+        "| solver | time per QP [us] | x OSQP |",
+        "| --- | ---: | ---: |",
+        f"| OSQP via qpsolvers, one by one ({args.osqp_sample} sampled QPs; feasibility agrees "
+        f"on {agree}) | {per_osqp * 1e6:.1f} | 1 |",
+        f"| batched closed form `solve_interval_qp` on the exported rows | {closed * 1e6:.4f} | "
+        f"{per_osqp / closed:,.0f} |",
+        f"| whole shield (rows, bands and solve) per QP | {whole * 1e6:.4f} | "
+        f"{per_osqp / whole:,.0f} |",
+        "",
+        f"Goals: whole shield under 5 ms per step: {shield_ms:.2f} ms, "
+        f"{'met' if shield_ms < 5.0 else 'not met'}; at least 100x faster per QP than OSQP: "
+        f"{speedup:,.0f}x (whole shield), {'met' if speedup >= 100 else 'not met'}.",
+        "",
+        "Provisional: measured by a helper while other processes shared the 2 cores; the lead "
+        "makes the final run.",
+    ]
+    body = "\n".join(lines)
+    print(body)
+    if not args.quick:
+        write_section(SECTION, body)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""Shared pieces of the shield's row builders: static geometry, settings, observation access.
+
+All builders read the agent's observation only (never the true state), and lay rows out
+[G, B, A, J] with the lane-change group G first (see `relevant.py`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from safecav.safety.barriers import BarrierParams
+from safecav.sim.observation import EGO, VEH
+from safecav.sim.road import RoadMap
+from safecav.sim.vehicle import VehicleParams, engine_accel, resistance
+
+GROUP_DELTAS = (0, 1, -1)
+"""Lane change of each row group: keep, left, right."""
+
+
+def predict(v0: torch.Tensor, a: torch.Tensor, dt: float, substeps: int):
+    """Travel [m] and speed [m/s] after one decision step at constant acceleration `a`.
+
+    The simulator's explicit Euler sub-steps (position with the old speed) and its stop at zero
+    speed, so the prediction is exact for a constant acceleration.
+    """
+    h = dt / substeps
+    travel = v0 * h  # the first sub-step moves with the (non-negative) current speed
+    for i in range(1, substeps):  # a fixed count of sub-steps, not a loop over vehicles
+        travel = travel + (v0 + (i * h) * a).clamp(min=0.0) * h
+    return travel, (v0 + a * dt).clamp(min=0.0)
+
+
+def full_brake(p: VehicleParams, v: torch.Tensor) -> torch.Tensor:
+    """`powertrain_accel(p, v, 0, 1)` in fewer operations [m/s^2] (a stopped car stays)."""
+    return (-p.max_brake_decel - resistance(p, v)) * (v > 1e-6).to(v.dtype)
+
+
+def full_throttle(p: VehicleParams, v: torch.Tensor) -> torch.Tensor:
+    """`powertrain_accel(p, v, 1, 0)` in fewer operations [m/s^2] (positive at standstill)."""
+    return engine_accel(p, v) - resistance(p, v)
+
+
+def cross2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """z-component of the cross product of 2-D vectors [..., 2]."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Static per-scenario data: lane nodes and the phantom sample points along each lane."""
+
+    first_node: torch.Tensor  # [R] long, map-node index of each road's lane 0
+    lane_road: torch.Tensor  # [M] long
+    lane_index: torch.Tensor  # [M] long
+    points: torch.Tensor  # [M, P, 2] candidate phantom positions, from the junction outwards [m]
+    point_ok: torch.Tensor  # [M, P] bool, on the road
+    delta: torch.Tensor  # [G, 1, 1] float lane change of each group
+
+    @staticmethod
+    def build(road: RoadMap, spacing: float) -> Geometry:
+        """Lane nodes in the observation's order; phantom points every `spacing` [m] from each
+        road's junction entry back to its start."""
+        dev = road.origin.device
+        roads, lanes = [], []
+        first = []
+        for r in range(road.num_roads):  # static geometry, once per scenario
+            first.append(len(roads))
+            for lane in range(int(road.num_lanes[r])):
+                roads.append(r)
+                lanes.append(lane)
+        lane_road = torch.tensor(roads, device=dev)
+        lane_index = torch.tensor(lanes, device=dev)
+        if road.has_junction:
+            entry = road.junction_entry_s[lane_road]  # [M]
+            count = int(math.ceil(float(entry.max()) / spacing)) + 1
+        else:
+            entry = torch.zeros(len(roads), device=dev)
+            count = 1
+        k = torch.arange(count, device=dev, dtype=torch.float32)
+        s = entry.unsqueeze(1) - spacing * k  # [M, P]
+        d = road.lane_offset(lane_index).unsqueeze(1).expand_as(s)
+        pts = road.cartesian(s, d, lane_road.unsqueeze(1).expand_as(s))
+        delta = torch.tensor(GROUP_DELTAS, device=dev, dtype=torch.float32).view(-1, 1, 1)
+        return Geometry(
+            first_node=torch.tensor(first, device=dev),
+            lane_road=lane_road,
+            lane_index=lane_index,
+            points=pts,
+            point_ok=s >= 0.0,
+            delta=delta,
+        )
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What the row builders need besides the observation."""
+
+    road: RoadMap
+    vehicle: VehicleParams
+    params: BarrierParams
+    gamma_dt: float
+    substeps: int
+    sensor_range: float
+    comm_range: float
+    comm: bool
+    far_lane: bool
+    phantoms: bool
+    phantom_speed: float
+    trust_red_stop: bool
+    stopped_speed: float
+    drift_offset: float
+    drift_time: float
+    geometry: Geometry
+
+
+def ego(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
+    """Ego feature `name` of every agent, [B, A]."""
+    return obs["ego"][..., EGO[name]]
+
+
+def as_index(x: torch.Tensor) -> torch.Tensor:
+    """Integer features (road, lane) stored as exact floats, as long (faster than round)."""
+    return x.to(torch.long)
+
+
+def veh(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
+    """Feature `name` of every vehicle as each agent knows it (0 where unknown), [B, A, N]."""
+    return obs["vehicles"][..., VEH[name]]
+
+
+def worst_accels(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
+    """Acceleration of each known vehicle as a front and as a rear vehicle, [B, A, N] each."""
+    v = veh(obs, "speed")
+    known_a = veh(obs, "accel_known") > 0.5
+    shared = veh(obs, "accel")
+    a_front = torch.where(known_a, shared, full_brake(st.vehicle, v))
+    a_rear = torch.where(known_a, shared, full_throttle(st.vehicle, v))
+    return a_front, a_rear
+
+
+def flag(value: bool, like: torch.Tensor) -> torch.Tensor:
+    """A constant bool broadcast to `like`'s shape without allocating it."""
+    return torch.tensor(value, device=like.device).expand(like.shape)

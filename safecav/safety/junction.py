@@ -1,0 +1,177 @@
+"""Rows of crossing traffic and hidden (phantom) vehicles at a junction, [G, B, A, J] blocks.
+
+- crossing, N rows per block: every known vehicle on a road perpendicular to the ego's,
+  mapped onto the ego's path as a virtual vehicle at the conflict point of the two paths. Its
+  role is the one whose barrier is larger now: enforcing the discrete CBF condition on the
+  larger of h_f and h_b keeps max(h_f, h_b) >= 0 invariant, i.e. the ego either yields or goes
+  first, whichever it is currently consistent with; a fixed order (by distance) would leave
+  dead zones where neither barrier holds. A vehicle's row applies in the block of its role.
+- phantoms, M rows per block: for every crossing approach lane, a vehicle at the nearest point
+  of the lane the ego cannot see (sensor range, buildings; with communication also the roadside
+  radar), moving at `phantom_speed`. Against a hidden vehicle the ego must either be able to
+  stop before the crossing (front role: a standing obstacle at the conflict point) or be so far
+  ahead of the phantom that it could brake behind the ego (rear role). A phantom is placed
+  afresh at the edge of what is seen every step, so its rear row asks only h(x_{t+1}) >= 0
+  (gamma dt = 1).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from safecav.safety.barriers import BIG, BarrierParams, Rows, barrier
+from safecav.safety.context import Setting, as_index, cross2, ego, predict, veh, worst_accels
+from safecav.sim.observation import MAP
+from safecav.sim.sensing import _segment_hits_boxes
+from safecav.sim.vehicle import powertrain_accel
+
+
+def _ego_lateral_margin(obs, st: Setting) -> torch.Tensor:
+    """How far the ego may still move sideways under each group's action, [G, B, A, 1] [m]."""
+    target = ego(obs, "target_lane") + st.geometry.delta  # [G, B, A]
+    return (target * st.road.lane_width - ego(obs, "d")).abs().unsqueeze(-1)
+
+
+def _split_roles(front: Rows, rear: Rows, v: torch.Tensor, p: BarrierParams) -> tuple[Rows, Rows]:
+    """Keep each row in the block of the candidate role with the larger barrier now."""
+    take_front = barrier(front, v, front.v_other, front.gap, p) >= barrier(
+        rear, v, rear.v_other, rear.gap, p
+    )
+    take = take_front.to(front.gap.dtype)
+    front.pen = front.pen + BIG * (1.0 - take)
+    rear.pen = rear.pen + BIG * take
+    return front, rear
+
+
+def _conflict(rel: torch.Tensor, dir_e: torch.Tensor, dir_o: torch.Tensor, crossing: torch.Tensor):
+    """Distances of ego and other to the crossing point of their paths [m] (`rel` = other - ego)."""
+    den = cross2(dir_e, dir_o)
+    den = torch.where(crossing, den, torch.ones_like(den))
+    return cross2(rel, dir_o) / den, cross2(rel, dir_e) / den
+
+
+def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
+    """One row per known vehicle on a crossing road (virtual vehicles), [G, B, A, N] blocks."""
+    road, vp, p = st.road, st.vehicle, st.params
+    known = obs["known"]
+    road_e = as_index(ego(obs, "road"))
+    alive = ego(obs, "alive") > 0.5
+    # Rows of unknown vehicles hold no information (zeros); index with a valid road anyway.
+    road_o = torch.where(known, as_index(veh(obs, "road")), 0).clamp(0, road.num_roads - 1)
+    dir_e = road.direction[road_e].unsqueeze(2)  # [B, A, 1, 2]
+    dir_o = road.direction[road_o]  # [B, A, N, 2]
+    crossing = known & ((dir_e * dir_o).sum(-1).abs() < 0.5) & alive.unsqueeze(-1)
+    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1).unsqueeze(2)
+    pos_o = torch.stack([veh(obs, "x"), veh(obs, "y")], -1)
+    dist_e, dist_o = _conflict(pos_o - pos_e, dir_e, dir_o, crossing)
+    v_o = veh(obs, "speed")
+    len_o, wid_o = veh(obs, "length"), veh(obs, "width")
+    # The other's remaining sideways motion shifts the conflict point along the ego's path.
+    m_o = (road.lane_offset(as_index(veh(obs, "target_lane"))) - veh(obs, "d")).abs()
+    if st.trust_red_stop:
+        node = st.geometry.first_node[road_o]
+        green = obs["map"][..., MAP["signal_green"]].gather(2, node) > 0.5
+        before = veh(obs, "s") + 0.5 * len_o <= road.stop_line_s[road_o] + 0.5
+        unconnected = veh(obs, "accel_known") < 0.5
+        waiting = unconnected & (v_o <= st.stopped_speed) & before & ~green
+        crossing = crossing & ~waiting
+    m_e = _ego_lateral_margin(obs, st)  # [G, B, A, 1]
+
+    def exp(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [1, B, A, N]
+        return x.unsqueeze(0)
+
+    passed_o = exp(dist_o) < -(exp(0.5 * len_o) + 0.5 * vp.width + m_e)
+    passed_e = exp(dist_e) < -(0.5 * vp.length + exp(0.5 * wid_o + m_o))
+    pen = BIG * (~(exp(crossing) & ~passed_o & ~passed_e)).to(dist_e.dtype)
+    # Bodies cross at right angles: each needs its half length plus the other's half width.
+    half = exp(0.5 * (len_o + wid_o) + m_o) + 0.5 * (vp.length + vp.width) + m_e
+    a_front, a_rear = worst_accels(obs, st)
+    tr_f, vn_f = predict(v_o, a_front, p.dt, st.substeps)
+    tr_r, vn_r = predict(v_o, a_rear, p.dt, st.substeps)
+    gap = exp(dist_e - dist_o)
+    ones = torch.ones_like(pen, dtype=torch.bool)
+    common = dict(half=half, v_other=exp(v_o), gdt=st.gamma_dt)
+    front = Rows(pen=pen, front=ones, gap=gap, v_next=exp(vn_f), travel=exp(tr_f), **common)
+    rear = Rows(pen=pen, front=~ones, gap=-gap, v_next=exp(vn_r), travel=exp(tr_r), **common)
+    v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
+    return _split_roles(front, rear, v, p)
+
+
+def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
+    """Which phantom sample points the ego can see, [B, A, M, P] bool (only `lanes` [B, A, M]).
+
+    Own sensors: in range and no building on the sight line; with communication also the
+    radar's disc when the ego is within radio range of it. Relayed detections and occlusion by
+    other vehicles are left out: fewer covered points put the phantoms nearer, which is safe.
+    The sight-line test runs only where it decides the answer (in range, outside the radar).
+    """
+    road, geo = st.road, st.geometry
+    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
+    pts = geo.points.to(pos_e.dtype)  # [M, P, 2]
+    rel = pts - pos_e.unsqueeze(2).unsqueeze(2)  # [B, A, M, P, 2]
+    seen = ((rel * rel).sum(-1) <= st.sensor_range**2) & lanes.unsqueeze(-1) & geo.point_ok
+    radar_seen = torch.zeros_like(seen)
+    if st.comm and road.radar_position is not None:
+        radar = torch.tensor(road.radar_position, dtype=pos_e.dtype, device=pos_e.device)
+        in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
+        served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
+        radar_seen = in_disc & served.unsqueeze(-1).unsqueeze(-1)
+    if road.buildings is not None and road.buildings.numel() > 0:
+        ib, ia, im, ip = (seen & ~radar_seen).nonzero(as_tuple=True)
+        blocked = _segment_hits_boxes(pos_e[ib, ia], pts[im, ip], road.buildings.to(pos_e.dtype))
+        seen = seen.index_put((ib, ia, im, ip), ~blocked)
+    return seen | radar_seen
+
+
+def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
+    """One row per crossing approach lane for the nearest vehicle the ego might not see."""
+    road, vp, p, geo = st.road, st.vehicle, st.params, st.geometry
+    road_e = as_index(ego(obs, "road"))
+    alive = ego(obs, "alive") > 0.5
+    dir_e = road.direction[road_e].unsqueeze(2)  # [B, A, 1, 2]
+    dir_m = road.direction[geo.lane_road].to(dir_e.dtype)  # [M, 2]
+    crossing = ((dir_e * dir_m).sum(-1).abs() < 0.5) & alive.unsqueeze(-1)  # [B, A, M]
+    hidden = ~_coverage(obs, st, crossing) & geo.point_ok  # [B, A, M, P]
+    has = hidden.any(-1) & crossing
+    first = hidden.to(torch.uint8).argmax(-1)  # nearest hidden point towards the junction
+    pos_ph = geo.points.to(dir_e.dtype)[torch.arange(geo.points.shape[0]), first]  # [B, A, M, 2]
+    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1).unsqueeze(2)
+    dist_e, dist_o = _conflict(pos_ph - pos_e, dir_e, dir_m, crossing)
+    m_e = _ego_lateral_margin(obs, st)  # [G, B, A, 1]
+
+    def exp(x: torch.Tensor) -> torch.Tensor:  # [B, A, M] -> [1, B, A, M]
+        return x.unsqueeze(0)
+
+    passed_e = exp(dist_e) < -0.5 * (vp.length + vp.width)
+    valid = exp(has) & ~passed_e
+    zero = torch.zeros(valid.shape, dtype=dir_e.dtype, device=dir_e.device)
+    pen = BIG * (~valid).to(zero.dtype)
+    ones = torch.ones_like(valid)
+    # Front role: a hidden vehicle may stand anywhere across the ego's path; stop before it.
+    stand = Rows(
+        pen=pen,
+        front=ones,
+        gap=exp(dist_e),
+        half=zero + 0.5 * (vp.length + vp.width),
+        v_other=zero,
+        v_next=zero,
+        travel=zero,
+        gdt=zero + st.gamma_dt,
+        phantom=zero + 1.0,
+    )
+    v_ph = zero + st.phantom_speed
+    a_ph = powertrain_accel(vp, v_ph, torch.ones_like(v_ph), torch.zeros_like(v_ph))
+    travel, v_next = predict(v_ph, a_ph, p.dt, st.substeps)
+    ahead = Rows(
+        pen=pen,
+        front=~ones,
+        gap=exp(dist_o - dist_e),
+        half=zero + vp.length + vp.width + m_e,
+        v_other=v_ph,
+        v_next=v_next,
+        travel=travel,
+        gdt=zero + 1.0,
+        phantom=zero + 1.0,
+    )
+    v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
+    return _split_roles(stand, ahead, v, p)
