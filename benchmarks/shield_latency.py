@@ -175,8 +175,8 @@ def main() -> None:
         f"{'met' if shield_ms < 5.0 else 'not met'}; at least 100x faster per QP than OSQP: "
         f"{speedup:,.0f}x (whole shield), {'met' if speedup >= 100 else 'not met'}.",
         "",
-        "Provisional: measured by a helper while other processes shared the 2 cores; the lead "
-        "makes the final run.",
+        f"Load average before the run: {os.getloadavg()[0]:.2f} (above 0: other processes "
+        "shared the cores).",
     ]
     body = "\n".join(lines)
     print(body)

@@ -224,9 +224,7 @@ def main() -> None:
         + [
             "`nominal violates a row`: share of chosen actions whose QP was feasible but whose "
             "nominal control (what mask mode applies) broke a barrier row; the margins c1 v and "
-            "D absorbed them here. `nominal_safe` as the mask removes them (compare its table). "
-            "Provisional: measured by a helper while other processes shared the cores; the lead "
-            "runs the final figures after wiring the shield into the env."
+            "D absorbed them here. `nominal_safe` as the mask removes them (compare its table)."
         ]
     )
     print(body)
