@@ -18,15 +18,6 @@ from safecav.models.encoders import transformer_block
 KINDS = ["gt", "fc"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small ops on a shared 2-core machine: a second thread only adds wake-up stalls."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def rollout(name, b, steps=4, seed=0, comm=True):
     """The observations of `steps` keep-lane steps after a reset."""
     env = safecav.make(name, num_envs=b, seed=seed, comm=comm)

@@ -9,15 +9,6 @@ from safecav.models import graph as g
 from safecav.sim import observation as sim_obs
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small ops on a shared 2-core machine: a second thread only adds wake-up stalls."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def observations(name, b=4, steps=3, seed=0, comm=True):
     """Observations after `steps` random available actions (seeded), and the env."""
     env = safecav.make(name, num_envs=b, seed=seed, comm=comm)

@@ -6,15 +6,6 @@ import torch
 from safecav.models import masked_distribution
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small ops on a shared 2-core machine: a second thread only adds wake-up stalls."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def cases(seed=0, rows=400, k=7):
     gen = torch.Generator().manual_seed(seed)
     logits = torch.randn(rows, k, generator=gen) * torch.tensor([1.0, 30.0, 1e4]).repeat(rows)[

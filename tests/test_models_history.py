@@ -15,15 +15,6 @@ from safecav.models import (
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small ops on a shared 2-core machine: a second thread only adds wake-up stalls."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def frame(b, a, value):
     """A recognisable frame: every entry of lane i equals value + 100 i."""
     lane = torch.arange(b, dtype=torch.float32).view(b, 1, 1) * 100
