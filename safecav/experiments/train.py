@@ -256,7 +256,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
     """
     from safecav.models import GraphHistory, masked_distribution
 
-    cfg, agents, mcfg = load_policy(run_dir, device=str(env.device))
+    _, agents, mcfg = load_policy(run_dir, device=str(env.device))
     if env.num_actions != mcfg.num_actions:
         raise ConfigError(
             f"the run was trained with {mcfg.num_actions} actions, env has {env.num_actions}"
@@ -286,5 +286,4 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
             action = action.view(probs.shape[:-1])
         return torch.where(emergency, env.emergency_stop, action)
 
-    del cfg
     return act
