@@ -202,7 +202,7 @@ class Trainer:
         a = self.env.num_agents
         self.model_cfg = model_config(cfg, self.env.num_actions)
         self.agents = PerAgent(build_model(self.model_cfg), a).to(cfg.device)
-        self.optimizers = [torch.optim.Adam([p for p in self.agents.stacked], lr=cfg.lr)]
+        self.optimizer = torch.optim.Adam(list(self.agents.stacked), lr=cfg.lr)
         self.num_params = sum(p[0].numel() for p in self.agents.stacked)
         self.tracker = GradientTracker(
             uniform_weights(a, cfg.consensus_self_weight), self.num_params
@@ -219,11 +219,9 @@ class Trainer:
     # --- acting ----------------------------------------------------------------------------
     def _start(self, obs: dict[str, torch.Tensor], info: dict[str, Any]) -> None:
         self.obs, self.info = obs, info
-        frame = self.graphs.push(obs, torch.ones(self.cfg.num_envs, dtype=torch.bool))
-        self.tokens.push({"tok": self._encode(frame)}, torch.ones_like(self._all_lanes()))
-
-    def _all_lanes(self) -> torch.Tensor:
-        return torch.ones(self.cfg.num_envs, dtype=torch.bool, device=self.cfg.device)
+        every_lane = torch.ones(self.cfg.num_envs, dtype=torch.bool, device=self.cfg.device)
+        frame = self.graphs.push(obs, every_lane)
+        self.tokens.push({"tok": self._encode(frame)}, every_lane)
 
     def _encode(self, frame: Graph) -> torch.Tensor:
         with torch.no_grad():
@@ -253,7 +251,7 @@ class Trainer:
         start = self.graphs.window()  # Graph [B, A, T, ...]: the first T-1 frames are context
         context = [Graph(*(x[:, :, i] for x in start)) for i in range(c.num_frames - 1)]
         frames = list(context) + [Graph(*(x[:, :, -1] for x in start))]
-        actions, safes, rewards, costs, dones, truncs, resets = [], [], [], [], [], [], []
+        actions, safes, rewards, costs, dones, truncs = [], [], [], [], [], []
         episodes: list[dict[str, torch.Tensor]] = []
         interventions = 0.0
         for s in range(s_len):
@@ -270,7 +268,6 @@ class Trainer:
             costs.append(cost)
             dones.append(done)
             truncs.append(trunc)
-            resets.append(done)
             if "episode" in info:
                 episodes.append(info["episode"])
             self.obs, self.info = obs, info
@@ -281,7 +278,6 @@ class Trainer:
         self.steps += s_len * b
         metrics = self._update(
             frames,
-            torch.stack(resets[:-1]) if s_len > 1 else None,
             torch.stack(actions),
             torch.stack(safes),
             torch.stack(rewards),
@@ -296,15 +292,14 @@ class Trainer:
         metrics["charts/shield_interventions"] = interventions / (s_len * b * a)
         return metrics
 
-    def _update(self, frames, resets, actions, safes, rewards, costs, dones, truncs):
+    def _update(self, frames, actions, safes, rewards, costs, dones, truncs):
         """Losses, consensus with gradient tracking, dual step; metrics of the update."""
         c = self.cfg
         s_len, b, a = actions.shape
         t = c.num_frames
-        # Step s's window = frames[s .. s + T - 1], cut at episode restarts inside the rollout.
+        # Step s's window = frames[s .. s + T - 1], cut where the episode before step s ended.
         step_resets = torch.zeros(s_len, b, dtype=torch.bool, device=actions.device)
-        if resets is not None:
-            step_resets[1:] = resets
+        step_resets[1:] = dones[:-1]
         index = window_index(step_resets, t)  # [S, B, T]
         stacked = Graph(*(torch.stack(parts) for parts in zip(*frames, strict=True)))  # [L, B, A..]
         tokens = self.agents.call("encoder.encode_frames", stacked, agent_dim=2)  # [L, B, A, D]
@@ -348,8 +343,8 @@ class Trainer:
             n = p[0].numel()
             p.grad = tracked[:, offset : offset + n].reshape(p.shape).clone()
             offset += n
-        self.optimizers[0].step()
-        self.optimizers[0].zero_grad(set_to_none=True)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
         # Gradient tracking with this cycle's gradient (paper: the gradient at the new theta).
         self.tracker.track(new_grad.detach())
         # Dual step from each agent's measured discounted cost return J^C_i [m].

@@ -6,6 +6,7 @@ episodes reset themselves in place, and `info` carries the finished episodes' me
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -96,7 +97,7 @@ class BatchedEnv:
             from safecav.safety import Shield, ShieldConfig
 
             self.shield = Shield(shield_config or ShieldConfig(), self)
-        self._shield_result = None
+        self._decision: dict[str, Any] | None = None
 
     # --- spawning -------------------------------------------------------------------------
     def _spawn(self, lanes: torch.Tensor, episode: torch.Tensor) -> WorldState:
@@ -172,6 +173,20 @@ class BatchedEnv:
         """The observation dict of `state` (default: the current state)."""
         return self._observe(self.state if state is None else state)
 
+    def state_dict(self) -> dict[str, Any]:
+        """World state and running episode statistics, as tensors (for checkpoints)."""
+        return {
+            "state": {f.name: getattr(self.state, f.name) for f in dataclasses.fields(self.state)},
+            "stats": dict(self._stats),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue exactly from `state_dict()` of an env built with the same arguments."""
+        self.state = WorldState(**state["state"])
+        self._stats = dict(state["stats"])
+        self._started = True
+        self._decision = None
+
     def current(self) -> tuple[Obs, dict[str, Any]]:
         """Observation and action info (available, safe actions) of the current state."""
         obs = self._observe(self.state)
@@ -183,7 +198,7 @@ class BatchedEnv:
         if idx.numel() == 0:
             return
         self.state = self._with_reset(self.state, idx)
-        self._shield_result = None
+        self._decision = None
         for key, value in self._fresh_stats(idx.numel()).items():
             self._stats[key][idx] = value
 
@@ -245,7 +260,8 @@ class BatchedEnv:
         new.time = st.time + self.config.dt
         new.step = st.step + 1
         reward = self._reward(new)
-        distances = self._distances(st, new)
+        dist_now = torch.cdist(new.pos[:, : self.num_agents], new.pos)  # [B, A, N]
+        distances = torch.minimum(torch.cdist(st.pos[:, : self.num_agents], st.pos), dist_now)
         a = self.num_agents
         terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
@@ -268,7 +284,7 @@ class BatchedEnv:
             known_before_reset = known_before_reset.clone()
             known_before_reset[idx] = final_know.known
         cost = self._cost(distances, new, known_before_reset)
-        self._update_stats(st, new, reward, cost)
+        self._update_stats(st, new, reward, cost, dist_now)
         if idx.numel() > 0:
             info["episode"] = self._episode_metrics(idx, new)
             for key, value in self._fresh_stats(idx.numel()).items():
@@ -280,19 +296,30 @@ class BatchedEnv:
 
     # --- internals ------------------------------------------------------------------------
     def _action_info(self, obs: Obs, state: WorldState) -> dict[str, Any]:
-        """Available actions, and with a shield the safe ones, [B, A, K] each."""
+        """Available actions, and with a shield the safe ones, [B, A, K] each.
+
+        Kept as the decision info of `state`, which the next `step` checks actions against.
+        """
         avail = self.available_actions(state)
         if self.shield is None:
-            self._shield_result = None
-            return {"available_actions": avail, "safe_actions": avail}
-        result = self.shield.solve(obs, avail)
-        self._shield_result = result
-        return {
-            "available_actions": avail,
-            "safe_actions": result.safe,
-            "emergency": result.emergency,
-            "shield": result,
-        }
+            info = {"available_actions": avail, "safe_actions": avail}
+        else:
+            result = self.shield.solve(obs, avail)
+            info = {
+                "available_actions": avail,
+                "safe_actions": result.safe,
+                "emergency": result.emergency,
+                "shield": result,
+            }
+        self._decision = info
+        return info
+
+    def _current_decision(self, st: WorldState) -> dict[str, Any]:
+        """The decision info of the current state (recomputed after a manual reset)."""
+        if self._decision is None:
+            self._action_info(self._observe(st), st)
+        assert self._decision is not None
+        return self._decision
 
     def _observe(self, state: WorldState, know: Knowledge | None = None) -> Obs:
         know = self.knowledge(state) if know is None else know
@@ -321,33 +348,21 @@ class BatchedEnv:
                 f"actions must lie in 0..{self.num_actions - 1} ({', '.join(self.action_names)}) "
                 f"or {self.emergency_stop} (EMERGENCY_STOP)"
             )
-        avail = self.available_actions(st)
-        avail = torch.cat([avail, torch.ones_like(avail[..., :1])], dim=-1)
-        ok = avail.gather(2, actions.unsqueeze(-1)).squeeze(-1) | ~st.alive[:, :a]
-        if not bool(ok.all()):
-            bad = (~ok).nonzero()[0].tolist()
-            raise ValueError(
-                f"action {self.action_names[actions[bad[0], bad[1]]]} of agent {bad[1]} in episode "
-                f"lane {bad[0]} is unavailable (see info['available_actions'])"
-            )
-        if self.shield is not None:
-            result = self._current_shield(st)
-            safe = torch.cat([result.safe, torch.ones_like(result.safe[..., :1])], dim=-1)
-            ok = safe.gather(2, actions.unsqueeze(-1)).squeeze(-1) | ~st.alive[:, :a]
+        decision = self._current_decision(st)
+        for key, what in (
+            ("available_actions", "is unavailable"),
+            ("safe_actions", "is not in the shield's safe set"),
+        ):
+            allowed = torch.cat([decision[key], torch.ones_like(decision[key][..., :1])], dim=-1)
+            ok = allowed.gather(2, actions.unsqueeze(-1)).squeeze(-1) | ~st.alive[:, :a]
             if not bool(ok.all()):
                 bad = (~ok).nonzero()[0].tolist()
                 raise ValueError(
                     f"action {self.action_names[actions[bad[0], bad[1]]]} of agent {bad[1]} in "
-                    f"episode lane {bad[0]} is not in the shield's safe set (see "
-                    "info['safe_actions']; EMERGENCY_STOP is always allowed)"
+                    f"episode lane {bad[0]} {what} (see info['{key}']; EMERGENCY_STOP is always "
+                    "allowed)"
                 )
         return actions
-
-    def _current_shield(self, st: WorldState):
-        """The shield's result for the current state (recomputed after a manual reset)."""
-        if self._shield_result is None:
-            self._action_info(self._observe(st), st)
-        return self._shield_result
 
     def _controls(
         self, st: WorldState, actions: torch.Tensor
@@ -393,13 +408,13 @@ class BatchedEnv:
         # Hazard vehicle while its hazard is active.
         keys = SpawnKeys(self.seed, self._lane_index, st.episode, st.step)
         h_thr, h_brk, h_active = self.scenario.hazard_pedals(st, keys)
-        is_haz = (role == ROLE_HAZV) & h_active.unsqueeze(1) & torch.tensor(self.scenario.hazard)
+        is_haz = (role == ROLE_HAZV) & h_active.unsqueeze(1)  # onset is inf without a hazard
         throttle = torch.where(is_haz, h_thr.unsqueeze(1), throttle)
         brake = torch.where(is_haz, h_brk.unsqueeze(1), brake)
         # CAVs: the chosen actions.
         cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
         if self.shield_mode == "filter":
-            u = self._current_shield(st).u  # [B, A, K] corrected accelerations
+            u = self._current_decision(st)["shield"].u  # [B, A, K] corrected accelerations
             policy_action = actions < self.num_actions
             chosen = u.gather(2, actions.clamp(max=self.num_actions - 1).unsqueeze(-1)).squeeze(-1)
             use = policy_action & torch.isfinite(chosen)
@@ -418,13 +433,6 @@ class BatchedEnv:
         """r_i = sum_j mu_ij ||v_j|| over the CAVs, [B, A]."""
         return new.speed[:, : self.num_agents] @ self._mu.T
 
-    def _distances(self, old: WorldState, new: WorldState) -> torch.Tensor:
-        """Distance of each agent to each vehicle, the smaller of now and one step on, [B, A, N]."""
-        a = self.num_agents
-        return torch.minimum(
-            torch.cdist(old.pos[:, :a], old.pos), torch.cdist(new.pos[:, :a], new.pos)
-        )
-
     def _cost(self, distances: torch.Tensor, new: WorldState, known: torch.Tensor) -> torch.Tensor:
         """Smallest distance, now or one step ahead, to another CAV or a known vehicle, [B, A]."""
         a = self.num_agents
@@ -433,7 +441,7 @@ class BatchedEnv:
         dist = torch.where(counted, distances, torch.full_like(distances, self.config.cost_cap))
         return dist.amin(-1).clamp(max=self.config.cost_cap)
 
-    def _update_stats(self, old: WorldState, new: WorldState, reward, cost) -> None:
+    def _update_stats(self, old: WorldState, new: WorldState, reward, cost, dist_now) -> None:
         a = self.num_agents
         st = self._stats
         st["return"] += reward.mean(1)
@@ -441,9 +449,8 @@ class BatchedEnv:
         others = new.alive.unsqueeze(1) & ~torch.eye(
             a, self.num_vehicles, dtype=torch.bool, device=self.device
         )
-        dist = torch.cdist(new.pos[:, :a], new.pos)
         dist = torch.where(
-            others & new.alive[:, :a].unsqueeze(2), dist, torch.full_like(dist, math.inf)
+            others & new.alive[:, :a].unsqueeze(2), dist_now, torch.full_like(dist_now, math.inf)
         )
         st["min_gap"] = torch.minimum(st["min_gap"], dist.amin((1, 2)))
         passed = (new.s[:, :a] >= self._pass_s).all(1)
@@ -462,8 +469,9 @@ class BatchedEnv:
         stats["emergency_stops"] += ((actions == self.emergency_stop) & alive).sum(1)
         if self.shield is None:
             return
-        result = self._current_shield(st)
-        removed = self.available_actions(st) & ~result.safe
+        decision = self._current_decision(st)
+        result = decision["shield"]
+        removed = decision["available_actions"] & ~result.safe
         stats["shield_interventions"] += (removed & alive.unsqueeze(-1)).sum((1, 2))
         h = torch.where(alive, result.h_min, torch.full_like(result.h_min, math.inf))
         stats["min_barrier"] = torch.minimum(stats["min_barrier"], h.amin(1))

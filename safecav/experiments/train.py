@@ -63,26 +63,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def _state_dict_of(obj) -> dict[str, torch.Tensor]:
-    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-
-
 def save_checkpoint(trainer: Trainer, path: Path) -> None:
     """Everything needed to continue the run bit for bit, as tensors and plain containers."""
     env = trainer.env
-    stack = trainer.graphs._stack
     state = {
         "agents": trainer.agents.state_dict(),
-        "optimizer": trainer.optimizers[0].state_dict(),
+        "optimizer": trainer.optimizer.state_dict(),
         "tracker": trainer.tracker.state_dict(),
         "dual": trainer.dual.state_dict(),
         "gen": trainer.gen.get_state(),
         "torch_rng": torch.get_rng_state(),
-        "env_state": _state_dict_of(env.state),
-        "env_stats": dict(env._stats),
-        "graphs_ring": stack._ring,
-        "graphs_latest": stack._latest,
-        "graphs_pos": torch.tensor(stack._pos),
+        "env": env.state_dict(),
+        "graphs": trainer.graphs.state_dict(),
         "steps": torch.tensor(trainer.steps),
         "cycles": torch.tensor(trainer.cycles),
         "num_agents": torch.tensor(env.num_agents),
@@ -95,26 +87,17 @@ def save_checkpoint(trainer: Trainer, path: Path) -> None:
 
 def load_checkpoint(trainer: Trainer, path: Path) -> None:
     """Restore a Trainer built from the same config to the checkpoint's exact state."""
-    from safecav.sim.state import WorldState
-
     state = torch.load(path, weights_only=True, map_location=trainer.cfg.device)
     trainer.agents.load_state_dict(state["agents"])
-    trainer.optimizers[0].load_state_dict(state["optimizer"])
+    trainer.optimizer.load_state_dict(state["optimizer"])
     trainer.tracker.load_state_dict(state["tracker"])
     trainer.dual.load_state_dict(state["dual"])
     trainer.gen.set_state(state["gen"])
     torch.set_rng_state(state["torch_rng"])
-    env = trainer.env
-    env.state = WorldState(**state["env_state"])
-    env._stats = dict(state["env_stats"])
-    env._started = True
-    stack = trainer.graphs._stack
-    stack._ring, stack._latest = state["graphs_ring"], state["graphs_latest"]
-    stack._pos = int(state["graphs_pos"])
+    trainer.env.load_state_dict(state["env"])
+    trainer.graphs.load_state_dict(state["graphs"])
     trainer.steps, trainer.cycles = int(state["steps"]), int(state["cycles"])
-    env._shield_result = None
-    obs = env.observe()
-    trainer.obs, trainer.info = obs, env._action_info(obs, env.state)
+    trainer.obs, trainer.info = trainer.env.current()
     trainer.refresh_tokens()
 
 

@@ -125,6 +125,14 @@ class FrameStack:
         self._ring = None
         self._latest = None
 
+    def state_dict(self) -> dict:
+        """The ring, its newest frame and position, for a checkpoint."""
+        return {"ring": self._ring, "latest": self._latest, "pos": torch.tensor(self._pos)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._ring, self._latest = state["ring"], state["latest"]
+        self._pos = int(state["pos"])
+
 
 class ObsHistory(FrameStack):
     """Last T observation dicts: push tensors [B, A, ...], window() tensors [B, T, A, ...]."""
@@ -151,6 +159,12 @@ class GraphHistory:
         """Append an already built one-frame graph ([B, A, ...]); returns it."""
         self._stack.push(graph._asdict(), reset)
         return graph
+
+    def state_dict(self) -> dict:
+        return self._stack.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self._stack.load_state_dict(state)
 
     def reset_lanes(self, mask: torch.Tensor) -> None:
         """Fill the whole window of lanes `mask` [B] with their latest (first new) frame."""
