@@ -109,7 +109,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         comm = "off" if args.no_comm else "on"
         print(
             f"scenario {args.scenario}, policy {args.policy}, communication {comm}, "
-            f"{summary['episodes']} episodes (seed {args.seed})"
+            f"shield {args.shield}, {summary['episodes']} episodes (seed {args.seed})"
         )
         print(
             f"collision-free rate {summary['collision_free_rate']:.3f} "
