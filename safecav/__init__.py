@@ -21,22 +21,30 @@ def make(
     comm: bool = True,
     device: str = "cpu",
     shield: str = "off",
+    invalid_action: str = "raise",
     **overrides: Any,
 ):
     """A batched environment of scenario `name` with `num_envs` parallel episodes.
 
     `shield` is "off", "mask" (the paper: unsafe actions leave the safe set) or "filter" (also
-    apply the CBF-QP's corrected acceleration). `overrides` set fields of the scenario's config,
+    apply the CBF-QP's corrected acceleration). `invalid_action` is "raise" (an action outside
+    the allowed set is a ValueError) or "substitute" (the closest allowed action is carried out
+    and reported in `info["substituted"]`). `overrides` set fields of the scenario's config,
     of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig` (e.g. `c1=0.5`); an unknown
     scenario or key raises `ConfigError` listing the valid ones.
     """
     import dataclasses
 
-    from safecav.envs.batched import SHIELD_MODES, BatchedEnv
+    from safecav.envs.batched import INVALID_ACTION_MODES, SHIELD_MODES, BatchedEnv
     from safecav.safety import ShieldConfig
 
     if shield not in SHIELD_MODES:
         raise ConfigError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
+    if invalid_action not in INVALID_ACTION_MODES:
+        raise ConfigError(
+            f"invalid_action must be one of {', '.join(INVALID_ACTION_MODES)}, "
+            f"got {invalid_action!r}"
+        )
     shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
     shield_overrides = {k: v for k, v in overrides.items() if k in shield_keys}
     rest = {k: v for k, v in overrides.items() if k not in shield_keys}
@@ -53,6 +61,7 @@ def make(
         device=device,
         shield=shield,
         shield_config=shield_config,
+        invalid_action=invalid_action,
     )
 
 

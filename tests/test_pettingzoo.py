@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pettingzoo
 import pytest
 import torch
+from gymnasium import spaces
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import safecav
 from safecav.config import ConfigError
+from safecav.envs.pettingzoo_env import SafeCAVParallelEnv
 from safecav.sim.actions import KEEP_LANE_SPEED
 from safecav.sim.observation import EGO
 
@@ -50,11 +53,103 @@ def test_parallel_api(name):
     parallel_api_test(env, num_cycles=40)
 
 
+class UnmaskedView(pettingzoo.ParallelEnv):
+    """The env with `action_mask` hidden from observations and infos, so that PettingZoo's own
+    tests sample from the whole action space (as a mask-unaware library does)."""
+
+    metadata = SafeCAVParallelEnv.metadata
+
+    def __init__(self, env: SafeCAVParallelEnv):
+        self.env = env
+        self.possible_agents = env.possible_agents
+        self.render_mode = None
+        self._space = spaces.Dict(
+            {k: v for k, v in env.observation_space("cav_0").spaces.items() if k != "action_mask"}
+        )
+
+    @property
+    def agents(self):
+        return self.env.agents
+
+    def observation_space(self, agent):
+        return self._space
+
+    def action_space(self, agent):
+        return self.env.action_space(agent)
+
+    def reset(self, seed=None, options=None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return self._strip(obs), self._strip(infos)
+
+    def step(self, actions):
+        obs, rew, term, trunc, infos = self.env.step(actions)
+        return self._strip(obs), rew, term, trunc, self._strip(infos)
+
+    @staticmethod
+    def _strip(per_agent):
+        return {a: {k: v for k, v in d.items() if k != "action_mask"} for a, d in per_agent.items()}
+
+
+@pytest.mark.parametrize("shield", ["off", "mask"])
 @pytest.mark.parametrize("name", safecav.SCENARIO_NAMES)
-def test_parallel_seed_test(name):
-    # PettingZoo's seed test samples without the action mask and stops after one step, so this
-    # relies on its seeded draws being available at spawn; a failure names the action refused.
-    parallel_seed_test(lambda: safecav.parallel_env(name, seed=0, horizon=SHORT), num_cycles=5)
+def test_parallel_seed_test(name, shield):
+    # PettingZoo's seed test samples from the unmasked space until the first episode ends (up to
+    # 100 cycles): every element of the space must be accepted, and deterministically so.
+    parallel_seed_test(lambda: safecav.parallel_env(name, seed=0, shield=shield), num_cycles=100)
+
+
+@pytest.mark.parametrize("name", ["intersection", "highway-hard"])
+def test_parallel_api_unmasked(name):
+    env = UnmaskedView(safecav.parallel_env(name, seed=0, shield="mask", horizon=SHORT))
+    parallel_api_test(env, num_cycles=200)
+
+
+@pytest.mark.parametrize("shield", ["off", "mask"])
+@pytest.mark.parametrize("name", safecav.SCENARIO_NAMES)
+def test_unmasked_random_rollout_reports_every_substitution(name, shield):
+    env = safecav.parallel_env(name, seed=3, shield=shield, horizon=6.0)
+    k = env.env.num_actions
+    rng = np.random.default_rng(17)
+    obs, _ = env.reset(seed=3)
+    substituted = kept = episodes = 0
+    counted = 0
+    for _ in range(400):
+        actions = {ag: int(rng.integers(k)) for ag in env.agents}
+        masks = {ag: obs[ag]["action_mask"] for ag in env.agents}
+        obs, _, _, _, infos = env.step(actions)
+        for ag, requested in actions.items():
+            info, mask = infos[ag], masks[ag]
+            executed = info["executed_action"]
+            if mask[requested]:
+                assert not info["substituted"] and executed == requested, (ag, requested)
+                kept += 1
+            else:
+                assert info["substituted"] and executed != requested, (ag, requested)
+                assert mask[executed] if executed < k else not mask.any(), (ag, executed)
+                substituted += 1
+                counted += 1
+        if not env.agents:
+            episode = next(iter(infos.values()))["episode"]
+            assert episode["substitutions"] == counted
+            counted, episodes = 0, episodes + 1
+            obs, _ = env.reset()
+    assert substituted > 0 and kept > 0 and episodes > 0
+
+
+def test_raise_mode_refuses_actions_outside_the_mask():
+    env = safecav.parallel_env("highway", seed=0, invalid_action="raise")
+    obs, _ = env.reset(seed=0)
+    agent, action = next(
+        (a, int(np.flatnonzero(o["action_mask"] == 0)[0]))
+        for a, o in obs.items()
+        if (o["action_mask"] == 0).any()
+    )
+    acts = {a: KEEP_LANE_SPEED for a in env.agents}
+    acts[agent] = action
+    with pytest.raises(ValueError, match="unavailable"):
+        env.step(acts)
+    with pytest.raises(ValueError, match="invalid_action"):
+        safecav.parallel_env("highway", invalid_action="ignore")
 
 
 @pytest.mark.parametrize("name", ["intersection", "highway-hard"])
@@ -179,18 +274,8 @@ def test_bad_actions_raise():
         env.step({a: 0.5 for a in env.agents})
     with pytest.raises(ValueError, match="unknown agent"):
         env.action_space("cav_9")
-    # An unavailable action is refused, not replaced (a lane change off the road edge).
-    blocked = [
-        (a, int(np.flatnonzero(o["action_mask"] == 0)[0]))
-        for a, o in obs.items()
-        if (o["action_mask"] == 0).any()
-    ]
-    assert blocked, "some CAV should start on an edge lane"
-    agent, action = blocked[0]
-    acts = {a: KEEP_LANE_SPEED for a in env.agents}
-    acts[agent] = action
-    with pytest.raises(ValueError, match="unavailable"):
-        env.step(acts)
+    with pytest.raises(ValueError, match="0..6"):
+        env.step({a: 99 for a in env.agents})
 
 
 def test_shielded_env_masks_unsafe_actions():

@@ -6,8 +6,9 @@ reward and cost -> per-agent losses -> consensus with gradient tracking -> proje
 
 Each agent i owns one network (encoder + actor + critic + cost critic), its parameters stacked
 with the other agents' (`PerAgent`), a gradient tracker vartheta_i and a dual lambda_i >= 0.
-The cost is a distance with a lower-bound constraint J^C_i >= zeta_i (DESIGN "Sign note"), so
-the policy ascends J^R + lambda (J^C - zeta) and lambda grows while the constraint is violated.
+The cost is a distance with a lower-bound constraint J^C_i >= zeta_i (docs/design.md, "Sign
+note"), so the policy ascends J^R + lambda (J^C - zeta) and lambda grows while the constraint
+is violated.
 
 Deviations, each for a stated reason:
 - The whole per-agent network (shared encoder and all three heads) is the consensus variable

@@ -1,7 +1,7 @@
 """The batched multi-agent environment: B episodes of one scenario stepped together.
 
-`step` returns reward and cost as separate outputs (cost is a distance, see DESIGN), finished
-episodes reset themselves in place, and `info` carries the finished episodes' metrics.
+`step` returns reward and cost as separate outputs (cost is a distance, see docs/design.md),
+finished episodes reset themselves in place, and `info` carries the finished episodes' metrics.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from safecav.sim.actions import (
     CHANGE_LANE_LEFT,
     CHANGE_LANE_RIGHT,
     KEEP_LANE_SPEED,
+    accel_band,
     action_names,
     make_action_table,
     pedals_for_action,
@@ -40,6 +41,16 @@ SHIELD_MODES = ("off", "mask", "filter")
 """off: no shield; mask: the paper, unsafe actions are removed; filter: also apply the QP's
 corrected acceleration."""
 
+INVALID_ACTION_MODES = ("raise", "substitute")
+"""What `step` does with an action outside the agent's allowed set (unavailable, or not in the
+shield's safe set). raise: ValueError naming the agent and the action. substitute: carry out the
+closest allowed action instead (see `BatchedEnv.substitute_actions`) and report it in
+`info["substituted"]`, `info["executed_actions"]` and the episode metric `substitutions`."""
+
+_LANE_MISMATCH = 1.0e3
+"""Weight of a lane-change difference in the substitution distance [m/s^2 per lane]: larger than
+any gap between nominal accelerations, so the lateral intent is matched first."""
+
 
 class BatchedEnv:
     """B parallel episodes of `scenario`; agents are vehicle slots 0..A-1 (the CAVs)."""
@@ -54,9 +65,16 @@ class BatchedEnv:
         device: str | torch.device = "cpu",
         shield: str = "off",
         shield_config: Any = None,
+        invalid_action: str = "raise",
     ):
         if shield not in SHIELD_MODES:
             raise ValueError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
+        if invalid_action not in INVALID_ACTION_MODES:
+            raise ValueError(
+                f"invalid_action must be one of {', '.join(INVALID_ACTION_MODES)}, "
+                f"got {invalid_action!r}"
+            )
+        self.invalid_action = invalid_action
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(comm, bool):
@@ -145,6 +163,7 @@ class BatchedEnv:
             "hazard_started": torch.zeros(e, dtype=torch.bool, device=dev),
             "shield_interventions": torch.zeros(e, device=dev),
             "emergency_stops": torch.zeros(e, device=dev),
+            "substitutions": torch.zeros(e, device=dev),
             "min_barrier": torch.full((e,), math.inf, device=dev),
         }
 
@@ -247,9 +266,14 @@ class BatchedEnv:
         """Apply `actions` [B, A] (long, in [0, K) or `emergency_stop`) for one decision step.
 
         Returns obs, reward [B, A], cost [B, A], terminated [B], truncated [B], info.
+        `info["executed_actions"]` [B, A] are the actions carried out and `info["substituted"]`
+        [B, A] bool marks where they differ from `actions` (only with
+        `invalid_action="substitute"`; the default raises instead).
         """
         st = self.state
-        actions = self._check_actions(actions, st)
+        requested = self._check_actions(actions, st)
+        actions, substituted = self._allowed_actions(requested, st)
+        self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
         throttle, brake, target_lane = self._controls(st, actions)
         st.target_lane = target_lane
@@ -266,7 +290,7 @@ class BatchedEnv:
         terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
         done = terminated | truncated
-        info: dict[str, Any] = {}
+        info: dict[str, Any] = {"executed_actions": actions, "substituted": substituted}
         idx = done.nonzero().squeeze(1)
         # Knowledge is computed once for the post-reset batch and once for the finished lanes'
         # final states; the lanes that go on are identical before and after the reset.
@@ -348,20 +372,64 @@ class BatchedEnv:
                 f"actions must lie in 0..{self.num_actions - 1} ({', '.join(self.action_names)}) "
                 f"or {self.emergency_stop} (EMERGENCY_STOP)"
             )
+        return actions
+
+    def _allowed_mask(self, st: WorldState) -> torch.Tensor:
+        """[B, A, K+1] bool: the actions `step` accepts now (available and, with a shield, safe;
+        EMERGENCY_STOP always; anything for an agent whose vehicle has left)."""
         decision = self._current_decision(st)
-        for key, what in (
-            ("available_actions", "is unavailable"),
-            ("safe_actions", "is not in the shield's safe set"),
-        ):
-            allowed = torch.cat([decision[key], torch.ones_like(decision[key][..., :1])], dim=-1)
-            ok = allowed.gather(2, actions.unsqueeze(-1)).squeeze(-1) | ~st.alive[:, :a]
-            if not bool(ok.all()):
-                bad = (~ok).nonzero()[0].tolist()
-                raise ValueError(
-                    f"action {self.action_names[actions[bad[0], bad[1]]]} of agent {bad[1]} in "
-                    f"episode lane {bad[0]} {what} (see info['{key}']; EMERGENCY_STOP is always "
-                    "allowed)"
-                )
+        allowed = decision["available_actions"] & decision["safe_actions"]
+        allowed = torch.cat([allowed, torch.ones_like(allowed[..., :1])], dim=-1)
+        return allowed | ~st.alive[:, : self.num_agents].unsqueeze(-1)
+
+    def _allowed_actions(
+        self, actions: torch.Tensor, st: WorldState
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actions to carry out [B, A] and where they were substituted [B, A] bool."""
+        allowed = self._allowed_mask(st)
+        ok = allowed.gather(2, actions.unsqueeze(-1)).squeeze(-1)
+        if bool(ok.all()):
+            return actions, torch.zeros_like(ok)
+        if self.invalid_action == "raise":
+            decision = self._current_decision(st)
+            bad = (~ok).nonzero()[0].tolist()
+            available = decision["available_actions"][bad[0], bad[1]]
+            requested = int(actions[bad[0], bad[1]])
+            what, key = "is unavailable", "available_actions"
+            if requested < self.num_actions and bool(available[requested]):
+                what, key = "is not in the shield's safe set", "safe_actions"
+            raise ValueError(
+                f"action {self.action_names[requested]} of agent {bad[1]} in episode lane "
+                f"{bad[0]} {what} (see info['{key}']; EMERGENCY_STOP is always allowed; "
+                "invalid_action='substitute' carries out the closest allowed action instead)"
+            )
+        return self.substitute_actions(actions, st), ~ok
+
+    def substitute_actions(self, actions: torch.Tensor, st: WorldState | None = None):
+        """The closest allowed action to each of `actions` [B, A] -> [B, A] long.
+
+        Closest: the same lane change first (|difference of lane deltas|), then the nearest
+        nominal acceleration at the current speed, then the lower index. Without any allowed
+        policy action (the shield found none safe) it is EMERGENCY_STOP, the shield's fallback.
+        Allowed actions are returned unchanged.
+        """
+        st = self.state if st is None else st
+        allowed_all = self._allowed_mask(st)  # [B, A, K+1]
+        allowed = allowed_all[..., : self.num_actions]
+        table, a = self.actions, self.num_agents
+        ids = torch.arange(self.num_actions + 1, device=self.device).expand(*actions.shape, -1)
+        _, _, nominal = accel_band(table, self.config.vehicle, ids, st.speed[:, :a, None])
+        req_nominal = nominal.gather(2, actions.unsqueeze(-1))  # [B, A, 1]
+        req_delta = table.lane_delta[actions].unsqueeze(-1)
+        distance = (table.lane_delta[: self.num_actions] - req_delta).abs() * _LANE_MISMATCH + (
+            nominal[..., : self.num_actions] - req_nominal
+        ).abs()
+        distance = torch.where(allowed, distance, torch.full_like(distance, torch.inf))
+        closest = distance.argmin(-1)  # the first index among ties
+        closest = torch.where(allowed.any(-1), closest, self.emergency_stop)
+        ok = allowed_all.gather(2, actions.unsqueeze(-1)).squeeze(-1)
+        return torch.where(ok, actions, closest)
+
         return actions
 
     def _controls(
@@ -492,5 +560,6 @@ class BatchedEnv:
             "hazard_started": st["hazard_started"][idx].clone(),
             "shield_interventions": st["shield_interventions"][idx].clone(),
             "emergency_stops": st["emergency_stops"][idx].clone(),
+            "substitutions": st["substitutions"][idx].clone(),
             "min_barrier": st["min_barrier"][idx].clone(),
         }

@@ -1,10 +1,18 @@
 """PettingZoo `ParallelEnv` over one episode lane of a safecav scenario.
 
 Agents are the CAVs `cav_0 .. cav_{A-1}`. Each observation is one agent's slice of the batched
-observation dict plus `action_mask` [K] int8 (the available actions), so that mask-aware
-samplers (PettingZoo's API test, masked policies) never draw an action the simulator refuses.
-Unavailable actions are not replaced: they raise ValueError exactly as `BatchedEnv.step` does.
-Cost is a separate output of the batched step (OmniSafe style); here it is `infos[agent]["cost"]`.
+observation dict plus `action_mask` [K] int8: the actions that are available now (and, with a
+shield, safe). Cost is a separate output of the batched step (OmniSafe style); here it is
+`infos[agent]["cost"]`.
+
+Every element of `action_space(agent)` is a legal input to `step` (the ecosystem's convention;
+masks say which actions are sensible). With the default `invalid_action="substitute"` an action
+outside the mask is carried out as the closest allowed action (`BatchedEnv.substitute_actions`:
+the same lane change where possible, else keep the lane, at the nearest nominal acceleration;
+EMERGENCY_STOP when the shield finds no action safe). A substitution is never silent: every step's
+`infos[agent]` has `executed_action` (int) and `substituted` (bool), and the episode metrics count
+`substitutions`. `invalid_action="raise"` refuses such an action with ValueError instead, as
+`BatchedEnv.step` does by default.
 
 An agent whose vehicle has left the scene is terminated and removed from `agents`; when the lane's
 episode ends (CAV collision, all CAVs gone, or the horizon) every remaining agent is terminated or
@@ -36,21 +44,31 @@ _INT_KEYS = ("source", "intention")
 class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
     """One episode lane of scenario `name` as a PettingZoo parallel environment.
 
-    `overrides` are those of `safecav.make` (scenario / world config keys, `comm`, `device`).
+    `overrides` are those of `safecav.make` (scenario / world config keys, `comm`, `device`,
+    `shield`); `invalid_action` is "substitute" (default) or "raise", see the module docstring.
     Episode e after `reset(seed=s)` is the same episode as lane 0, episode e of
     `safecav.make(name, num_envs=1, seed=s)`; `reset()` without a seed starts the next episode.
     """
 
     metadata = {"name": "safecav_v0", "render_modes": [], "is_parallelizable": True}
 
-    def __init__(self, name: str, seed: int = 0, render_mode: str | None = None, **overrides: Any):
+    def __init__(
+        self,
+        name: str,
+        seed: int = 0,
+        render_mode: str | None = None,
+        invalid_action: str = "substitute",
+        **overrides: Any,
+    ):
         if render_mode is not None:
             raise ValueError(
                 f"render_mode must be None (allowed render modes: "
                 f"{self.metadata['render_modes'] or 'none yet'}), got {render_mode!r}"
             )
         self.render_mode = render_mode
-        self.env = safecav.make(name, num_envs=1, seed=seed, **overrides)
+        self.env = safecav.make(
+            name, num_envs=1, seed=seed, invalid_action=invalid_action, **overrides
+        )
         self.name = name
         a = self.env.num_agents
         self.possible_agents: list[str] = [f"cav_{i}" for i in range(a)]
@@ -65,7 +83,6 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         }
         # The batched env spawns episode 0 on construction; the first reset() hands it out.
         self._fresh_pending = True
-        self._avail: torch.Tensor | None = None  # [A, K] bool, the current step's mask
 
     # --- spaces ---------------------------------------------------------------------------
     def _make_observation_space(self) -> spaces.Dict:
@@ -90,7 +107,8 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         return self.observation_spaces[self._check_agent(agent)]
 
     def action_space(self, agent: str) -> spaces.Space:
-        """Discrete(K); `step` also accepts K (= env.emergency_stop, full brake)."""
+        """Discrete(K): every element is a legal action; `step` also accepts K
+        (= env.emergency_stop, full brake)."""
         return self.action_spaces[self._check_agent(agent)]
 
     def _check_agent(self, agent: str) -> str:
@@ -117,8 +135,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             avail = info["safe_actions"]
         self._fresh_pending = False
         self.agents = list(self.possible_agents)
-        self._avail = avail[0]
-        observations = self._split_obs(obs, self._avail)
+        observations = self._split_obs(obs, avail[0])
         infos = {ag: {"action_mask": observations[ag]["action_mask"].copy()} for ag in self.agents}
         return observations, infos
 
@@ -137,10 +154,9 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             self._fresh_pending = True
         else:
             avail = info["safe_actions"]
-        self._avail = avail[0]
         alive = obs["ego"][0, :, EGO["alive"]] > 0.5  # [A]
         live = self.agents
-        observations = self._split_obs(obs, self._avail, live)
+        observations = self._split_obs(obs, avail[0], live)
         rewards = {ag: float(reward[0, self._index[ag]]) for ag in live}
         if done:
             term = {ag: bool(terminated[0]) for ag in live}
@@ -148,11 +164,15 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         else:
             term = {ag: not bool(alive[self._index[ag]]) for ag in live}
             trunc = dict.fromkeys(live, False)
+        executed, substituted = info["executed_actions"][0], info["substituted"][0]
         infos: dict[str, dict[str, Any]] = {}
         for ag in live:
+            i = self._index[ag]
             infos[ag] = {
-                "cost": float(cost[0, self._index[ag]]),
+                "cost": float(cost[0, i]),
                 "action_mask": observations[ag]["action_mask"].copy(),
+                "executed_action": int(executed[i]),
+                "substituted": bool(substituted[i]),
             }
         if done:
             metrics = _python_metrics(info["episode"])
@@ -212,22 +232,23 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             if arr.shape != () or not np.issubdtype(arr.dtype, np.integer):
                 raise ValueError(f"action of {ag} must be one integer, got {a!r}")
             values[self._index[ag]] = int(arr)
-        out = torch.tensor([values], dtype=torch.long, device=self.env.device)
-        # With a shield, an agent whose safe set is empty makes the shield's emergency stop
-        # (Algorithm 2); its mask is all zero, so no action of the space was meant.
-        none_safe = ~self._avail.any(-1).unsqueeze(0)
-        return torch.where(none_safe, self.env.emergency_stop, out)
+        return torch.tensor([values], dtype=torch.long, device=self.env.device)
 
 
-def _python_metrics(episode: dict[str, torch.Tensor]) -> dict[str, float | int | bool]:
-    """Lane 0's episode metrics as python scalars (bool stays bool, integers stay int)."""
-    out: dict[str, float | int | bool] = {}
+def _python_metrics(episode: dict[str, torch.Tensor]) -> dict[str, float | int | bool | None]:
+    """Lane 0's episode metrics as python scalars (bool stays bool, integers stay int).
+
+    A metric that never happened (NaN in the batched metrics, e.g. `time_to_pass` of an episode
+    that did not pass) is None: NaN != NaN would break every equality check of infos, such as
+    PettingZoo's seed test.
+    """
+    out: dict[str, float | int | bool | None] = {}
     for key, value in episode.items():
         v = value[0]
         if v.dtype == torch.bool:
             out[key] = bool(v)
         elif v.dtype.is_floating_point:
-            out[key] = float(v)
+            out[key] = None if bool(v.isnan()) else float(v)
         else:
             out[key] = int(v)
     return out

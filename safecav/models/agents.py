@@ -1,7 +1,7 @@
 """One parameter set per agent, all agents evaluated in one vectorised call.
 
 CMAA2C keeps an actor, critic and cost critic per agent and drives them together by consensus
-(DESIGN "CMAA2C"). `PerAgent(model, A)` stacks A copies of a model's parameters into tensors
+(docs/design.md "CMAA2C"). `PerAgent(model, A)` stacks A copies of a model's parameters into tensors
 [A, ...] and runs any of the model's methods for all agents at once with torch.func.vmap over
 the agent dimension of the inputs, so there is no Python loop over agents, and a consensus step
 is one matmul per parameter tensor (`mix_`).

@@ -1,4 +1,4 @@
-"""One frame's graph per agent, built from what that agent knows (DESIGN "Models").
+"""One frame's graph per agent, built from what that agent knows (docs/design.md "Models").
 
 Node layout, the same for every frame and agent (Nn = N_max + M_max):
   node 0                   the ego;
@@ -24,8 +24,8 @@ wherever on the map a scene happens.
 The agents must be vehicle slots 0..A-1 (as in safecav.make). An agent that has left the
 scene keeps a real ego node (ego_alive = 0); the trainer should mask its losses.
 
-models may import torch only (DESIGN "Package layout"): the observation layout is restated here
-and tests/test_models_graph.py checks it against safecav.sim.observation.
+models may import torch only (docs/design.md "Package layout"): the observation layout is
+restated here and tests/test_models_graph.py checks it against safecav.sim.observation.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ h_gap = gap - D. The second is needed because the paper's D_f turns negative whe
 vehicle is much faster (its braking distance exceeds the ego's), which would accept two bodies
 overlapping side by side during a lane change.
 
-Discrete-time CBF (DESIGN "The safety shield"): with the one-step prediction under constant
+Discrete-time CBF (docs/design.md "The safety shield"): with the one-step prediction under constant
 acceleration, an action is safe when some admissible u gives h(x_{t+1}) >= (1 - gamma dt) h(x_t)
 for every barrier of every row. Rows a lane change newly brings in (`fresh`) must moreover be
 safe after the step, h(x_{t+1}) >= 0: a CBF only slows the approach to the boundary, so it

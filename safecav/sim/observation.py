@@ -106,7 +106,7 @@ def observe(
     time_scale: float,
     lanes: tuple[torch.Tensor, torch.Tensor],
 ) -> dict[str, torch.Tensor]:
-    """Build the observation dict (see DESIGN "Observations") for every agent."""
+    """Build the observation dict (see docs/design.md "Observations") for every agent."""
     a = num_agents
     b, n = state.batch_size, state.num_vehicles
     dev = state.pos.device
