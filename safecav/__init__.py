@@ -22,6 +22,7 @@ def make(
     device: str = "cpu",
     shield: str = "off",
     invalid_action: str = "raise",
+    shield_preset: str = "safecav",
     **overrides: Any,
 ):
     """A batched environment of scenario `name` with `num_envs` parallel episodes.
@@ -29,14 +30,16 @@ def make(
     `shield` is "off", "mask" (the paper: unsafe actions leave the safe set) or "filter" (also
     apply the CBF-QP's corrected acceleration). `invalid_action` is "raise" (an action outside
     the allowed set is a ValueError) or "substitute" (the closest allowed action is carried out
-    and reported in `info["substituted"]`). `overrides` set fields of the scenario's config,
-    of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig` (e.g. `c1=0.5`); an unknown
+    and reported in `info["substituted"]`). `shield_preset` is "safecav" (this project's shield)
+    or "paper" (the paper's shield only, see `safecav.safety.shield_preset`). `overrides` set
+    fields of the scenario's config, of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig` (e.g. `c1=0.5`); an unknown
     scenario or key raises `ConfigError` listing the valid ones.
     """
     import dataclasses
 
     from safecav.envs.batched import INVALID_ACTION_MODES, SHIELD_MODES, BatchedEnv
     from safecav.safety import ShieldConfig
+    from safecav.safety import shield_preset as preset_config
 
     if shield not in SHIELD_MODES:
         raise ConfigError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
@@ -50,8 +53,11 @@ def make(
     rest = {k: v for k, v in overrides.items() if k not in shield_keys}
     if shield_overrides and shield == "off":
         raise ConfigError(f"shield settings {sorted(shield_overrides)} given with shield='off'")
+    base = preset_config(shield_preset)
+    if shield_preset != "safecav" and shield == "off":
+        raise ConfigError(f"shield_preset={shield_preset!r} given with shield='off'")
     scenario, world = build_scenario(name, extra_keys=shield_keys, **rest)
-    shield_config = replace_checked(ShieldConfig(), **shield_overrides)
+    shield_config = replace_checked(base, **shield_overrides)
     return BatchedEnv(
         scenario,
         world,

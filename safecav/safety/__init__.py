@@ -15,9 +15,18 @@ exact batched scalar QP solver).
 
 from safecav.safety.barriers import following_distance, leading_distance
 from safecav.safety.qp import solve_interval_qp
-from safecav.safety.shield import Shield, ShieldConfig, ShieldResult, export_qps
+from safecav.safety.shield import (
+    SHIELD_PRESETS,
+    Shield,
+    ShieldConfig,
+    ShieldResult,
+    export_qps,
+    shield_preset,
+)
 
 __all__ = [
+    "SHIELD_PRESETS",
+    "shield_preset",
     "Shield",
     "ShieldConfig",
     "ShieldResult",

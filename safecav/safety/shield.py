@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from safecav.config import require
+from safecav.config import ConfigError, require
 from safecav.safety.bands import BandTable, action_bands
 from safecav.safety.barriers import BIG, BarrierParams, band_terms, block_slopes, row_terms
 from safecav.safety.qp import RowBounds, solve_bounds
@@ -77,6 +77,25 @@ class ShieldConfig:
             require(getattr(self, name) > 0, name, "must be positive")
         for name in ("far_lane", "phantoms", "trust_red_stop"):
             require(isinstance(getattr(self, name), bool), name, "must be True or False")
+
+
+def shield_preset(name: str) -> ShieldConfig:
+    """The ShieldConfig of preset `name` (one of SHIELD_PRESETS); fields can be overridden after.
+
+    "safecav": this project's shield (worst cases for what is unseen or not yet decided).
+    "paper": the paper's shield only: its barriers and QP over detected and shared vehicles, none
+    of this project's extra assumptions (no phantom vehicles, no lateral drift sweep).
+    """
+    if name not in SHIELD_PRESETS:
+        raise ConfigError(f"shield_preset must be one of {', '.join(SHIELD_PRESETS)}, got {name!r}")
+    return SHIELD_PRESETS[name]
+
+
+SHIELD_PRESETS: dict[str, ShieldConfig] = {
+    "safecav": ShieldConfig(),
+    "paper": ShieldConfig(phantoms=False, drift_time=0.0),
+}
+"""Named shield configurations, see `shield_preset`."""
 
 
 @dataclass
