@@ -32,8 +32,8 @@ def make(
     the allowed set is a ValueError) or "substitute" (the closest allowed action is carried out
     and reported in `info["substituted"]`). `shield_preset` is "safecav" (this project's shield)
     or "paper" (the paper's shield only, see `safecav.safety.shield_preset`). `overrides` set
-    fields of the scenario's config, of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig` (e.g. `c1=0.5`); an unknown
-    scenario or key raises `ConfigError` listing the valid ones.
+    fields of the scenario's config, of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig`
+    (e.g. `c1=0.5`); an unknown scenario or key raises `ConfigError` listing the valid ones.
     """
     import dataclasses
 
