@@ -99,10 +99,12 @@ def test_equal_speeds_connected_leader():
     d_l = leading_distance(speed, speed, *args).item()
     assert d_f == pytest.approx(CFG.c1 * v + CFG.buffer)  # equal speeds: no braking term
     assert d_l == pytest.approx(CFG.c1 * v + CFG.buffer)
-    # CAV 1 ahead at the same speed, its (zero) acceleration shared over V2V.
+    # CAV 1 ahead at the same speed, its (zero) acceleration shared over V2V and trusted (the
+    # paper's reading, `shared_accel`).
+    trusting = ShieldConfig(shared_accel=True)
     for extra in (1.0, -1.0, -3.0):
         env = _scene({0: (100.0, 1, v), 1: (100.0 + vp.length + d_f + extra, 1, v)})
-        shield, obs, res = _solve(env)
+        shield, obs, res = _solve(env, trusting)
         assert res.h_min[0, 0].item() == pytest.approx(extra, abs=1e-3)
         u = res.u[0, 0, KEEP_LANE_SPEED].item()
         if extra > 0:  # holding the speed keeps h: the nominal control is accepted as it is
@@ -116,8 +118,39 @@ def test_equal_speeds_connected_leader():
         assert bool(res.safe[0, 0, BRAKE])  # braking opens the gap
     # Without communication the leader's acceleration is unknown (worst case: full brake).
     env = _scene({0: (100.0, 1, v), 1: (100.0 + vp.length + d_f + 1.0, 1, v)}, comm=False)
-    _, _, res = _solve(env)
+    _, _, res = _solve(env, trusting)
     assert not bool(res.safe[0, 0, KEEP_LANE_SPEED])
+
+
+def test_simultaneous_decisions_leader_may_stop_this_step():
+    # The constructed case: a CAV 1 m beyond the following distance of its leader CAV, both at
+    # 20 m/s, the leader's zero acceleration shared. Trusting it, holding the speed predicts h
+    # unchanged (1.00 >= 0.90 required); but the leader decides at the same moment and may
+    # make an emergency stop, after which h falls below the requirement. With
+    # shared_accel=False the shield assumes that worst case for connected vehicles too and
+    # refuses to hold the speed.
+    v = 20.0
+    vp = safecav.make("highway").config.vehicle
+    args = (CFG.c1, CFG.c2, CFG.buffer, vp.max_decel, vp.max_decel)
+    d_f = following_distance(torch.tensor(v), torch.tensor(v), *args).item()
+    place = {0: (100.0, 1, v), 1: (100.0 + vp.length + d_f + 1.0, 1, v)}
+    env = _scene(place)
+    shield, obs, trusted = _solve(env, ShieldConfig(shared_accel=True))
+    assert bool(trusted.safe[0, 0, KEEP_LANE_SPEED])
+    rows = shield.qp_data(obs)["front"].map(lambda x: x[0, 0, 0, 1])  # group keep, vehicle 1
+    h_now = trusted.h_min[0, 0]
+    assert h_now.item() == pytest.approx(1.0, abs=1e-3)
+    # The leader's emergency stop instead of its shared acceleration, one step on.
+    stop = safecav.safety.context.full_brake(vp, torch.tensor(v))
+    travel, v_next = safecav.safety.context.predict(
+        torch.tensor(v), stop, env.config.dt, env.config.substeps
+    )
+    rows.travel, rows.v_next = travel, v_next
+    h_next, _ = barrier_next(rows, torch.tensor(v), torch.tensor(0.0), shield.params)
+    assert h_next.item() < required(rows, h_now).item() - 0.5, h_next
+    _, _, res = _solve(env, ShieldConfig(shared_accel=False))
+    assert not bool(res.safe[0, 0, KEEP_LANE_SPEED])
+    assert int(res.safe[0, 0].sum()) < int(trusted.safe[0, 0].sum())
 
 
 @pytest.mark.parametrize("half_gap, expect", [(8.0, False), (60.0, True)])

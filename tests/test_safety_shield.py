@@ -119,7 +119,11 @@ def _restricted(obs_comm, obs_nocomm):
 
 def test_without_communication_the_shield_is_more_conservative():
     _, snaps, env = _rollout("highway", 200, b=32, seed=4, every=10)
-    shield = Shield(ShieldConfig(), env)
+    # Trusting last step's shared accelerations (the paper, the default) is what makes comm
+    # accept more on the highway; assuming the worst of connected vehicles too (they decide at
+    # the same moment), comm only adds knowledge and rows there.
+    shield = Shield(ShieldConfig(shared_accel=False), env)
+    trusting = Shield(ShieldConfig(shared_accel=True), env)
     n_comm = n_nocomm = 0
     worse = total = 0
     for state, _ in snaps:
@@ -128,10 +132,9 @@ def test_without_communication_the_shield_is_more_conservative():
         obs_c = env._observe(state)
         env.comm = False
         obs_n = env._observe(state)
-        safe_c = shield.solve(obs_c, avail).safe
+        n_comm += int(trusting.solve(obs_c, avail).safe.sum())
+        n_nocomm += int(trusting.solve(obs_n, avail).safe.sum())
         safe_n = shield.solve(obs_n, avail).safe
-        n_comm += int(safe_c.sum())
-        n_nocomm += int(safe_n.sum())
         # On the vehicles it does see, no-comm assumptions (worst-case accelerations, no
         # shared target lanes) must not accept what the comm knowledge rejects.
         env.comm = True
@@ -142,7 +145,8 @@ def test_without_communication_the_shield_is_more_conservative():
     assert n_nocomm < 0.95 * n_comm
     # Only a lane change begun in the last step can escape the lateral-drift check.
     assert worse <= 0.01 * total, (worse, total)
-    # The accelerations alone: with every vehicle's acceleration unknown it is never less safe.
+    # The accelerations alone: with every vehicle's acceleration unknown the trusting shield is
+    # never less safe, and with shared_accel=False shared accelerations are not read at all.
     state = snaps[-1][0]
     obs_c = env._observe(state)
     hidden = dict(obs_c)
@@ -151,7 +155,9 @@ def test_without_communication_the_shield_is_more_conservative():
     veh[..., VEH["accel"]] = 0.0
     hidden["vehicles"] = veh
     avail = env.available_actions(state)
-    assert bool((shield.solve(hidden, avail).safe <= shield.solve(obs_c, avail).safe).all())
+    assert bool((trusting.solve(hidden, avail).safe <= trusting.solve(obs_c, avail).safe).all())
+    assert not torch.equal(trusting.solve(hidden, avail).safe, trusting.solve(obs_c, avail).safe)
+    assert torch.equal(shield.solve(hidden, avail).safe, shield.solve(obs_c, avail).safe)
 
 
 def _conflict_s(road) -> tuple[float, float]:

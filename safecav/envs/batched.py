@@ -164,6 +164,8 @@ class BatchedEnv:
             "shield_interventions": torch.zeros(e, device=dev),
             "emergency_stops": torch.zeros(e, device=dev),
             "substitutions": torch.zeros(e, device=dev),
+            "safe_set_exits": torch.zeros(e, device=dev),
+            "agent_steps": torch.zeros(e, device=dev),
             "min_barrier": torch.full((e,), math.inf, device=dev),
         }
 
@@ -268,7 +270,9 @@ class BatchedEnv:
         Returns obs, reward [B, A], cost [B, A], terminated [B], truncated [B], info.
         `info["executed_actions"]` [B, A] are the actions carried out and `info["substituted"]`
         [B, A] bool marks where they differ from `actions` (only with
-        `invalid_action="substitute"`; the default raises instead).
+        `invalid_action="substitute"`; the default raises instead). With a shield,
+        `info["safe_set_exits"]` [B, A] bool marks agents whose new state breaks a barrier row
+        of the executed action (the other vehicles at the rows' worst case).
         """
         st = self.state
         requested = self._check_actions(actions, st)
@@ -279,10 +283,23 @@ class BatchedEnv:
         st.target_lane = target_lane
         last_action = st.last_action.clone()
         last_action[:, : self.num_agents] = actions
+        a = self.num_agents
         new = physics_step(st, self.road, self.config, throttle, brake)
         new.last_action = last_action
         new.time = st.time + self.config.dt
         new.step = st.step + 1
+        if self.shield is not None:
+            exits, _ = self.shield.exits(
+                self._current_decision(st)["shield"],
+                actions,
+                new.s[:, :a] - st.s[:, :a],
+                new.speed[:, :a],
+            )
+            exits = exits & st.alive[:, :a]
+        else:
+            exits = torch.zeros_like(substituted)
+        self._stats["safe_set_exits"] += exits.sum(1)
+        self._stats["agent_steps"] += st.alive[:, :a].sum(1)
         reward = self._reward(new)
         dist_now = torch.cdist(new.pos[:, : self.num_agents], new.pos)  # [B, A, N]
         distances = torch.minimum(torch.cdist(st.pos[:, : self.num_agents], st.pos), dist_now)
@@ -290,7 +307,11 @@ class BatchedEnv:
         terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
         done = terminated | truncated
-        info: dict[str, Any] = {"executed_actions": actions, "substituted": substituted}
+        info: dict[str, Any] = {
+            "executed_actions": actions,
+            "substituted": substituted,
+            "safe_set_exits": exits,
+        }
         idx = done.nonzero().squeeze(1)
         # Knowledge is computed once for the post-reset batch and once for the finished lanes'
         # final states; the lanes that go on are identical before and after the reset.
@@ -491,6 +512,13 @@ class BatchedEnv:
             )
             cav_thr = torch.where(use, f_thr, cav_thr)
             cav_brk = torch.where(use, f_brk, cav_brk)
+        if self.shield is not None:
+            # No safe action: the least-violating control instead of blind full braking.
+            fallback = self._current_decision(st)["shield"].fallback_u  # [B, A]
+            use = (actions == self.emergency_stop) & torch.isfinite(fallback)
+            e_thr, e_brk = throttle_brake_for(vp, st.speed[:, :a], torch.nan_to_num(fallback))
+            cav_thr = torch.where(use, e_thr, cav_thr)
+            cav_brk = torch.where(use, e_brk, cav_brk)
         throttle[:, :a] = cav_thr
         brake[:, :a] = cav_brk
         target = st.target_lane.clone()
@@ -561,5 +589,7 @@ class BatchedEnv:
             "shield_interventions": st["shield_interventions"][idx].clone(),
             "emergency_stops": st["emergency_stops"][idx].clone(),
             "substitutions": st["substitutions"][idx].clone(),
+            "safe_set_exits": st["safe_set_exits"][idx].clone(),
+            "agent_steps": st["agent_steps"][idx].clone(),
             "min_barrier": st["min_barrier"][idx].clone(),
         }

@@ -110,6 +110,8 @@ class Setting:
     phantoms: bool
     phantom_speed: float
     trust_red_stop: bool
+    shared_accel: bool
+    fresh_rows: bool
     stopped_speed: float
     drift_offset: float
     drift_time: float
@@ -134,7 +136,7 @@ def veh(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
 def worst_accels(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
     """Acceleration of each known vehicle as a front and as a rear vehicle, [B, A, N] each."""
     v = veh(obs, "speed")
-    known_a = veh(obs, "accel_known") > 0.5
+    known_a = (veh(obs, "accel_known") > 0.5) & st.shared_accel
     shared = veh(obs, "accel")
     a_front = torch.where(known_a, shared, full_brake(st.vehicle, v))
     a_rear = torch.where(known_a, shared, full_throttle(st.vehicle, v))

@@ -18,10 +18,12 @@ over a leading dimension is cheap on a CPU. J = N, plus N + M at a junction (`ju
   checks the rear of the lane it leaves, which the car occupies until the change is over.
 - crossing traffic and hidden vehicles at a junction: see `junction.py`.
 
-Unknown accelerations are worst cases: an unconnected front vehicle brakes fully, an unconnected
-rear vehicle accelerates fully, both through the powertrain at its speed (at speed, full brake
-decelerates a little more than `max_decel` because of drag). Unconnected crossing vehicles that
-stand before their stop line at a red signal are trusted to stay (`trust_red_stop`).
+Accelerations are worst cases: a front vehicle brakes fully, a rear vehicle accelerates fully,
+both through the powertrain at its speed (at speed, full brake decelerates a little more than
+`max_decel` because of drag). A connected vehicle's acceleration shared in the last step is used
+instead with `shared_accel` (the paper; every CAV decides at the same moment, so it may be
+stale). Unconnected crossing vehicles that stand before their stop line at a red signal are
+trusted to stay with `trust_red_stop`.
 """
 
 from __future__ import annotations
@@ -120,10 +122,10 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     pen_r = (off + BIG * ahead).unsqueeze(0) + apart
     # A lane change brings in every vehicle it checks except those already in the ego's lanes.
     mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds.dtype)
-    fresh = (delta != 0).to(ds.dtype).unsqueeze(-1) * (1.0 - mine)
+    fresh = (delta != 0).to(ds.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
     v_o = veh(obs, "speed").unsqueeze(0)
     half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
-    known_a = veh(obs, "accel_known").unsqueeze(0) > 0.5
+    known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & st.shared_accel
     shared = veh(obs, "accel").unsqueeze(0)
     gap = ds.unsqueeze(0)
 

@@ -15,10 +15,23 @@ import torch
 
 from safecav.config import ConfigError, require
 from safecav.safety.bands import BandTable, action_bands
-from safecav.safety.barriers import BIG, BarrierParams, band_terms, block_slopes, row_terms
+from safecav.safety.barriers import (
+    BIG,
+    BarrierParams,
+    Rows,
+    band_terms,
+    block_slopes,
+    row_terms,
+)
+from safecav.safety.context import full_brake, full_throttle
+from safecav.safety.fallback import least_violating, safe_set_exits
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
 from safecav.sim.observation import EGO
+
+
+FALLBACKS = ("full-brake", "least-violating")
+"""Values of ShieldConfig.fallback."""
 
 
 @dataclass(frozen=True)
@@ -42,7 +55,22 @@ class ShieldConfig:
     phantom_spacing: float = 2.0
     """Spacing of the points where hidden vehicles are looked for along each lane [m]."""
     trust_red_stop: bool = True
-    """An unconnected crossing vehicle standing before its stop line at red stays there."""
+    """Trust an unconnected crossing vehicle standing before its stop line at red to stay there.
+    The scenario's red-light runner contradicts it; switching it off costs the shielded random
+    policy about half its return at the intersection (docs/benchmarks.md)."""
+    shared_accel: bool = True
+    """Use a connected vehicle's shared acceleration of the previous step in its rows (the
+    paper). Every CAV decides at the same moment, so last step's acceleration says nothing
+    certain about this one; False assumes what it may still do (its emergency stop in front of
+    the ego, full throttle behind it), at a large cost in return at the intersection until the
+    CAVs share their decisions in a fixed order (docs/benchmarks.md)."""
+    fallback: str = "full-brake"
+    """Control of an agent without a safe action: "full-brake" (the paper's emergency stop) or
+    "least-violating" (the acceleration, full brake to full throttle, that violates the
+    keep-lane rows least, front rows weighted over rear rows; `fallback.py`)."""
+    fresh_rows: bool = True
+    """Vehicles a lane change newly brings in must be safe after the step (h(x_{t+1}) >= 0),
+    not only approached at the CBF's rate."""
     stopped_speed: float = 0.5
     """Speed below which a vehicle counts as standing [m/s]."""
     drift_offset: float = 0.3
@@ -75,7 +103,12 @@ class ShieldConfig:
             require(getattr(self, name) >= 0, name, "must be non-negative")
         for name in ("gamma", "phantom_spacing", "drift_offset"):
             require(getattr(self, name) > 0, name, "must be positive")
-        for name in ("far_lane", "phantoms", "trust_red_stop"):
+        require(
+            self.fallback in FALLBACKS,
+            "fallback",
+            f"must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}",
+        )
+        for name in ("far_lane", "phantoms", "trust_red_stop", "shared_accel", "fresh_rows"):
             require(isinstance(getattr(self, name), bool), name, "must be True or False")
 
 
@@ -84,7 +117,8 @@ def shield_preset(name: str) -> ShieldConfig:
 
     "safecav": this project's shield (worst cases for what is unseen or not yet decided).
     "paper": the paper's shield only: its barriers and QP over detected and shared vehicles, none
-    of this project's extra assumptions (no phantom vehicles, no lateral drift sweep).
+    of this project's extra assumptions (no phantom vehicles, no lateral drift sweep, no fresh
+    lane-change rows; shared accelerations are trusted, so are cars waiting at red).
     """
     if name not in SHIELD_PRESETS:
         raise ConfigError(f"shield_preset must be one of {', '.join(SHIELD_PRESETS)}, got {name!r}")
@@ -93,7 +127,9 @@ def shield_preset(name: str) -> ShieldConfig:
 
 SHIELD_PRESETS: dict[str, ShieldConfig] = {
     "safecav": ShieldConfig(),
-    "paper": ShieldConfig(phantoms=False, drift_time=0.0),
+    "paper": ShieldConfig(
+        phantoms=False, drift_time=0.0, shared_accel=True, fresh_rows=False, trust_red_stop=True
+    ),
 }
 """Named shield configurations, see `shield_preset`."""
 
@@ -103,7 +139,8 @@ class ShieldResult:
     """The shield's verdict for one step; K = the policy actions (emergency stop excluded)."""
 
     feasible: torch.Tensor  # [B, A, K] bool, the action's CBF-QP is feasible
-    safe: torch.Tensor  # [B, A, K] bool, feasible and available
+    safe: torch.Tensor  # [B, A, K] bool, available and the control the env applies meets every
+    # row: in mask mode the nominal control (= nominal_safe), in filter mode u (= feasible)
     u: torch.Tensor  # [B, A, K] optimal acceleration [m/s^2], nan where infeasible
     binding: torch.Tensor  # [B, A, K] long, binding (or emptying) row; -1: none / a bound
     emergency: torch.Tensor  # [B, A] bool, no safe action: emergency stop
@@ -112,6 +149,11 @@ class ShieldResult:
     u_nominal: torch.Tensor  # [B, A, K] the action's nominal acceleration [m/s^2]
     nominal_safe: torch.Tensor  # [B, A, K] bool, safe and its nominal control meets every row
     emergency_feasible: torch.Tensor  # [B, A] bool, even full braking meets every row
+    fallback_u: torch.Tensor  # [B, A] least-violating acceleration of an emergency [m/s^2]
+    # (nan where the agent has a safe action)
+    fallback_violation: torch.Tensor  # [B, A] its weighted violation of the rows [m] (0: none)
+    rows: tuple[Rows, Rows]  # the front and rear rows (for `Shield.exits`)
+    speed: torch.Tensor  # [B, A] ego speed the rows were built at [m/s]
 
 
 class Shield:
@@ -160,6 +202,8 @@ class Shield:
             phantoms=c.phantoms,
             phantom_speed=c.phantom_speed,
             trust_red_stop=c.trust_red_stop,
+            shared_accel=c.shared_accel,
+            fresh_rows=c.fresh_rows,
             stopped_speed=c.stopped_speed,
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,
@@ -262,10 +306,13 @@ class Shield:
         alive = obs["ego"][..., EGO["alive"]] > 0.5
         feasible = out(sol.feasible)
         available = available.to(torch.bool)
-        safe = feasible & available
         u = out(sol.u)
         u_nom = out(data["u_nom"])
         nominal_ok = (u - u_nom).abs() <= self.config.tol  # u = u_nom clipped; nan: infeasible
+        # Executed = verified: mask mode carries out the action's nominal control, so the action
+        # is safe only where that control meets every row; filter mode carries out u.
+        checked = nominal_ok if self.env.shield_mode == "mask" else feasible
+        safe = checked & available
         # Smallest barrier over the keep-lane group's real vehicles (penalties mark the others).
         h_min = None
         for block in ("front", "rear"):
@@ -276,18 +323,61 @@ class Shield:
             h = h.amin(-1)
             h_min = h if h_min is None else torch.minimum(h_min, h)
         h_min = torch.where(h_min < 0.5 * BIG, h_min, float("inf"))
+        emergency = alive & ~safe.any(-1)
+        v = obs["ego"][..., EGO["speed"]]
+        fallback_u, fallback_violation = self._fallback(data, emergency, v)
         return ShieldResult(
             feasible=feasible,
             safe=safe,
             u=u,
             binding=out(sol.binding),
-            emergency=alive & ~safe.any(-1),
+            emergency=emergency,
             h_min=h_min,
             interventions=(available & ~safe).sum(-1),
             u_nominal=u_nom,
-            nominal_safe=safe & nominal_ok,
+            nominal_safe=feasible & available & nominal_ok,
             emergency_feasible=sol.feasible[k],
+            fallback_u=fallback_u,
+            fallback_violation=fallback_violation,
+            rows=(data["front"], data["rear"]),
+            speed=v,
         )
+
+    def _fallback(
+        self, data: dict[str, Any], emergency: torch.Tensor, v: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Least-violating keep-lane acceleration of the agents in an emergency, [B, A] each."""
+        u = torch.full_like(v, float("nan"))
+        violation = torch.zeros_like(v)
+        idx = emergency.nonzero(as_tuple=True)
+        if idx[0].numel() == 0:
+            return u, violation
+        vp, dt = self.env.config.vehicle, self.params.dt
+        ve = v[idx]
+        lb = torch.maximum(full_brake(vp, ve), -ve / dt)
+        ub = torch.maximum(full_throttle(vp, ve), lb)
+        if self.config.fallback == "full-brake":
+            ub = lb
+        tf, tr = data["terms_front"], data["terms_rear"]
+        u_e, viol_e = least_violating(
+            tf.c[0][idx], tr.c[0][idx], tf.h_gap[0][idx], tr.h_gap[0][idx], ve, lb, ub, self.params
+        )
+        u[idx] = u_e
+        violation[idx] = viol_e
+        return u, violation
+
+    def exits(
+        self,
+        result: ShieldResult,
+        actions: torch.Tensor,  # [B, A] executed actions (K: emergency stop)
+        travel: torch.Tensor,  # [B, A] ego travel along its route over the step [m]
+        v_next: torch.Tensor,  # [B, A] ego speed after the step [m/s]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Safe-set exits of a step: [B, A] bool where the new state breaks a row of the
+        executed action (others at the rows' worst case), and the largest shortfall [m]."""
+        front, rear = result.rows
+        group = self._group[actions]
+        return safe_set_exits(front, rear, group, result.speed, travel, v_next, self.params)
 
 
 def export_qps(

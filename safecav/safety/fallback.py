@@ -1,0 +1,139 @@
+"""What the shield does when no action is safe, and how it checks what was executed.
+
+- `least_violating`: Algorithm 2's emergency stop brakes fully whatever follows. Here the agent
+  keeps its lane with the acceleration, anywhere between full brake and full throttle, that
+  violates the keep-lane barrier rows least: min_u sum_j w_j max(0, g_j u - h_j), front rows
+  weighted `FRONT_WEIGHT` times over rear rows (a car behind can still brake; one in front
+  cannot be undone). Full braking is one of the candidates and wins whenever it is least
+  violating. The objective is convex and piecewise linear in the scalar u, so its minimum lies
+  at a bound or a breakpoint h_j / g_j: evaluating every candidate is exact, and cheap because
+  it runs only for the agents in an emergency. (A QP with slack variables through a general
+  solver would do the same one agent at a time.)
+- `safe_set_exits`: whether the state after a step breaks a barrier row the agent had to keep,
+  from the ego's actual motion (travel along its route and speed from the simulator) and the
+  other vehicles at the worst case the rows assumed; with executed = verified this happens only
+  in emergencies.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from safecav.safety.barriers import (
+    BIG,
+    BarrierParams,
+    Rows,
+    band_terms,
+    barrier,
+    block_slopes,
+    required,
+)
+
+FRONT_WEIGHT = 10.0
+"""Weight of a front row's violation against a rear row's in the fallback [-]."""
+
+EXIT_TOL = 1e-3
+"""A row counts as broken when h(x_{t+1}) falls short of its requirement by more than this [m]
+(the linear rows are conservative by up to ~2 mm; the simulator's speed-dependent drag moves the
+realised travel by well under 0.1 mm per step)."""
+
+
+def _group(x, group: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """A rows field broadcast to `shape` [G, B, A, J], taken at `group` [B, A] -> [B, A, J]."""
+    if not isinstance(x, torch.Tensor):
+        x = torch.tensor(x, device=group.device)
+    x = x.expand(shape)
+    idx = group.unsqueeze(0).unsqueeze(-1).expand(1, *shape[1:])
+    return x.gather(0, idx).squeeze(0)
+
+
+def rows_of_group(rows: Rows, group: torch.Tensor, num_groups: int = 3) -> Rows:
+    """Each agent's rows of its own lane-change group: fields [G, B, A, J] -> [B, A, J]."""
+    tensors = [v for v in rows.__dict__.values() if isinstance(v, torch.Tensor)]
+    shape = torch.broadcast_shapes((num_groups, 1, 1, 1), *(t.shape for t in tensors))
+    return Rows(**{k: _group(v, group, shape) for k, v in rows.__dict__.items()})
+
+
+def least_violating(
+    c_front: torch.Tensor,  # [E, J] paper-barrier terms of the front rows (RowTerms.c)
+    c_rear: torch.Tensor,  # [E, J]
+    gap_front: torch.Tensor,  # [E, J] gap-barrier terms (RowTerms.h_gap)
+    gap_rear: torch.Tensor,  # [E, J]
+    v: torch.Tensor,  # [E] ego speed [m/s]
+    lb: torch.Tensor,  # [E] full-brake acceleration (>= -v/dt) [m/s^2]
+    ub: torch.Tensor,  # [E] full-throttle acceleration [m/s^2]
+    p: BarrierParams,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The least-violating acceleration [E] and its weighted violation [E] [m].
+
+    Rows are linearised over the band [lb, ub] as the QP's rows are (chord / tangent of
+    (v + u dt)^2, never optimistic). Among equally violating controls the firmest braking wins.
+    """
+    slope, t0, delta = band_terms(v, lb, ub, p.dt)
+    g_f, g_r, g_gf, g_gr = block_slopes(slope, p)
+    cq = p.c2 / (2.0 * p.a_max)
+    g = torch.cat(
+        [
+            g_f.unsqueeze(-1).expand_as(c_front),
+            g_r.unsqueeze(-1).expand_as(c_rear),
+            torch.full_like(gap_front, g_gf),
+            torch.full_like(gap_rear, g_gr),
+        ],
+        -1,
+    )  # [E, 4J]
+    h = torch.cat(
+        [
+            c_front - (cq * (t0 + delta)).unsqueeze(-1),
+            c_rear + (cq * t0).unsqueeze(-1),
+            gap_front,
+            gap_rear,
+        ],
+        -1,
+    )
+    w = torch.cat(
+        [
+            torch.full_like(c_front, FRONT_WEIGHT),
+            torch.ones_like(c_rear),
+            torch.full_like(gap_front, FRONT_WEIGHT),
+            torch.ones_like(gap_rear),
+        ],
+        -1,
+    )
+    # Rows switched off carry a penalty of BIG in h: they can never bind.
+    on = h < 0.5 * BIG
+    breaks = torch.where(on, h / g, lb.unsqueeze(-1))
+    cand = torch.cat([lb.unsqueeze(-1), ub.unsqueeze(-1), breaks], -1)
+    cand = torch.minimum(torch.maximum(cand, lb.unsqueeze(-1)), ub.unsqueeze(-1))  # [E, C]
+    excess = (g.unsqueeze(1) * cand.unsqueeze(-1) - h.unsqueeze(1)).clamp(min=0.0)  # [E, C, 4J]
+    total = (excess * (w * on).unsqueeze(1)).sum(-1)  # [E, C]
+    best = total.amin(-1, keepdim=True)
+    # Firmest braking among the minimisers (within rounding).
+    pick = torch.where(total <= best + 1e-9, cand, torch.inf).amin(-1)
+    return pick, best.squeeze(-1)
+
+
+def safe_set_exits(
+    front: Rows,  # [G, B, A, J] (broadcastable)
+    rear: Rows,
+    group: torch.Tensor,  # [B, A] long, the lane-change group of the executed action
+    v: torch.Tensor,  # [B, A] ego speed at the decision [m/s]
+    travel: torch.Tensor,  # [B, A] ego travel along its route over the step [m]
+    v_next: torch.Tensor,  # [B, A] ego speed after the step [m/s]
+    p: BarrierParams,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per agent: whether a kept row broke [B, A] bool, and by how much at most [B, A] [m]."""
+    worst = None
+    for rows in (front, rear):
+        r = rows_of_group(rows, group)
+        vb, vn, tr = v.unsqueeze(-1), v_next.unsqueeze(-1), travel.unsqueeze(-1)
+        sign = torch.where(r.front, 1.0, -1.0).to(v.dtype)
+        gap_next = r.gap + sign * (r.travel - tr)
+        h_now = barrier(r, vb, r.v_other, r.gap, p)
+        h_next = barrier(r, vn, r.v_next, gap_next, p)
+        gap_now = r.gap - r.half - p.buffer
+        gap_after = gap_next - r.half - p.buffer
+        short = torch.maximum(required(r, h_now) - h_next, required(r, gap_now) - gap_after)
+        short = torch.where(r.valid, short, -torch.inf).amax(-1)
+        worst = short if worst is None else torch.maximum(worst, short)
+    assert worst is not None
+    return worst > EXIT_TOL, worst.clamp(min=0.0)
