@@ -46,6 +46,7 @@ from safecav.models import (
 )
 from safecav.models.graph import Graph
 from safecav.models.history import FrameStack
+from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 
 METHODS: dict[str, dict[str, str]] = {
@@ -68,6 +69,8 @@ class TrainConfig:
     """Encoder kind: "gt" GCN-Transformer or "fc" fully connected."""
     shield: str = "mask"
     """Safety shield mode during training: "mask", "filter" or "off"."""
+    shield_preset: str = "safecav"
+    """Shield configuration to start from (one of safecav.safety.SHIELD_PRESETS)."""
     comm: bool = True
     """Whether CAVs communicate (V2V and infrastructure)."""
     seed: int = 0
@@ -122,12 +125,22 @@ class TrainConfig:
     """Torch device."""
     model: dict[str, Any] = field(default_factory=dict)
     """Extra ModelConfig fields (e.g. {"gcn_hidden": 64})."""
+    env: dict[str, Any] = field(default_factory=dict)
+    """Extra safecav.make overrides (scenario, world and shield config keys)."""
 
     def validate(self) -> None:
         require(self.scenario in SCENARIO_NAMES, "scenario", f"one of {', '.join(SCENARIO_NAMES)}")
         require(self.method in METHODS, "method", f"one of {', '.join(METHODS)}")
         require(self.encoder in ("gt", "fc"), "encoder", "gt or fc")
         require(self.shield in ("mask", "filter", "off"), "shield", "mask, filter or off")
+        require(
+            self.shield_preset in SHIELD_PRESETS,
+            "shield_preset",
+            f"one of {', '.join(SHIELD_PRESETS)}",
+        )
+        require(isinstance(self.env, dict), "env", "a dict of safecav.make overrides")
+        taken = sorted(set(self.env) & _MAKE_ARGUMENTS)
+        require(not taken, "env", f"{taken} are TrainConfig fields, not env overrides")
         require(self.total_steps >= 1 and self.num_envs >= 1, "total_steps", "positive")
         require(self.rollout_steps >= 1, "rollout_steps", "at least 1")
         for name in ("gamma_r", "gamma_c"):
@@ -136,6 +149,10 @@ class TrainConfig:
             require(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
         require(self.lr > 0 and self.dual_lr > 0, "lr", "learning rates must be positive")
         require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
+
+
+_MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shield_preset"}
+"""Arguments of safecav.make that the Trainer sets from TrainConfig fields (not from `env`)."""
 
 
 def method_config(method: str, **overrides: Any) -> TrainConfig:
@@ -199,6 +216,8 @@ class Trainer:
             comm=cfg.comm,
             device=cfg.device,
             shield=cfg.shield,
+            shield_preset=cfg.shield_preset,
+            **cfg.env,
         )
         a = self.env.num_agents
         self.model_cfg = model_config(cfg, self.env.num_actions)

@@ -8,6 +8,8 @@ import sys
 
 from safecav.algo.cmaa2c import METHODS
 from safecav.config import ConfigError
+from safecav.experiments.overrides import add_set_option, split_overrides
+from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 
 POLICIES = ("random", "keep-lane")
@@ -22,6 +24,17 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
     return value
+
+
+def _env_options(parser: argparse.ArgumentParser) -> None:
+    """--set and --shield-preset, shared by every command that builds an env."""
+    add_set_option(parser)
+    parser.add_argument(
+        "--shield-preset",
+        default="safecav",
+        choices=tuple(SHIELD_PRESETS),
+        help="shield configuration to start from (default safecav)",
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -40,6 +53,7 @@ def _parser() -> argparse.ArgumentParser:
         "--shield", default="off", choices=SHIELD_MODES, help="CBF-QP safety shield mode"
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    _env_options(ev)
 
     tr = sub.add_parser("train", help="train CMAA2C agents into a run folder")
     tr.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
@@ -50,6 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-comm", action="store_true")
     tr.add_argument("--out", default=None, help="run folder (default runs/SCENARIO-METHOD-sSEED)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    _env_options(tr)
 
     rd = sub.add_parser("render", help="top-down PNG of a scene or GIF of an episode")
     rd.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
@@ -59,6 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--no-comm", action="store_true")
     rd.add_argument("--shield", default="off", choices=SHIELD_MODES)
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    _env_options(rd)
     return p
 
 
@@ -71,6 +87,8 @@ def _train(args: argparse.Namespace) -> int:
         overrides["total_steps"] = args.steps
     if args.num_envs is not None:
         overrides["num_envs"] = args.num_envs
+    training, env = split_overrides(args.overrides, args.scenario, train=True)
+    overrides.update(training, shield_preset=args.shield_preset, env=env)
     cfg = method_config(args.method, **overrides)
     out = args.out or f"runs/{args.scenario}-{args.method}-s{args.seed}"
     trainer = train(cfg, out, resume=args.resume)
@@ -88,9 +106,16 @@ def _evaluate(args: argparse.Namespace) -> int:
     import safecav
     from safecav.experiments.evaluate import run_episodes
 
+    _, overrides = split_overrides(args.overrides, args.scenario)
     num_envs = min(args.num_envs, args.episodes)
     env = safecav.make(
-        args.scenario, num_envs=num_envs, seed=args.seed, comm=not args.no_comm, shield=args.shield
+        args.scenario,
+        num_envs=num_envs,
+        seed=args.seed,
+        comm=not args.no_comm,
+        shield=args.shield,
+        shield_preset=args.shield_preset,
+        **overrides,
     )
     if args.checkpoint:
         from safecav.experiments.train import trained_policy
@@ -101,6 +126,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         policy = _policy(args.policy, env, args.seed)
     result = run_episodes(env, policy, args.episodes)
     summary = result.summary()
+    summary.update(shield_preset=args.shield_preset, overrides=overrides)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -109,7 +135,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         comm = "off" if args.no_comm else "on"
         print(
             f"scenario {args.scenario}, policy {args.policy}, communication {comm}, "
-            f"shield {args.shield}, {summary['episodes']} episodes (seed {args.seed})"
+            f"shield {args.shield} ({args.shield_preset} preset), "
+            f"{summary['episodes']} episodes (seed {args.seed})"
         )
         print(
             f"collision-free rate {summary['collision_free_rate']:.3f} "
@@ -123,8 +150,15 @@ def _render(args: argparse.Namespace) -> int:
     import safecav
     from safecav.experiments.render import save_gif, save_png
 
+    _, overrides = split_overrides(args.overrides, args.scenario)
     env = safecav.make(
-        args.scenario, num_envs=1, seed=args.seed, comm=not args.no_comm, shield=args.shield
+        args.scenario,
+        num_envs=1,
+        seed=args.seed,
+        comm=not args.no_comm,
+        shield=args.shield,
+        shield_preset=args.shield_preset,
+        **overrides,
     )
     obs, info = env.reset()
     out = args.out

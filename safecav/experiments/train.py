@@ -172,9 +172,9 @@ def train(
         saved = read_config(run)
         if dataclasses.replace(saved, total_steps=cfg.total_steps) != cfg:
             raise ConfigError(f"--resume: the options differ from {run / CONFIG_FILE}")
+    trainer = Trainer(cfg)  # first: a bad env or model key fails before the run folder is written
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(run / CONFIG_FILE, json.dumps(dataclasses.asdict(cfg), indent=2).encode())
-    trainer = Trainer(cfg)
     if resume and (run / CHECKPOINT_FILE).exists():
         load_checkpoint(trainer, run / CHECKPOINT_FILE)
     _rewrite_metrics(run / METRICS_FILE, trainer.cycles)
