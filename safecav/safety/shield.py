@@ -29,7 +29,6 @@ from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
 from safecav.sim.observation import EGO
 
-
 FALLBACKS = ("full-brake", "least-violating")
 """Values of ShieldConfig.fallback."""
 
