@@ -23,6 +23,7 @@ class EvalResult:
     metrics: dict[
         str, torch.Tensor
     ]  # every per-episode metric, [E] each, ordered by (lane, episode)
+    shielded: bool = False  # the env had a shield (safe-set exits are measured)
 
     @property
     def episodes(self) -> int:
@@ -32,12 +33,25 @@ class EvalResult:
         free = int((~self.collided).sum())
         n = self.episodes
         mean, lo, hi = mean_interval(self.returns)
+        steps = float(self.metrics["agent_steps"].sum()) if "agent_steps" in self.metrics else 0.0
+
+        def per_1000(key: str) -> float:
+            if not steps or key not in self.metrics:
+                return float("nan")
+            return 1000.0 * float(self.metrics[key].sum()) / steps
+
         return {
             "collision_free_rate": free / n if n else float("nan"),
             "collision_free_ci": list(wilson_interval(free, n)),
             "mean_return": mean,
             "return_ci": [lo, hi],
             "episodes": n,
+            # Agent-steps whose next state broke a barrier row the agent had to keep (nan
+            # without a shield), and the share of agent-steps in an emergency stop.
+            "safe_set_exits_per_1000_steps": (
+                per_1000("safe_set_exits") if self.shielded else float("nan")
+            ),
+            "emergency_share": per_1000("emergency_stops") / 1000.0,
         }
 
 
@@ -80,4 +94,9 @@ def run_episodes(env, policy: Policy, episodes: int, progress: bool | None = Non
     metrics = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
     order = torch.argsort(metrics["lane"] * (1 << 32) + metrics["episode"])
     metrics = {k: v[order] for k, v in metrics.items()}
-    return EvalResult(collided=metrics["collided"], returns=metrics["return"], metrics=metrics)
+    return EvalResult(
+        collided=metrics["collided"],
+        returns=metrics["return"],
+        metrics=metrics,
+        shielded=getattr(env, "shield", None) is not None,
+    )
