@@ -282,8 +282,8 @@ class BatchedEnv:
         throttle, brake, target_lane = self._controls(st, actions)
         st.target_lane = target_lane
         last_action = st.last_action.clone()
-        last_action[:, : self.num_agents] = actions
         a = self.num_agents
+        last_action[:, :a] = actions
         new = physics_step(st, self.road, self.config, throttle, brake)
         new.last_action = last_action
         new.time = st.time + self.config.dt
@@ -301,9 +301,8 @@ class BatchedEnv:
         self._stats["safe_set_exits"] += exits.sum(1)
         self._stats["agent_steps"] += st.alive[:, :a].sum(1)
         reward = self._reward(new)
-        dist_now = torch.cdist(new.pos[:, : self.num_agents], new.pos)  # [B, A, N]
-        distances = torch.minimum(torch.cdist(st.pos[:, : self.num_agents], st.pos), dist_now)
-        a = self.num_agents
+        dist_now = torch.cdist(new.pos[:, :a], new.pos)  # [B, A, N]
+        distances = torch.minimum(torch.cdist(st.pos[:, :a], st.pos), dist_now)
         terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
         done = terminated | truncated
@@ -451,8 +450,6 @@ class BatchedEnv:
         ok = allowed_all.gather(2, actions.unsqueeze(-1)).squeeze(-1)
         return torch.where(ok, actions, closest)
 
-        return actions
-
     def _controls(
         self, st: WorldState, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -513,7 +510,7 @@ class BatchedEnv:
             cav_thr = torch.where(use, f_thr, cav_thr)
             cav_brk = torch.where(use, f_brk, cav_brk)
         if self.shield is not None:
-            # No safe action: the least-violating control instead of blind full braking.
+            # No safe action: the shield's fallback control (ShieldConfig.fallback).
             fallback = self._current_decision(st)["shield"].fallback_u  # [B, A]
             use = (actions == self.emergency_stop) & torch.isfinite(fallback)
             e_thr, e_brk = throttle_brake_for(vp, st.speed[:, :a], torch.nan_to_num(fallback))

@@ -102,12 +102,11 @@ def _policy(name: str, env, seed: int):
     return keep_lane_policy(env) if name == "keep-lane" else random_policy(env, seed)
 
 
-def _evaluate(args: argparse.Namespace) -> int:
+def _make_env(args: argparse.Namespace, num_envs: int):
+    """The env of an evaluate / render command and the --set overrides it was built with."""
     import safecav
-    from safecav.experiments.evaluate import run_episodes
 
     _, overrides = split_overrides(args.overrides, args.scenario)
-    num_envs = min(args.num_envs, args.episodes)
     env = safecav.make(
         args.scenario,
         num_envs=num_envs,
@@ -117,6 +116,13 @@ def _evaluate(args: argparse.Namespace) -> int:
         shield_preset=args.shield_preset,
         **overrides,
     )
+    return env, overrides
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from safecav.experiments.evaluate import run_episodes
+
+    env, overrides = _make_env(args, num_envs=min(args.num_envs, args.episodes))
     if args.checkpoint:
         from safecav.experiments.train import trained_policy
 
@@ -152,19 +158,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _render(args: argparse.Namespace) -> int:
-    import safecav
     from safecav.experiments.render import save_gif, save_png
 
-    _, overrides = split_overrides(args.overrides, args.scenario)
-    env = safecav.make(
-        args.scenario,
-        num_envs=1,
-        seed=args.seed,
-        comm=not args.no_comm,
-        shield=args.shield,
-        shield_preset=args.shield_preset,
-        **overrides,
-    )
+    env, _ = _make_env(args, num_envs=1)
     obs, info = env.reset()
     out = args.out
     if out.lower().endswith(".png"):
