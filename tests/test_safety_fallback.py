@@ -34,20 +34,30 @@ def _exits(env, steps: int, seed: int = 3):
     return policy_exits, decisions, total
 
 
-@pytest.mark.parametrize("name", ["highway", "intersection"])
-def test_mask_mode_applies_only_controls_it_verified(name):
-    env = safecav.make(name, num_envs=32, seed=5, shield="mask")
+@pytest.mark.parametrize("comm", [True, False])
+@pytest.mark.parametrize("name", ["highway-hard", "intersection"])
+def test_mask_mode_applies_only_controls_it_verified(name, comm):
+    env = safecav.make(name, num_envs=32, seed=5, shield="mask", comm=comm)
     _, info = env.reset()
     res = info["shield"]
     # The safe set is the set whose nominal control (what mask mode carries out) meets every row.
     assert torch.equal(res.safe, res.nominal_safe)
-    assert bool((res.feasible & ~res.nominal_safe & info["available_actions"]).any()), (
-        "some action should be feasible only off its nominal control"
-    )
+    # Forward invariance, measured on the simulator's real ego motion: outside emergencies no
+    # agent leaves its safe set.
     policy_exits, decisions, _ = _exits(env, 60)
-    # Residual: lane changes progress a little less along the road than the straight-line
-    # prediction (tracked in the issue); everything else the policy can pick stays in the set.
-    assert policy_exits <= 1e-3 * decisions, (policy_exits, decisions)
+    assert decisions > 1000
+    assert policy_exits == 0, (policy_exits, decisions)
+
+
+@pytest.mark.parametrize("name", ["highway-hard", "intersection-normal"])
+def test_filter_mode_applies_only_controls_it_verified(name):
+    # Filter mode carries out u at the edge of the feasible interval, where a millimetre counts:
+    # the pedals hold u as the mean over the physics sub-steps, and the rear rows carry the
+    # ego's possible shortfall of progress along its road.
+    env = safecav.make(name, num_envs=32, seed=6, shield="filter")
+    policy_exits, decisions, _ = _exits(env, 60)
+    assert decisions > 1000
+    assert policy_exits == 0, (policy_exits, decisions)
 
 
 def test_a_broken_shield_is_caught_by_the_exit_count(monkeypatch):

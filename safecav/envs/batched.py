@@ -499,13 +499,15 @@ class BatchedEnv:
         brake = torch.where(is_haz, h_brk.unsqueeze(1), brake)
         # CAVs: the chosen actions.
         cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
+        # Controls the shield planned are held as the mean over the physics sub-steps.
+        sub = (self.config.dt / self.config.substeps, self.config.substeps)
         if self.shield_mode == "filter":
             u = self._current_decision(st)["shield"].u  # [B, A, K] corrected accelerations
             policy_action = actions < self.num_actions
             chosen = u.gather(2, actions.clamp(max=self.num_actions - 1).unsqueeze(-1)).squeeze(-1)
             use = policy_action & torch.isfinite(chosen)
             f_thr, f_brk = pedals_for_action(
-                self.actions, vp, actions, st.speed[:, :a], torch.where(use, chosen, 0.0)
+                self.actions, vp, actions, st.speed[:, :a], torch.where(use, chosen, 0.0), *sub
             )
             cav_thr = torch.where(use, f_thr, cav_thr)
             cav_brk = torch.where(use, f_brk, cav_brk)
@@ -513,7 +515,7 @@ class BatchedEnv:
             # No safe action: the shield's fallback control (ShieldConfig.fallback).
             fallback = self._current_decision(st)["shield"].fallback_u  # [B, A]
             use = (actions == self.emergency_stop) & torch.isfinite(fallback)
-            e_thr, e_brk = throttle_brake_for(vp, st.speed[:, :a], torch.nan_to_num(fallback))
+            e_thr, e_brk = throttle_brake_for(vp, st.speed[:, :a], torch.nan_to_num(fallback), *sub)
             cav_thr = torch.where(use, e_thr, cav_thr)
             cav_brk = torch.where(use, e_brk, cav_brk)
         throttle[:, :a] = cav_thr

@@ -82,6 +82,8 @@ class Rows:
     gdt: torch.Tensor | float  # [-]
     fresh: torch.Tensor | float = 0.0  # 1: brought in by a lane change, must hold after the step
     phantom: torch.Tensor | float = 0.0  # 1: an assumed vehicle the ego cannot see
+    shortfall: torch.Tensor | float = 0.0  # [m] how much less than v dt + kappa u dt^2 the ego
+    # may progress along its road this step (turned against it); rear rows carry it
 
     @property
     def valid(self) -> torch.Tensor:
@@ -119,10 +121,11 @@ def barrier(
 def barrier_next(
     rows: Rows, v: torch.Tensor, u: torch.Tensor, p: BarrierParams
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Exact (h, h_gap) [m] after one step with ego acceleration `u` [m/s^2] (u >= -v/dt)."""
+    """Exact (h, h_gap) [m] after one step with ego acceleration `u` [m/s^2] (u >= -v/dt), the
+    ego progressing `shortfall` less than it travels."""
     ego_travel = v * p.dt + p.kappa * u * p.dt * p.dt
     sign = torch.where(rows.front, 1.0, -1.0).to(v.dtype)
-    gap = rows.gap + sign * (rows.travel - ego_travel)
+    gap = rows.gap + sign * (rows.travel - ego_travel) - rows.shortfall
     return barrier(rows, v + u * p.dt, rows.v_next, gap, p), gap - rows.half - p.buffer
 
 
@@ -167,7 +170,7 @@ def row_terms(rows: Rows, v: torch.Tensor, p: BarrierParams, front: bool) -> Row
         c1_term = p.c1 * vn
     h_now = rows.gap - rows.half - distance
     h_gap_now = rows.gap - rows.half - p.buffer
-    moved = rows.gap + sign * (rows.travel - v * dt) - rows.half - p.buffer
+    moved = rows.gap + sign * (rows.travel - v * dt) - rows.half - p.buffer - rows.shortfall
     rhs = (1.0 - rows.gdt) * h_now
     rhs_gap = (1.0 - rows.gdt) * h_gap_now
     c = moved - c1_term + sign * cq * vn * vn - rhs

@@ -112,6 +112,8 @@ class Setting:
     trust_red_stop: bool
     shared_accel: bool
     fresh_rows: bool
+    lookahead_time: float  # the path tracker's look-ahead time [s]
+    lookahead_min: float  # and its shortest look-ahead distance [m]
     stopped_speed: float
     drift_offset: float
     drift_time: float

@@ -171,5 +171,36 @@ def all_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         if st.phantoms:
             blocks.append(phantom_rows(obs, st))
     if len(blocks) == 1:
-        return blocks[0]
-    return _cat([f for f, _ in blocks]), _cat([r for _, r in blocks])
+        front, rear = blocks[0]
+    else:
+        front, rear = _cat([f for f, _ in blocks]), _cat([r for _, r in blocks])
+    rear.shortfall = progress_deficit(obs, st)
+    return front, rear
+
+
+def progress_deficit(obs, st: Setting) -> torch.Tensor:
+    """How much less than its travel the ego may progress along its road in one step, per group,
+    [G, B, A, 1] [m]: the rows predict progress = travel, but a car turned by psi against its
+    road progresses travel * cos(psi). The path tracker turns the car at most towards its look-
+    ahead point on the group's target lane (pure pursuit), so over the step |psi| stays within
+    the larger of its present value and that point's bearing. A rear vehicle gains what the ego
+    loses, so the rear rows carry it (found by the safe-set exit count, which measures the
+    ego's real progress).
+    """
+    road, vp, p = st.road, st.vehicle, st.params
+    v = ego(obs, "speed")
+    psi_road = road.heading[as_index(ego(obs, "road"))]
+    psi = (torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road).abs()
+    psi = torch.minimum(psi, 2 * torch.pi - psi)  # wrapped to [0, pi]
+    lookahead = (st.lookahead_time * v).clamp(min=st.lookahead_min)
+    target = ego(obs, "target_lane") + st.geometry.delta  # [G, B, A]
+    lateral = road.lane_offset(target.clamp(min=0).to(torch.long)) - ego(obs, "d")
+    bearing = torch.atan(lateral.abs() / lookahead)
+    worst = torch.maximum(psi, bearing).clamp(max=0.5 * torch.pi)
+    travel = v * p.dt + p.kappa * full_throttle(vp, v).clamp(min=0.0) * p.dt * p.dt
+    # A car that can stop within the step is planned with u = -v/dt (stopped at its end), but a
+    # firmer brake stops it earlier, a little short of that plan.
+    planned_stop, _ = predict(v, -v / p.dt, p.dt, st.substeps)
+    firmest, _ = predict(v, full_brake(vp, v), p.dt, st.substeps)
+    early = (planned_stop - firmest).clamp(min=0.0)
+    return ((1.0 - torch.cos(worst)) * travel + early).unsqueeze(-1)

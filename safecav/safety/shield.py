@@ -203,6 +203,8 @@ class Shield:
             trust_red_stop=c.trust_red_stop,
             shared_accel=c.shared_accel,
             fresh_rows=c.fresh_rows,
+            lookahead_time=env.config.control.lookahead_time,
+            lookahead_min=env.config.control.lookahead_min,
             stopped_speed=c.stopped_speed,
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,

@@ -112,11 +112,14 @@ def pedals_for_action(
     action: torch.Tensor,
     speed: torch.Tensor,
     accel_override: torch.Tensor | None = None,
+    substep: float = 0.0,
+    substeps: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Throttle and brake in [0, 1] that carry out `action` at `speed` (same shapes).
 
     With `accel_override` (the shield's filter mode) the given acceleration is realised through
-    the inverse powertrain instead of the action's nominal pedal.
+    the inverse powertrain instead of the action's nominal pedal, as the mean over `substeps`
+    physics sub-steps of `substep` [s] (see `throttle_brake_for`).
     """
     kind = table.kind[action]
     nom = table.nominal[action]
@@ -127,5 +130,5 @@ def pedals_for_action(
     )
     brake = torch.where(kind == KIND_BRAKE, nom, torch.where(kind == KIND_HOLD, hold_brake, zero))
     if accel_override is not None:
-        throttle, brake = throttle_brake_for(p, speed, accel_override)
+        throttle, brake = throttle_brake_for(p, speed, accel_override, substep, substeps)
     return throttle, brake

@@ -82,15 +82,29 @@ def powertrain_accel(
 
 
 def throttle_brake_for(
-    p: VehicleParams, speed: torch.Tensor, accel: torch.Tensor
+    p: VehicleParams,
+    speed: torch.Tensor,
+    accel: torch.Tensor,
+    substep: float = 0.0,
+    substeps: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Invert the powertrain: throttle and brake in [0, 1] that produce `accel` at `speed`.
 
-    Accelerations beyond what the powertrain can do saturate at full throttle or full brake.
+    With `substeps` > 1 the pedals are held for that many physics sub-steps of `substep` [s]
+    each, during which the speed (and with it engine force and drag) changes: they are chosen
+    so that `accel` is the mean acceleration over the sub-steps (to first order), which is what
+    the shield's one-step prediction plans with. Accelerations beyond what the powertrain can do
+    saturate at full throttle or full brake.
     """
-    coast = -resistance(p, speed)
-    need = accel - coast
-    throttle = (need / engine_accel(p, speed).clamp(min=1e-3)).clamp(0.0, 1.0)
+    engine = torch.zeros_like(speed)
+    drag = torch.zeros_like(speed)
+    for i in range(substeps):  # a fixed count of sub-steps, not a loop over vehicles
+        v = (speed + (i * substep) * accel).clamp(min=0.0)
+        engine = engine + engine_accel(p, v)
+        drag = drag + resistance(p, v)
+    engine, drag = engine / substeps, drag / substeps
+    need = accel + drag
+    throttle = (need / engine.clamp(min=1e-3)).clamp(0.0, 1.0)
     brake = (-need / p.max_brake_decel).clamp(0.0, 1.0)
     throttle = torch.where(need > 0, throttle, torch.zeros_like(throttle))
     brake = torch.where(need < 0, brake, torch.zeros_like(brake))
