@@ -2,9 +2,10 @@
 communication, over >= 1000 seeded episodes per scenario, next to the same policy unshielded.
 
 Run: python benchmarks/shield_safety.py [--episodes 1000]; writes docs/benchmarks.md's section.
-With --grid: every scenario x communication on/off x shield preset (safecav, paper), shielded
-random policy in mask mode, with safe-set exits per 1000 agent-steps and the emergency share
-(section "shield_grid").
+With --grid: every scenario x communication on/off x shield preset (safecav, paper) x policy
+(shielded random, aggressive), mask mode, with safe-set exits per 1000 agent-steps and the
+emergency share (section "shield_grid"); --jsonl FILE keeps finished cells, so a grid can run
+in several processes (disjoint --scenarios) and be written from the file at the end.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from _report import write_section  # noqa: E402
 
 import safecav  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
-from safecav.experiments.policies import random_policy  # noqa: E402
+from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
 
 GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "intersection": 0.97}
 
@@ -30,6 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-envs", type=int, default=250)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--grid", action="store_true", help="scenarios x comm x preset, with exits")
+    ap.add_argument("--scenarios", nargs="+", default=list(safecav.SCENARIO_NAMES))
+    ap.add_argument("--presets", nargs="+", default=["safecav", "paper"])
+    ap.add_argument("--policies", nargs="+", default=["random", "aggressive"])
+    ap.add_argument("--jsonl", default=None, help="append finished grid cells here, reuse them")
     args = ap.parse_args(argv)
     if args.grid:
         return grid(args)
@@ -64,40 +69,75 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _cell(name: str, comm: bool, preset: str, policy: str, args) -> dict:
+    env = safecav.make(
+        name,
+        num_envs=min(args.num_envs, args.episodes),
+        seed=args.seed,
+        comm=comm,
+        shield="mask",
+        shield_preset=preset,
+    )
+    make_policy = aggressive_policy if policy == "aggressive" else random_policy
+    s = run_episodes(env, make_policy(env, args.seed), args.episodes, progress=False).summary()
+    return {"scenario": name, "comm": comm, "preset": preset, "policy": policy, **s}
+
+
+def _row(r: dict) -> str:
+    lo, hi = r["collision_free_ci"]
+    rlo, rhi = r["return_ci"]
+    return (
+        f"| {r['scenario']} | {'on' if r['comm'] else 'off'} | {r['preset']} | {r['policy']} | "
+        f"{r['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) | "
+        f"{r['mean_return']:.0f} ({rlo:.0f}-{rhi:.0f}) | "
+        f"{r['safe_set_exits_per_1000_steps']:.1f} | {r['emergency_share']:.3f} |"
+    )
+
+
 def grid(args: argparse.Namespace) -> int:
+    """Cells scenario x comm x preset x policy; each finished cell is appended to --jsonl (so a
+    grid can be split over processes and resumed), and the section is written from that file
+    with every cell measured so far."""
+    import json
+
+    done: list[dict] = []
+    path = Path(args.jsonl) if args.jsonl else None
+    if path is not None and path.exists():
+        done = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    have = {(r["scenario"], r["comm"], r["preset"], r["policy"]) for r in done}
+    for name in args.scenarios:
+        for comm in (True, False):
+            for preset in args.presets:
+                for policy in args.policies:
+                    if (name, comm, preset, policy) in have:
+                        continue
+                    r = _cell(name, comm, preset, policy, args)
+                    r["episodes"] = args.episodes
+                    print(_row(r), flush=True)
+                    done.append(r)
+                    if path is not None:
+                        with path.open("a") as f:
+                            f.write(json.dumps(r) + "\n")
+    if args.no_write:
+        return 0
+    order = {n: i for i, n in enumerate(safecav.SCENARIO_NAMES)}
+    done.sort(key=lambda r: (order[r["scenario"]], not r["comm"], r["preset"], r["policy"]))
+    episodes = sorted({r["episodes"] for r in done})
     lines = [
         f"Measured by `python benchmarks/shield_safety.py --grid --episodes {args.episodes} "
-        f"--seed {args.seed}`: random policy over the safe set, mask mode. Exits: agent-steps "
-        "whose next state breaks a barrier row of the executed action (others at the rows' worst "
-        "case), per 1000 agent-steps; emergency: share of agent-steps with no safe action.",
+        f"--seed {args.seed}` ({', '.join(map(str, episodes))} held-out episodes per cell): "
+        "shielded random and aggressive policies (`safecav evaluate --policy aggressive`: a lane "
+        "change whenever one is safe, else the strongest throttle), mask mode. Exits: "
+        "agent-steps whose next state breaks a barrier row of the executed action (others at "
+        "the rows' worst case), per 1000 agent-steps; emergency: share of agent-steps with no "
+        "safe action.",
         "",
-        "| scenario | comm | preset | collision-free (95% CI) | mean return (95% CI) | "
+        "| scenario | comm | preset | policy | collision-free (95% CI) | mean return (95% CI) | "
         "exits / 1000 | emergency |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
+        "| --- | --- | --- | --- | ---: | ---: | ---: | ---: |",
+        *(_row(r) for r in done),
     ]
-    for name in safecav.SCENARIO_NAMES:
-        for comm in (True, False):
-            for preset in ("safecav", "paper"):
-                env = safecav.make(
-                    name,
-                    num_envs=min(args.num_envs, args.episodes),
-                    seed=args.seed,
-                    comm=comm,
-                    shield="mask",
-                    shield_preset=preset,
-                )
-                s = run_episodes(env, random_policy(env, args.seed), args.episodes).summary()
-                lo, hi = s["collision_free_ci"]
-                rlo, rhi = s["return_ci"]
-                lines.append(
-                    f"| {name} | {'on' if comm else 'off'} | {preset} | "
-                    f"{s['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) | "
-                    f"{s['mean_return']:.0f} ({rlo:.0f}-{rhi:.0f}) | "
-                    f"{s['safe_set_exits_per_1000_steps']:.1f} | {s['emergency_share']:.3f} |"
-                )
-                print(lines[-1], flush=True)
-    if not args.no_write:
-        write_section("shield_grid", "\n".join(lines))
+    write_section("shield_grid", "\n".join(lines))
     return 0
 
 

@@ -100,8 +100,8 @@ def test_equal_speeds_connected_leader():
     assert d_f == pytest.approx(CFG.c1 * v + CFG.buffer)  # equal speeds: no braking term
     assert d_l == pytest.approx(CFG.c1 * v + CFG.buffer)
     # CAV 1 ahead at the same speed, its (zero) acceleration shared over V2V and trusted (the
-    # paper's reading, `shared_accel`).
-    trusting = ShieldConfig(shared_accel=True)
+    # paper's reading, cav_protocol="last-shared").
+    trusting = ShieldConfig(cav_protocol="last-shared")
     for extra in (1.0, -1.0, -3.0):
         env = _scene({0: (100.0, 1, v), 1: (100.0 + vp.length + d_f + extra, 1, v)})
         shield, obs, res = _solve(env, trusting)
@@ -126,16 +126,16 @@ def test_simultaneous_decisions_leader_may_stop_this_step():
     # The constructed case: a CAV 1 m beyond the following distance of its leader CAV, both at
     # 20 m/s, the leader's zero acceleration shared. Trusting it, holding the speed predicts h
     # unchanged (1.00 >= 0.90 required); but the leader decides at the same moment and may
-    # make an emergency stop, after which h falls below the requirement. With
-    # shared_accel=False the shield assumes that worst case for connected vehicles too and
-    # refuses to hold the speed.
+    # make an emergency stop, after which h falls below the requirement. The default protocol
+    # (and "worst-case") assume that emergency stop of a connected leader and refuse to hold
+    # the speed.
     v = 20.0
     vp = safecav.make("highway").config.vehicle
     args = (CFG.c1, CFG.c2, CFG.buffer, vp.max_decel, vp.max_decel)
     d_f = following_distance(torch.tensor(v), torch.tensor(v), *args).item()
     place = {0: (100.0, 1, v), 1: (100.0 + vp.length + d_f + 1.0, 1, v)}
     env = _scene(place)
-    shield, obs, trusted = _solve(env, ShieldConfig(shared_accel=True))
+    shield, obs, trusted = _solve(env, ShieldConfig(cav_protocol="last-shared"))
     assert bool(trusted.safe[0, 0, KEEP_LANE_SPEED])
     rows = shield.qp_data(obs)["front"].map(lambda x: x[0, 0, 0, 1])  # group keep, vehicle 1
     h_now = trusted.h_min[0, 0]
@@ -148,9 +148,19 @@ def test_simultaneous_decisions_leader_may_stop_this_step():
     rows.travel, rows.v_next = travel, v_next
     h_next, _ = barrier_next(rows, torch.tensor(v), torch.tensor(0.0), shield.params)
     assert h_next.item() < required(rows, h_now).item() - 0.5, h_next
-    _, _, res = _solve(env, ShieldConfig(shared_accel=False))
-    assert not bool(res.safe[0, 0, KEEP_LANE_SPEED])
-    assert int(res.safe[0, 0].sum()) < int(trusted.safe[0, 0].sum())
+    for protocol in ("responsibility", "worst-case"):
+        _, _, res = _solve(env, ShieldConfig(cav_protocol=protocol))
+        assert not bool(res.safe[0, 0, KEEP_LANE_SPEED]), protocol
+        assert int(res.safe[0, 0].sum()) < int(trusted.safe[0, 0].sum())
+        # Only the follower's own emergency stop keeps h: it matches the leader's.
+        assert bool(res.emergency_feasible[0, 0]), protocol
+    # The leader (agent 1) drops its rear row of the follower by default: the follower's shield
+    # keeps that barrier with the leader at its emergency stop (above). "worst-case" keeps it,
+    # with the follower at full throttle.
+    resp = Shield(ShieldConfig(), env).qp_data(obs)["rear"]
+    worst = Shield(ShieldConfig(cav_protocol="worst-case"), env).qp_data(obs)["rear"]
+    assert bool(worst.valid.expand(3, 1, env.num_agents, worst.pen.shape[-1])[0, 0, 1, 0])
+    assert not bool(resp.valid.expand(3, 1, env.num_agents, resp.pen.shape[-1])[:, 0, 1, 0].any())
 
 
 @pytest.mark.parametrize("half_gap, expect", [(8.0, False), (60.0, True)])
@@ -259,7 +269,8 @@ def test_realised_step_meets_the_condition_against_unconnected_vehicles():
         for block, sign in (("front", 1.0), ("rear", -1.0)):
             rows, terms = data[block], data["terms_" + block]
 
-            def pick(x, grp=grp):  # [G|1, B, A, N] -> the chosen action's group, [B, A, N]
+            def pick(x, grp=grp):  # [G|1, B, A, J] -> the chosen action's group, [B, A, N]
+                x = x[..., : env.num_vehicles]  # the real vehicles' rows (then range phantoms)
                 x = x.expand(3, *x.shape[1:])
                 return x.gather(0, grp.unsqueeze(0).unsqueeze(-1).expand(1, -1, -1, x.shape[-1]))[0]
 

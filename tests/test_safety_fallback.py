@@ -9,7 +9,8 @@ import safecav
 from safecav.experiments.policies import random_policy
 from safecav.safety import shield as shield_module
 from safecav.safety.barriers import BarrierParams
-from safecav.safety.fallback import FRONT_WEIGHT, least_violating
+from safecav.safety.context import full_brake
+from safecav.safety.fallback import least_violating
 from safecav.safety.qp import IntervalSolution
 
 
@@ -87,7 +88,8 @@ def test_exits_are_nan_without_a_shield_and_reported_with_one():
 
 
 def _brute_force(cf, cr, gf, gr, v, lb, ub, p, points=20001):
-    """The weighted violation on a fine grid of u (the same linear rows as the fallback)."""
+    """The lexicographic optimum on a fine grid of u (the same linear rows as the fallback):
+    front violation no more than at lb, then least rear violation, then the smallest u."""
     from safecav.safety.barriers import band_terms, block_slopes
 
     slope, t0, delta = band_terms(v, lb, ub, p.dt)
@@ -96,32 +98,40 @@ def _brute_force(cf, cr, gf, gr, v, lb, ub, p, points=20001):
     u = torch.linspace(0.0, 1.0, points, dtype=torch.float64)
     u = lb[:, None] + (ub - lb)[:, None] * u  # [E, P]
 
-    def part(g, h, w):  # noqa: E306
-        return (w * (g[..., None] * u[:, None] - h[..., None]).clamp(min=0.0)).sum(1)
+    def part(g, h):  # noqa: E306
+        return (g[..., None] * u[:, None] - h[..., None]).clamp(min=0.0).sum(1)
 
-    total = (
-        part(g_f[:, None].expand_as(cf), cf - (cq * (t0 + delta))[:, None], FRONT_WEIGHT)
-        + part(g_r[:, None].expand_as(cr), cr + (cq * t0)[:, None], 1.0)
-        + part(torch.full_like(gf, g_gf), gf, FRONT_WEIGHT)
-        + part(torch.full_like(gr, g_gr), gr, 1.0)
+    front = part(g_f[:, None].expand_as(cf), cf - (cq * (t0 + delta))[:, None]) + part(
+        torch.full_like(gf, g_gf), gf
     )
-    return total.amin(-1)
+    rear = part(g_r[:, None].expand_as(cr), cr + (cq * t0)[:, None]) + part(
+        torch.full_like(gr, g_gr), gr
+    )
+    ok = front <= front[:, :1] + 1e-9
+    best_rear = torch.where(ok, rear, torch.inf).amin(-1, keepdim=True)
+    ok = ok & (rear <= best_rear + 1e-9)
+    pick = torch.where(ok, u, torch.inf).amin(-1)
+    return pick, (front + rear).gather(-1, ok.to(torch.uint8).argmax(-1, keepdim=True))[:, 0]
 
 
-def test_least_violating_control_is_the_minimum_of_the_weighted_violation():
+def test_least_violating_control_is_the_lexicographic_optimum():
     gen = torch.Generator().manual_seed(0)
     p = BarrierParams(c1=0.5, c2=1.0, buffer=1.0, a_max=6.0, dt=0.1, kappa=0.25)
-    e, j = 64, 5
+    e, j = 256, 3
     v = torch.rand(e, generator=gen, dtype=torch.float64) * 25
-    lb = -6.5 + 0.0 * v
-    ub = 2.0 + 0.0 * v
+    lb = torch.clamp(-v / p.dt, min=-6.5)  # as the shield bounds it: speed stays >= 0
+    ub = 0.0 * v
+    # Terms around the band's scale, so that rows bind anywhere in it or not at all.
     cf, cr, gf, gr = (torch.randn(e, j, generator=gen, dtype=torch.float64) for _ in range(4))
+    cf, gf = 0.3 * cf + 0.5, 0.3 * gf + 0.5  # front rows broken at full brake in some cases
     u, violation = least_violating(cf, cr, gf, gr, v, lb, ub, p)
     assert bool(((u >= lb - 1e-9) & (u <= ub + 1e-9)).all())
-    reference = _brute_force(cf, cr, gf, gr, v, lb, ub, p)
-    assert bool((violation <= reference + 1e-9).all())
-    assert bool((violation >= reference - 1e-2).all())  # the grid's resolution
-    # Nothing violated: zero, with the firmest braking among the zero-violation controls.
+    ref_u, ref_violation = _brute_force(cf, cr, gf, gr, v, lb, ub, p)
+    step = 6.5 / 20000
+    assert torch.allclose(u, ref_u, atol=2 * step), float((u - ref_u).abs().max())
+    assert torch.allclose(violation, ref_violation, atol=1e-2)
+    assert bool((u > lb + 1e-6).any()) and bool((u == lb).any())  # both cases occur
+    # Nothing violated: zero, with the firmest braking.
     big = torch.full((1, j), 1e3, dtype=torch.float64)
     u0, v0 = least_violating(big, big, big, big, v[:1], lb[:1], ub[:1], p)
     assert float(v0) == 0.0 and float(u0) == pytest.approx(float(lb[0]))
@@ -145,3 +155,27 @@ def test_least_violating_fallback_is_applied_in_an_emergency():
     assert torch.allclose(dv, planned.clamp(min=-v0[res.emergency]), atol=0.02)
     with pytest.raises(safecav.ConfigError, match="fallback"):
         safecav.make("highway", shield="mask", fallback="coast")
+
+
+def test_least_violating_fallback_brakes_fully_near_crossing_traffic():
+    env = safecav.make("intersection", num_envs=32, seed=6, comm=False, shield="mask")
+    obs, info = env.reset()
+    vp, dt = env.config.vehicle, env.config.dt
+    near_seen = 0
+    for _ in range(40):
+        res = info["shield"]
+        data = env.shield.qp_data(obs)
+        n = env.num_vehicles + int(env.road.num_lanes.max())  # same road + range phantoms
+        near = torch.zeros_like(res.emergency)
+        for block in ("front", "rear"):
+            valid = data[block].valid[..., n:]
+            near |= valid.expand(3, *valid.shape[1:])[0].any(-1)
+        v = res.speed
+        brake = torch.maximum(full_brake(vp, v), -v / dt)
+        em = res.emergency
+        assert torch.allclose(res.fallback_u[em & near], brake[em & near])
+        near_seen += int((em & near).sum())
+        safe = info["safe_actions"]
+        act = torch.where(safe.any(-1), safe.float().argmax(-1), env.emergency_stop)
+        obs, _, _, _, _, info = env.step(act)
+    assert near_seen > 0

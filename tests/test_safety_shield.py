@@ -118,12 +118,13 @@ def _restricted(obs_comm, obs_nocomm):
 
 
 def test_without_communication_the_shield_is_more_conservative():
-    _, snaps, env = _rollout("highway", 200, b=32, seed=4, every=10)
-    # Trusting last step's shared accelerations (the paper, the default) is what makes comm
-    # accept more on the highway; assuming the worst of connected vehicles too (they decide at
-    # the same moment), comm only adds knowledge and rows there.
-    shield = Shield(ShieldConfig(shared_accel=False), env)
-    trusting = Shield(ShieldConfig(shared_accel=True), env)
+    trusting_config = ShieldConfig(cav_protocol="last-shared")
+    _, snaps, env = _rollout("highway", 200, b=32, seed=4, every=10, config=trusting_config)
+    # Trusting last step's shared accelerations (the paper) is what makes comm accept more on
+    # the highway; assuming the worst of connected vehicles too (they decide at the same
+    # moment), comm only adds knowledge and rows there.
+    shield = Shield(ShieldConfig(cav_protocol="worst-case"), env)
+    trusting = Shield(trusting_config, env)
     n_comm = n_nocomm = 0
     worse = total = 0
     for state, _ in snaps:
@@ -146,7 +147,7 @@ def test_without_communication_the_shield_is_more_conservative():
     # Only a lane change begun in the last step can escape the lateral-drift check.
     assert worse <= 0.01 * total, (worse, total)
     # The accelerations alone: with every vehicle's acceleration unknown the trusting shield is
-    # never less safe, and with shared_accel=False shared accelerations are not read at all.
+    # never less safe, and without "last-shared" shared accelerations are not read at all.
     state = snaps[-1][0]
     obs_c = env._observe(state)
     hidden = dict(obs_c)

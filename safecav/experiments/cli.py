@@ -12,7 +12,7 @@ from safecav.experiments.overrides import add_set_option, split_overrides
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 
-POLICIES = ("random", "keep-lane")
+POLICIES = ("random", "keep-lane", "aggressive")
 SHIELD_MODES = ("off", "mask", "filter")
 
 
@@ -97,9 +97,13 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _policy(name: str, env, seed: int):
-    from safecav.experiments.policies import keep_lane_policy, random_policy
+    from safecav.experiments.policies import aggressive_policy, keep_lane_policy, random_policy
 
-    return keep_lane_policy(env) if name == "keep-lane" else random_policy(env, seed)
+    if name == "keep-lane":
+        return keep_lane_policy(env)
+    if name == "aggressive":
+        return aggressive_policy(env, seed)
+    return random_policy(env, seed)
 
 
 def _make_env(args: argparse.Namespace, num_envs: int):

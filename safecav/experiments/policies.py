@@ -1,4 +1,4 @@
-"""Fixed reference policies for a `BatchedEnv`: always keep the lane, or act uniformly at random.
+"""Fixed reference policies for a `BatchedEnv`: keep the lane, act at random, or aggressively.
 
 A policy is a callable `(obs, info) -> actions`, actions a LongTensor [B, A] on the env's device,
 so that rollout code (renderer, evaluation) treats learned and reference policies alike.
@@ -80,5 +80,31 @@ def random_policy(env, seed: int) -> Policy:
         weights[:, KEEP_LANE_SPEED] += empty.to(torch.float32)
         choice = torch.multinomial(weights, 1, generator=gen).view(b, a)
         return torch.where(empty.view(b, a), env.emergency_stop, choice)
+
+    return act
+
+
+def aggressive_policy(env, seed: int) -> Policy:
+    """Each agent takes the first kind of safe action (the available ones without a shield) in
+    the order: a lane change (left or right at random), the strongest throttle band, the other
+    throttle bands (at random), keep lane, brake; the emergency stop where nothing is safe. A
+    stress test for the shield: it changes lanes whenever it may and otherwise speeds up.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    gen = torch.Generator(device=env.device)
+    gen.manual_seed(seed)
+    k = env.num_actions
+    preference = torch.full((k,), 2.0, device=env.device)  # throttle bands
+    preference[KEEP_LANE_SPEED], preference[BRAKE] = 1.0, 0.0
+    preference[k - 1] = 3.0
+    preference[[CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT]] = 4.0
+
+    def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
+        safe = _safe_set(info)
+        # Noise below 1 only breaks ties within a preference level.
+        noise = torch.rand(safe.shape, generator=gen, device=env.device)
+        score = torch.where(safe, preference + 0.9 * noise, -1.0)
+        return torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
 
     return act

@@ -43,6 +43,18 @@ def full_throttle(p: VehicleParams, v: torch.Tensor) -> torch.Tensor:
     return engine_accel(p, v) - resistance(p, v)
 
 
+def fastest_speed(
+    p: VehicleParams, spawn_speed: torch.Tensor, spawn_s: torch.Tensor, s: torch.Tensor
+) -> torch.Tensor:
+    """Highest speed a vehicle can have at progress `s` [m] of its road [m/s]: spawned no faster
+    than `spawn_speed` [m/s] and no further back than `spawn_s` [m], then at full throttle
+    (the engine's force never exceeds its standstill value, so v^2 <= v0^2 + 2 a_max (s - s0)),
+    and never above the engine's top speed."""
+    run = (s - spawn_s).clamp(min=0.0)
+    v = torch.sqrt(spawn_speed * spawn_speed + 2.0 * p.max_accel * run)
+    return v.clamp(max=p.engine_top_speed)
+
+
 def cross2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """z-component of the cross product of 2-D vectors [..., 2]."""
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
@@ -57,12 +69,14 @@ class Geometry:
     lane_index: torch.Tensor  # [M] long
     points: torch.Tensor  # [M, P, 2] candidate phantom positions, from the junction outwards [m]
     point_ok: torch.Tensor  # [M, P] bool, on the road
+    point_speed: torch.Tensor  # [M, P] speed of a hidden vehicle at each point [m/s]
     delta: torch.Tensor  # [G, 1, 1] float lane change of each group
 
     @staticmethod
-    def build(road: RoadMap, spacing: float) -> Geometry:
+    def build(road: RoadMap, spacing: float, speed_at) -> Geometry:
         """Lane nodes in the observation's order; phantom points every `spacing` [m] from each
-        road's junction entry back to its start."""
+        road's junction entry back to its start, with the speed `speed_at(road [M, P] long,
+        s [M, P]) -> [M, P]` of a hidden vehicle there [m/s]."""
         dev = road.origin.device
         roads, lanes = [], []
         first = []
@@ -90,6 +104,7 @@ class Geometry:
             lane_index=lane_index,
             points=pts,
             point_ok=s >= 0.0,
+            point_speed=speed_at(lane_road.unsqueeze(1).expand_as(s), s),
             delta=delta,
         )
 
@@ -105,12 +120,14 @@ class Setting:
     substeps: int
     sensor_range: float
     comm_range: float
+    vehicle_occlusion: bool  # the sensors' occlusion model, see `safecav.sim.sensing`
+    occluder_radius_factor: float
     comm: bool
     far_lane: bool
     phantoms: bool
-    phantom_speed: float
+    range_phantoms: bool
     trust_red_stop: bool
-    shared_accel: bool
+    cav_protocol: str
     fresh_rows: bool
     lookahead_time: float  # the path tracker's look-ahead time [s]
     lookahead_min: float  # and its shortest look-ahead distance [m]
@@ -138,7 +155,7 @@ def veh(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
 def worst_accels(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
     """Acceleration of each known vehicle as a front and as a rear vehicle, [B, A, N] each."""
     v = veh(obs, "speed")
-    known_a = (veh(obs, "accel_known") > 0.5) & st.shared_accel
+    known_a = (veh(obs, "accel_known") > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel")
     a_front = torch.where(known_a, shared, full_brake(st.vehicle, v))
     a_rear = torch.where(known_a, shared, full_throttle(st.vehicle, v))
@@ -148,3 +165,11 @@ def worst_accels(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
 def flag(value: bool, like: torch.Tensor) -> torch.Tensor:
     """A constant bool broadcast to `like`'s shape without allocating it."""
     return torch.tensor(value, device=like.device).expand(like.shape)
+
+
+def linked(obs, st: Setting) -> torch.Tensor:
+    """Connected vehicles that know the ego exactly through their own V2V link, [B, A, N] bool
+    (a relayed detection may reach the ego from further away than the link goes back)."""
+    rel2 = veh(obs, "x").sub(ego(obs, "x").unsqueeze(-1)).square()
+    rel2 = rel2 + veh(obs, "y").sub(ego(obs, "y").unsqueeze(-1)).square()
+    return obs["known"] & (veh(obs, "accel_known") > 0.5) & (rel2 <= st.comm_range**2)

@@ -1,14 +1,13 @@
 """What the shield does when no action is safe, and how it checks what was executed.
 
 - `least_violating`: Algorithm 2's emergency stop brakes fully whatever follows. Here the agent
-  keeps its lane with the acceleration, anywhere between full brake and full throttle, that
-  violates the keep-lane barrier rows least: min_u sum_j w_j max(0, g_j u - h_j), front rows
-  weighted `FRONT_WEIGHT` times over rear rows (a car behind can still brake; one in front
-  cannot be undone). Full braking is one of the candidates and wins whenever it is least
-  violating. The objective is convex and piecewise linear in the scalar u, so its minimum lies
-  at a bound or a breakpoint h_j / g_j: evaluating every candidate is exact, and cheap because
-  it runs only for the agents in an emergency. (A QP with slack variables through a general
-  solver would do the same one agent at a time.)
+  keeps its lane with the acceleration between full brake and none (it slows down or holds its
+  speed, never speeds up into what it cannot keep) that violates the keep-lane barrier rows
+  least, lexicographically: no front row (real or assumed vehicle) may be violated more than at
+  full brake (a car in front cannot be undone), then the rear rows least (a car behind can
+  still brake), then the firmest braking. Front violations only grow with u and rear ones only
+  shrink, so the answer is closed-form: the largest u no front row objects to, lowered to the
+  smallest u the rear rows are content with. Full braking wins whenever a front row is broken.
 - `safe_set_exits`: whether the state after a step breaks a barrier row the agent had to keep,
   from the ego's actual motion (travel along its route and speed from the simulator) and the
   other vehicles at the worst case the rows assumed; with executed = verified this happens only
@@ -28,9 +27,6 @@ from safecav.safety.barriers import (
     block_slopes,
     required,
 )
-
-FRONT_WEIGHT = 10.0
-"""Weight of a front row's violation against a rear row's in the fallback [-]."""
 
 EXIT_TOL = 1e-3
 """A row counts as broken when h(x_{t+1}) falls short of its requirement by more than this [m]
@@ -61,17 +57,19 @@ def least_violating(
     gap_rear: torch.Tensor,  # [E, J]
     v: torch.Tensor,  # [E] ego speed [m/s]
     lb: torch.Tensor,  # [E] full-brake acceleration (>= -v/dt) [m/s^2]
-    ub: torch.Tensor,  # [E] full-throttle acceleration [m/s^2]
+    ub: torch.Tensor,  # [E] highest acceleration allowed [m/s^2]
     p: BarrierParams,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The least-violating acceleration [E] and its weighted violation [E] [m].
+    """The least-violating acceleration [E] and its violation of the rows [E] [m].
 
-    Rows are linearised over the band [lb, ub] as the QP's rows are (chord / tangent of
-    (v + u dt)^2, never optimistic). Among equally violating controls the firmest braking wins.
+    Lexicographic: no front row is violated more than at full brake, then the rear rows are
+    violated least, then the firmest braking. Rows are linearised over [lb, ub] as the QP's
+    rows are (chord / tangent of (v + u dt)^2, never optimistic).
     """
     slope, t0, delta = band_terms(v, lb, ub, p.dt)
     g_f, g_r, g_gf, g_gr = block_slopes(slope, p)
     cq = p.c2 / (2.0 * p.a_max)
+    # Rows g u <= h; front rows have g > 0 (they bound u from above), rear rows g < 0.
     g = torch.cat(
         [
             g_f.unsqueeze(-1).expand_as(c_front),
@@ -90,26 +88,20 @@ def least_violating(
         ],
         -1,
     )
-    w = torch.cat(
-        [
-            torch.full_like(c_front, FRONT_WEIGHT),
-            torch.ones_like(c_rear),
-            torch.full_like(gap_front, FRONT_WEIGHT),
-            torch.ones_like(gap_rear),
-        ],
-        -1,
-    )
-    # Rows switched off carry a penalty of BIG in h: they can never bind.
-    on = h < 0.5 * BIG
-    breaks = torch.where(on, h / g, lb.unsqueeze(-1))
-    cand = torch.cat([lb.unsqueeze(-1), ub.unsqueeze(-1), breaks], -1)
-    cand = torch.minimum(torch.maximum(cand, lb.unsqueeze(-1)), ub.unsqueeze(-1))  # [E, C]
-    excess = (g.unsqueeze(1) * cand.unsqueeze(-1) - h.unsqueeze(1)).clamp(min=0.0)  # [E, C, 4J]
-    total = (excess * (w * on).unsqueeze(1)).sum(-1)  # [E, C]
-    best = total.amin(-1, keepdim=True)
-    # Firmest braking among the minimisers (within rounding).
-    pick = torch.where(total <= best + 1e-9, cand, torch.inf).amin(-1)
-    return pick, best.squeeze(-1)
+    # Rows switched off carry a penalty of BIG in h: they never bind.
+    valid = h < 0.5 * BIG
+    front, rear = valid & (g > 0), valid & (g < 0)
+    safe_g = torch.where(valid & (g != 0), g, torch.ones_like(g))
+    brk = h / safe_g  # a front row holds up to brk, a rear row from brk on
+    lo = lb.unsqueeze(-1)
+    # A front row already broken at full brake breaks more with any other control.
+    cap = torch.where(g * lo > h, lo, brk)
+    top = torch.where(front, cap, torch.inf).amin(-1)
+    top = torch.minimum(torch.maximum(top, lb), ub)
+    need = torch.where(rear, brk, -torch.inf).amax(-1)
+    pick = torch.minimum(top, torch.maximum(need, lb))
+    excess = (g * pick.unsqueeze(-1) - h).clamp(min=0.0)
+    return pick, torch.where(valid, excess, 0.0).sum(-1)
 
 
 def safe_set_exits(

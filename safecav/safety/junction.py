@@ -8,8 +8,9 @@
   dead zones where neither barrier holds. A vehicle's row applies in the block of its role.
 - phantoms, M rows per block: for every crossing approach lane, a vehicle at the nearest point
   of the lane the ego cannot see (sensor range, buildings; with communication also the roadside
-  radar), moving at `phantom_speed`. Against a hidden vehicle the ego must either be able to
-  stop before the crossing (front role: a standing obstacle at the conflict point) or be so far
+  radar; other vehicles hide what lies behind them), moving at the fastest speed a vehicle can
+  have there (`phantom_speed`). Against a hidden vehicle the ego must either be able to stop
+  before the crossing (front role: a standing obstacle at the conflict point) or be so far
   ahead of the phantom that it could brake behind the ego (rear role). A phantom is placed
   afresh at the edge of what is seen every step, so its rear row asks only h(x_{t+1}) >= 0
   (gamma dt = 1).
@@ -20,7 +21,16 @@ from __future__ import annotations
 import torch
 
 from safecav.safety.barriers import BIG, BarrierParams, Rows, barrier
-from safecav.safety.context import Setting, as_index, cross2, ego, predict, veh, worst_accels
+from safecav.safety.context import (
+    Setting,
+    as_index,
+    cross2,
+    ego,
+    linked,
+    predict,
+    veh,
+    worst_accels,
+)
 from safecav.sim.observation import MAP
 from safecav.sim.sensing import _segment_hits_boxes
 from safecav.sim.vehicle import powertrain_accel
@@ -94,16 +104,27 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     front = Rows(pen=pen, front=ones, gap=gap, v_next=exp(vn_f), travel=exp(tr_f), **common)
     rear = Rows(pen=pen, front=~ones, gap=-gap, v_next=exp(vn_r), travel=exp(tr_r), **common)
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
-    return _split_roles(front, rear, v, p)
+    front, rear = _split_roles(front, rear, v, p)
+    if st.cav_protocol == "responsibility":
+        # Both sides pick their roles by the same barriers of the same shared states, so a
+        # linked vehicle that yields to the ego checks it as its front vehicle; the ego drops
+        # its row while keeping its lane (a lane change moves the conflict point further than
+        # the other's rows allow for).
+        keep = (st.geometry.delta == 0).unsqueeze(-1)  # [G, 1, 1, 1]
+        rear.pen = rear.pen + BIG * (exp(linked(obs, st)) & keep)
+    return front, rear
 
 
 def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     """Which phantom sample points the ego can see, [B, A, M, P] bool (only `lanes` [B, A, M]).
 
-    Own sensors: in range and no building on the sight line; with communication also the
-    radar's disc when the ego is within radio range of it. Relayed detections and occlusion by
-    other vehicles are left out: fewer covered points put the phantoms nearer, which is safe.
-    The sight-line test runs only where it decides the answer (in range, outside the radar).
+    Own sensors: in range, and neither a building nor a known vehicle on the sight line (the
+    sensors' own occlusion model: a vehicle hides what lies behind it within
+    `occluder_radius_factor` of its width of its centre); with communication also the radar's
+    disc when the ego is within radio range of it. Relayed detections are left out: fewer
+    covered points put the phantoms nearer, which is safe. Occluders are widened for the
+    unknown vehicles they may hide (below). The sight-line tests run only where they decide
+    the answer (in range, outside the radar).
     """
     road, geo = st.road, st.geometry
     pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
@@ -116,10 +137,33 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
         served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
         radar_seen = in_disc & served.unsqueeze(-1).unsqueeze(-1)
-    if road.buildings is not None and road.buildings.numel() > 0:
-        ib, ia, im, ip = (seen & ~radar_seen).nonzero(as_tuple=True)
-        blocked = _segment_hits_boxes(pos_e[ib, ia], pts[im, ip], road.buildings.to(pos_e.dtype))
-        seen = seen.index_put((ib, ia, im, ip), ~blocked)
+    has_buildings = road.buildings is not None and road.buildings.numel() > 0
+    if not (has_buildings or st.vehicle_occlusion):
+        return seen | radar_seen
+    ib, ia, im, ip = (seen & ~radar_seen).nonzero(as_tuple=True)
+    p0, p1 = pos_e[ib, ia], pts[im, ip]  # [Q, 2]
+    blocked = torch.zeros(ib.shape, dtype=torch.bool, device=pos_e.device)
+    # An unknown vehicle can hide a point too. It is unknown because a building or another
+    # vehicle hides it, and a sight line that passes within its radius of it passes within
+    # that radius of what hides it (the lines from the ego only converge towards it): widen
+    # every occluder by the largest vehicle's radius.
+    margin = st.occluder_radius_factor * st.vehicle.width if st.vehicle_occlusion else 0.0
+    if has_buildings:
+        grow = torch.tensor([-margin, -margin, margin, margin], dtype=pos_e.dtype)
+        blocked = _segment_hits_boxes(p0, p1, road.buildings.to(pos_e.dtype) + grow)
+    if st.vehicle_occlusion:
+        # Occluder k hides the point when its projection on the sight line falls strictly
+        # between ego and point and it passes within its radius of the line (as in sensing).
+        occ = torch.stack([veh(obs, "x"), veh(obs, "y")], -1)[ib, ia] - p0.unsqueeze(1)
+        line = (p1 - p0).unsqueeze(1)  # [Q, 1, 2]
+        len2 = (line * line).sum(-1)
+        dot = (occ * line).sum(-1)  # [Q, N]
+        cross = cross2(occ, line)
+        radius = st.occluder_radius_factor * veh(obs, "width")[ib, ia] + margin
+        hides = obs["known"][ib, ia] & (dot > 0) & (dot < len2)
+        hides = hides & (cross * cross < radius * radius * len2)
+        blocked = blocked | hides.any(-1)
+    seen = seen.index_put((ib, ia, im, ip), ~blocked)
     return seen | radar_seen
 
 
@@ -134,7 +178,9 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     hidden = ~_coverage(obs, st, crossing) & geo.point_ok  # [B, A, M, P]
     has = hidden.any(-1) & crossing
     first = hidden.to(torch.uint8).argmax(-1)  # nearest hidden point towards the junction
-    pos_ph = geo.points.to(dir_e.dtype)[torch.arange(geo.points.shape[0]), first]  # [B, A, M, 2]
+    lane_ids = torch.arange(geo.points.shape[0], device=first.device)
+    pos_ph = geo.points.to(dir_e.dtype)[lane_ids, first]  # [B, A, M, 2]
+    speed_ph = geo.point_speed.to(dir_e.dtype)[lane_ids, first]  # [B, A, M]
     pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1).unsqueeze(2)
     dist_e, dist_o = _conflict(pos_ph - pos_e, dir_e, dir_m, crossing)
     m_e = _ego_lateral_margin(obs, st)  # [G, B, A, 1]
@@ -159,7 +205,7 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         gdt=zero + st.gamma_dt,
         phantom=zero + 1.0,
     )
-    v_ph = zero + st.phantom_speed
+    v_ph = zero + exp(speed_ph)
     a_ph = powertrain_accel(vp, v_ph, torch.ones_like(v_ph), torch.zeros_like(v_ph))
     travel, v_next = predict(v_ph, a_ph, p.dt, st.substeps)
     ahead = Rows(

@@ -20,9 +20,13 @@ over a leading dimension is cheap on a CPU. J = N, plus N + M at a junction (`ju
 
 Accelerations are worst cases: a front vehicle brakes fully, a rear vehicle accelerates fully,
 both through the powertrain at its speed (at speed, full brake decelerates a little more than
-`max_decel` because of drag). A connected vehicle's acceleration shared in the last step is used
-instead with `shared_accel` (the paper; every CAV decides at the same moment, so it may be
-stale). Unconnected crossing vehicles that stand before their stop line at a red signal are
+`max_decel` because of drag). Connected vehicles decide at the same moment as the ego, so what
+they shared in the last step says nothing certain about this one (`cav_protocol`): by default
+a connected vehicle in front may make its emergency stop, and one behind in the ego's lanes
+keeps the pair's barrier itself (its own shield checks the ego as its front vehicle, at full
+brake, in every action), so the ego drops that rear row; a lane change that brings a connected
+vehicle in keeps its row at full throttle, because that vehicle does not know of the change
+yet. Unconnected crossing vehicles that stand before their stop line at a red signal are
 trusted to stay with `trust_red_stop`.
 """
 
@@ -40,12 +44,13 @@ from safecav.safety.context import (
     flag,
     full_brake,
     full_throttle,
+    linked,
     predict,
     veh,
 )
 from safecav.safety.junction import crossing_rows, phantom_rows
 
-__all__ = ["GROUP_DELTAS", "Geometry", "Setting", "all_rows", "same_road_rows"]
+__all__ = ["GROUP_DELTAS", "Geometry", "Setting", "all_rows", "follower_keeps", "same_road_rows"]
 
 
 def _lane_span(
@@ -123,9 +128,13 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     # A lane change brings in every vehicle it checks except those already in the ego's lanes.
     mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds.dtype)
     fresh = (delta != 0).to(ds.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
+    if st.cav_protocol == "responsibility":
+        # Strictly behind: at ds = 0 both would see the other in the rear block.
+        keeps = follower_keeps(obs, st) & (ds < 0)
+        pen_r = pen_r + BIG * (keeps.unsqueeze(0) & (mine > 0.5))
     v_o = veh(obs, "speed").unsqueeze(0)
     half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
-    known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & st.shared_accel
+    known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel").unsqueeze(0)
     gap = ds.unsqueeze(0)
 
@@ -145,7 +154,124 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
             fresh=fresh,
         )
 
-    return block(pen_f, True), block(pen_r, False)
+    front, rear = block(pen_f, True), block(pen_r, False)
+    if st.range_phantoms:
+        extra = range_phantom_rows(obs, st, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds)
+        front = _cat([front, extra])
+        off = extra.map(lambda x: x)
+        off.pen = off.pen + BIG
+        off.front = ~off.front
+        rear = _cat([rear, off])
+    return front, rear
+
+
+def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
+    """How far ahead along each lane of its road the ego knows the road, [B, A, L] [m] (an s).
+
+    Sensors: the ego's own, and with communication those of the linked CAVs on its road (their
+    detections reach the ego). Each covers the lane where its range disc crosses the lane's
+    centre line; the edge is the end of the chain of covered stretches that starts at the ego.
+    Chained without a loop: stretches sorted by their start, a running maximum of their ends,
+    and the first break at or after the ego's own stretch.
+    """
+    w, r = st.road.lane_width, st.sensor_range
+    s_e, d_e = ego(obs, "s"), ego(obs, "d")
+    # Sensors [B, A, C]: the ego first, then every vehicle (linked CAVs on its road only).
+    sens = linked(obs, st) & (veh(obs, "road") == ego(obs, "road").unsqueeze(-1))
+    s_c = torch.cat([s_e.unsqueeze(-1), veh(obs, "s")], -1)
+    d_c = torch.cat([d_e.unsqueeze(-1), veh(obs, "d")], -1)
+    use = torch.cat([torch.ones_like(sens[..., :1]), sens], -1)
+    off = lanes.to(d_c.dtype) * w  # [L]
+    lat2 = (off.view(1, 1, -1, 1) - d_c.unsqueeze(2)).square()  # [B, A, L, C]
+    half = (r * r - lat2).clamp(min=0.0).sqrt()
+    on = use.unsqueeze(2) & (lat2 < r * r)
+    start = torch.where(on, s_c.unsqueeze(2) - half, torch.inf)
+    end = torch.where(on, s_c.unsqueeze(2) + half, -torch.inf)
+    start, order = start.sort(-1)
+    end = end.gather(-1, order).cummax(-1).values
+    nxt = torch.cat([start[..., 1:], torch.full_like(start[..., :1], torch.inf)], -1)
+    brk = nxt > end  # the covered chain ends after stretch i
+    mine = order == 0  # the ego's own stretch
+    after = mine.to(torch.int8).cummax(-1).values.bool()
+    first = (brk & after).to(torch.int8).argmax(-1, keepdim=True)
+    edge = end.gather(-1, first).squeeze(-1)
+    # Where the ego's own disc misses the lane (a lane further than the sensor range away),
+    # the lane is unknown right in front of it.
+    return torch.where(on[..., 0], edge, s_e.unsqueeze(-1))
+
+
+def range_phantom_rows(obs, st: Setting, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds) -> Rows:
+    """A standing vehicle just beyond the edge of what the ego knows of each lane of its road
+    (`coverage_edge`), [G, B, A, L] front rows, checked by the groups whose lanes include it;
+    none where a known vehicle ahead in that lane stands between (its own row covers what lies
+    behind it: the barrier lets it brake no harder than the ego can). A lane change brings the
+    phantoms of lanes outside the ego's in as fresh rows. A phantom is placed afresh at the
+    edge every step and the edge only moves on, so its row asks h(x_{t+1}) >= 0 (gamma dt = 1):
+    the ego can always still stop before it."""
+    road, vp = st.road, st.vehicle
+    num = int(road.num_lanes.max())
+    lanes = torch.arange(num, device=ds.device)
+    edge = coverage_edge(obs, st, lanes)  # [B, A, L]
+    s_e = ego(obs, "s")
+    lane_f = lanes.to(ds.dtype).view(1, 1, 1, -1)  # [1, 1, 1, L]
+    # Known vehicles ahead on the road occupying each lane before the edge: [B, A, L].
+    occ = (lo_occ.squeeze(0).unsqueeze(-1) <= lane_f) & (
+        hi_occ.squeeze(0).unsqueeze(-1) >= lane_f
+    )  # [B, A, N, L]
+    before = same & (ds > 0)
+    covered = occ & before.unsqueeze(-1) & (veh(obs, "s").unsqueeze(-1) < edge.unsqueeze(2))
+    covered = covered.any(2)
+    road_e = as_index(ego(obs, "road"))
+    exists = lanes.view(1, 1, -1) < road.num_lanes[road_e].unsqueeze(-1)
+    inside = edge < road.length[road_e].unsqueeze(-1)
+    alive = (ego(obs, "alive") > 0.5).unsqueeze(-1)
+    valid = (exists & inside & ~covered & alive).unsqueeze(0)  # [1, B, A, L]
+    in_group = (lane_f >= g_lo) & (lane_f <= g_hi)  # [G, B, A, L]
+    pen = BIG * (~(valid & in_group)).to(ds.dtype)
+    mine = ((lane_f >= e_lo.unsqueeze(-1)) & (lane_f <= e_hi.unsqueeze(-1))).to(ds.dtype)
+    fresh = (st.geometry.delta != 0).to(ds.dtype).unsqueeze(-1) * (1.0 - mine)
+    zero = torch.zeros_like(pen)
+    gap = (edge - s_e.unsqueeze(-1)).unsqueeze(0) + 0.5 * vp.length + zero
+    return Rows(
+        pen=pen,
+        front=torch.ones_like(pen, dtype=torch.bool),
+        gap=gap,
+        half=zero + vp.length,
+        v_other=zero,
+        v_next=zero,
+        travel=zero,
+        gdt=zero + 1.0,
+        fresh=fresh * float(st.fresh_rows) + zero,
+        phantom=zero + 1.0,
+    )
+
+
+def follower_keeps(obs, st: Setting) -> torch.Tensor:
+    """Connected vehicles whose own shield checks the ego as a front vehicle on their road in
+    every action, [B, A, N] bool: linked, and the lanes the ego occupies as they see it (its
+    lane, its shared target lane, its lateral sweep) meet the lanes they occupy themselves (the
+    same formulas as `same_road_rows` with the roles swapped). Which of the two is behind is
+    left to the caller's rear block.
+    """
+    w, vp = st.road.lane_width, st.vehicle
+    psi_road = st.road.heading[as_index(ego(obs, "road"))]
+    # The other's own lanes: lane, target lane, and every lane its body comes within reach of.
+    lane_o, tgt_o = veh(obs, "lane"), veh(obs, "target_lane")
+    rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
+    d = veh(obs, "d")
+    lo, hi = _lane_span(d, d, rel, veh(obs, "length"), veh(obs, "width"), st.drift_offset, w)
+    own_lo = torch.minimum(torch.minimum(lane_o, tgt_o), lo)
+    own_hi = torch.maximum(torch.maximum(lane_o, tgt_o), hi)
+    # The ego as the other sees it: lane to target lane and the narrow lateral sweep.
+    lane_e, tgt_e, d_e = ego(obs, "lane"), ego(obs, "target_lane"), ego(obs, "d")
+    rel_e = torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road
+    step = st.drift_time * ego(obs, "speed") * rel_e.sin()
+    away = ((d_e - lane_e * w) * step >= 0).to(d_e.dtype)
+    lo_e, hi_e = _lane_span(d_e, d_e + away * step, rel_e, vp.length, vp.width, -st.drift_offset, w)
+    occ_lo = torch.minimum(torch.minimum(lane_e, tgt_e), lo_e).unsqueeze(-1)
+    occ_hi = torch.maximum(torch.maximum(lane_e, tgt_e), hi_e).unsqueeze(-1)
+    meet = (occ_lo <= own_hi) & (occ_hi >= own_lo)
+    return linked(obs, st) & meet
 
 
 def _cat(parts: list[Rows]) -> Rows:

@@ -23,7 +23,7 @@ from safecav.safety.barriers import (
     block_slopes,
     row_terms,
 )
-from safecav.safety.context import full_brake, full_throttle
+from safecav.safety.context import fastest_speed, full_brake
 from safecav.safety.fallback import least_violating, safe_set_exits
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
@@ -31,6 +31,9 @@ from safecav.sim.observation import EGO
 
 FALLBACKS = ("full-brake", "least-violating")
 """Values of ShieldConfig.fallback."""
+
+CAV_PROTOCOLS = ("responsibility", "worst-case", "last-shared")
+"""Values of ShieldConfig.cav_protocol."""
 
 
 @dataclass(frozen=True)
@@ -49,24 +52,33 @@ class ShieldConfig:
     """Lane changes also check the vehicles of the lane beyond the target (the paper)."""
     phantoms: bool = True
     """At a junction, assume a vehicle at the nearest unseen point of every crossing lane."""
-    phantom_speed: float = 15.0
-    """Speed of the assumed hidden vehicles, towards the junction [m/s]."""
+    range_phantoms: bool = True
+    """Assume a standing vehicle just beyond the edge of what the ego knows of each lane of its
+    road (its sensor range, chained with the linked CAVs' with communication)."""
+    phantom_speed: float | None = None
+    """Speed of the assumed hidden vehicles, towards the junction [m/s]; None: at each point
+    the fastest speed a vehicle of the scenario can have there (its fastest spawn, then full
+    throttle from the farthest spawn point; `context.fastest_speed`)."""
     phantom_spacing: float = 2.0
     """Spacing of the points where hidden vehicles are looked for along each lane [m]."""
     trust_red_stop: bool = True
     """Trust an unconnected crossing vehicle standing before its stop line at red to stay there.
-    The scenario's red-light runner contradicts it; switching it off costs the shielded random
-    policy about half its return at the intersection (docs/benchmarks.md)."""
-    shared_accel: bool = True
-    """Use a connected vehicle's shared acceleration of the previous step in its rows (the
-    paper). Every CAV decides at the same moment, so last step's acceleration says nothing
-    certain about this one; False assumes what it may still do (its emergency stop in front of
-    the ego, full throttle behind it), at a large cost in return at the intersection until the
-    CAVs share their decisions in a fixed order (docs/benchmarks.md)."""
-    fallback: str = "full-brake"
+    Not a worst case: kept because the shielded CAVs measure safe against a red-light runner
+    that starts from standstill (`hazard_start="standstill"`, tests/test_safety_red_runner.py,
+    docs/benchmarks.md), while switching it off costs about two thirds of the shielded random
+    policy's return at the intersection (every car waiting at red would hold the CAVs back)."""
+    cav_protocol: str = "responsibility"
+    """How a connected vehicle's rows treat what it decides at the same moment as the ego
+    (`CAV_PROTOCOLS`): "responsibility": a connected vehicle in front may make its emergency
+    stop (full brake); one behind keeps the pair's barrier itself (its shield checks the ego as
+    a front vehicle at full brake, for every action), so the ego drops that row unless its own
+    lane change brings the vehicle in; "worst-case": full brake in front, full throttle behind;
+    "last-shared": the acceleration it shared in the previous step (the paper)."""
+    fallback: str = "least-violating"
     """Control of an agent without a safe action: "full-brake" (the paper's emergency stop) or
-    "least-violating" (the acceleration, full brake to full throttle, that violates the
-    keep-lane rows least, front rows weighted over rear rows; `fallback.py`)."""
+    "least-violating" (the acceleration, full brake to none, that breaks no front row more
+    than full braking would and the rear rows least; `fallback.py`), except near crossing
+    traffic, where it brakes fully."""
     fresh_rows: bool = True
     """Vehicles a lane change newly brings in must be safe after the step (h(x_{t+1}) >= 0),
     not only approached at the CBF's rate."""
@@ -80,12 +92,20 @@ class ShieldConfig:
     """Tolerance of the QP's feasibility test [m/s^2]."""
 
     def validate(self) -> None:
+        if self.phantom_speed is not None:
+            require(
+                isinstance(self.phantom_speed, (int, float))
+                and not isinstance(self.phantom_speed, bool)
+                and self.phantom_speed >= 0,
+                "phantom_speed",
+                f"must be None (derived from the scenario) or a number >= 0, "
+                f"got {self.phantom_speed!r}",
+            )
         for name in (
             "c1",
             "c2",
             "buffer",
             "gamma",
-            "phantom_speed",
             "phantom_spacing",
             "stopped_speed",
             "drift_offset",
@@ -98,7 +118,7 @@ class ShieldConfig:
                 name,
                 f"must be a number, got {value!r}",
             )
-        for name in ("c1", "c2", "buffer", "phantom_speed", "stopped_speed", "drift_time", "tol"):
+        for name in ("c1", "c2", "buffer", "stopped_speed", "drift_time", "tol"):
             require(getattr(self, name) >= 0, name, "must be non-negative")
         for name in ("gamma", "phantom_spacing", "drift_offset"):
             require(getattr(self, name) > 0, name, "must be positive")
@@ -107,7 +127,12 @@ class ShieldConfig:
             "fallback",
             f"must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}",
         )
-        for name in ("far_lane", "phantoms", "trust_red_stop", "shared_accel", "fresh_rows"):
+        require(
+            self.cav_protocol in CAV_PROTOCOLS,
+            "cav_protocol",
+            f"must be one of {', '.join(CAV_PROTOCOLS)}, got {self.cav_protocol!r}",
+        )
+        for name in ("far_lane", "phantoms", "range_phantoms", "trust_red_stop", "fresh_rows"):
             require(isinstance(getattr(self, name), bool), name, "must be True or False")
 
 
@@ -117,7 +142,9 @@ def shield_preset(name: str) -> ShieldConfig:
     "safecav": this project's shield (worst cases for what is unseen or not yet decided).
     "paper": the paper's shield only: its barriers and QP over detected and shared vehicles, none
     of this project's extra assumptions (no phantom vehicles, no lateral drift sweep, no fresh
-    lane-change rows; shared accelerations are trusted, so are cars waiting at red).
+    lane-change rows, no vehicles assumed beyond sensor range; the accelerations connected
+    vehicles shared in the previous step are trusted, so are cars waiting at red; no safe
+    action: the emergency stop).
     """
     if name not in SHIELD_PRESETS:
         raise ConfigError(f"shield_preset must be one of {', '.join(SHIELD_PRESETS)}, got {name!r}")
@@ -127,7 +154,13 @@ def shield_preset(name: str) -> ShieldConfig:
 SHIELD_PRESETS: dict[str, ShieldConfig] = {
     "safecav": ShieldConfig(),
     "paper": ShieldConfig(
-        phantoms=False, drift_time=0.0, shared_accel=True, fresh_rows=False, trust_red_stop=True
+        phantoms=False,
+        range_phantoms=False,
+        drift_time=0.0,
+        cav_protocol="last-shared",
+        fallback="full-brake",
+        fresh_rows=False,
+        trust_red_stop=True,
     ),
 }
 """Named shield configurations, see `shield_preset`."""
@@ -150,7 +183,7 @@ class ShieldResult:
     emergency_feasible: torch.Tensor  # [B, A] bool, even full braking meets every row
     fallback_u: torch.Tensor  # [B, A] least-violating acceleration of an emergency [m/s^2]
     # (nan where the agent has a safe action)
-    fallback_violation: torch.Tensor  # [B, A] its weighted violation of the rows [m] (0: none)
+    fallback_violation: torch.Tensor  # [B, A] its violation of the rows, summed [m] (0: none)
     rows: tuple[Rows, Rows]  # the front and rear rows (for `Shield.exits`)
     speed: torch.Tensor  # [B, A] ego speed the rows were built at [m/s]
 
@@ -183,7 +216,17 @@ class Shield:
         # Lane-change group of every action and of the emergency stop (index K): 0 keep lane,
         # 1 left, 2 right; an action's rows are its group's.
         self._group = torch.remainder(env.actions.lane_delta, 3)
-        self._geometry = Geometry.build(env.road, config.phantom_spacing)
+        if config.phantom_speed is None:
+            spawn_speed, spawn_s = env.scenario.spawn_bounds()
+
+            def speed_at(road: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                return fastest_speed(vp, spawn_speed[road], spawn_s[road], s)
+        else:
+
+            def speed_at(road: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                return torch.full_like(s, float(config.phantom_speed))
+
+        self._geometry = Geometry.build(env.road, config.phantom_spacing, speed_at)
         self._bands = BandTable.build(env.actions, vp)
 
     def _setting(self) -> Setting:
@@ -196,12 +239,14 @@ class Shield:
             substeps=env.config.substeps,
             sensor_range=env.config.sensor_range,
             comm_range=env.config.comm_range,
+            vehicle_occlusion=env.config.sensing.vehicle_occlusion,
+            occluder_radius_factor=env.config.sensing.occluder_radius_factor,
             comm=bool(env.comm),
             far_lane=c.far_lane,
             phantoms=c.phantoms,
-            phantom_speed=c.phantom_speed,
+            range_phantoms=c.range_phantoms,
             trust_red_stop=c.trust_red_stop,
-            shared_accel=c.shared_accel,
+            cav_protocol=c.cav_protocol,
             fresh_rows=c.fresh_rows,
             lookahead_time=env.config.control.lookahead_time,
             lookahead_min=env.config.control.lookahead_min,
@@ -280,6 +325,11 @@ class Shield:
         """What each of the 4J exported rows (and `binding` index) stands for."""
         road = self.env.road
         block = [f"vehicle {i}" for i in range(self.env.num_vehicles)]
+        if self.config.range_phantoms:
+            block += [
+                f"unseen vehicle beyond sensing on lane {lane}"
+                for lane in range(int(road.num_lanes.max()))
+            ]
         if road.has_junction:
             block += [f"crossing vehicle {i}" for i in range(self.env.num_vehicles)]
             if self.config.phantoms:
@@ -356,9 +406,27 @@ class Shield:
         vp, dt = self.env.config.vehicle, self.params.dt
         ve = v[idx]
         lb = torch.maximum(full_brake(vp, ve), -ve / dt)
-        ub = torch.maximum(full_throttle(vp, ve), lb)
+        # The fallback slows down or holds its speed, never accelerates: measured at the
+        # intersection, accelerating to stay ahead of a crossing car's worst case drove cars
+        # into the junction in front of the red-light runner (docs/benchmarks.md).
+        ub = torch.maximum(torch.zeros_like(ve), lb)
         if self.config.fallback == "full-brake":
             ub = lb
+        else:
+            # Near crossing traffic (a real or an assumed crossing vehicle has a row), stopping
+            # short of the conflict zone is the one recoverable option: braking less to spare
+            # a car behind drove cars into the red-light runner's path (docs/benchmarks.md).
+            first = self.env.num_vehicles
+            if self.config.range_phantoms:
+                first += int(self.env.road.num_lanes.max())
+            crossing = None
+            for block in ("front", "rear"):
+                valid = data[block].valid[..., first:]
+                if valid.shape[-1]:
+                    near = valid.expand(3, *valid.shape[1:])[0].any(-1)[idx]
+                    crossing = near if crossing is None else crossing | near
+            if crossing is not None:
+                ub = torch.where(crossing, lb, ub)
         tf, tr = data["terms_front"], data["terms_rear"]
         u_e, viol_e = least_violating(
             tf.c[0][idx], tr.c[0][idx], tf.h_gap[0][idx], tr.h_gap[0][idx], ve, lb, ub, self.params

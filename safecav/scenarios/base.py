@@ -56,6 +56,11 @@ class Scenario(Protocol):
         """Progress s on the CAVs' road that counts as having passed the scene [m]."""
         ...
 
+    def spawn_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per road [R]: the fastest speed any vehicle spawns with [m/s] and the smallest
+        progress s any vehicle spawns at [m] (centres; +inf where nobody spawns)."""
+        ...
+
 
 @dataclass
 class SpawnKeys:

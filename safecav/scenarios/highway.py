@@ -114,6 +114,14 @@ class Highway:
     def pass_line(self) -> float:
         return self.config.pass_s
 
+    def spawn_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.config
+        back = c.front_s[0] - c.rows * c.row_spacing - c.spawn_jitter
+        return (
+            torch.tensor([c.platoon_speed[1] + c.speed_jitter]),
+            torch.tensor([back]),
+        )
+
     def spawn(self, keys: SpawnKeys) -> Spawn:
         c = self.config
         dev = keys.lane_index.device

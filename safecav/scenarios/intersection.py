@@ -27,6 +27,12 @@ _S_PERTURB = 60
 
 ROAD_NORTH, ROAD_EAST, ROAD_WEST, ROAD_SOUTH = 0, 1, 2, 3
 
+HAZARD_STARTS = ("moving", "standstill")
+"""Values of IntersectionConfig.hazard_start."""
+
+WAITING_SPEED_MAX = 6.0
+"""Highest initial speed of the UCV that waits at the red light [m/s]."""
+
 
 @dataclass(frozen=True)
 class IntersectionConfig:
@@ -62,6 +68,10 @@ class IntersectionConfig:
     """Step-wise throttle perturbation of the HAZV, in +-[-]."""
     hazard_speed: tuple[float, float] = (8.0, 12.0)
     """Initial speed of the HAZV [m/s]."""
+    hazard_start: str = "moving"
+    """How the red-light runner starts: "moving" (approaching at `hazard_speed`, never stopping)
+    or "standstill" (waiting at its stop line at red like any car, then starting at its
+    throttle at a time that puts its arrival close to its target CAV's)."""
     hazard_arrival_offset: tuple[float, float] = (-1.0, 1.0)
     """HAZV arrival time at the junction relative to its target CAV's [s]."""
     hazard_distance: tuple[float, float] = (15.0, 50.0)
@@ -96,6 +106,11 @@ class IntersectionConfig:
             lo, hi = getattr(self, name)
             require(lo <= hi, name, "low must not exceed high")
         require(self.cav_row_spacing > 7.0, "cav_row_spacing", "more than 7 m")
+        require(
+            self.hazard_start in HAZARD_STARTS,
+            "hazard_start",
+            f"must be one of {', '.join(HAZARD_STARTS)}, got {self.hazard_start!r}",
+        )
         require(
             self.hazard_distance[1] <= self.approach_length,
             "hazard_distance",
@@ -163,6 +178,17 @@ class Intersection:
         c = self.config
         return c.approach_length + 2 * c.half_size + c.exit_margin
 
+    def spawn_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        c, half, entry = self.config, self.vehicle.length / 2, self.config.approach_length
+        cav_far = c.cav_first_distance[1] + (c.cav_rows - 1) * c.cav_row_spacing
+        cross_far = max(c.hazard_distance[1], 1.0 + c.waiting_distance[1])
+        cross_speed = max(c.hazard_speed[1], WAITING_SPEED_MAX)
+        far = torch.tensor([cav_far, cross_far, cross_far, c.oncoming_distance[1]])
+        speed = torch.tensor(
+            [c.cav_speed[1] + c.cav_speed_jitter, cross_speed, cross_speed, c.cav_speed[1]]
+        )
+        return speed, entry - far - half
+
     def spawn(self, keys: SpawnKeys) -> Spawn:
         c = self.config
         vp = self.vehicle
@@ -202,6 +228,16 @@ class Intersection:
         road[:, h], lane[:, h], speed[:, h] = haz_road, haz_lane, v_h
         s[:, h] = entry - haz_dist - half_len
         behavior[:, h] = throttle_h if c.hazard else behavior[:, h]
+        onset = torch.zeros(e, device=dev)
+        if c.hazard_start == "standstill":
+            # Standing with its front at the stop line (1 m before the junction entry); it
+            # starts so as to reach the CAVs' near lane at `eta`, at its throttle's initial
+            # acceleration (a lower bound of the run's: it arrives no later than planned).
+            accel_0 = powertrain_accel(vp, torch.zeros_like(v_h), throttle_h, torch.zeros_like(v_h))
+            run = 1.0 + c.half_size - c.lane_width
+            onset = (eta - torch.sqrt(2.0 * run / accel_0.clamp(min=0.1))).clamp(min=0.0)
+            speed[:, h] = 0.0
+            s[:, h] = entry - 1.0 - half_len
         # UCV 0: oncoming southbound; UCV 1: waiting on the HAZV's road in the other lane.
         u0, u1 = a, a + 1
         road[:, u0] = ROAD_SOUTH
@@ -210,10 +246,9 @@ class Intersection:
         speed[:, u0] = keys.draw_range(*c.cav_speed, _S_SPEED, idx)[:, u0]
         road[:, u1], lane[:, u1] = haz_road, 1 - haz_lane
         s[:, u1] = entry - 1.0 - keys.draw_range(*c.waiting_distance, _S_U1S) - half_len
-        speed[:, u1] = keys.draw_range(0.0, 6.0, _S_U1, idx)[:, u1]
-        onset = (
-            torch.zeros(e, device=dev) if c.hazard else torch.full((e,), float("inf"), device=dev)
-        )
+        speed[:, u1] = keys.draw_range(0.0, WAITING_SPEED_MAX, _S_U1, idx)[:, u1]
+        if not c.hazard:
+            onset = torch.full((e,), float("inf"), device=dev)
         return Spawn(
             road=road,
             lane=lane,

@@ -1,0 +1,151 @@
+"""Forward invariance of the shield as a property, on real states of every scenario.
+
+For each agent and each action in its safe set: carry the action out in the simulator (the
+control the env really applies, mask or filter mode), with the other vehicles at the worst case
+the shield's rows assumed for them, and check h(t+1) >= (1 - gamma dt) h(t) for every row of
+the action (h(t+1) >= 0 for rows a lane change brings in). `Shield.exits` evaluates exactly
+that from the ego's real travel and speed, so the property is: no safe action exits.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import safecav
+from safecav.safety import shield as shield_module
+
+CASES = [(name, comm, "mask") for name in safecav.SCENARIO_NAMES for comm in (True, False)]
+CASES += [("intersection", True, "filter"), ("highway-hard", False, "filter")]
+
+
+def _snapshots(env, steps: int, every: int, seed: int):
+    """States visited by the shielded random policy (emergency stop where nothing is safe)."""
+    _, info = env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    snaps = []
+    for t in range(steps):
+        safe = info["safe_actions"]
+        score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
+        act = torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
+        if t % every == every - 1:
+            snaps.append(env.state.clone())
+        _, _, _, _, _, info = env.step(act)
+    return snaps
+
+
+def exits_of_safe_actions(env, snaps) -> tuple[int, int]:
+    """(safe agent-actions whose next state leaves the safe set, safe agent-actions checked)."""
+    bad = checked = 0
+    k_all = env.num_actions
+    for snap in snaps:
+        for k in range(k_all):
+            env.state = snap.clone()
+            env._decision = None  # recompute the shield's verdict for this state
+            safe = env._current_decision(env.state)["shield"].safe[..., k]
+            alive = env.state.alive[:, : env.num_agents]
+            act = torch.full_like(safe, k, dtype=torch.long)
+            _, _, _, _, _, info = env.step(act)
+            mine = safe & alive & ~info["substituted"]
+            checked += int(mine.sum())
+            bad += int((info["safe_set_exits"] & mine).sum())
+    return bad, checked
+
+
+@pytest.mark.parametrize("name, comm, mode", CASES)
+def test_no_action_in_the_safe_set_leaves_it(name, comm, mode):
+    env = safecav.make(
+        name, num_envs=32, seed=101, comm=comm, shield=mode, invalid_action="substitute"
+    )
+    snaps = _snapshots(env, steps=48, every=12, seed=5)
+    bad, checked = exits_of_safe_actions(env, snaps)
+    assert checked > 500, checked
+    assert bad == 0, (bad, checked)
+
+
+def test_a_broken_shield_fails_the_property(monkeypatch):
+    # Broken: mask mode accepts an action when some control in its band is safe, while the env
+    # carries out the nominal control (checked one control, applied another).
+    real_solve = shield_module.Shield.solve
+
+    def lax_solve(self, obs, available):
+        res = real_solve(self, obs, available)
+        res.safe = res.feasible & available.to(torch.bool)
+        res.emergency = res.emergency & ~res.safe.any(-1)
+        return res
+
+    monkeypatch.setattr(shield_module.Shield, "solve", lax_solve)
+    env = safecav.make(
+        "highway-hard", num_envs=32, seed=101, comm=True, shield="mask", invalid_action="substitute"
+    )
+    snaps = _snapshots(env, steps=48, every=12, seed=5)
+    bad, checked = exits_of_safe_actions(env, snaps)
+    assert bad > 0, checked
+
+
+def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
+    """(unknown vehicles on a crossing approach more than one phantom spacing nearer the
+    junction than their lane's phantom, unknown approaching vehicles seen), from the agents'
+    observations under the shielded random policy; the truth comes from the world state."""
+    from safecav.safety.junction import _coverage
+
+    shield = env.shield
+    geo = shield._geometry
+    spacing = shield.config.phantom_spacing
+    obs, info = env.reset()
+    gen = torch.Generator().manual_seed(9)
+    misses = total = 0
+    a = env.num_agents
+    for _ in range(steps):
+        st = shield._setting()
+        road_e = env.state.road[:, :a]
+        dir_e = env.road.direction[road_e].unsqueeze(2)
+        dir_m = env.road.direction[geo.lane_road]
+        crossing = (dir_e * dir_m).sum(-1).abs() < 0.5  # [B, A, M]
+        hidden = ~_coverage(obs, st, crossing) & geo.point_ok
+        first = hidden.to(torch.uint8).argmax(-1)  # [B, A, M]
+        phantom_s = env.road.junction_entry_s[geo.lane_road] - spacing * first  # [B, A, M]
+        has = hidden.any(-1) & crossing
+        # Every vehicle before its junction entry that the agent does not know.
+        s = env.state.s.unsqueeze(1)  # [B, 1, N]
+        lane_id = geo.first_node[env.state.road] + env.state.lane  # [B, N] lane node
+        before = (s < env.road.junction_entry_s[env.state.road].unsqueeze(1)) & env.state.alive[
+            :, None
+        ]
+        unknown = before & ~obs["known"]
+        unknown[:, :, :a] = False  # the agents themselves
+        ph = phantom_s.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))  # [B, A, N]
+        has_n = has.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))
+        on_crossing = crossing.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))
+        check = unknown & on_crossing
+        total += int(check.sum())
+        misses += int((check & (~has_n | (s > ph + spacing))).sum())
+        safe = info["safe_actions"]
+        score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
+        act = torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
+        obs, _, _, _, _, info = env.step(act)
+    return misses, total
+
+
+def test_no_hidden_vehicle_is_nearer_the_junction_than_its_phantom():
+    # Without communication (with it, the radar sees every approach near the junction).
+    env = safecav.make("intersection", num_envs=64, seed=303, comm=False, shield="mask")
+    misses, total = phantom_misses(env)
+    assert total > 200, total
+    assert misses == 0, (misses, total)
+
+
+def test_coverage_without_vehicle_occlusion_misses_hidden_vehicles(monkeypatch):
+    # Broken: the coverage takes every point in range and outside buildings as seen, although
+    # vehicles hide what lies behind them from the sensors.
+    env = safecav.make("intersection", num_envs=64, seed=303, comm=False, shield="mask")
+    real = env.shield._setting
+
+    def no_occlusion():
+        import dataclasses
+
+        return dataclasses.replace(real(), vehicle_occlusion=False)
+
+    monkeypatch.setattr(env.shield, "_setting", no_occlusion)
+    misses, total = phantom_misses(env)
+    assert misses > 0, total

@@ -1,0 +1,43 @@
+"""A red-light runner that starts from standstill: does trusting cars that wait at red hold?
+
+`ShieldConfig.trust_red_stop` (default True) trusts an unconnected crossing car that stands
+before its stop line at red to stay there. The `hazard_start="standstill"` variant of the
+intersection contradicts exactly that: its HAZV waits at the line like any car, then starts at
+a time that puts it into the junction close to a CAV. The default is kept only because the
+shielded CAVs measure safe against it (docs/benchmarks.md has the 200-episode figures); this
+test keeps that measured, and shows the variant is a real threat without the shield.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+import safecav
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.policies import keep_lane_policy, random_policy
+
+
+def _run(comm: bool, shield: str, episodes: int = 48):
+    env = safecav.make(
+        "intersection",
+        num_envs=episodes,
+        seed=211,
+        comm=comm,
+        shield=shield,
+        hazard_start="standstill",
+    )
+    policy = random_policy(env, 3) if shield != "off" else keep_lane_policy(env)
+    return run_episodes(env, policy, episodes, progress=False)
+
+
+@pytest.mark.parametrize("comm", [True, False])
+def test_shielded_cavs_survive_a_runner_starting_from_standstill(comm):
+    result = _run(comm, "mask")
+    s = result.summary()
+    assert s["collision_free_rate"] == 1.0, s
+    assert float(result.metrics["hazard_started"].float().mean()) == 1.0
+
+
+def test_the_standstill_runner_hits_unshielded_cavs():
+    s = _run(True, "off").summary()
+    assert s["collision_free_rate"] < 0.9, s
