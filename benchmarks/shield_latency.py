@@ -8,7 +8,11 @@
   (`solve_interval_qp`), and a random sample of them solved one by one with OSQP through
   qpsolvers (dense matrices, rows with h = +inf dropped, default settings), side by side.
 
-Goals (issue 3): whole shield under 5 ms per step; at least 100x faster per QP than OSQP.
+- Added cost per step: `env.step` with the mask shield minus the same step without it, on the
+  same world states and actions, 1 and 2 threads.
+
+Goals: whole shield under 5 ms per step and added cost per step under 5 ms (2 threads); at
+least 100x faster per QP than OSQP.
 Writes its section into docs/benchmarks.md.
 
     python benchmarks/shield_latency.py            # full run, writes docs/benchmarks.md
@@ -70,6 +74,40 @@ def time_calls(fn, snaps, repeats: int) -> tuple[float, float]:
     return 1e3 * statistics.median(per_state), 1e3 * min(per_state)
 
 
+def step_cost(batch: int, count: int, repeats: int, seed: int = 0) -> tuple[float, float]:
+    """Median over states of `env.step` with the mask shield and without it [ms], on the same
+    world states and actions (a shielded random policy's); the shield's verdict for the state
+    is computed before the clock starts, as a running env has it from the previous step."""
+    shielded = safecav.make(SCENARIO, num_envs=batch, seed=seed, shield="mask")
+    bare = safecav.make(SCENARIO, num_envs=batch, seed=seed, shield="off")
+    _, info = shielded.reset()
+    bare.reset()
+    gen = torch.Generator().manual_seed(seed)
+    snaps = []
+    for t in range(5 * count):
+        safe = info["safe_actions"]
+        score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
+        act = torch.where(safe.any(-1), score.argmax(-1), shielded.emergency_stop)
+        if t % 5 == 4:
+            snaps.append((shielded.state.clone(), act))
+        _, _, _, _, _, info = shielded.step(act)
+    medians = {}
+    for name, env in (("mask", shielded), ("off", bare)):
+        per_state = []
+        for state, act in snaps:
+            ts = []
+            for _ in range(repeats + 1):
+                env.state = state.clone()
+                env._decision = None
+                env._current_decision(env.state)
+                t0 = time.perf_counter()
+                env.step(act)
+                ts.append(time.perf_counter() - t0)
+            per_state.append(statistics.median(ts[1:]))
+        medians[name] = 1e3 * statistics.median(per_state)
+    return medians["mask"], medians["off"]
+
+
 def osqp_per_qp(qp: dict[str, torch.Tensor], sample: int, seed: int = 0) -> tuple[float, int]:
     """Seconds per QP for `sample` exported QPs solved one by one with OSQP; agreement count."""
     import qpsolvers
@@ -127,6 +165,13 @@ def main() -> None:
             compile_s = time.perf_counter() - t0
             med, best = time_calls(compiled, snaps, args.repeats)
             rows.append((f"torch.compile, 1 thread (compiling took {compile_s:.0f} s)", med, best))
+    step_rows = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        with torch.inference_mode():
+            step_rows.append(
+                (threads, *step_cost(args.batch, max(3, args.states // 4), args.repeats))
+            )
     torch.set_num_threads(1)
     qp = export_qps(shield, snaps[-1][0])
     g, h = qp["G"][..., 0], qp["h"]
@@ -142,6 +187,7 @@ def main() -> None:
     load1 = os.getloadavg()[0]
     shield_ms = min(r[1] for r in rows[:2])
     speedup = per_osqp / whole
+    added = step_rows[-1][1] - step_rows[-1][2]
     lines = [
         "## Shield latency",
         "",
@@ -160,6 +206,14 @@ def main() -> None:
     lines += [f"| {name} | {med:.2f} | {best:.2f} |" for name, med, best in rows]
     lines += [
         "",
+        f"Added cost per step: `env.step` of `{SCENARIO}` at B = {b} with the mask shield minus "
+        "the same step without it (same world states and actions; the shield's verdict for "
+        "the next state is part of the step):",
+        "",
+        "| threads | step with shield [ms] | step without [ms] | added [ms] |",
+        "| ---: | ---: | ---: | ---: |",
+        *(f"| {t} | {w:.1f} | {o:.1f} | {w - o:.1f} |" for t, w, o in step_rows),
+        "",
         "Per QP, the same step's exported QPs:",
         "",
         "| solver | time per QP [us] | x OSQP |",
@@ -172,7 +226,9 @@ def main() -> None:
         f"{per_osqp / whole:,.0f} |",
         "",
         f"Goals: whole shield under 5 ms per step: {shield_ms:.2f} ms, "
-        f"{'met' if shield_ms < 5.0 else 'not met'}; at least 100x faster per QP than OSQP: "
+        f"{'met' if shield_ms < 5.0 else 'not met'}; added cost per step under 5 ms (2 "
+        f"threads): {added:.1f} ms, {'met' if added < 5.0 else 'not met'}; at least 100x "
+        "faster per QP than OSQP: "
         f"{speedup:,.0f}x (whole shield), {'met' if speedup >= 100 else 'not met'}.",
         "",
         f"Load average before the run: {os.getloadavg()[0]:.2f} (above 0: other processes "

@@ -31,13 +31,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-envs", type=int, default=250)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--grid", action="store_true", help="scenarios x comm x preset, with exits")
-    ap.add_argument("--scenarios", nargs="+", default=list(safecav.SCENARIO_NAMES))
+    ap.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=list(safecav.SCENARIO_NAMES),
+        help="NAME or NAME:KEY=VALUE,... (scenario and shield overrides)",
+    )
     ap.add_argument("--presets", nargs="+", default=["safecav", "paper"])
     ap.add_argument("--policies", nargs="+", default=["random", "aggressive"])
     ap.add_argument("--jsonl", default=None, help="append finished grid cells here, reuse them")
+    ap.add_argument("--exits-breakdown", action="store_true", help="where exits come from")
+    ap.add_argument("--steps", type=int, default=300, help="steps of --exits-breakdown")
+    ap.add_argument("--no-comm", action="store_true", help="--exits-breakdown without comm")
     args = ap.parse_args(argv)
     if args.grid:
         return grid(args)
+    if args.exits_breakdown:
+        return exits_breakdown(args)
     lines = [
         f"Measured by `python benchmarks/shield_safety.py --episodes {args.episodes} --seed "
         f"{args.seed}`: random policy over the safe set (emergency stop where it is empty), "
@@ -69,7 +79,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _cell(name: str, comm: bool, preset: str, policy: str, args) -> dict:
+def _spec(spec: str) -> tuple[str, dict]:
+    """'intersection:hazard_start=standstill,trust_red_stop=false' -> name and overrides (JSON
+    values, else strings)."""
+    import json
+
+    name, _, rest = spec.partition(":")
+    overrides = {}
+    for item in filter(None, rest.split(",")):
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    return name, overrides
+
+
+def _cell(spec: str, comm: bool, preset: str, policy: str, args) -> dict:
+    name, overrides = _spec(spec)
     env = safecav.make(
         name,
         num_envs=min(args.num_envs, args.episodes),
@@ -77,10 +104,11 @@ def _cell(name: str, comm: bool, preset: str, policy: str, args) -> dict:
         comm=comm,
         shield="mask",
         shield_preset=preset,
+        **overrides,
     )
     make_policy = aggressive_policy if policy == "aggressive" else random_policy
     s = run_episodes(env, make_policy(env, args.seed), args.episodes, progress=False).summary()
-    return {"scenario": name, "comm": comm, "preset": preset, "policy": policy, **s}
+    return {"scenario": spec, "comm": comm, "preset": preset, "policy": policy, **s}
 
 
 def _row(r: dict) -> str:
@@ -121,7 +149,15 @@ def grid(args: argparse.Namespace) -> int:
     if args.no_write:
         return 0
     order = {n: i for i, n in enumerate(safecav.SCENARIO_NAMES)}
-    done.sort(key=lambda r: (order[r["scenario"]], not r["comm"], r["preset"], r["policy"]))
+    done.sort(
+        key=lambda r: (
+            order[_spec(r["scenario"])[0]],
+            r["scenario"],
+            not r["comm"],
+            r["preset"],
+            r["policy"],
+        )
+    )
     episodes = sorted({r["episodes"] for r in done})
     lines = [
         f"Measured by `python benchmarks/shield_safety.py --grid --episodes {args.episodes} "
@@ -138,6 +174,64 @@ def grid(args: argparse.Namespace) -> int:
         *(_row(r) for r in done),
     ]
     write_section("shield_grid", "\n".join(lines))
+    return 0
+
+
+def exits_breakdown(args: argparse.Namespace) -> int:
+    """Where safe-set exits come from: per block (vehicle in front / behind) and by the other
+    vehicle's role, for the shielded random policy (prints only)."""
+    import torch
+
+    from safecav.safety.barriers import barrier, required
+    from safecav.safety.fallback import EXIT_TOL, rows_of_group
+    from safecav.sim.state import ROLE_NAMES
+
+    name, overrides = _spec(args.scenarios[0])
+    env = safecav.make(
+        name,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        shield="mask",
+        comm=not args.no_comm,
+        **overrides,
+    )
+    shield, n, a, p = env.shield, env.num_vehicles, env.num_agents, env.shield.params
+    policy = random_policy(env, args.seed)
+    obs, info = env.reset()
+    counts: dict[str, int] = {}
+    steps = 0
+    for _ in range(args.steps):
+        res = info["shield"]
+        act = policy(obs, info)
+        old = env.state.clone()
+        obs, _, _, _, _, info = env.step(act)
+        new = env.state
+        alive = old.alive[:, :a]
+        steps += int(alive.sum())
+        travel = (new.s - old.s)[:, :a].unsqueeze(-1)
+        v_next = new.speed[:, :a].unsqueeze(-1)
+        roles = old.role.unsqueeze(1).expand(-1, a, -1)
+        for block, rows in zip(("front", "rear"), res.rows, strict=True):
+            r = rows_of_group(rows, shield._group[act])
+            gap_next = r.gap + torch.where(r.front, 1.0, -1.0) * (r.travel - travel)
+            h_now = barrier(r, res.speed.unsqueeze(-1), r.v_other, r.gap, p)
+            h_next = barrier(r, v_next, r.v_next, gap_next, p)
+            short = torch.maximum(
+                required(r, h_now) - h_next,
+                required(r, r.gap - r.half - p.buffer) - (gap_next - r.half - p.buffer),
+            )
+            broke = (short > EXIT_TOL) & r.valid & alive.unsqueeze(-1)
+            key = f"{block}: any row"
+            counts[key] = counts.get(key, 0) + int(broke.any(-1).sum())
+            for code, role in ROLE_NAMES.items():
+                hit = (broke[..., :n] & (roles == code)).any(-1)
+                key = f"{block}: a {role} on the ego's road"
+                counts[key] = counts.get(key, 0) + int(hit.sum())
+            key = f"{block}: other rows (crossing, assumed vehicles)"
+            counts[key] = counts.get(key, 0) + int(broke[..., n:].any(-1).sum())
+    print(f"{args.scenarios[0]}, comm {'off' if args.no_comm else 'on'}: {steps} agent-steps")
+    for key, value in counts.items():
+        print(f"  exits, {key}: {value} ({1000 * value / steps:.1f} per 1000)")
     return 0
 
 
