@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import torch
 
-from safecav.sim.rng import hash_keys, uniform
+from safecav.sim.rng import combine, hash_keys, hash_streams, mix_key, to_unit, uniform
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import WorldState
 
@@ -57,6 +58,12 @@ class Scenario(Protocol):
         ...
 
 
+def lane_hash(seed: int, lane_index: torch.Tensor) -> torch.Tensor:
+    """`hash_keys(seed, lane_index)` [E]: the part of every key prefix that never changes for
+    a lane (the env keeps it, so a step does not rehash it)."""
+    return hash_keys(seed, lane_index)
+
+
 @dataclass
 class SpawnKeys:
     """Integer keys that make every random draw of an episode reproducible."""
@@ -65,26 +72,81 @@ class SpawnKeys:
     lane_index: torch.Tensor  # [E] long, which batch lane
     episode: torch.Tensor  # [E] long, episode count of that lane
     step: torch.Tensor | None = None  # [E] long, decision step (for per-step draws)
+    lane_hash: torch.Tensor | None = None  # [E] `lane_hash(seed, lane_index)` when known
     _prefix: torch.Tensor | None = field(default=None, repr=False)
 
     def prefix(self) -> torch.Tensor:
         """Hash of (seed, lane, episode[, step]) [E], computed once and shared by all streams."""
         if self._prefix is None:
-            keys: list[torch.Tensor | int] = [self.seed, self.lane_index, self.episode]
+            h = self.lane_hash
+            if h is None:
+                h = lane_hash(self.seed, self.lane_index)
+            h = combine(h, mix_key(self.episode))
             if self.step is not None:
-                keys.append(self.step)
-            self._prefix = hash_keys(*keys)
+                h = combine(h, mix_key(self.step))
+            self._prefix = h
         return self._prefix
 
     def draw(self, stream: int, *extra: torch.Tensor | int) -> torch.Tensor:
         """Uniform [0, 1) per episode (and per extra key), from a named stream."""
         prefix = self.prefix()
+        if len(extra) == 1 and isinstance(extra[0], torch.Tensor) and extra[0].dim() == 1:
+            return self.draw_streams((stream,), extra[0])[:, 0]
         if extra:
             return uniform(prefix.unsqueeze(-1), stream, *extra)
-        return uniform(prefix, stream)
+        return self.draw_streams((stream,))[:, 0]
+
+    def draw_streams(
+        self, streams: Sequence[int], extra: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """`draw(s)` for every stream s at once, [E, S]; with `extra` [M] keys `draw(s, extra)`
+        as [E, S, M]. One hash for all streams: the same values as separate draws, in far
+        fewer tensor ops."""
+        return to_unit(hash_streams(self.prefix(), streams, extra))
 
     def draw_range(self, low: float, high: float, stream: int, *extra) -> torch.Tensor:
         return low + (high - low) * self.draw(stream, *extra)
+
+
+class Draws:
+    """Every uniform draw one spawn needs, made in two hashes (per episode, and per episode and
+    vehicle/slot index) instead of one hash per stream: the simulator is dispatch-bound, and the
+    values are the same as `SpawnKeys.draw(stream)` and `SpawnKeys.draw(stream, arange(size))`.
+    """
+
+    def __init__(
+        self,
+        keys: SpawnKeys,
+        per_episode: Sequence[int],
+        per_index: Sequence[int] = (),
+        size: int = 0,
+    ):
+        drawn = keys.draw_streams(per_episode).unbind(1)
+        self._episode = dict(zip(per_episode, drawn, strict=True))
+        self._index: dict[int, torch.Tensor] = {}
+        if per_index:
+            index = torch.arange(size, device=keys.lane_index.device)
+            drawn = keys.draw_streams(per_index, index).unbind(1)
+            self._index = dict(zip(per_index, drawn, strict=True))
+
+    def u(self, stream: int) -> torch.Tensor:
+        """`keys.draw(stream)`, [E]."""
+        return self._episode[stream]
+
+    def u_index(self, stream: int, count: int | None = None) -> torch.Tensor:
+        """`keys.draw(stream, arange(count))`, [E, count] (count defaults to `size`)."""
+        table = self._index[stream]
+        return table if count is None else table[:, :count]
+
+    def range(self, low: float, high: float, stream: int) -> torch.Tensor:
+        """`keys.draw_range(low, high, stream)`, [E]."""
+        return low + (high - low) * self.u(stream)
+
+    def range_index(
+        self, low: float, high: float, stream: int, count: int | None = None
+    ) -> torch.Tensor:
+        """`keys.draw_range(low, high, stream, arange(count))`, [E, count]."""
+        return low + (high - low) * self.u_index(stream, count)
 
 
 def distinct_slots(
@@ -95,6 +157,11 @@ def distinct_slots(
     `excluded` [E] long marks one slot per episode that must not be chosen.
     """
     scores = keys.draw(stream, torch.arange(num_slots, device=keys.lane_index.device))  # [E, S]
+    return slots_from_scores(scores, excluded, count)
+
+
+def slots_from_scores(scores: torch.Tensor, excluded: torch.Tensor | None, count: int):
+    """`distinct_slots` from already drawn uniform `scores` [E, S] (one per slot)."""
     if excluded is not None:
         scores = scores.scatter(1, excluded.unsqueeze(1), 2.0)
     return scores.argsort(dim=1)[:, :count]

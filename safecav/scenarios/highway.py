@@ -14,7 +14,13 @@ from dataclasses import dataclass
 import torch
 
 from safecav.config import require
-from safecav.scenarios.base import Spawn, SpawnKeys, desired_speed_of, distinct_slots
+from safecav.scenarios.base import (
+    Draws,
+    Spawn,
+    SpawnKeys,
+    desired_speed_of,
+    slots_from_scores,
+)
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
 
@@ -118,28 +124,32 @@ class Highway:
         c = self.config
         dev = keys.lane_index.device
         e, n = keys.lane_index.shape[0], self.num_vehicles
-        haz_lane = (keys.draw(_S_LANE) * c.num_lanes).long().clamp(max=c.num_lanes - 1)  # [E]
-        front = keys.draw_range(*c.front_s, _S_FRONT)
+        num_slots = c.rows * c.num_lanes
+        draws = Draws(
+            keys,
+            (_S_LANE, _S_FRONT, _S_SPEED, _S_ONSET),
+            (_S_SLOTS, _S_JITTER, _S_VJIT, _S_BEHAV),
+            max(n, num_slots),
+        )
+        u_lane = draws.u(_S_LANE)
+        haz_lane = (u_lane * c.num_lanes).long().clamp(max=c.num_lanes - 1)  # [E]
+        front = draws.range(*c.front_s, _S_FRONT)
         # Slot index = row * num_lanes + lane, rows 0.. behind the HAZV.
         cav0_slot = haz_lane
-        others = distinct_slots(keys, _S_SLOTS, c.rows * c.num_lanes, cav0_slot, n - 2)
+        others = slots_from_scores(draws.u_index(_S_SLOTS, num_slots), cav0_slot, n - 2)
         slots = torch.cat([cav0_slot.unsqueeze(1), others], dim=1)  # [E, N-1]
         rows = torch.div(slots, c.num_lanes, rounding_mode="floor") + 1
         lanes = torch.remainder(slots, c.num_lanes)
-        idx = torch.arange(n, device=dev)
-        jitter = keys.draw_range(-c.spawn_jitter, c.spawn_jitter, _S_JITTER, idx)  # [E, N]
-        # Vehicle order is CAVs, UCVs, HAZV; the HAZV sits at row 0.
-        s_all = torch.empty(e, n, device=dev)
-        lane_all = torch.empty(e, n, dtype=torch.long, device=dev)
-        s_all[:, : n - 1] = -rows.to(torch.float32) * c.row_spacing
-        lane_all[:, : n - 1] = lanes
-        s_all[:, n - 1] = 0.0
-        lane_all[:, n - 1] = haz_lane
+        jitter = draws.range_index(-c.spawn_jitter, c.spawn_jitter, _S_JITTER, n)  # [E, N]
+        # Vehicle order is CAVs, UCVs, HAZV; the HAZV sits at row 0 (rows = 0 there).
+        rows_all = torch.cat([rows, torch.zeros_like(rows[:, :1])], dim=1)
+        lane_all = torch.cat([lanes, haz_lane.unsqueeze(1)], dim=1)
+        s_all = -rows_all.to(torch.float32) * c.row_spacing
         s_all = s_all + front.unsqueeze(1) + jitter
-        v0 = keys.draw_range(*c.platoon_speed, _S_SPEED)
-        speed = v0.unsqueeze(1) + keys.draw_range(-c.speed_jitter, c.speed_jitter, _S_VJIT, idx)
-        behavior = keys.draw_range(*c.ucv_throttle, _S_BEHAV, idx)
-        onset = keys.draw_range(*c.hazard_onset, _S_ONSET)
+        v0 = draws.range(*c.platoon_speed, _S_SPEED)
+        speed = v0.unsqueeze(1) + draws.range_index(-c.speed_jitter, c.speed_jitter, _S_VJIT, n)
+        behavior = draws.range_index(*c.ucv_throttle, _S_BEHAV, n)
+        onset = draws.range(*c.hazard_onset, _S_ONSET)
         if not c.hazard:
             onset = torch.full_like(onset, float("inf"))
         return Spawn(

@@ -16,7 +16,13 @@ from dataclasses import dataclass
 import torch
 
 from safecav.config import require
-from safecav.scenarios.base import Spawn, SpawnKeys, desired_speed_of, distinct_slots
+from safecav.scenarios.base import (
+    Draws,
+    Spawn,
+    SpawnKeys,
+    desired_speed_of,
+    slots_from_scores,
+)
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
 from safecav.sim.vehicle import VehicleParams, powertrain_accel
@@ -170,33 +176,39 @@ class Intersection:
         e, a, n = keys.lane_index.shape[0], self.num_agents, self.num_vehicles
         half_len = vp.length / 2
         entry = c.approach_length
-        idx = torch.arange(n, device=dev)
         road = torch.zeros(e, n, dtype=torch.long, device=dev)
         lane = torch.zeros(e, n, dtype=torch.long, device=dev)
         s = torch.zeros(e, n, device=dev)
         speed = torch.zeros(e, n, device=dev)
+        draws = Draws(
+            keys,
+            (_S_JIT, _S_SPEED, _S_HROAD, _S_HLANE, _S_HWHO, _S_HDT, _S_HSPEED, _S_BEHAV + 100)
+            + (_S_U0LANE, _S_U0, _S_U1S, _S_OFFSET),
+            (_S_SLOTS, _S_SPEED + 100, _S_BEHAV, _S_SPEED, _S_U1),
+            max(n, 2 * c.cav_rows),
+        )
         # CAVs: distinct (row, lane) slots on the northbound approach.
-        slots = distinct_slots(keys, _S_SLOTS, 2 * c.cav_rows, None, a)  # [E, A]
+        slots = slots_from_scores(draws.u_index(_S_SLOTS, 2 * c.cav_rows), None, a)  # [E, A]
         rows = torch.div(slots, 2, rounding_mode="floor").to(torch.float32)
-        first = keys.draw_range(*c.cav_first_distance, _S_JIT)
+        first = draws.range(*c.cav_first_distance, _S_JIT)
         cav_dist = first.unsqueeze(1) + rows * c.cav_row_spacing  # front to junction entry [m]
         s[:, :a] = entry - cav_dist - half_len
         lane[:, :a] = torch.remainder(slots, 2)
-        v0 = keys.draw_range(*c.cav_speed, _S_SPEED)
-        jitter = keys.draw_range(-c.cav_speed_jitter, c.cav_speed_jitter, _S_SPEED + 100, idx)
+        v0 = draws.range(*c.cav_speed, _S_SPEED)
+        jitter = draws.range_index(-c.cav_speed_jitter, c.cav_speed_jitter, _S_SPEED + 100, n)
         speed[:, :a] = v0.unsqueeze(1) + jitter[:, :a]
-        behavior = keys.draw_range(*c.ucv_throttle, _S_BEHAV, idx)
+        behavior = draws.range_index(*c.ucv_throttle, _S_BEHAV, n)
         # HAZV on a cross road, timed against a random CAV's constant-speed arrival.
         h = n - 1
-        haz_road = torch.where(keys.draw(_S_HROAD) < 0.5, ROAD_EAST, ROAD_WEST)
-        haz_lane = (keys.draw(_S_HLANE) * 2).long().clamp(max=1)
-        target = (keys.draw(_S_HWHO) * a).long().clamp(max=a - 1)
+        haz_road = torch.where(draws.u(_S_HROAD) < 0.5, ROAD_EAST, ROAD_WEST)
+        haz_lane = (draws.u(_S_HLANE) * 2).long().clamp(max=1)
+        target = (draws.u(_S_HWHO) * a).long().clamp(max=a - 1)
         cav_eta = cav_dist.gather(1, target.unsqueeze(1)).squeeze(1) / speed[:, :a].gather(
             1, target.unsqueeze(1)
         ).squeeze(1)
-        eta = (cav_eta + keys.draw_range(*c.hazard_arrival_offset, _S_HDT)).clamp(min=0.5)
-        v_h = keys.draw_range(*c.hazard_speed, _S_HSPEED)
-        throttle_h = keys.draw_range(*c.hazard_throttle, _S_BEHAV + 100)
+        eta = (cav_eta + draws.range(*c.hazard_arrival_offset, _S_HDT)).clamp(min=0.5)
+        v_h = draws.range(*c.hazard_speed, _S_HSPEED)
+        throttle_h = draws.range(*c.hazard_throttle, _S_BEHAV + 100)
         accel_h = powertrain_accel(vp, v_h, throttle_h, torch.zeros_like(v_h)).clamp(min=0.0)
         haz_dist = (v_h * eta + 0.5 * accel_h * eta * eta).clamp(*c.hazard_distance)
         road[:, h], lane[:, h], speed[:, h] = haz_road, haz_lane, v_h
@@ -205,12 +217,12 @@ class Intersection:
         # UCV 0: oncoming southbound; UCV 1: waiting on the HAZV's road in the other lane.
         u0, u1 = a, a + 1
         road[:, u0] = ROAD_SOUTH
-        lane[:, u0] = (keys.draw(_S_U0LANE) * 2).long().clamp(max=1)
-        s[:, u0] = entry - keys.draw_range(*c.oncoming_distance, _S_U0) - half_len
-        speed[:, u0] = keys.draw_range(*c.cav_speed, _S_SPEED, idx)[:, u0]
+        lane[:, u0] = (draws.u(_S_U0LANE) * 2).long().clamp(max=1)
+        s[:, u0] = entry - draws.range(*c.oncoming_distance, _S_U0) - half_len
+        speed[:, u0] = draws.range_index(*c.cav_speed, _S_SPEED, n)[:, u0]
         road[:, u1], lane[:, u1] = haz_road, 1 - haz_lane
-        s[:, u1] = entry - 1.0 - keys.draw_range(*c.waiting_distance, _S_U1S) - half_len
-        speed[:, u1] = keys.draw_range(0.0, 6.0, _S_U1, idx)[:, u1]
+        s[:, u1] = entry - 1.0 - draws.range(*c.waiting_distance, _S_U1S) - half_len
+        speed[:, u1] = draws.range_index(0.0, 6.0, _S_U1, n)[:, u1]
         onset = (
             torch.zeros(e, device=dev) if c.hazard else torch.full((e,), float("inf"), device=dev)
         )
@@ -221,7 +233,7 @@ class Intersection:
             speed=speed,
             behavior=behavior,
             hazard_onset=onset,
-            signal_offset=keys.draw_range(0.0, 5.0, _S_OFFSET),
+            signal_offset=draws.range(0.0, 5.0, _S_OFFSET),
         )
 
     def hazard_pedals(
