@@ -23,6 +23,7 @@ def make(
     shield: str = "off",
     invalid_action: str = "raise",
     shield_preset: str = "safecav",
+    compile: bool = False,
     **overrides: Any,
 ):
     """A batched environment of scenario `name` with `num_envs` parallel episodes.
@@ -68,6 +69,7 @@ def make(
         shield=shield,
         shield_config=shield_config,
         invalid_action=invalid_action,
+        compile=compile,
     )
 
 

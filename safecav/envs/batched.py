@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from safecav.scenarios import Scenario, SpawnKeys
+from safecav.scenarios.base import lane_hash
 from safecav.sim.actions import (
     CHANGE_LANE_LEFT,
     CHANGE_LANE_RIGHT,
@@ -66,6 +67,7 @@ class BatchedEnv:
         shield: str = "off",
         shield_config: Any = None,
         invalid_action: str = "raise",
+        compile: bool = False,
     ):
         if shield not in SHIELD_MODES:
             raise ValueError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
@@ -79,6 +81,8 @@ class BatchedEnv:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(comm, bool):
             raise ValueError(f"comm must be True or False, got {comm!r}")
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile must be True or False, got {compile!r}")
         self.scenario = scenario
         self.config = config
         self.num_envs = num_envs
@@ -96,6 +100,7 @@ class BatchedEnv:
         self._roles = scenario.roles().to(self.device)
         self._lanes = lane_nodes(self.road)
         self._lane_index = torch.arange(num_envs, device=self.device)
+        self._lane_hash = lane_hash(self.seed, self._lane_index)
         self._pass_s = scenario.pass_line()
         weights = config.reward_weights
         a = self.num_agents
@@ -106,7 +111,7 @@ class BatchedEnv:
             if mu.shape != (a, a) or (mu < 0).any():
                 raise ValueError(f"reward_weights must be a non-negative {a}x{a} matrix")
             self._mu = mu
-        self.state: WorldState = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
+        self.state: WorldState = self._spawn(torch.zeros_like(self._lane_index))
         self._stats = self._fresh_stats(num_envs)
         self._started = False
         self.shield_mode = shield
@@ -116,10 +121,19 @@ class BatchedEnv:
 
             self.shield = Shield(shield_config or ShieldConfig(), self)
         self._decision: dict[str, Any] | None = None
+        self.compiled = compile
+        self._advance_fn = self._advance
+        self._settle_fn = self._settle
+        if compile:
+            # Static shapes: B, N, A are fixed for the env's life; one graph each (see
+            # docs/benchmarks.md for when it pays off). The eager functions stay the reference.
+            self._advance_fn = torch.compile(self._advance, dynamic=False, fullgraph=True)
+            self._settle_fn = torch.compile(self._settle, dynamic=False, fullgraph=True)
 
     # --- spawning -------------------------------------------------------------------------
-    def _spawn(self, lanes: torch.Tensor, episode: torch.Tensor) -> WorldState:
-        keys = SpawnKeys(self.seed, lanes, episode)
+    def _spawn(self, episode: torch.Tensor) -> WorldState:
+        """Initial states of episode `episode` [B] of every lane."""
+        keys = SpawnKeys(self.seed, self._lane_index, episode, lane_hash=self._lane_hash)
         sp = self.scenario.spawn(keys)
         e, n = sp.s.shape
         vp = self.config.vehicle
@@ -179,13 +193,14 @@ class BatchedEnv:
         """
         if seed is not None:
             self.seed = int(seed)
+            self._lane_hash = lane_hash(self.seed, self._lane_index)
             episode = torch.zeros_like(self._lane_index)
         elif not self._started:
             episode = torch.zeros_like(self._lane_index)
         else:
             episode = self.state.episode + 1
         self._started = True
-        self.state = self._spawn(self._lane_index, episode)
+        self.state = self._spawn(episode)
         self._stats = self._fresh_stats(self.num_envs)
         obs = self._observe(self.state)
         return obs, self._action_info(obs, self.state)
@@ -215,20 +230,21 @@ class BatchedEnv:
 
     def reset_lanes(self, mask: torch.Tensor) -> None:
         """Start the next episode in the lanes where `mask` [B] is True (partial reset)."""
-        idx = mask.nonzero().squeeze(1)
-        if idx.numel() == 0:
+        mask = mask.to(device=self.device, dtype=torch.bool)
+        if not bool(mask.any()):
             return
-        self.state = self._with_reset(self.state, idx)
+        self.state = self._with_reset(self.state, mask)
         self._decision = None
-        for key, value in self._fresh_stats(idx.numel()).items():
-            self._stats[key][idx] = value
+        fresh = self._fresh_stats(self.num_envs)
+        self._stats = {k: torch.where(mask, fresh[k], v) for k, v in self._stats.items()}
 
-    def _with_reset(self, state: WorldState, idx: torch.Tensor) -> WorldState:
-        """A copy of `state` whose lanes `idx` [E] hold their next episode's initial state."""
-        fresh = self._spawn(self._lane_index[idx], state.episode[idx] + 1)
-        out = state.clone()
-        out.assign(idx, fresh)
-        return out
+    def _with_reset(self, state: WorldState, mask: torch.Tensor) -> WorldState:
+        """`state` with the lanes where `mask` [B] is True at their next episode's start.
+
+        Every lane's next episode is spawned and the masked ones are selected: fixed shapes
+        and a few large ops instead of gathers and scatters of a data-dependent size.
+        """
+        return state.where(mask, self._spawn(state.episode + 1))
 
     def signal_state(self, state: WorldState) -> torch.Tensor:
         """Signal state of every road's approach, [B, R] long (all green without a signal)."""
@@ -279,15 +295,15 @@ class BatchedEnv:
         actions, substituted = self._allowed_actions(requested, st)
         self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
-        throttle, brake, target_lane = self._controls(st, actions)
-        st.target_lane = target_lane
-        last_action = st.last_action.clone()
+        u, fallback = None, None
+        if self.shield is not None:
+            decision = self._current_decision(st)["shield"]
+            u = decision.u if self.shield_mode == "filter" else None
+            fallback = decision.fallback_u
+        new, reward, distances, dist_now, terminated, truncated = self._advance_fn(
+            st, actions, self._lane_hash, u, fallback
+        )
         a = self.num_agents
-        last_action[:, :a] = actions
-        new = physics_step(st, self.road, self.config, throttle, brake)
-        new.last_action = last_action
-        new.time = st.time + self.config.dt
-        new.step = st.step + 1
         if self.shield is not None:
             exits, _ = self.shield.exits(
                 self._current_decision(st)["shield"],
@@ -298,53 +314,99 @@ class BatchedEnv:
             exits = exits & st.alive[:, :a]
         else:
             exits = torch.zeros_like(substituted)
-        self._stats["safe_set_exits"] += exits.sum(1)
-        self._stats["agent_steps"] += st.alive[:, :a].sum(1)
-        reward = self._reward(new)
-        dist_now = torch.cdist(new.pos[:, :a], new.pos)  # [B, A, N]
-        distances = torch.minimum(torch.cdist(st.pos[:, :a], st.pos), dist_now)
-        terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
-        truncated = (new.step >= self.config.horizon_steps) & ~terminated
         done = terminated | truncated
         info: dict[str, Any] = {
             "executed_actions": actions,
             "substituted": substituted,
             "safe_set_exits": exits,
         }
+        # One sync: which lanes finished (their final state, observation and metrics go to
+        # info, and they restart). Compiled, the settle step always runs on fixed shapes.
         idx = done.nonzero().squeeze(1)
-        # Knowledge is computed once for the post-reset batch and once for the finished lanes'
-        # final states; the lanes that go on are identical before and after the reset.
-        post = new
-        if idx.numel() > 0:
-            final = new.select(idx)
-            final_know = self.knowledge(final)
+        any_done = idx.numel() > 0
+        if self.compiled or any_done:
+            post, final_obs, obs, avail, cost, stats, final_stats = self._settle_fn(
+                st, new, done, distances, dist_now, reward, exits, self._stats
+            )
+        else:
+            post, final_obs, obs, avail, cost, stats, final_stats = self._settle_running(
+                st, new, distances, dist_now, reward, exits, self._stats
+            )
+        if any_done:
             info["final_index"] = idx
-            info["final_state"] = final
-            info["final_obs"] = self._observe(final, final_know)
-            post = self._with_reset(new, idx)
-        know = self.knowledge(post)
-        known_before_reset = know.known
-        if idx.numel() > 0:
-            known_before_reset = known_before_reset.clone()
-            known_before_reset[idx] = final_know.known
-        cost = self._cost(distances, new, known_before_reset)
-        self._update_stats(st, new, reward, cost, dist_now)
-        if idx.numel() > 0:
-            info["episode"] = self._episode_metrics(idx, new)
-            for key, value in self._fresh_stats(idx.numel()).items():
-                self._stats[key][idx] = value
+            info["final_state"] = new.select(idx)
+            info["final_obs"] = {k: v[idx] for k, v in final_obs.items()}
+            info["episode"] = self._episode_metrics(idx, new, final_stats)
+        self._stats = stats
         self.state = post
-        obs = self._observe(post, know)
-        info.update(self._action_info(obs, post))
+        info.update(self._action_info(obs, post, avail))
         return obs, reward, cost, terminated, truncated, info
 
+    def _advance(
+        self,
+        st: WorldState,
+        actions: torch.Tensor,
+        lane_hash: torch.Tensor,
+        shield_u: torch.Tensor | None,
+        fallback_u: torch.Tensor | None,
+    ):
+        """Controls and physics of one decision step (pure, fixed shapes: compilable).
+
+        Returns the new state, reward [B, A], the distances for the cost (smallest of now and
+        one step ahead) and now [B, A, N], terminated and truncated [B].
+        """
+        throttle, brake, target_lane = self._controls(st, actions, lane_hash, shield_u, fallback_u)
+        before = st.clone_shallow()
+        before.target_lane = target_lane
+        a = self.num_agents
+        new = physics_step(before, self.road, self.config, throttle, brake)
+        new.last_action = torch.cat([actions, st.last_action[:, a:]], dim=1)
+        new.time = st.time + self.config.dt
+        new.step = st.step + 1
+        reward = self._reward(new)
+        dist_now = torch.cdist(new.pos[:, :a], new.pos)  # [B, A, N]
+        distances = torch.minimum(torch.cdist(st.pos[:, :a], st.pos), dist_now)
+        terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
+        truncated = (new.step >= self.config.horizon_steps) & ~terminated
+        return new, reward, distances, dist_now, terminated, truncated
+
+    def _settle(self, st, new, done, distances, dist_now, reward, exits, stats):
+        """Cost, statistics, resets and the next observation (pure, fixed shapes: compilable).
+
+        Every lane's next episode is spawned and the finished lanes (`done` [B]) take it; the
+        lanes that go on keep `new`. Returns the next state, the observation of `new` (the
+        final observations of the finished lanes), the next observation, available actions,
+        cost, the statistics to carry on and those of the finished episodes.
+        """
+        post = self._with_reset(new, done)
+        know_new = self.knowledge(new)
+        know_fresh = self.knowledge(post)
+        obs_new = self._observe(new, know_new)
+        obs_post = self._observe(post, know_fresh)
+        cost = self._cost(distances, new, know_new.known)
+        final_stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
+        fresh = self._fresh_stats(self.num_envs)
+        carried = {k: torch.where(done, fresh[k], v) for k, v in final_stats.items()}
+        avail = self.available_actions(post)
+        return post, obs_new, obs_post, avail, cost, carried, final_stats
+
+    def _settle_running(self, st, new, distances, dist_now, reward, exits, stats):
+        """`_settle` when no lane finished (eager only): the same results, without the spawn."""
+        know = self.knowledge(new)
+        obs = self._observe(new, know)
+        cost = self._cost(distances, new, know.known)
+        stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
+        return new, obs, obs, self.available_actions(new), cost, stats, stats
+
     # --- internals ------------------------------------------------------------------------
-    def _action_info(self, obs: Obs, state: WorldState) -> dict[str, Any]:
+    def _action_info(
+        self, obs: Obs, state: WorldState, avail: torch.Tensor | None = None
+    ) -> dict[str, Any]:
         """Available actions, and with a shield the safe ones, [B, A, K] each.
 
         Kept as the decision info of `state`, which the next `step` checks actions against.
         """
-        avail = self.available_actions(state)
+        avail = self.available_actions(state) if avail is None else avail
         if self.shield is None:
             info = {"available_actions": avail, "safe_actions": avail}
         else:
@@ -451,9 +513,18 @@ class BatchedEnv:
         return torch.where(ok, actions, closest)
 
     def _controls(
-        self, st: WorldState, actions: torch.Tensor
+        self,
+        st: WorldState,
+        actions: torch.Tensor,
+        lane_hash: torch.Tensor,
+        shield_u: torch.Tensor | None = None,
+        fallback_u: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Throttle, brake and target lane of every vehicle, [B, N] each."""
+        """Throttle, brake and target lane of every vehicle, [B, N] each.
+
+        `shield_u` [B, A, K] are the shield's corrected accelerations (filter mode) and
+        `fallback_u` [B, A] its fallback control (any shield), None without.
+        """
         vp, cp = self.config.vehicle, self.config.control
         a = self.num_agents
         # Unconnected behaviour: throttle level, limited by the gap rule and the signal.
@@ -492,7 +563,7 @@ class BatchedEnv:
         throttle = torch.where(limited, follow_thr, level)
         brake = torch.where(limited, follow_brk, zero)
         # Hazard vehicle while its hazard is active.
-        keys = SpawnKeys(self.seed, self._lane_index, st.episode, st.step)
+        keys = SpawnKeys(self.seed, self._lane_index, st.episode, st.step, lane_hash)
         h_thr, h_brk, h_active = self.scenario.hazard_pedals(st, keys)
         is_haz = (role == ROLE_HAZV) & h_active.unsqueeze(1)  # onset is inf without a hazard
         throttle = torch.where(is_haz, h_thr.unsqueeze(1), throttle)
@@ -501,8 +572,8 @@ class BatchedEnv:
         cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
         # Controls the shield planned are held as the mean over the physics sub-steps.
         sub = (self.config.dt / self.config.substeps, self.config.substeps)
-        if self.shield_mode == "filter":
-            u = self._current_decision(st)["shield"].u  # [B, A, K] corrected accelerations
+        if shield_u is not None:
+            u = shield_u  # [B, A, K] corrected accelerations
             policy_action = actions < self.num_actions
             chosen = u.gather(2, actions.clamp(max=self.num_actions - 1).unsqueeze(-1)).squeeze(-1)
             use = policy_action & torch.isfinite(chosen)
@@ -511,17 +582,17 @@ class BatchedEnv:
             )
             cav_thr = torch.where(use, f_thr, cav_thr)
             cav_brk = torch.where(use, f_brk, cav_brk)
-        if self.shield is not None:
+        if fallback_u is not None:
             # No safe action: the shield's fallback control (ShieldConfig.fallback).
-            fallback = self._current_decision(st)["shield"].fallback_u  # [B, A]
+            fallback = fallback_u  # [B, A]
             use = (actions == self.emergency_stop) & torch.isfinite(fallback)
             e_thr, e_brk = throttle_brake_for(vp, st.speed[:, :a], torch.nan_to_num(fallback), *sub)
             cav_thr = torch.where(use, e_thr, cav_thr)
             cav_brk = torch.where(use, e_brk, cav_brk)
-        throttle[:, :a] = cav_thr
-        brake[:, :a] = cav_brk
-        target = st.target_lane.clone()
-        target[:, :a] = st.target_lane[:, :a] + self.actions.lane_delta[actions]
+        throttle = torch.cat([cav_thr, throttle[:, a:]], dim=1)
+        brake = torch.cat([cav_brk, brake[:, a:]], dim=1)
+        target = st.target_lane[:, :a] + self.actions.lane_delta[actions]
+        target = torch.cat([target, st.target_lane[:, a:]], dim=1)
         return throttle, brake, target
 
     def _reward(self, new: WorldState) -> torch.Tensor:
@@ -536,11 +607,16 @@ class BatchedEnv:
         dist = torch.where(counted, distances, torch.full_like(distances, self.config.cost_cap))
         return dist.amin(-1).clamp(max=self.config.cost_cap)
 
-    def _update_stats(self, old: WorldState, new: WorldState, reward, cost, dist_now) -> None:
+    def _update_stats(
+        self, old: WorldState, new: WorldState, reward, cost, dist_now, exits, stats
+    ) -> dict[str, torch.Tensor]:
+        """The running episode statistics `stats` after this step (a new dict)."""
         a = self.num_agents
-        st = self._stats
-        st["return"] += reward.mean(1)
-        st["cost"] += cost.mean(1)
+        st = dict(stats)
+        st["safe_set_exits"] = st["safe_set_exits"] + exits.sum(1)
+        st["agent_steps"] = st["agent_steps"] + old.alive[:, :a].sum(1)
+        st["return"] = st["return"] + reward.mean(1)
+        st["cost"] = st["cost"] + cost.mean(1)
         others = new.alive.unsqueeze(1) & ~torch.eye(
             a, self.num_vehicles, dtype=torch.bool, device=self.device
         )
@@ -552,10 +628,11 @@ class BatchedEnv:
         first = passed & torch.isnan(st["time_to_pass"])
         st["time_to_pass"] = torch.where(first, new.time, st["time_to_pass"])
         noncav = new.role != ROLE_CAV
-        st["noncav_collision"] |= (new.crashed & noncav & ~old.crashed).any(1) & ~(
-            new.crashed[:, :a].any(1)
+        st["noncav_collision"] = st["noncav_collision"] | (
+            (new.crashed & noncav & ~old.crashed).any(1) & ~(new.crashed[:, :a].any(1))
         )
-        st["hazard_started"] |= new.time >= new.hazard_onset
+        st["hazard_started"] = st["hazard_started"] | (new.time >= new.hazard_onset)
+        return st
 
     def _shield_stats(self, st: WorldState, actions: torch.Tensor) -> None:
         """Per-episode shield statistics of the decision just taken."""
@@ -571,24 +648,26 @@ class BatchedEnv:
         h = torch.where(alive, result.h_min, torch.full_like(result.h_min, math.inf))
         stats["min_barrier"] = torch.minimum(stats["min_barrier"], h.amin(1))
 
-    def _episode_metrics(self, idx: torch.Tensor, new: WorldState) -> dict[str, torch.Tensor]:
+    def _episode_metrics(
+        self, idx: torch.Tensor, new: WorldState, stats: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
         a = self.num_agents
-        st = self._stats
+        st = stats
         return {
             "lane": idx,
             "episode": new.episode[idx],
             "collided": new.crashed[idx, :a].any(1),
-            "return": st["return"][idx].clone(),
+            "return": st["return"][idx],
             "mean_cost": st["cost"][idx] / new.step[idx].to(torch.float32),
-            "min_gap": st["min_gap"][idx].clone(),
-            "time_to_pass": st["time_to_pass"][idx].clone(),
-            "length": new.step[idx].clone(),
-            "noncav_collision": st["noncav_collision"][idx].clone(),
-            "hazard_started": st["hazard_started"][idx].clone(),
-            "shield_interventions": st["shield_interventions"][idx].clone(),
-            "emergency_stops": st["emergency_stops"][idx].clone(),
-            "substitutions": st["substitutions"][idx].clone(),
-            "safe_set_exits": st["safe_set_exits"][idx].clone(),
-            "agent_steps": st["agent_steps"][idx].clone(),
-            "min_barrier": st["min_barrier"][idx].clone(),
+            "min_gap": st["min_gap"][idx],
+            "time_to_pass": st["time_to_pass"][idx],
+            "length": new.step[idx],
+            "noncav_collision": st["noncav_collision"][idx],
+            "hazard_started": st["hazard_started"][idx],
+            "shield_interventions": st["shield_interventions"][idx],
+            "emergency_stops": st["emergency_stops"][idx],
+            "substitutions": st["substitutions"][idx],
+            "safe_set_exits": st["safe_set_exits"][idx],
+            "agent_steps": st["agent_steps"][idx],
+            "min_barrier": st["min_barrier"][idx],
         }

@@ -106,23 +106,48 @@ def observe(
     time_scale: float,
     lanes: tuple[torch.Tensor, torch.Tensor],
 ) -> dict[str, torch.Tensor]:
-    """Build the observation dict (see docs/design.md "Observations") for every agent."""
+    """Build the observation dict (see docs/design.md "Observations") for every agent.
+
+    Built from a few large ops (the simulator is dispatch-bound): the per-vehicle features are
+    stacked once per vehicle and broadcast over the agents, integer and boolean features are
+    converted to float in one op each.
+    """
     a = num_agents
     b, n = state.batch_size, state.num_vehicles
     dev = state.pos.device
     f32 = torch.float32
     known = knowledge.known
     signal = road_signal.gather(1, state.road)  # [B, N]
-    ego_pos = state.pos[:, :a]  # [B, A, 2]
-    ego_h = state.heading[:, :a]
+    pos, heading = state.pos, state.heading
+    ego_pos = pos[:, :a]  # [B, A, 2]
+    ego_h = heading[:, :a]
     cos_h, sin_h = torch.cos(ego_h), torch.sin(ego_h)
     ego_road = state.road[:, :a]
-    in_junction = road.in_junction(state.pos)  # [B, N]
+    in_junction = road.in_junction(pos)  # [B, N]
     if road.has_junction:
         stop = road.stop_line_s[ego_road] - (state.s[:, :a] + 0.5 * state.length[:, :a])
         stop = torch.where(stop >= -0.5, stop.clamp(max=FAR), torch.full_like(stop, FAR))
     else:
         stop = torch.full_like(ego_h, FAR)
+    connected = state.role == ROLE_CAV  # [B, N]
+    accel_known = connected & comm
+    target_lane = torch.where(accel_known, state.target_lane, state.lane)
+    # Integer and boolean per-vehicle features, converted to float together: [B, N, 8].
+    discrete = torch.stack(
+        [
+            state.road,
+            state.lane,
+            target_lane,
+            state.target_lane,
+            signal,
+            accel_known.long(),
+            connected.long(),
+            in_junction.long(),
+        ],
+        dim=-1,
+    ).to(f32)
+    d_road, d_lane, d_target_known, _, _, d_ak, d_conn, d_junc = discrete.unbind(-1)
+    ego_discrete = discrete[:, :a]
     ego = torch.stack(
         [
             ego_pos[..., 0],
@@ -132,69 +157,64 @@ def observe(
             sin_h,
             state.accel[:, :a],
             state.steering[:, :a],
-            ego_road.to(f32),
-            state.lane[:, :a].to(f32),
-            state.target_lane[:, :a].to(f32),
+            ego_discrete[..., 0],
+            ego_discrete[..., 1],
+            ego_discrete[..., 3],
             road.num_lanes[ego_road].to(f32),
             state.s[:, :a],
             state.d[:, :a],
-            signal[:, :a].to(f32),
+            ego_discrete[..., 4],
             stop,
-            in_junction[:, :a].to(f32),
+            ego_discrete[..., 7],
             state.alive[:, :a].to(f32),
             (state.time / time_scale).unsqueeze(1).expand(b, a),
         ],
         dim=-1,
     )
-    # Vehicles, relative to each agent.
-    rel = state.pos.unsqueeze(1) - ego_pos.unsqueeze(2)  # [B, A, N, 2]
+    # Vehicles, relative to each agent: 6 relative features [B, A, N, 6], then 15 features of
+    # the vehicle itself [B, N, 15] broadcast over the agents.
+    rel = pos.unsqueeze(1) - ego_pos.unsqueeze(2)  # [B, A, N, 2]
     c1, s1 = cos_h.unsqueeze(2), sin_h.unsqueeze(2)
-    rel_e = _to_ego_frame(rel, c1, s1)
-    vel = state.speed.unsqueeze(-1) * torch.stack(
-        [torch.cos(state.heading), torch.sin(state.heading)], -1
-    )
-    ego_vel = vel[:, :a]
-    rel_v = _to_ego_frame(vel.unsqueeze(1) - ego_vel.unsqueeze(2), c1, s1)
-    dh = state.heading.unsqueeze(1) - ego_h.unsqueeze(2)
-    connected = (state.role == ROLE_CAV).unsqueeze(1).expand(b, a, n)
-    accel_known = connected & torch.tensor(comm, device=dev)
-    intention = torch.where(
-        accel_known & known,
-        state.last_action.unsqueeze(1).expand(b, a, n),
-        torch.full((b, a, n), NO_INTENTION, dtype=torch.long, device=dev),
-    )
-    target_lane = torch.where(accel_known, state.target_lane.unsqueeze(1), state.lane.unsqueeze(1))
-
-    def per(x: torch.Tensor) -> torch.Tensor:
-        return x.unsqueeze(1).expand(b, a, n).to(f32)
-
-    vehicles = torch.stack(
+    vel = state.speed.unsqueeze(-1) * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
+    rel_v = vel.unsqueeze(1) - vel[:, :a].unsqueeze(2)
+    dh = heading.unsqueeze(1) - ego_h.unsqueeze(2)
+    rx, ry, vx, vy = rel[..., 0], rel[..., 1], rel_v[..., 0], rel_v[..., 1]
+    relative = torch.stack(
         [
-            rel_e[..., 0],
-            rel_e[..., 1],
-            rel_v[..., 0],
-            rel_v[..., 1],
+            c1 * rx + s1 * ry,
+            -s1 * rx + c1 * ry,
+            c1 * vx + s1 * vy,
+            -s1 * vx + c1 * vy,
             torch.cos(dh),
             torch.sin(dh),
-            per(state.speed),
-            per(state.accel) * accel_known,
-            accel_known.to(f32),
-            per(state.length),
-            per(state.width),
-            connected.to(f32),
-            per(state.road),
-            per(state.lane),
-            target_lane.to(f32),
-            per(state.s),
-            per(state.d),
-            per(in_junction),
-            per(state.pos[..., 0]),
-            per(state.pos[..., 1]),
-            per(state.heading),
         ],
         dim=-1,
     )
+    own = torch.stack(
+        [
+            state.speed,
+            state.accel * accel_known,
+            d_ak,
+            state.length,
+            state.width,
+            d_conn,
+            d_road,
+            d_lane,
+            d_target_known,
+            state.s,
+            state.d,
+            d_junc,
+            pos[..., 0],
+            pos[..., 1],
+            heading,
+        ],
+        dim=-1,
+    )
+    vehicles = torch.cat([relative, own.unsqueeze(1).expand(b, a, n, own.shape[-1])], dim=-1)
     vehicles = vehicles * known.unsqueeze(-1)
+    intention = torch.where(
+        accel_known.unsqueeze(1) & known, state.last_action.unsqueeze(1), NO_INTENTION
+    )
     # Map nodes: every lane (nearest centre-line point to the ego) and the junction.
     lane_road, lane_idx = lanes
     s_on = ((ego_pos.unsqueeze(2) - road.origin[lane_road]) * road.direction[lane_road]).sum(-1)

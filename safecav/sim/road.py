@@ -39,6 +39,12 @@ class RoadMap:
     radar_range: float = 0.0
     """Detection range of the roadside radar [m]."""
 
+    def __post_init__(self):
+        # Derived geometry is used at every physics sub-step: computed once (the map is frozen).
+        d = self.direction
+        object.__setattr__(self, "_left_normal", torch.stack([-d[:, 1], d[:, 0]], dim=-1))
+        object.__setattr__(self, "_heading", torch.atan2(d[:, 1], d[:, 0]))
+
     @property
     def num_roads(self) -> int:
         return int(self.origin.shape[0])
@@ -49,11 +55,11 @@ class RoadMap:
 
     @property
     def left_normal(self) -> torch.Tensor:  # [R, 2]
-        return torch.stack([-self.direction[:, 1], self.direction[:, 0]], dim=-1)
+        return self._left_normal  # type: ignore[attr-defined]
 
     @property
     def heading(self) -> torch.Tensor:  # [R] driving direction angle [rad]
-        return torch.atan2(self.direction[:, 1], self.direction[:, 0])
+        return self._heading  # type: ignore[attr-defined]
 
     @property
     def has_junction(self) -> bool:

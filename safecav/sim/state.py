@@ -53,6 +53,19 @@ class WorldState:
             **{f.name: getattr(self, f.name).clone() for f in dataclasses.fields(self)}
         )
 
+    def clone_shallow(self) -> WorldState:
+        """A new state object holding the same tensors (fields can be rebound, not mutated)."""
+        return dataclasses.replace(self)
+
+    def where(self, mask: torch.Tensor, other: WorldState) -> WorldState:
+        """Per episode, `other` where `mask` [B] is True and `self` elsewhere (a new state)."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            mine = getattr(self, f.name)
+            m = mask.view(-1, *([1] * (mine.dim() - 1)))
+            fields[f.name] = torch.where(m, getattr(other, f.name), mine)
+        return WorldState(**fields)
+
     def select(self, index: torch.Tensor) -> WorldState:
         """The episodes at `index` [E] (a copy)."""
         return WorldState(
