@@ -53,6 +53,23 @@ _LANE_MISMATCH = 1.0e3
 any gap between nominal accelerations, so the lateral intent is matched first."""
 
 
+_FRESH_STATS: dict[str, float | bool] = {
+    "return": 0.0,
+    "cost": 0.0,
+    "min_gap": math.inf,
+    "time_to_pass": math.nan,
+    "noncav_collision": False,
+    "hazard_started": False,
+    "shield_interventions": 0.0,
+    "emergency_stops": 0.0,
+    "substitutions": 0.0,
+    "safe_set_exits": 0.0,
+    "agent_steps": 0.0,
+    "min_barrier": math.inf,
+}
+"""Per-episode statistics at the start of an episode (their dtype follows the value)."""
+
+
 class BatchedEnv:
     """B parallel episodes of `scenario`; agents are vehicle slots 0..A-1 (the CAVs)."""
 
@@ -167,21 +184,18 @@ class BatchedEnv:
         )
 
     def _fresh_stats(self, e: int) -> dict[str, torch.Tensor]:
-        dev = self.device
+        """Statistics of `e` episodes that have not started."""
         return {
-            "return": torch.zeros(e, device=dev),
-            "cost": torch.zeros(e, device=dev),
-            "min_gap": torch.full((e,), math.inf, device=dev),
-            "time_to_pass": torch.full((e,), math.nan, device=dev),
-            "noncav_collision": torch.zeros(e, dtype=torch.bool, device=dev),
-            "hazard_started": torch.zeros(e, dtype=torch.bool, device=dev),
-            "shield_interventions": torch.zeros(e, device=dev),
-            "emergency_stops": torch.zeros(e, device=dev),
-            "substitutions": torch.zeros(e, device=dev),
-            "safe_set_exits": torch.zeros(e, device=dev),
-            "agent_steps": torch.zeros(e, device=dev),
-            "min_barrier": torch.full((e,), math.inf, device=dev),
+            key: torch.full((e,), value, device=self.device)
+            for key, value in _FRESH_STATS.items()
         }
+
+    @staticmethod
+    def _restart_stats(
+        stats: dict[str, torch.Tensor], mask: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """`stats` with the episodes where `mask` [B] is True back at their start values."""
+        return {key: torch.where(mask, _FRESH_STATS[key], v) for key, v in stats.items()}
 
     # --- public API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> tuple[Obs, dict[str, Any]]:
@@ -235,8 +249,7 @@ class BatchedEnv:
             return
         self.state = self._with_reset(self.state, mask)
         self._decision = None
-        fresh = self._fresh_stats(self.num_envs)
-        self._stats = {k: torch.where(mask, fresh[k], v) for k, v in self._stats.items()}
+        self._stats = self._restart_stats(self._stats, mask)
 
     def _with_reset(self, state: WorldState, mask: torch.Tensor) -> WorldState:
         """`state` with the lanes where `mask` [B] is True at their next episode's start.
@@ -378,15 +391,22 @@ class BatchedEnv:
         final observations of the finished lanes), the next observation, available actions,
         cost, the statistics to carry on and those of the finished episodes.
         """
-        post = self._with_reset(new, done)
-        know_new = self.knowledge(new)
-        know_fresh = self.knowledge(post)
-        obs_new = self._observe(new, know_new)
-        obs_post = self._observe(post, know_fresh)
-        cost = self._cost(distances, new, know_new.known)
+        fresh = self._spawn(new.episode + 1)
+        post = new.where(done, fresh)
+        # Sensing and observations of `new` and of the fresh episodes in one batch of 2B:
+        # half the ops of two calls. The lanes that go on observe `new`.
+        b = self.num_envs
+        both = WorldState.concat([new, fresh])
+        know = self.knowledge(both)
+        obs_both = self._observe(both, know)
+        obs_new = {k: v[:b] for k, v in obs_both.items()}
+        obs_post = {
+            k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), v[b:], v[:b])
+            for k, v in obs_both.items()
+        }
+        cost = self._cost(distances, new, know.known[:b])
         final_stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
-        fresh = self._fresh_stats(self.num_envs)
-        carried = {k: torch.where(done, fresh[k], v) for k, v in final_stats.items()}
+        carried = self._restart_stats(final_stats, done)
         avail = self.available_actions(post)
         return post, obs_new, obs_post, avail, cost, carried, final_stats
 

@@ -66,6 +66,16 @@ class WorldState:
             fields[f.name] = torch.where(m, getattr(other, f.name), mine)
         return WorldState(**fields)
 
+    @staticmethod
+    def concat(states: list[WorldState]) -> WorldState:
+        """The episodes of `states` one after the other (batch sizes add up)."""
+        return WorldState(
+            **{
+                f.name: torch.cat([getattr(st, f.name) for st in states])
+                for f in dataclasses.fields(WorldState)
+            }
+        )
+
     def select(self, index: torch.Tensor) -> WorldState:
         """The episodes at `index` [E] (a copy)."""
         return WorldState(
