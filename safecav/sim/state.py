@@ -72,7 +72,7 @@ class WorldState:
         return WorldState(
             **{
                 f.name: torch.cat([getattr(st, f.name) for st in states])
-                for f in dataclasses.fields(WorldState)
+                for f in dataclasses.fields(states[0])
             }
         )
 

@@ -1,0 +1,252 @@
+"""The fused (fixed-shape) step: vectorised random draws against a plain reference, episodes
+that do not depend on the batch, bit-exact resume, final observations, the compiled step against
+the eager one, and the env on a GPU where there is one."""
+
+import io
+import shutil
+
+import pytest
+import torch
+
+import safecav
+from safecav.scenarios import SpawnKeys
+from safecav.scenarios.base import Draws
+from safecav.sim.state import WorldState
+
+_MASK = 0xFFFFFFFF
+
+
+def _plain_mix(x: int) -> int:
+    """The hash's mixing round, written out on Python ints (the reference)."""
+    x &= _MASK
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _MASK
+    x ^= x >> 15
+    x = (x * 0x5A6CA68B) & _MASK
+    x ^= x >> 16
+    return x
+
+
+def _plain_uniform(*keys: int) -> float:
+    """Uniform [0, 1) of integer keys, one element at a time (the reference)."""
+    h = None
+    for k in keys:
+        m = _plain_mix((k & _MASK) + 0x1E3779B9)
+        h = m if h is None else _plain_mix(h ^ m)
+    return (h >> 8) / float(1 << 24)
+
+
+def _plain_prefix(*keys: int) -> int:
+    h = None
+    for k in keys:
+        m = _plain_mix((k & _MASK) + 0x1E3779B9)
+        h = m if h is None else _plain_mix(h ^ m)
+    return h
+
+
+def test_vectorised_draws_match_a_plain_per_element_reference():
+    lanes = torch.tensor([0, 3, 7, 1000])
+    episodes = torch.tensor([0, 5, 2**33 + 1, 12])
+    steps = torch.tensor([0, 1, 199, 7])
+    streams = (10, 11, 31, 47)
+    keys = SpawnKeys(12345, lanes, episodes, steps)
+    many = keys.draw_streams(streams)  # [E, S]
+    keyed = keys.draw_streams(streams, torch.arange(6))  # [E, S, 6]
+    draws = Draws(SpawnKeys(12345, lanes, episodes, steps), streams, streams, 6)
+    for e in range(4):
+        prefix = _plain_prefix(12345, int(lanes[e]), int(episodes[e]), int(steps[e]))
+        for j, s in enumerate(streams):
+            expected = _plain_uniform(prefix, s)
+            assert float(many[e, j]) == expected
+            assert float(draws.u(s)[e]) == expected
+            assert float(keys.draw(s)[e]) == expected
+            for i in range(6):
+                expected_i = _plain_uniform(prefix, s, i)
+                assert float(keyed[e, j, i]) == expected_i
+                assert float(draws.u_index(s)[e, i]) == expected_i
+
+
+def _pattern_actions(env, t: int) -> torch.Tensor:
+    """Actions that depend only on (lane, agent, step): the same film in any batch size."""
+    b, a = env.num_envs, env.num_agents
+    lane = torch.arange(b).unsqueeze(1)
+    agent = torch.arange(a).unsqueeze(0)
+    return (lane * 5 + agent * 3 + t * 7) % env.num_actions
+
+
+def _rollout(env, steps: int, lanes: int):
+    obs, info = env.reset()
+    out = []
+    for t in range(steps):
+        obs, reward, cost, term, trunc, info = env.step(_pattern_actions(env, t))
+        st = env.state
+        out.append(
+            {
+                "pos": st.pos[:lanes].clone(),
+                "speed": st.speed[:lanes].clone(),
+                "episode": st.episode[:lanes].clone(),
+                "vehicles": obs["vehicles"][:lanes].clone(),
+                "ego": obs["ego"][:lanes].clone(),
+                "reward": reward[:lanes].clone(),
+                "cost": cost[:lanes].clone(),
+                "done": (term | trunc)[:lanes].clone(),
+                "known": obs["known"][:lanes].clone(),
+                "crashed": st.crashed[:lanes].clone(),
+                "lane": st.lane[:lanes].clone(),
+            }
+        )
+    return out
+
+
+@pytest.mark.parametrize("name", ["highway-hard", "intersection"])
+def test_episode_of_a_lane_is_the_same_film_for_any_batch_size(name):
+    """Spawns and random draws are exact; the dynamics agree to float rounding only (as before
+    the fused step): torch's vectorised kernels round the tail of a tensor differently from its
+    body, and where a lane falls depends on B. Every discrete outcome must be the same."""
+    small = safecav.make(name, num_envs=3, seed=7, invalid_action="substitute")
+    large = safecav.make(name, num_envs=11, seed=7, invalid_action="substitute")
+    a, b = _rollout(small, 60, 3), _rollout(large, 60, 3)
+    assert any(bool(step["done"].any()) for step in a), "no episode ended: resets untested"
+    for t, (x, y) in enumerate(zip(a, b, strict=True)):
+        for key in x:
+            if x[key].is_floating_point():
+                torch.testing.assert_close(
+                    x[key], y[key], rtol=1e-5, atol=1e-4, msg=lambda m, t=t, k=key: f"{t} {k} {m}"
+                )
+            else:
+                assert torch.equal(x[key], y[key]), f"step {t}: {key} differs for B=3 and B=11"
+
+
+def _state_copy(sd):
+    """A state_dict through torch.save / torch.load(weights_only=True), as a checkpoint."""
+    buf = io.BytesIO()
+    torch.save(sd, buf)
+    buf.seek(0)
+    return torch.load(buf, weights_only=True)
+
+
+def test_resume_from_state_dict_is_bit_exact():
+    env = safecav.make("highway-hard", num_envs=6, seed=5, invalid_action="substitute")
+    env.reset()
+    for t in range(25):
+        env.step(_pattern_actions(env, t))
+    saved = _state_copy(env.state_dict())
+    resumed = safecav.make("highway-hard", num_envs=6, seed=5, invalid_action="substitute")
+    resumed.load_state_dict(saved)
+    ended = 0
+    for t in range(25, 70):
+        a = env.step(_pattern_actions(env, t))
+        b = resumed.step(_pattern_actions(resumed, t))
+        for x, y in zip(a[1:5], b[1:5], strict=True):
+            assert torch.equal(x, y)
+        for key in a[0]:
+            assert torch.equal(a[0][key], b[0][key])
+        assert ("episode" in a[5]) == ("episode" in b[5])
+        if "episode" in a[5]:
+            ended += 1
+            for key, value in a[5]["episode"].items():
+                other = b[5]["episode"][key]
+                if value.is_floating_point():  # time_to_pass is nan where never passed
+                    value, other = torch.nan_to_num(value), torch.nan_to_num(other)
+                assert torch.equal(value, other), key
+    assert ended > 0
+
+
+def test_finished_lanes_report_their_final_observation_and_restart():
+    env = safecav.make("highway-hard", num_envs=16, seed=3, invalid_action="substitute")
+    env.reset()
+    seen = 0
+    for t in range(80):
+        before = env.state.clone()
+        obs, _, _, term, trunc, info = env.step(_pattern_actions(env, t))
+        done = term | trunc
+        if not bool(done.any()):
+            assert "final_index" not in info
+            continue
+        seen += 1
+        idx = info["final_index"]
+        assert torch.equal(idx, done.nonzero().squeeze(1))
+        final_obs = env.observe(info["final_state"])
+        for key, value in info["final_obs"].items():
+            assert torch.equal(value, final_obs[key]), key
+        st = env.state
+        assert (st.step[idx] == 0).all() and torch.equal(st.episode[idx], before.episode[idx] + 1)
+        go_on = ~done
+        assert torch.equal(st.step[go_on], before.step[go_on] + 1)
+        assert torch.equal(st.pos[go_on], env.state.pos[go_on])
+        # the restarted lanes' observation is the fresh state's
+        fresh_obs = env.observe(st)
+        for key, value in obs.items():
+            assert torch.equal(value, fresh_obs[key]), key
+        metrics = info["episode"]
+        assert torch.equal(metrics["length"], before.step[idx] + 1)
+    assert seen > 0
+
+
+def test_state_where_selects_per_episode():
+    env = safecav.make("highway", num_envs=4, seed=1)
+    env.reset()
+    a = env.state
+    b = env._spawn(a.episode + 3)
+    mask = torch.tensor([True, False, False, True])
+    c = a.where(mask, b)
+    for f in ("pos", "speed", "lane", "episode", "alive"):
+        got, want_b, want_a = getattr(c, f), getattr(b, f), getattr(a, f)
+        assert torch.equal(got[mask], want_b[mask]) and torch.equal(got[~mask], want_a[~mask])
+    both = WorldState.concat([a, b])
+    assert torch.equal(both.pos[:4], a.pos) and torch.equal(both.pos[4:], b.pos)
+
+
+def _compiler_available() -> bool:
+    return shutil.which("g++") is not None or shutil.which("c++") is not None
+
+
+@pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
+def test_compiled_step_matches_the_eager_step_and_is_deterministic():
+    kw = {"num_envs": 4, "seed": 2, "invalid_action": "substitute"}
+    eager = safecav.make("highway", **kw)
+    compiled = safecav.make("highway", compile=True, **kw)
+    eager.reset()
+    compiled.reset()
+    trajectory = []
+    for t in range(12):
+        actions = _pattern_actions(eager, t)
+        oe, re, ce, te, tre, _ = eager.step(actions)
+        oc, rc, cc, tc, trc, _ = compiled.step(actions)
+        # the same results up to float rounding (the compiler fuses and reorders arithmetic)
+        for key in oe:
+            if oe[key].is_floating_point():
+                torch.testing.assert_close(oc[key], oe[key], rtol=1e-4, atol=1e-3)
+            else:
+                assert torch.equal(oc[key], oe[key]), key
+        torch.testing.assert_close(rc, re, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(cc, ce, rtol=1e-4, atol=1e-3)
+        assert torch.equal(tc, te) and torch.equal(trc, tre)
+        assert torch.equal(compiled.state.crashed, eager.state.crashed)
+        trajectory.append(compiled.state.pos.clone())
+    # the compiled path on its own: the same seed gives the same episode, bit for bit
+    compiled.reset(seed=2)
+    for t in range(12):
+        compiled.step(_pattern_actions(compiled, t))
+        assert torch.equal(compiled.state.pos, trajectory[t])
+
+
+def test_compile_flag_is_checked():
+    with pytest.raises(ValueError, match="compile"):
+        safecav.make("highway", compile="yes")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_env_runs_on_cuda_like_on_cpu():
+    kw = {"num_envs": 8, "seed": 4, "invalid_action": "substitute"}
+    cpu = safecav.make("intersection", **kw)
+    gpu = safecav.make("intersection", device="cuda", **kw)
+    oc, _ = cpu.reset()
+    og, _ = gpu.reset()
+    for t in range(20):
+        actions = _pattern_actions(cpu, t)
+        oc, rc, *_ = cpu.step(actions)
+        og, rg, *_ = gpu.step(actions.cuda())
+        assert og["vehicles"].device.type == "cuda"
+        torch.testing.assert_close(og["vehicles"].cpu(), oc["vehicles"], rtol=1e-4, atol=1e-3)
+        torch.testing.assert_close(rg.cpu(), rc, rtol=1e-4, atol=1e-3)
