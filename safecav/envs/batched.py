@@ -141,11 +141,19 @@ class BatchedEnv:
         self.compiled = compile
         self._advance_fn = self._advance
         self._settle_fn = self._settle
+        self._fused_fn = self._fused
         if compile:
-            # Static shapes: B, N, A are fixed for the env's life; one graph each (see
-            # docs/benchmarks.md for when it pays off). The eager functions stay the reference.
-            self._advance_fn = torch.compile(self._advance, dynamic=False, fullgraph=True)
-            self._settle_fn = torch.compile(self._settle, dynamic=False, fullgraph=True)
+            # Static shapes: B, N, A are fixed for the env's life. Without a shield the whole
+            # step is one graph; with one, two graphs around the shield's exit check (see
+            # docs/benchmarks.md for when it pays off). The eager functions are the reference.
+            def compiled(fn):
+                return torch.compile(fn, dynamic=False, fullgraph=True)
+
+            if self.shield is None:
+                self._fused_fn = compiled(self._fused)
+            else:
+                self._advance_fn = compiled(self._advance)
+                self._settle_fn = compiled(self._settle)
 
     # --- spawning -------------------------------------------------------------------------
     def _spawn(self, episode: torch.Tensor) -> WorldState:
@@ -186,8 +194,7 @@ class BatchedEnv:
     def _fresh_stats(self, e: int) -> dict[str, torch.Tensor]:
         """Statistics of `e` episodes that have not started."""
         return {
-            key: torch.full((e,), value, device=self.device)
-            for key, value in _FRESH_STATS.items()
+            key: torch.full((e,), value, device=self.device) for key, value in _FRESH_STATS.items()
         }
 
     @staticmethod
@@ -308,6 +315,36 @@ class BatchedEnv:
         actions, substituted = self._allowed_actions(requested, st)
         self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
+        if self.shield is None and self.compiled:
+            # One graph for the whole fixed-shape step.
+            new, reward, terminated, truncated, exits, settled = self._fused_fn(
+                st, actions, self._lane_hash, self._stats
+            )
+            idx = (terminated | truncated).nonzero().squeeze(1)
+        else:
+            new, reward, terminated, truncated, exits, settled, idx = self._step_eager_parts(
+                st, actions, substituted
+            )
+        post, final_obs, obs, avail, cost, stats, final_stats = settled
+        info: dict[str, Any] = {
+            "executed_actions": actions,
+            "substituted": substituted,
+            "safe_set_exits": exits,
+        }
+        any_done = idx.numel() > 0
+        if any_done:
+            info["final_index"] = idx
+            info["final_state"] = new.select(idx)
+            info["final_obs"] = {k: v[idx] for k, v in final_obs.items()}
+            info["episode"] = self._episode_metrics(idx, new, final_stats)
+        self._stats = stats
+        self.state = post
+        info.update(self._action_info(obs, post, avail))
+        return obs, reward, cost, terminated, truncated, info
+
+    def _step_eager_parts(self, st: WorldState, actions: torch.Tensor, substituted: torch.Tensor):
+        """The step as two parts around the shield's exit check (and, eager, with the spawn
+        skipped when no lane finished); returns what `_fused` does plus the finished lanes."""
         u, fallback = None, None
         if self.shield is not None:
             decision = self._current_decision(st)["shield"]
@@ -328,32 +365,25 @@ class BatchedEnv:
         else:
             exits = torch.zeros_like(substituted)
         done = terminated | truncated
-        info: dict[str, Any] = {
-            "executed_actions": actions,
-            "substituted": substituted,
-            "safe_set_exits": exits,
-        }
         # One sync: which lanes finished (their final state, observation and metrics go to
         # info, and they restart). Compiled, the settle step always runs on fixed shapes.
         idx = done.nonzero().squeeze(1)
-        any_done = idx.numel() > 0
-        if self.compiled or any_done:
-            post, final_obs, obs, avail, cost, stats, final_stats = self._settle_fn(
-                st, new, done, distances, dist_now, reward, exits, self._stats
-            )
+        stats = self._stats
+        if self.compiled or idx.numel() > 0:
+            settled = self._settle_fn(st, new, done, distances, dist_now, reward, exits, stats)
         else:
-            post, final_obs, obs, avail, cost, stats, final_stats = self._settle_running(
-                st, new, distances, dist_now, reward, exits, self._stats
-            )
-        if any_done:
-            info["final_index"] = idx
-            info["final_state"] = new.select(idx)
-            info["final_obs"] = {k: v[idx] for k, v in final_obs.items()}
-            info["episode"] = self._episode_metrics(idx, new, final_stats)
-        self._stats = stats
-        self.state = post
-        info.update(self._action_info(obs, post, avail))
-        return obs, reward, cost, terminated, truncated, info
+            settled = self._settle_running(st, new, distances, dist_now, reward, exits, stats)
+        return new, reward, terminated, truncated, exits, settled, idx
+
+    def _fused(self, st: WorldState, actions: torch.Tensor, lane_hash: torch.Tensor, stats):
+        """The whole step without a shield, on fixed shapes (compiled as one graph)."""
+        new, reward, distances, dist_now, terminated, truncated = self._advance(
+            st, actions, lane_hash, None, None
+        )
+        exits = torch.zeros_like(actions, dtype=torch.bool)
+        done = terminated | truncated
+        settled = self._settle(st, new, done, distances, dist_now, reward, exits, stats)
+        return new, reward, terminated, truncated, exits, settled
 
     def _advance(
         self,
