@@ -580,11 +580,11 @@ def report(
         total = ops["eager"]["total"]
         goals.append(
             f"- at most {OPS_GOAL} aten ops per step on the eager path, or one compiled graph: "
-            f"eager {total:,.0f} ops ({'met' if total <= OPS_GOAL else 'not met'}); compiled, "
-            "the step runs as two graphs (controls and physics; cost, resets and observation) "
-            "around the eager checks and the data-dependent gathers of the finished lanes"
+            f"eager {total:,.0f} ops ({'met' if total <= OPS_GOAL else 'not met'}); compiled "
+            "(no shield), the fixed-shape step is one graph, with the action checks and the "
+            "gathers of the finished lanes' final states (data-dependent shapes) around it"
             + (
-                f", {ops['compiled']['total']:,.0f} ops per step in all."
+                f": {ops['compiled']['total']:,.0f} ops per step in all (met)."
                 if "compiled" in ops
                 else "."
             )

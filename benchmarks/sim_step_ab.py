@@ -1,0 +1,182 @@
+"""Before/after of the simulator step, interleaved in one run so that both see the same load.
+
+The machine is shared, so a time measured on another day is no baseline. This script times
+`env.step` of `highway-hard` at one B (random available actions, sampling included, as in
+benchmarks/sim_throughput.py) for a "before" source tree and for this one (eager and compiled),
+round after round, each arm in a fresh subprocess, and reports the median and best ms per step
+of each arm over the rounds, with aten ops per step from torch.profiler. Export the before
+tree with git, e.g.
+
+    mkdir /tmp/safecav-before && git archive c53ae59 safecav | tar -x -C /tmp/safecav-before
+    python benchmarks/sim_step_ab.py --before /tmp/safecav-before --before-label c53ae59
+    python benchmarks/sim_step_ab.py --before /tmp/safecav-before --no-write  # prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+try:  # run as a script, benchmarks/ is on sys.path
+    from _report import write_section
+except ImportError:  # run as a module from the repository root
+    from benchmarks._report import write_section
+
+SECTION = "sim_step_ab"
+COMMAND = "python benchmarks/sim_step_ab.py --before TREE"
+SCENARIO = "highway-hard"
+HERE = Path(__file__).resolve().parent.parent
+
+CHILD = r"""
+import json, sys, time
+import torch
+threads, mode, batch, window, warmup, ops_steps = sys.argv[1:7]
+torch.set_num_threads(int(threads))
+import safecav
+from torch.profiler import ProfilerActivity, profile, record_function
+kw = {"compile": True} if mode == "compiled" else {}
+t0 = time.perf_counter()
+env = safecav.make(%(scenario)r, num_envs=int(batch), seed=0, **kw)
+gen = torch.Generator().manual_seed(0)
+_, info = env.reset(seed=0)
+def act(info):
+    avail = info["available_actions"]
+    b, a, k = avail.shape
+    return torch.multinomial(avail.reshape(b * a, k).float(), 1, generator=gen).reshape(b, a)
+for _ in range(2):
+    info = env.step(act(info))[5]
+setup = time.perf_counter() - t0
+t0 = time.perf_counter()
+while time.perf_counter() - t0 < float(warmup):
+    info = env.step(act(info))[5]
+with profile(activities=[ProfilerActivity.CPU]) as prof:
+    for _ in range(int(ops_steps)):
+        a = act(info)
+        with record_function("step"):
+            info = env.step(a)[5]
+spans = [(e.time_range.start, e.time_range.end) for e in prof.events() if e.name == "step"]
+ops = sum(
+    1
+    for e in prof.events()
+    if e.name.startswith("aten::")
+    and any(s <= e.time_range.start <= t for s, t in spans)
+)
+steps, t0 = 0, time.perf_counter()
+while time.perf_counter() - t0 < float(window):
+    info = env.step(act(info))[5]
+    steps += 1
+wall = time.perf_counter() - t0
+print(json.dumps({"ms": 1000 * wall / steps, "ops": ops / int(ops_steps), "setup": setup}))
+"""
+
+
+def run_arm(tree: Path, threads: int, mode: str, args: argparse.Namespace) -> dict:
+    """One measurement of one arm in a fresh interpreter importing safecav from `tree`."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    code = CHILD % {"scenario": SCENARIO}
+    argv = [str(threads), mode, str(args.batch), str(args.window), str(args.warmup), "10"]
+    out = subprocess.run(
+        [sys.executable, "-c", code, *argv],
+        cwd=tree,
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def git_commit(tree: Path) -> str:
+    """Short commit of `tree` ("unknown" outside a git checkout)."""
+    out = subprocess.run(
+        ["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    )
+    dirty = subprocess.run(
+        ["git", "-C", str(tree), "status", "--porcelain", "--", "safecav"],
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    return (out.stdout.strip() or "unknown") + (" (with uncommitted changes)" if dirty else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--before", required=True, type=Path, help="source tree of the baseline")
+    ap.add_argument("--before-label", default="", help="name of the baseline (e.g. its commit)")
+    ap.add_argument("--batch", type=int, default=512, help="parallel episodes B")
+    ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds over all arms")
+    ap.add_argument("--window", type=float, default=5.0, help="timed window per arm [s]")
+    ap.add_argument("--warmup", type=float, default=1.0, help="warm-up per arm [s]")
+    ap.add_argument("--no-write", action="store_true", help="do not write docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    if not (args.before / "safecav" / "__init__.py").is_file():
+        raise SystemExit(f"--before: {args.before} holds no safecav/ source tree")
+    if args.batch < 1 or args.rounds < 1 or args.window <= 0 or args.warmup < 0:
+        raise SystemExit("--batch and --rounds must be positive, --window > 0, --warmup >= 0")
+    threads = [int(t) for t in args.threads.split(",")]
+    arms = [("before", args.before, "eager"), ("after", HERE, "eager"), ("after", HERE, "compiled")]
+    load_before = os.getloadavg()[0]
+    results: dict[tuple[str, str, int], list[dict]] = {}
+    for r in range(args.rounds):
+        for n in threads:
+            for name, tree, mode in arms:
+                m = run_arm(tree, n, mode, args)
+                results.setdefault((name, mode, n), []).append(m)
+                print(
+                    f"round {r + 1} {name} {mode} threads={n}: {m['ms']:.2f} ms/step, "
+                    f"{m['ops']:,.0f} ops/step, setup {m['setup']:.1f} s",
+                    flush=True,
+                )
+    load_after = os.getloadavg()[0]
+    rows = [
+        "| tree | mode | threads | aten ops / step | ms / step, median | ms / step, best | "
+        "speed-up over before (median) | setup s, median |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for n in threads:
+        base = statistics.median(m["ms"] for m in results[("before", "eager", n)])
+        for name, _, mode in arms:
+            ms = [m["ms"] for m in results[(name, mode, n)]]
+            ops = results[(name, mode, n)][0]["ops"]
+            setup = statistics.median(m["setup"] for m in results[(name, mode, n)])
+            rows.append(
+                f"| {name} | {mode} | {n} | {ops:,.0f} | {statistics.median(ms):.2f} | "
+                f"{min(ms):.2f} | {base / statistics.median(ms):.2f} | {setup:.1f} |"
+            )
+    text = "\n".join(
+        [
+            "## Simulator step before and after the fused step (issue 10)",
+            "",
+            f"Command: `{COMMAND}`; run {time.strftime('%Y-%m-%d %H:%M %Z')}; before = commit "
+            f"{args.before_label or git_commit(args.before)}, after = commit {git_commit(HERE)}.",
+            "",
+            f"`{SCENARIO}`, B = {args.batch}, random available actions (sampling timed too), "
+            f"{args.rounds} rounds; in each round every arm runs in a fresh process "
+            f"({args.warmup:g} s warm-up, then a {args.window:g} s window), so that all arms "
+            "see the same load. aten ops per step: every `aten::` event torch.profiler records "
+            "inside `env.step` over 10 steps, nested ones included (load-independent). `setup` "
+            "is make + reset + two steps; for the compiled arm that is torch.compile's "
+            "compilation, here mostly from a warm inductor cache. 1-minute load average "
+            f"{load_before:.2f} before and {load_after:.2f} after the run on {os.cpu_count()} "
+            "cores: other engineers' jobs shared the machine, so the times are noisy; the "
+            "ratios between arms of one run are the figure to read.",
+            "",
+            *rows,
+        ]
+    )
+    print()
+    print(text)
+    if not args.no_write:
+        print(f"\nwrote {write_section(SECTION, text)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
