@@ -156,9 +156,14 @@ class BatchedEnv:
                 self._settle_fn = compiled(self._settle)
 
     # --- spawning -------------------------------------------------------------------------
-    def _spawn(self, episode: torch.Tensor) -> WorldState:
-        """Initial states of episode `episode` [B] of every lane."""
-        keys = SpawnKeys(self.seed, self._lane_index, episode, lane_hash=self._lane_hash)
+    def _spawn(self, episode: torch.Tensor, lanes: torch.Tensor | None = None) -> WorldState:
+        """Initial states of episode `episode` [E] of the lanes `lanes` [E] (default: all)."""
+        if lanes is None:
+            keys = SpawnKeys(self.seed, self._lane_index, episode, lane_hash=self._lane_hash)
+        else:
+            keys = SpawnKeys(
+                self.seed, self._lane_index[lanes], episode, lane_hash=self._lane_hash[lanes]
+            )
         sp = self.scenario.spawn(keys)
         e, n = sp.s.shape
         vp = self.config.vehicle
@@ -369,8 +374,12 @@ class BatchedEnv:
         # info, and they restart). Compiled, the settle step always runs on fixed shapes.
         idx = done.nonzero().squeeze(1)
         stats = self._stats
-        if self.compiled or idx.numel() > 0:
+        if self.compiled:
             settled = self._settle_fn(st, new, done, distances, dist_now, reward, exits, stats)
+        elif idx.numel() > 0:
+            settled = self._settle_lanes(
+                st, new, idx, done, distances, dist_now, reward, exits, stats
+            )
         else:
             settled = self._settle_running(st, new, distances, dist_now, reward, exits, stats)
         return new, reward, terminated, truncated, exits, settled, idx
@@ -425,16 +434,73 @@ class BatchedEnv:
         post = new.where(done, fresh)
         # Sensing and observations of `new` and of the fresh episodes in one batch of 2B:
         # half the ops of two calls. The lanes that go on observe `new`.
-        b = self.num_envs
+        know_new, obs_new, obs_fresh = self._sense_both(new, fresh)
+        obs_post = {
+            k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_fresh[k], v)
+            for k, v in obs_new.items()
+        }
+        return self._settle_tail(
+            st,
+            new,
+            post,
+            done,
+            know_new,
+            obs_new,
+            obs_post,
+            distances,
+            dist_now,
+            reward,
+            exits,
+            stats,
+        )
+
+    def _settle_lanes(self, st, new, idx, done, distances, dist_now, reward, exits, stats):
+        """`_settle` for eager mode: only the finished lanes `idx` [E] are spawned, sensed and
+        observed (B + E episodes of work instead of 2B; the same results)."""
+        fresh = self._spawn(new.episode[idx] + 1, idx)
+        post = new.index_copy(idx, fresh)
+        know_new, obs_new, obs_fresh = self._sense_both(new, fresh)
+        obs_post = {k: v.index_copy(0, idx, obs_fresh[k]) for k, v in obs_new.items()}
+        return self._settle_tail(
+            st,
+            new,
+            post,
+            done,
+            know_new,
+            obs_new,
+            obs_post,
+            distances,
+            dist_now,
+            reward,
+            exits,
+            stats,
+        )
+
+    def _sense_both(self, new: WorldState, fresh: WorldState):
+        """Knowledge of `new` and observations of `new` and `fresh`, computed as one batch."""
+        b = new.batch_size
         both = WorldState.concat([new, fresh])
         know = self.knowledge(both)
-        obs_both = self._observe(both, know)
-        obs_new = {k: v[:b] for k, v in obs_both.items()}
-        obs_post = {
-            k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), v[b:], v[:b])
-            for k, v in obs_both.items()
-        }
-        cost = self._cost(distances, new, know.known[:b])
+        obs = self._observe(both, know)
+        know_new = Knowledge(known=know.known[:b], source=know.source[:b], own=know.own[:b])
+        return know_new, {k: v[:b] for k, v in obs.items()}, {k: v[b:] for k, v in obs.items()}
+
+    def _settle_tail(
+        self,
+        st,
+        new,
+        post,
+        done,
+        know_new,
+        obs_new,
+        obs_post,
+        distances,
+        dist_now,
+        reward,
+        exits,
+        stats,
+    ):
+        cost = self._cost(distances, new, know_new.known)
         final_stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
         carried = self._restart_stats(final_stats, done)
         avail = self.available_actions(post)

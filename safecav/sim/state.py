@@ -66,6 +66,15 @@ class WorldState:
             fields[f.name] = torch.where(m, getattr(other, f.name), mine)
         return WorldState(**fields)
 
+    def index_copy(self, index: torch.Tensor, other: WorldState) -> WorldState:
+        """A copy of `self` whose episodes at `index` [E] are those of `other` (batch E)."""
+        return WorldState(
+            **{
+                f.name: getattr(self, f.name).index_copy(0, index, getattr(other, f.name))
+                for f in dataclasses.fields(self)
+            }
+        )
+
     @staticmethod
     def concat(states: list[WorldState]) -> WorldState:
         """The episodes of `states` one after the other (batch sizes add up)."""
