@@ -563,7 +563,7 @@ def report(
         x_before = best.veh_s_per_s / BEFORE_VEH_S_PER_S
         goals.append(
             f"- {SPEEDUP_GOAL:g}x the vehicle-seconds per second of before this change "
-            f"({BEFORE_VEH_S_PER_S:,.0f} at B = 512, {threads} threads): measured "
+            f"({BEFORE_VEH_S_PER_S:,.0f} at B = 512, 2 threads, on a quiet machine): measured "
             f"{x_before:.2f}x ({best.mode}), {'met' if x_before >= SPEEDUP_GOAL else 'not met'}."
         )
         goals.append(
