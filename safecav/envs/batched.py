@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from safecav.scenarios import Scenario, SpawnKeys
+from safecav.scenarios.base import lane_hash
 from safecav.sim.actions import (
     CHANGE_LANE_LEFT,
     CHANGE_LANE_RIGHT,
@@ -52,6 +53,23 @@ _LANE_MISMATCH = 1.0e3
 any gap between nominal accelerations, so the lateral intent is matched first."""
 
 
+_FRESH_STATS: dict[str, float | bool] = {
+    "return": 0.0,
+    "cost": 0.0,
+    "min_gap": math.inf,
+    "time_to_pass": math.nan,
+    "noncav_collision": False,
+    "hazard_started": False,
+    "shield_interventions": 0.0,
+    "emergency_stops": 0.0,
+    "substitutions": 0.0,
+    "safe_set_exits": 0.0,
+    "agent_steps": 0.0,
+    "min_barrier": math.inf,
+}
+"""Per-episode statistics at the start of an episode (their dtype follows the value)."""
+
+
 class BatchedEnv:
     """B parallel episodes of `scenario`; agents are vehicle slots 0..A-1 (the CAVs)."""
 
@@ -66,6 +84,7 @@ class BatchedEnv:
         shield: str = "off",
         shield_config: Any = None,
         invalid_action: str = "raise",
+        compile: bool = False,
     ):
         if shield not in SHIELD_MODES:
             raise ValueError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
@@ -79,6 +98,8 @@ class BatchedEnv:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(comm, bool):
             raise ValueError(f"comm must be True or False, got {comm!r}")
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile must be True or False, got {compile!r}")
         self.scenario = scenario
         self.config = config
         self.num_envs = num_envs
@@ -96,6 +117,7 @@ class BatchedEnv:
         self._roles = scenario.roles().to(self.device)
         self._lanes = lane_nodes(self.road)
         self._lane_index = torch.arange(num_envs, device=self.device)
+        self._lane_hash = lane_hash(self.seed, self._lane_index)
         self._pass_s = scenario.pass_line()
         weights = config.reward_weights
         a = self.num_agents
@@ -106,7 +128,7 @@ class BatchedEnv:
             if mu.shape != (a, a) or (mu < 0).any():
                 raise ValueError(f"reward_weights must be a non-negative {a}x{a} matrix")
             self._mu = mu
-        self.state: WorldState = self._spawn(self._lane_index, torch.zeros_like(self._lane_index))
+        self.state: WorldState = self._spawn(torch.zeros_like(self._lane_index))
         self._stats = self._fresh_stats(num_envs)
         self._started = False
         self.shield_mode = shield
@@ -116,10 +138,32 @@ class BatchedEnv:
 
             self.shield = Shield(shield_config or ShieldConfig(), self)
         self._decision: dict[str, Any] | None = None
+        self.compiled = compile
+        self._advance_fn = self._advance
+        self._settle_fn = self._settle
+        self._fused_fn = self._fused
+        if compile:
+            # Static shapes: B, N, A are fixed for the env's life. Without a shield the whole
+            # step is one graph; with one, two graphs around the shield's exit check (see
+            # docs/benchmarks.md for when it pays off). The eager functions are the reference.
+            def compiled(fn):
+                return torch.compile(fn, dynamic=False, fullgraph=True)
+
+            if self.shield is None:
+                self._fused_fn = compiled(self._fused)
+            else:
+                self._advance_fn = compiled(self._advance)
+                self._settle_fn = compiled(self._settle)
 
     # --- spawning -------------------------------------------------------------------------
-    def _spawn(self, lanes: torch.Tensor, episode: torch.Tensor) -> WorldState:
-        keys = SpawnKeys(self.seed, lanes, episode)
+    def _spawn(self, episode: torch.Tensor, lanes: torch.Tensor | None = None) -> WorldState:
+        """Initial states of episode `episode` [E] of the lanes `lanes` [E] (default: all)."""
+        if lanes is None:
+            keys = SpawnKeys(self.seed, self._lane_index, episode, lane_hash=self._lane_hash)
+        else:
+            keys = SpawnKeys(
+                self.seed, self._lane_index[lanes], episode, lane_hash=self._lane_hash[lanes]
+            )
         sp = self.scenario.spawn(keys)
         e, n = sp.s.shape
         vp = self.config.vehicle
@@ -153,21 +197,17 @@ class BatchedEnv:
         )
 
     def _fresh_stats(self, e: int) -> dict[str, torch.Tensor]:
-        dev = self.device
+        """Statistics of `e` episodes that have not started."""
         return {
-            "return": torch.zeros(e, device=dev),
-            "cost": torch.zeros(e, device=dev),
-            "min_gap": torch.full((e,), math.inf, device=dev),
-            "time_to_pass": torch.full((e,), math.nan, device=dev),
-            "noncav_collision": torch.zeros(e, dtype=torch.bool, device=dev),
-            "hazard_started": torch.zeros(e, dtype=torch.bool, device=dev),
-            "shield_interventions": torch.zeros(e, device=dev),
-            "emergency_stops": torch.zeros(e, device=dev),
-            "substitutions": torch.zeros(e, device=dev),
-            "safe_set_exits": torch.zeros(e, device=dev),
-            "agent_steps": torch.zeros(e, device=dev),
-            "min_barrier": torch.full((e,), math.inf, device=dev),
+            key: torch.full((e,), value, device=self.device) for key, value in _FRESH_STATS.items()
         }
+
+    @staticmethod
+    def _restart_stats(
+        stats: dict[str, torch.Tensor], mask: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """`stats` with the episodes where `mask` [B] is True back at their start values."""
+        return {key: torch.where(mask, _FRESH_STATS[key], v) for key, v in stats.items()}
 
     # --- public API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> tuple[Obs, dict[str, Any]]:
@@ -179,13 +219,14 @@ class BatchedEnv:
         """
         if seed is not None:
             self.seed = int(seed)
+            self._lane_hash = lane_hash(self.seed, self._lane_index)
             episode = torch.zeros_like(self._lane_index)
         elif not self._started:
             episode = torch.zeros_like(self._lane_index)
         else:
             episode = self.state.episode + 1
         self._started = True
-        self.state = self._spawn(self._lane_index, episode)
+        self.state = self._spawn(episode)
         self._stats = self._fresh_stats(self.num_envs)
         obs = self._observe(self.state)
         return obs, self._action_info(obs, self.state)
@@ -215,20 +256,20 @@ class BatchedEnv:
 
     def reset_lanes(self, mask: torch.Tensor) -> None:
         """Start the next episode in the lanes where `mask` [B] is True (partial reset)."""
-        idx = mask.nonzero().squeeze(1)
-        if idx.numel() == 0:
+        mask = mask.to(device=self.device, dtype=torch.bool)
+        if not bool(mask.any()):
             return
-        self.state = self._with_reset(self.state, idx)
+        self.state = self._with_reset(self.state, mask)
         self._decision = None
-        for key, value in self._fresh_stats(idx.numel()).items():
-            self._stats[key][idx] = value
+        self._stats = self._restart_stats(self._stats, mask)
 
-    def _with_reset(self, state: WorldState, idx: torch.Tensor) -> WorldState:
-        """A copy of `state` whose lanes `idx` [E] hold their next episode's initial state."""
-        fresh = self._spawn(self._lane_index[idx], state.episode[idx] + 1)
-        out = state.clone()
-        out.assign(idx, fresh)
-        return out
+    def _with_reset(self, state: WorldState, mask: torch.Tensor) -> WorldState:
+        """`state` with the lanes where `mask` [B] is True at their next episode's start.
+
+        Every lane's next episode is spawned and the masked ones are selected: fixed shapes
+        and a few large ops instead of gathers and scatters of a data-dependent size.
+        """
+        return state.where(mask, self._spawn(state.episode + 1))
 
     def signal_state(self, state: WorldState) -> torch.Tensor:
         """Signal state of every road's approach, [B, R] long (all green without a signal)."""
@@ -279,15 +320,45 @@ class BatchedEnv:
         actions, substituted = self._allowed_actions(requested, st)
         self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
-        throttle, brake, target_lane = self._controls(st, actions)
-        st.target_lane = target_lane
-        last_action = st.last_action.clone()
+        if self.shield is None and self.compiled:
+            # One graph for the whole fixed-shape step.
+            new, reward, terminated, truncated, exits, settled = self._fused_fn(
+                st, actions, self._lane_hash, self._stats
+            )
+            idx = (terminated | truncated).nonzero().squeeze(1)
+        else:
+            new, reward, terminated, truncated, exits, settled, idx = self._step_eager_parts(
+                st, actions, substituted
+            )
+        post, final_obs, obs, avail, cost, stats, final_stats = settled
+        info: dict[str, Any] = {
+            "executed_actions": actions,
+            "substituted": substituted,
+            "safe_set_exits": exits,
+        }
+        any_done = idx.numel() > 0
+        if any_done:
+            info["final_index"] = idx
+            info["final_state"] = new.select(idx)
+            info["final_obs"] = {k: v[idx] for k, v in final_obs.items()}
+            info["episode"] = self._episode_metrics(idx, new, final_stats)
+        self._stats = stats
+        self.state = post
+        info.update(self._action_info(obs, post, avail))
+        return obs, reward, cost, terminated, truncated, info
+
+    def _step_eager_parts(self, st: WorldState, actions: torch.Tensor, substituted: torch.Tensor):
+        """The step as two parts around the shield's exit check (and, eager, with the spawn
+        skipped when no lane finished); returns what `_fused` does plus the finished lanes."""
+        u, fallback = None, None
+        if self.shield is not None:
+            decision = self._current_decision(st)["shield"]
+            u = decision.u if self.shield_mode == "filter" else None
+            fallback = decision.fallback_u
+        new, reward, distances, dist_now, terminated, truncated = self._advance_fn(
+            st, actions, self._lane_hash, u, fallback
+        )
         a = self.num_agents
-        last_action[:, :a] = actions
-        new = physics_step(st, self.road, self.config, throttle, brake)
-        new.last_action = last_action
-        new.time = st.time + self.config.dt
-        new.step = st.step + 1
         if self.shield is not None:
             exits, _ = self.shield.exits(
                 self._current_decision(st)["shield"],
@@ -298,53 +369,160 @@ class BatchedEnv:
             exits = exits & st.alive[:, :a]
         else:
             exits = torch.zeros_like(substituted)
-        self._stats["safe_set_exits"] += exits.sum(1)
-        self._stats["agent_steps"] += st.alive[:, :a].sum(1)
+        done = terminated | truncated
+        # One sync: which lanes finished (their final state, observation and metrics go to
+        # info, and they restart). Compiled, the settle step always runs on fixed shapes.
+        idx = done.nonzero().squeeze(1)
+        stats = self._stats
+        if self.compiled:
+            settled = self._settle_fn(st, new, done, distances, dist_now, reward, exits, stats)
+        elif idx.numel() > 0:
+            settled = self._settle_lanes(
+                st, new, idx, done, distances, dist_now, reward, exits, stats
+            )
+        else:
+            settled = self._settle_running(st, new, distances, dist_now, reward, exits, stats)
+        return new, reward, terminated, truncated, exits, settled, idx
+
+    def _fused(self, st: WorldState, actions: torch.Tensor, lane_hash: torch.Tensor, stats):
+        """The whole step without a shield, on fixed shapes (compiled as one graph)."""
+        new, reward, distances, dist_now, terminated, truncated = self._advance(
+            st, actions, lane_hash, None, None
+        )
+        exits = torch.zeros_like(actions, dtype=torch.bool)
+        done = terminated | truncated
+        settled = self._settle(st, new, done, distances, dist_now, reward, exits, stats)
+        return new, reward, terminated, truncated, exits, settled
+
+    def _advance(
+        self,
+        st: WorldState,
+        actions: torch.Tensor,
+        lane_hash: torch.Tensor,
+        shield_u: torch.Tensor | None,
+        fallback_u: torch.Tensor | None,
+    ):
+        """Controls and physics of one decision step (pure, fixed shapes: compilable).
+
+        Returns the new state, reward [B, A], the distances for the cost (smallest of now and
+        one step ahead) and now [B, A, N], terminated and truncated [B].
+        """
+        throttle, brake, target_lane = self._controls(st, actions, lane_hash, shield_u, fallback_u)
+        before = st.clone_shallow()
+        before.target_lane = target_lane
+        a = self.num_agents
+        new = physics_step(before, self.road, self.config, throttle, brake)
+        new.last_action = torch.cat([actions, st.last_action[:, a:]], dim=1)
+        new.time = st.time + self.config.dt
+        new.step = st.step + 1
         reward = self._reward(new)
         dist_now = torch.cdist(new.pos[:, :a], new.pos)  # [B, A, N]
         distances = torch.minimum(torch.cdist(st.pos[:, :a], st.pos), dist_now)
         terminated = new.crashed[:, :a].any(1) | ~new.alive[:, :a].any(1)
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
-        done = terminated | truncated
-        info: dict[str, Any] = {
-            "executed_actions": actions,
-            "substituted": substituted,
-            "safe_set_exits": exits,
+        return new, reward, distances, dist_now, terminated, truncated
+
+    def _settle(self, st, new, done, distances, dist_now, reward, exits, stats):
+        """Cost, statistics, resets and the next observation (pure, fixed shapes: compilable).
+
+        Every lane's next episode is spawned and the finished lanes (`done` [B]) take it; the
+        lanes that go on keep `new`. Returns the next state, the observation of `new` (the
+        final observations of the finished lanes), the next observation, available actions,
+        cost, the statistics to carry on and those of the finished episodes.
+        """
+        fresh = self._spawn(new.episode + 1)
+        post = new.where(done, fresh)
+        # Sensing and observations of `new` and of the fresh episodes in one batch of 2B:
+        # half the ops of two calls. The lanes that go on observe `new`.
+        know_new, obs_new, obs_fresh = self._sense_both(new, fresh)
+        obs_post = {
+            k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_fresh[k], v)
+            for k, v in obs_new.items()
         }
-        idx = done.nonzero().squeeze(1)
-        # Knowledge is computed once for the post-reset batch and once for the finished lanes'
-        # final states; the lanes that go on are identical before and after the reset.
-        post = new
-        if idx.numel() > 0:
-            final = new.select(idx)
-            final_know = self.knowledge(final)
-            info["final_index"] = idx
-            info["final_state"] = final
-            info["final_obs"] = self._observe(final, final_know)
-            post = self._with_reset(new, idx)
-        know = self.knowledge(post)
-        known_before_reset = know.known
-        if idx.numel() > 0:
-            known_before_reset = known_before_reset.clone()
-            known_before_reset[idx] = final_know.known
-        cost = self._cost(distances, new, known_before_reset)
-        self._update_stats(st, new, reward, cost, dist_now)
-        if idx.numel() > 0:
-            info["episode"] = self._episode_metrics(idx, new)
-            for key, value in self._fresh_stats(idx.numel()).items():
-                self._stats[key][idx] = value
-        self.state = post
-        obs = self._observe(post, know)
-        info.update(self._action_info(obs, post))
-        return obs, reward, cost, terminated, truncated, info
+        return self._settle_tail(
+            st,
+            new,
+            post,
+            done,
+            know_new,
+            obs_new,
+            obs_post,
+            distances,
+            dist_now,
+            reward,
+            exits,
+            stats,
+        )
+
+    def _settle_lanes(self, st, new, idx, done, distances, dist_now, reward, exits, stats):
+        """`_settle` for eager mode: only the finished lanes `idx` [E] are spawned, sensed and
+        observed (B + E episodes of work instead of 2B; the same results)."""
+        fresh = self._spawn(new.episode[idx] + 1, idx)
+        post = new.index_copy(idx, fresh)
+        know_new, obs_new, obs_fresh = self._sense_both(new, fresh)
+        obs_post = {k: v.index_copy(0, idx, obs_fresh[k]) for k, v in obs_new.items()}
+        return self._settle_tail(
+            st,
+            new,
+            post,
+            done,
+            know_new,
+            obs_new,
+            obs_post,
+            distances,
+            dist_now,
+            reward,
+            exits,
+            stats,
+        )
+
+    def _sense_both(self, new: WorldState, fresh: WorldState):
+        """Knowledge of `new` and observations of `new` and `fresh`, computed as one batch."""
+        b = new.batch_size
+        both = WorldState.concat([new, fresh])
+        know = self.knowledge(both)
+        obs = self._observe(both, know)
+        know_new = Knowledge(known=know.known[:b], source=know.source[:b], own=know.own[:b])
+        return know_new, {k: v[:b] for k, v in obs.items()}, {k: v[b:] for k, v in obs.items()}
+
+    def _settle_tail(
+        self,
+        st,
+        new,
+        post,
+        done,
+        know_new,
+        obs_new,
+        obs_post,
+        distances,
+        dist_now,
+        reward,
+        exits,
+        stats,
+    ):
+        cost = self._cost(distances, new, know_new.known)
+        final_stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
+        carried = self._restart_stats(final_stats, done)
+        avail = self.available_actions(post)
+        return post, obs_new, obs_post, avail, cost, carried, final_stats
+
+    def _settle_running(self, st, new, distances, dist_now, reward, exits, stats):
+        """`_settle` when no lane finished (eager only): the same results, without the spawn."""
+        know = self.knowledge(new)
+        obs = self._observe(new, know)
+        cost = self._cost(distances, new, know.known)
+        stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
+        return new, obs, obs, self.available_actions(new), cost, stats, stats
 
     # --- internals ------------------------------------------------------------------------
-    def _action_info(self, obs: Obs, state: WorldState) -> dict[str, Any]:
+    def _action_info(
+        self, obs: Obs, state: WorldState, avail: torch.Tensor | None = None
+    ) -> dict[str, Any]:
         """Available actions, and with a shield the safe ones, [B, A, K] each.
 
         Kept as the decision info of `state`, which the next `step` checks actions against.
         """
-        avail = self.available_actions(state)
+        avail = self.available_actions(state) if avail is None else avail
         if self.shield is None:
             info = {"available_actions": avail, "safe_actions": avail}
         else:
@@ -451,9 +629,18 @@ class BatchedEnv:
         return torch.where(ok, actions, closest)
 
     def _controls(
-        self, st: WorldState, actions: torch.Tensor
+        self,
+        st: WorldState,
+        actions: torch.Tensor,
+        lane_hash: torch.Tensor,
+        shield_u: torch.Tensor | None = None,
+        fallback_u: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Throttle, brake and target lane of every vehicle, [B, N] each."""
+        """Throttle, brake and target lane of every vehicle, [B, N] each.
+
+        `shield_u` [B, A, K] are the shield's corrected accelerations (filter mode) and
+        `fallback_u` [B, A] its fallback control (any shield), None without.
+        """
         vp, cp = self.config.vehicle, self.config.control
         a = self.num_agents
         # Unconnected behaviour: throttle level, limited by the gap rule and the signal.
@@ -492,7 +679,7 @@ class BatchedEnv:
         throttle = torch.where(limited, follow_thr, level)
         brake = torch.where(limited, follow_brk, zero)
         # Hazard vehicle while its hazard is active.
-        keys = SpawnKeys(self.seed, self._lane_index, st.episode, st.step)
+        keys = SpawnKeys(self.seed, self._lane_index, st.episode, st.step, lane_hash)
         h_thr, h_brk, h_active = self.scenario.hazard_pedals(st, keys)
         is_haz = (role == ROLE_HAZV) & h_active.unsqueeze(1)  # onset is inf without a hazard
         throttle = torch.where(is_haz, h_thr.unsqueeze(1), throttle)
@@ -501,8 +688,8 @@ class BatchedEnv:
         cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
         # Controls the shield planned are held as the mean over the physics sub-steps.
         sub = (self.config.dt / self.config.substeps, self.config.substeps)
-        if self.shield_mode == "filter":
-            u = self._current_decision(st)["shield"].u  # [B, A, K] corrected accelerations
+        if shield_u is not None:
+            u = shield_u  # [B, A, K] corrected accelerations
             policy_action = actions < self.num_actions
             chosen = u.gather(2, actions.clamp(max=self.num_actions - 1).unsqueeze(-1)).squeeze(-1)
             use = policy_action & torch.isfinite(chosen)
@@ -511,17 +698,17 @@ class BatchedEnv:
             )
             cav_thr = torch.where(use, f_thr, cav_thr)
             cav_brk = torch.where(use, f_brk, cav_brk)
-        if self.shield is not None:
+        if fallback_u is not None:
             # No safe action: the shield's fallback control (ShieldConfig.fallback).
-            fallback = self._current_decision(st)["shield"].fallback_u  # [B, A]
+            fallback = fallback_u  # [B, A]
             use = (actions == self.emergency_stop) & torch.isfinite(fallback)
             e_thr, e_brk = throttle_brake_for(vp, st.speed[:, :a], torch.nan_to_num(fallback), *sub)
             cav_thr = torch.where(use, e_thr, cav_thr)
             cav_brk = torch.where(use, e_brk, cav_brk)
-        throttle[:, :a] = cav_thr
-        brake[:, :a] = cav_brk
-        target = st.target_lane.clone()
-        target[:, :a] = st.target_lane[:, :a] + self.actions.lane_delta[actions]
+        throttle = torch.cat([cav_thr, throttle[:, a:]], dim=1)
+        brake = torch.cat([cav_brk, brake[:, a:]], dim=1)
+        target = st.target_lane[:, :a] + self.actions.lane_delta[actions]
+        target = torch.cat([target, st.target_lane[:, a:]], dim=1)
         return throttle, brake, target
 
     def _reward(self, new: WorldState) -> torch.Tensor:
@@ -536,11 +723,16 @@ class BatchedEnv:
         dist = torch.where(counted, distances, torch.full_like(distances, self.config.cost_cap))
         return dist.amin(-1).clamp(max=self.config.cost_cap)
 
-    def _update_stats(self, old: WorldState, new: WorldState, reward, cost, dist_now) -> None:
+    def _update_stats(
+        self, old: WorldState, new: WorldState, reward, cost, dist_now, exits, stats
+    ) -> dict[str, torch.Tensor]:
+        """The running episode statistics `stats` after this step (a new dict)."""
         a = self.num_agents
-        st = self._stats
-        st["return"] += reward.mean(1)
-        st["cost"] += cost.mean(1)
+        st = dict(stats)
+        st["safe_set_exits"] = st["safe_set_exits"] + exits.sum(1)
+        st["agent_steps"] = st["agent_steps"] + old.alive[:, :a].sum(1)
+        st["return"] = st["return"] + reward.mean(1)
+        st["cost"] = st["cost"] + cost.mean(1)
         others = new.alive.unsqueeze(1) & ~torch.eye(
             a, self.num_vehicles, dtype=torch.bool, device=self.device
         )
@@ -552,10 +744,11 @@ class BatchedEnv:
         first = passed & torch.isnan(st["time_to_pass"])
         st["time_to_pass"] = torch.where(first, new.time, st["time_to_pass"])
         noncav = new.role != ROLE_CAV
-        st["noncav_collision"] |= (new.crashed & noncav & ~old.crashed).any(1) & ~(
-            new.crashed[:, :a].any(1)
+        st["noncav_collision"] = st["noncav_collision"] | (
+            (new.crashed & noncav & ~old.crashed).any(1) & ~(new.crashed[:, :a].any(1))
         )
-        st["hazard_started"] |= new.time >= new.hazard_onset
+        st["hazard_started"] = st["hazard_started"] | (new.time >= new.hazard_onset)
+        return st
 
     def _shield_stats(self, st: WorldState, actions: torch.Tensor) -> None:
         """Per-episode shield statistics of the decision just taken."""
@@ -571,24 +764,26 @@ class BatchedEnv:
         h = torch.where(alive, result.h_min, torch.full_like(result.h_min, math.inf))
         stats["min_barrier"] = torch.minimum(stats["min_barrier"], h.amin(1))
 
-    def _episode_metrics(self, idx: torch.Tensor, new: WorldState) -> dict[str, torch.Tensor]:
+    def _episode_metrics(
+        self, idx: torch.Tensor, new: WorldState, stats: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
         a = self.num_agents
-        st = self._stats
+        st = stats
         return {
             "lane": idx,
             "episode": new.episode[idx],
             "collided": new.crashed[idx, :a].any(1),
-            "return": st["return"][idx].clone(),
+            "return": st["return"][idx],
             "mean_cost": st["cost"][idx] / new.step[idx].to(torch.float32),
-            "min_gap": st["min_gap"][idx].clone(),
-            "time_to_pass": st["time_to_pass"][idx].clone(),
-            "length": new.step[idx].clone(),
-            "noncav_collision": st["noncav_collision"][idx].clone(),
-            "hazard_started": st["hazard_started"][idx].clone(),
-            "shield_interventions": st["shield_interventions"][idx].clone(),
-            "emergency_stops": st["emergency_stops"][idx].clone(),
-            "substitutions": st["substitutions"][idx].clone(),
-            "safe_set_exits": st["safe_set_exits"][idx].clone(),
-            "agent_steps": st["agent_steps"][idx].clone(),
-            "min_barrier": st["min_barrier"][idx].clone(),
+            "min_gap": st["min_gap"][idx],
+            "time_to_pass": st["time_to_pass"][idx],
+            "length": new.step[idx],
+            "noncav_collision": st["noncav_collision"][idx],
+            "hazard_started": st["hazard_started"][idx],
+            "shield_interventions": st["shield_interventions"][idx],
+            "emergency_stops": st["emergency_stops"][idx],
+            "substitutions": st["substitutions"][idx],
+            "safe_set_exits": st["safe_set_exits"][idx],
+            "agent_steps": st["agent_steps"][idx],
+            "min_barrier": st["min_barrier"][idx],
         }

@@ -53,6 +53,38 @@ class WorldState:
             **{f.name: getattr(self, f.name).clone() for f in dataclasses.fields(self)}
         )
 
+    def clone_shallow(self) -> WorldState:
+        """A new state object holding the same tensors (fields can be rebound, not mutated)."""
+        return dataclasses.replace(self)
+
+    def where(self, mask: torch.Tensor, other: WorldState) -> WorldState:
+        """Per episode, `other` where `mask` [B] is True and `self` elsewhere (a new state)."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            mine = getattr(self, f.name)
+            m = mask.view(-1, *([1] * (mine.dim() - 1)))
+            fields[f.name] = torch.where(m, getattr(other, f.name), mine)
+        return WorldState(**fields)
+
+    def index_copy(self, index: torch.Tensor, other: WorldState) -> WorldState:
+        """A copy of `self` whose episodes at `index` [E] are those of `other` (batch E)."""
+        return WorldState(
+            **{
+                f.name: getattr(self, f.name).index_copy(0, index, getattr(other, f.name))
+                for f in dataclasses.fields(self)
+            }
+        )
+
+    @staticmethod
+    def concat(states: list[WorldState]) -> WorldState:
+        """The episodes of `states` one after the other (batch sizes add up)."""
+        return WorldState(
+            **{
+                f.name: torch.cat([getattr(st, f.name) for st in states])
+                for f in dataclasses.fields(states[0])
+            }
+        )
+
     def select(self, index: torch.Tensor) -> WorldState:
         """The episodes at `index` [E] (a copy)."""
         return WorldState(
