@@ -40,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", nargs="+", default=["safecav", "paper"])
     ap.add_argument("--policies", nargs="+", default=["random", "aggressive"])
     ap.add_argument("--jsonl", default=None, help="append finished grid cells here, reuse them")
+    ap.add_argument(
+        "--write-only", action="store_true", help="write the section from --jsonl, run nothing"
+    )
     ap.add_argument("--exits-breakdown", action="store_true", help="where exits come from")
     ap.add_argument("--steps", type=int, default=300, help="steps of --exits-breakdown")
     ap.add_argument("--no-comm", action="store_true", help="--exits-breakdown without comm")
@@ -133,7 +136,7 @@ def grid(args: argparse.Namespace) -> int:
     if path is not None and path.exists():
         done = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     have = {(r["scenario"], r["comm"], r["preset"], r["policy"]) for r in done}
-    for name in args.scenarios:
+    for name in [] if args.write_only else args.scenarios:
         for comm in (True, False):
             for preset in args.presets:
                 for policy in args.policies:
