@@ -2,7 +2,8 @@
 
 Read top to bottom: config -> setup -> rollout of `rollout_steps` decisions over B parallel
 episodes (policy renormalised over the shield's safe set, epsilon-greedy) -> n-step returns for
-reward and cost -> per-agent losses -> consensus with gradient tracking -> projected dual step.
+reward and cost -> per-agent losses -> gradient tracking, then the consensus step -> projected
+dual step.
 
 Each agent i owns one network (encoder + actor + critic + cost critic), its parameters stacked
 with the other agents' (`PerAgent`), a gradient tracker vartheta_i and a dual lambda_i >= 0.
@@ -10,18 +11,36 @@ The cost is a distance with a lower-bound constraint J^C_i >= zeta_i (docs/desig
 note"), so the policy ascends J^R + lambda (J^C - zeta) and lambda grows while the constraint
 is violated.
 
+The constraint (`constraint_form`). The paper compares zeta = 10 with the discounted *sum*
+of distances, which with gamma_c = 0.9 is about ten times the distance and so never binds in
+these scenes (measured J^C of 57-115 against zeta = 10). The default form "mean" measures the
+normalised discounted mean J^C = (1 - gamma_c) E[sum_t gamma_c^t c_t] over the visited states
+of agents still in the scene, so that zeta is a distance [m], and weighs the objectives as
+normalised means too: the advantage is A^R + lambda (1 - gamma_c) / (1 - gamma_r) A^C, so
+lambda is the team speed [m/s] traded for one metre of discounted mean distance. "paper"
+keeps the literal form (J^C the discounted sum, advantage A^R + lambda A^C).
+
+Safe Dec-PG (Lu et al.) as the paper writes it, in the order track, then step: with g_i the
+newest gradient of agent i's loss (at the parameters that collected this cycle's data),
+  vartheta_i <- sum_j W_ij vartheta_j + g_i - g_i(previous cycle),
+  theta_i    <- sum_j W_ij theta_j - sigma vartheta_i,
+so the first cycle already steps along g (vartheta starts from 0, g(previous) = 0) and the
+agents' mean of vartheta equals the mean of their latest gradients after every cycle.
+
 Deviations, each for a stated reason:
 - The whole per-agent network (shared encoder and all three heads) is the consensus variable
   theta_i: the critics sit on the same encoder as the actor, so their gradients cannot be kept
   apart without doubling the encoder. Gradient tracking then runs on the summed loss.
-- The tracked direction vartheta_i is applied through Adam (one per agent) instead of a plain
-  step -sigma vartheta_i: plain SGD on these losses learns orders of magnitude slower within the
-  CPU budget, and Adam keeps the fixed point of consensus + tracking unchanged.
-- g_i is evaluated at the parameters that collected the cycle's data (on-policy), i.e. one
-  consensus step before the paper's g_i(theta^{tau+1}); the tracking identity (mean of vartheta
-  equals the mean of the latest gradients) is unchanged.
+- `optimizer="adam"` (default) applies the tracked direction vartheta_i (norm-clipped)
+  through one Adam per agent after the mixing W theta, instead of the plain step
+  -sigma vartheta_i (`optimizer="sgd"`, the paper's); docs/benchmarks.md ("constraint")
+  holds the same-budget comparison that decides the default.
 - A truncated episode (horizon) bootstraps from the value of its last state before the reset
   instead of its final state's value: the final window would need a second history.
+- Agents whose vehicle has left the scene (ego feature `alive` 0 when they decided) are
+  masked out of every loss and of J^C. The reward is the env's (a CAV that left keeps its
+  exit speed in the team mean until the episode ends), so that training optimises exactly
+  the return evaluation reports.
 """
 
 from __future__ import annotations
@@ -48,6 +67,19 @@ from safecav.models.graph import Graph
 from safecav.models.history import FrameStack
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
+from safecav.sim.observation import EGO
+
+ZETA_DEFAULT = 15.0
+"""Default lower bound of the normalised discounted mean distance [m] (docs/benchmarks.md,
+"constraint": chosen from the sweep with the shield off and on)."""
+
+TEST_SEED_BASE = 1_000_000
+"""First test seed: training seeds lie in [0, TEST_SEED_BASE), evaluation of a trained policy
+in [TEST_SEED_BASE, ...), so no test episode (keyed by seed, lane, episode) was seen in
+training."""
+
+CONSTRAINT_FORMS = ("mean", "paper")
+"""Forms of J^C (see the module doc)."""
 
 METHODS: dict[str, dict[str, str]] = {
     "gt-ca2c": {"encoder": "gt", "shield": "mask"},
@@ -85,12 +117,18 @@ class TrainConfig:
     """Discount of the reward."""
     gamma_c: float = 0.9
     """Discount of the cost."""
-    zeta: float = 10.0
-    """Lower bound zeta_i of every agent's discounted cost return J^C_i [m]."""
+    constraint_form: str = "mean"
+    """J^C: "mean" the normalised discounted mean distance [m], "paper" the discounted sum."""
+    zeta: float = ZETA_DEFAULT
+    """Lower bound zeta_i of every agent's J^C_i ([m] in the "mean" form; paper: 10)."""
+    dual_update: bool = True
+    """Whether lambda follows the dual step; False holds it at 0 (the unconstrained ablation)."""
+    optimizer: str = "adam"
+    """How the tracked direction is applied: "adam" (per agent) or "sgd" (the paper's step)."""
     lr: float = 3e-4
-    """Step size sigma of the consensus / gradient-tracking update (through Adam)."""
+    """Step size sigma of the consensus / gradient-tracking update."""
     dual_lr: float = 0.01
-    """Step size rho of the dual update."""
+    """Step size rho of the dual update [lambda per unit of J^C per cycle]."""
     dual_decay: float = 0.0
     """Regularising gamma of the dual update (1 - rho gamma^tau) lambda; 0: plain projection."""
     consensus_self_weight: float = 0.5
@@ -148,6 +186,21 @@ class TrainConfig:
         for name in ("epsilon_start", "epsilon_end", "epsilon_decay", "consensus_self_weight"):
             require(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
         require(self.lr > 0 and self.dual_lr > 0, "lr", "learning rates must be positive")
+        require(
+            self.constraint_form in CONSTRAINT_FORMS,
+            "constraint_form",
+            f"one of {', '.join(CONSTRAINT_FORMS)}, got {self.constraint_form!r}",
+        )
+        require(
+            self.optimizer in ("adam", "sgd"), "optimizer", f"adam or sgd, got {self.optimizer!r}"
+        )
+        require(isinstance(self.dual_update, bool), "dual_update", "true or false")
+        require(
+            0 <= self.seed < TEST_SEED_BASE,
+            "seed",
+            f"a training seed in [0, {TEST_SEED_BASE}) (seeds from {TEST_SEED_BASE} on are "
+            f"test seeds), got {self.seed}",
+        )
         require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
 
 
@@ -173,6 +226,7 @@ def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
         num_actions=num_actions,
         max_vehicles=cfg.max_vehicles,
         max_map_nodes=cfg.max_map_nodes,
+        fc_frames=cfg.num_frames,  # FC and GT see the same history window (fair ablation)
     )
     return replace_checked(base, **cfg.model).validate()
 
@@ -200,6 +254,30 @@ def n_step_returns(
     return out
 
 
+def sample_in_support(
+    probs: torch.Tensor,  # [*, K] rows summing to about 1
+    allowed: torch.Tensor,  # [*, K] bool, where probs may be positive
+    u: torch.Tensor,  # [*] uniform in [0, 1)
+) -> torch.Tensor:
+    """Inverse-CDF draw [*] long that never lands outside `allowed & (probs > 0)`.
+
+    A plain `(u > cdf).sum()` picks index K-1 whenever rounding leaves cdf[-1] < u, even if that
+    action is unsafe. Here u is scaled by the row's own total and the draw is capped at the last
+    index of the support, so every row with some support returns an action in it; a row without
+    (no safe action) returns its last allowed index or 0, which the caller overrides.
+    """
+    support = allowed & (probs > 0)
+    p = torch.where(support, probs, torch.zeros_like(probs))
+    cdf = p.cumsum(-1)
+    target = u * cdf[..., -1]
+    drawn = (target.unsqueeze(-1) >= cdf).sum(-1)
+    k = probs.shape[-1]
+    ranks = torch.arange(1, k + 1, device=probs.device)
+    last = (support * ranks).amax(-1) - 1  # -1 where the support is empty
+    last = torch.where(last < 0, (allowed * ranks).amax(-1).sub(1).clamp(min=0), last)
+    return torch.minimum(drawn, last)
+
+
 class Trainer:
     """State of one CMAA2C run; `cycle()` runs one rollout and one training update."""
 
@@ -222,7 +300,11 @@ class Trainer:
         a = self.env.num_agents
         self.model_cfg = model_config(cfg, self.env.num_actions)
         self.agents = PerAgent(build_model(self.model_cfg), a).to(cfg.device)
-        self.optimizer = torch.optim.Adam(list(self.agents.stacked), lr=cfg.lr)
+        self.optimizer = (
+            torch.optim.Adam(list(self.agents.stacked), lr=cfg.lr)
+            if cfg.optimizer == "adam"
+            else torch.optim.SGD(list(self.agents.stacked), lr=cfg.lr)
+        )
         self.num_params = sum(p[0].numel() for p in self.agents.stacked)
         self.tracker = GradientTracker(
             uniform_weights(a, cfg.consensus_self_weight), self.num_params
@@ -258,8 +340,7 @@ class Trainer:
             logits, _, _ = self.agents.call("from_tokens", self.tokens.window()["tok"])
         dist = masked_distribution(logits, safe, epsilon)
         u = torch.rand(logits.shape[:-1], generator=self.gen, device=logits.device)
-        cdf = dist.probs.cumsum(-1)
-        action = (u.unsqueeze(-1) > cdf).sum(-1).clamp(max=logits.shape[-1] - 1)
+        action = sample_in_support(dist.probs, safe, u)
         return torch.where(emergency, self.env.emergency_stop, action)
 
     # --- one training cycle ----------------------------------------------------------------
@@ -271,13 +352,14 @@ class Trainer:
         start = self.graphs.window()  # Graph [B, A, T, ...]: the first T-1 frames are context
         context = [Graph(*(x[:, :, i] for x in start)) for i in range(c.num_frames - 1)]
         frames = list(context) + [Graph(*(x[:, :, -1] for x in start))]
-        actions, safes, rewards, costs, dones, truncs = [], [], [], [], [], []
+        actions, safes, rewards, costs, dones, truncs, present = [], [], [], [], [], [], []
         episodes: list[dict[str, torch.Tensor]] = []
         interventions = 0.0
         for s in range(s_len):
             safe = self.info["safe_actions"]
             emergency = self.info.get("emergency", ~safe.any(-1))
             action = self.act(safe, emergency, eps)
+            present.append(self.obs["ego"][..., EGO["alive"]] > 0.5)  # [B, A] in the scene
             obs, reward, cost, term, trunc, info = env.step(action)
             done = term | trunc
             if "shield" in self.info:
@@ -304,6 +386,7 @@ class Trainer:
             torch.stack(costs),
             torch.stack(dones),
             torch.stack(truncs),
+            torch.stack(present),
         )
         self.refresh_tokens()
         self.cycles += 1
@@ -312,8 +395,12 @@ class Trainer:
         metrics["charts/shield_interventions"] = interventions / (s_len * b * a)
         return metrics
 
-    def _update(self, frames, actions, safes, rewards, costs, dones, truncs):
-        """Losses, consensus with gradient tracking, dual step; metrics of the update."""
+    def _update(self, frames, actions, safes, rewards, costs, dones, truncs, present):
+        """Losses, gradient tracking then the consensus step, dual step; metrics of the update.
+
+        `present` [S, B, A] bool: the agent's vehicle was in the scene when it decided; agents
+        that had left are masked out of every loss and of J^C.
+        """
         c = self.cfg
         s_len, b, a = actions.shape
         t = c.num_frames
@@ -328,6 +415,12 @@ class Trainer:
         logits, values, cost_values = self.agents.call("from_tokens", flat)
         logits = logits.view(s_len, b, a, -1)
         values, cost_values = values.view(s_len, b, a), cost_values.view(s_len, b, a)
+        mean_form = c.constraint_form == "mean"
+        # J^C per unit of the discounted cost sum: 1 - gamma_c for the normalised mean [m].
+        cost_norm = (1.0 - c.gamma_c) if mean_form else 1.0
+        cost_weight = cost_norm / (1.0 - c.gamma_r) if mean_form else 1.0
+        here = present.to(values.dtype)  # [S, B, A]
+        n_here = here.sum((0, 1)).clamp(min=1.0)  # per agent
         with torch.no_grad():
             _, boot_v, boot_c = self.agents.call("from_tokens", self.tokens.window()["tok"])
             ret_r = n_step_returns(
@@ -337,8 +430,9 @@ class Trainer:
                 costs * c.cost_scale, dones, truncs, cost_values.detach(), boot_c, c.gamma_c
             )
             lam = self.dual.value.to(actions.device)  # [A]
-            adv = (ret_r - values) + lam * (ret_c - cost_values)  # ascend J^R + lam (J^C - zeta)
-            valid = safes.any(-1)  # emergency stops are not the policy's choice
+            # ascend J^R + lam (J^C - zeta), both in the chosen form's units
+            adv = (ret_r - values) + lam * cost_weight * (ret_c - cost_values)
+            valid = safes.any(-1) & present  # emergency stops are not the policy's choice
             mean = adv[valid].mean() if valid.any() else adv.mean()
             std = adv[valid].std() if valid.sum() > 1 else adv.new_tensor(1.0)
             adv = (adv - mean) / (std + 1e-8)
@@ -348,16 +442,17 @@ class Trainer:
         n_valid = w.sum((0, 1)).clamp(min=1.0)  # per agent
         actor = -((logp * adv * w).sum((0, 1)) / n_valid)  # [A]
         entropy = (dist.entropy() * w).sum((0, 1)) / n_valid
-        critic = ((ret_r - values) ** 2).mean((0, 1))
-        cost_critic = ((ret_c - cost_values) ** 2).mean((0, 1))
+        critic = (((ret_r - values) ** 2) * here).sum((0, 1)) / n_here
+        cost_critic = (((ret_c - cost_values) ** 2) * here).sum((0, 1)) / n_here
         loss = actor - c.entropy_coef * entropy + c.value_coef * (critic + cost_critic)
         grads = torch.autograd.grad(loss.sum(), list(self.agents.stacked))
         new_grad = torch.cat([g.reshape(a, -1) for g in grads], dim=1)  # [A, P]
-        # Consensus: theta <- W theta, then the tracked direction through Adam.
+        # Track, then step: vartheta <- W vartheta + g - g_old; theta <- W theta - sigma vartheta.
+        tracked = self.tracker.track(new_grad.detach()).to(new_grad)
         self.agents.mix_(self.tracker.weights.to(new_grad))
-        tracked = self.tracker.tracker.to(new_grad)
-        norms = tracked.norm(dim=1, keepdim=True).clamp(min=1e-12)
-        tracked = tracked * (c.max_grad_norm / norms).clamp(max=1.0)
+        if c.optimizer == "adam":
+            norms = tracked.norm(dim=1, keepdim=True).clamp(min=1e-12)
+            tracked = tracked * (c.max_grad_norm / norms).clamp(max=1.0)
         offset = 0
         for p in self.agents.stacked:
             n = p[0].numel()
@@ -365,20 +460,20 @@ class Trainer:
             offset += n
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
-        # Gradient tracking with this cycle's gradient (paper: the gradient at the new theta).
-        self.tracker.track(new_grad.detach())
-        # Dual step from each agent's measured discounted cost return J^C_i [m].
-        measured = (ret_c / c.cost_scale).mean((0, 1))
-        lam = self.dual.update(measured)
+        # Dual step from each agent's measured J^C_i over the states where it was in the scene.
+        measured = cost_norm * ((ret_c / c.cost_scale) * here).sum((0, 1)) / n_here  # [A]
+        if c.dual_update:
+            lam = self.dual.update(measured)
         return {
             "losses/actor": float(actor.mean().detach()),
             "losses/critic": float(critic.mean().detach()),
             "losses/cost_critic": float(cost_critic.mean().detach()),
             "losses/entropy": float(entropy.mean().detach()),
             "charts/cost_return": float(measured.mean()),
+            "charts/constraint_violation": float((c.zeta - measured).clamp(min=0.0).mean()),
             "charts/lambda": float(lam.mean()),
             "charts/step_reward": float(rewards.mean()),
-            "charts/step_cost": float(costs.mean()),
+            "charts/step_cost": float(costs[present].mean()) if present.any() else float("nan"),
             "consensus/param_spread": self.agents.spread(),
         }
 

@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
-from safecav.algo.cmaa2c import METHODS
+from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE
 from safecav.config import ConfigError
 from safecav.experiments.overrides import add_set_option, split_overrides
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 
-POLICIES = ("random", "keep-lane")
+POLICIES = ("random", "keep-lane", "idm-mobil")
 SHIELD_MODES = ("off", "mask", "filter")
 
 
@@ -42,18 +43,32 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     ev = sub.add_parser("evaluate", help="collision-free rate and mean return of a policy")
-    ev.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
+    ev.add_argument(
+        "--scenario", default=None, choices=SCENARIO_NAMES, help="default: the run's (checkpoint)"
+    )
     ev.add_argument("--policy", default="random", choices=POLICIES)
     ev.add_argument("--checkpoint", default=None, help="RUN_DIR of a trained policy")
     ev.add_argument("--episodes", type=_positive_int, default=100)
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--num-envs", type=_positive_int, default=64, help="parallel episodes")
-    ev.add_argument("--no-comm", action="store_true", help="own sensing only (no V2X)")
     ev.add_argument(
-        "--shield", default="off", choices=SHIELD_MODES, help="CBF-QP safety shield mode"
+        "--seed",
+        type=int,
+        default=TEST_SEED_BASE,
+        help=f"test seed (default {TEST_SEED_BASE}; training seeds lie below it)",
+    )
+    ev.add_argument("--num-envs", type=_positive_int, default=64, help="parallel episodes")
+    ev.add_argument(
+        "--no-comm", dest="comm", action="store_false", default=None, help="own sensing only"
+    )
+    ev.add_argument("--comm", dest="comm", action="store_true", help="V2X on (default: the run's)")
+    ev.add_argument(
+        "--shield",
+        default=None,
+        choices=SHIELD_MODES,
+        help="CBF-QP safety shield mode (default: the run's with --checkpoint, else off)",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _env_options(ev)
+    ev.set_defaults(shield_preset=None)
 
     tr = sub.add_parser("train", help="train CMAA2C agents into a run folder")
     tr.add_argument("--scenario", required=True, choices=SCENARIO_NAMES)
@@ -99,6 +114,10 @@ def _train(args: argparse.Namespace) -> int:
 def _policy(name: str, env, seed: int):
     from safecav.experiments.policies import keep_lane_policy, random_policy
 
+    if name == "idm-mobil":
+        from safecav.experiments.idm_mobil import idm_mobil_policy
+
+        return idm_mobil_policy(env)
     return keep_lane_policy(env) if name == "keep-lane" else random_policy(env, seed)
 
 
@@ -107,6 +126,7 @@ def _make_env(args: argparse.Namespace, num_envs: int):
     import safecav
 
     _, overrides = split_overrides(args.overrides, args.scenario)
+    overrides = {**getattr(args, "run_env", {}), **overrides}
     env = safecav.make(
         args.scenario,
         num_envs=num_envs,
@@ -119,9 +139,41 @@ def _make_env(args: argparse.Namespace, num_envs: int):
     return env, overrides
 
 
+def _run_settings(args: argparse.Namespace) -> list[str]:
+    """Fill evaluate's unset options from the run in --checkpoint (else the plain defaults);
+    returns which settings came from the run, for the summary."""
+    from_run: list[str] = []
+    if args.checkpoint:
+        from safecav.experiments.train import check_test_seed, read_config
+
+        cfg = read_config(Path(args.checkpoint))
+        check_test_seed(args.checkpoint, cfg, args.seed)
+        run = {
+            "scenario": cfg.scenario,
+            "shield": cfg.shield,
+            "shield_preset": cfg.shield_preset,
+            "comm": cfg.comm,
+        }
+        for key, value in run.items():
+            if getattr(args, key) is None:
+                setattr(args, key, value)
+                from_run.append(key)
+        if args.scenario == cfg.scenario and cfg.env:
+            args.run_env = dict(cfg.env)  # the run's scenario settings; --set goes on top
+            from_run.append("env")
+    elif args.scenario is None:
+        raise ConfigError("evaluate needs --scenario (or --checkpoint RUN to take the run's)")
+    for key, value in {"shield": "off", "shield_preset": "safecav", "comm": True}.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    args.no_comm = not args.comm
+    return from_run
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from safecav.experiments.evaluate import run_episodes
 
+    from_run = _run_settings(args)
     env, overrides = _make_env(args, num_envs=min(args.num_envs, args.episodes))
     if args.checkpoint:
         from safecav.experiments.train import trained_policy
@@ -132,7 +184,15 @@ def _evaluate(args: argparse.Namespace) -> int:
         policy = _policy(args.policy, env, args.seed)
     result = run_episodes(env, policy, args.episodes)
     summary = result.summary()
-    summary.update(shield_preset=args.shield_preset, overrides=overrides)
+    summary.update(
+        scenario=args.scenario,
+        shield=args.shield,
+        shield_preset=args.shield_preset,
+        comm=not args.no_comm,
+        seed=args.seed,
+        from_run=from_run,
+        overrides=overrides,
+    )
     if args.json:
         print(json.dumps(summary))
     else:
@@ -144,6 +204,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             f"shield {args.shield} ({args.shield_preset} preset), "
             f"{summary['episodes']} episodes (seed {args.seed})"
         )
+        if from_run:
+            print(f"taken from the run {args.checkpoint}: {', '.join(from_run)}")
         print(
             f"collision-free rate {summary['collision_free_rate']:.3f} "
             f"(95% Wilson interval {lo:.3f}-{hi:.3f})"

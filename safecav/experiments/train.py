@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from safecav.algo.cmaa2c import TrainConfig, Trainer
+from safecav.algo.cmaa2c import TEST_SEED_BASE, TrainConfig, Trainer
 from safecav.config import ConfigError
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.pt"
@@ -34,6 +34,7 @@ METRIC_KEYS = (
     "charts/episodes",
     "charts/cost_return",
     "charts/lambda",
+    "charts/constraint_violation",
     "charts/step_reward",
     "charts/step_cost",
     "charts/shield_interventions",
@@ -229,6 +230,18 @@ def train(
         if bar is not None:
             bar.close()
     return trainer
+
+
+def check_test_seed(run_dir: Path | str, cfg: TrainConfig, seed: int) -> None:
+    """Refuse to evaluate the run in `run_dir` (trained with `cfg`) on episodes of `seed` unless
+    `seed` is a test seed: test seeds start at TEST_SEED_BASE, training seeds lie below it,
+    so a test episode (keyed by seed, lane, episode) can never be one the run trained on."""
+    if seed < TEST_SEED_BASE:
+        raise ConfigError(
+            f"--seed {seed} is not a test seed for run {run_dir} (trained on seed {cfg.seed}): "
+            f"seeds below {TEST_SEED_BASE} are training seeds, whose episodes a run may have "
+            f"seen; use a test seed >= {TEST_SEED_BASE} (evaluate's default)"
+        )
 
 
 def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0):

@@ -40,10 +40,12 @@ class ModelConfig:
     """Feed-forward width inside each Transformer layer."""
     n_near: int = 6
     """FC baseline: nearest known vehicles kept per frame (sorted by distance, zero-padded)."""
-    fc_frames: int = 2
-    """FC baseline: latest frames flattened into its input (at most num_frames)."""
-    fc_hidden: tuple[int, ...] = (256, 128)
-    """FC baseline: widths of its hidden layers; the output layer has embed_dim units."""
+    fc_frames: int = 5
+    """FC baseline: latest frames flattened into its input (at most num_frames; the trainer
+    sets num_frames, so that FC and GT see the same history)."""
+    fc_hidden: tuple[int, ...] = (24, 64)
+    """FC baseline: widths of its hidden layers; the output layer has embed_dim units (at the
+    defaults about 1.5x the GCN-Transformer's parameters, see docs/benchmarks.md)."""
     head_hidden: int = 64
     """Hidden width of the actor, critic and cost-critic MLPs."""
 
