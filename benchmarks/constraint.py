@@ -160,7 +160,7 @@ def report(arms: list[str], args) -> str:
             " " + " ".join(f"{k}={v}" for k, v in overrides.items()) if overrides else ""
         )
 
-        def avg(key: str) -> float:
+        def avg(key: str, recs: list[dict] = recs) -> float:
             return sum(r[key] for r in recs) / len(recs)
 
         lines.append(

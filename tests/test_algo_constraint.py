@@ -1,0 +1,184 @@
+"""CMAA2C as the issue states it: the constraint in metres, track-then-step, a sampler that
+cannot leave the safe set, agents that left the scene masked, the test-seed protocol."""
+
+import pytest
+import torch
+
+from safecav.algo.cmaa2c import (
+    TEST_SEED_BASE,
+    Trainer,
+    method_config,
+    model_config,
+    sample_in_support,
+)
+from safecav.algo.dual import DualVariable
+from safecav.config import ConfigError
+from safecav.models import build_model
+from safecav.sim.observation import EGO
+
+
+def _trainer(**kw):
+    base = dict(scenario="highway", num_envs=8, total_steps=8 * 16 * 10, seed=3)
+    base.update(kw)
+    return Trainer(method_config(kw.pop("method", "gt-ca2c"), **base))
+
+
+def _flat(trainer):
+    return torch.cat([p.detach().reshape(p.shape[0], -1) for p in trainer.agents.stacked], 1)
+
+
+# --- sampler --------------------------------------------------------------------------------
+def test_sampler_at_a_rounding_edge_stays_in_the_safe_set():
+    # cdf[-1] < 1 by rounding and u above it: the old rule `(u > cdf).sum().clamp(K-1)` picks
+    # the last action, which is unsafe here.
+    probs = torch.tensor([[0.5, 0.49999, 0.0]])
+    safe = torch.tensor([[True, True, False]])
+    u = torch.tensor([0.999995])
+    old = (u.unsqueeze(-1) > probs.cumsum(-1)).sum(-1).clamp(max=2)
+    assert int(old) == 2  # the failure the fix removes
+    assert int(sample_in_support(probs, safe, u)) == 1
+    # u at its largest float below 1 with the total exactly 1
+    probs = torch.tensor([[0.0, 0.5, 0.5, 0.0]])
+    safe = torch.tensor([[False, True, True, False]])
+    assert int(sample_in_support(probs, safe, torch.tensor([1.0 - 2**-24]))) == 2
+
+
+def test_sampler_never_leaves_the_support_and_keeps_the_distribution():
+    gen = torch.Generator().manual_seed(0)
+    rows, k = 20000, 7
+    safe = torch.rand(rows, k, generator=gen) < 0.5
+    safe[:, 0] |= ~safe.any(-1)
+    probs = torch.rand(rows, k, generator=gen) * safe
+    probs = (probs / probs.sum(-1, keepdim=True)) * (1 - 1e-7)  # totals a little below 1
+    u = torch.rand(rows, generator=gen)
+    u[:100] = 1.0 - 2**-24  # the edge
+    a = sample_in_support(probs, safe, u)
+    assert safe.gather(1, a.unsqueeze(1)).all()
+    # one fixed row, many draws: frequencies follow probs
+    p = torch.tensor([0.1, 0.0, 0.6, 0.3])
+    draws = sample_in_support(
+        p.expand(40000, 4),
+        torch.tensor([True, False, True, True]).expand(40000, 4),
+        torch.rand(40000, generator=gen),
+    )
+    freq = torch.bincount(draws, minlength=4).float() / 40000
+    assert torch.allclose(freq, p, atol=0.01)
+
+
+def test_trainer_samples_safe_actions_when_the_policy_rounds_badly(monkeypatch):
+    """A masked distribution whose cdf ends below u with the last action unsafe: the Trainer's
+    rollout stays valid (the env raises on an unsafe action), so there is no crash to replay
+    on --resume."""
+    import safecav.algo.cmaa2c as mod
+
+    real = mod.masked_distribution
+
+    def rounding(logits, safe, epsilon):
+        dist = real(logits, safe, epsilon)
+        probs = dist.probs * (1 - 1e-3)  # every row's total well below 1
+        return torch.distributions.Categorical(probs=probs, validate_args=False)
+
+    trainer = _trainer()
+    monkeypatch.setattr(mod, "masked_distribution", rounding)
+    monkeypatch.setattr(
+        torch, "rand", lambda *a, **kw: torch.full(a[0], 1.0 - 2**-24)
+    )  # u at the edge for every draw
+    safe, emergency = trainer.info["safe_actions"], trainer.info["emergency"]
+    action = trainer.act(safe, emergency, epsilon=0.0)
+    ok = safe.gather(2, action.clamp(max=6).unsqueeze(-1)).squeeze(-1)
+    assert (ok | emergency).all()
+    trainer.env.step(action)  # would raise ValueError on an unsafe action
+
+
+# --- gradient tracking ------------------------------------------------------------------------
+def test_first_update_moves_the_parameters_as_the_plain_consensus_step():
+    trainer = _trainer(optimizer="sgd", lr=0.05)
+    before = _flat(trainer)
+    trainer.cycle()
+    after = _flat(trainer)
+    assert (after - before).abs().max() > 0
+    w = trainer.tracker.weights
+    g = trainer.tracker.last_grad
+    # vartheta after the first cycle is g itself (vartheta_0 = 0, g_old = 0)
+    assert torch.allclose(trainer.tracker.tracker, g)
+    assert torch.allclose(after, w @ before - 0.05 * g, atol=1e-6)
+
+
+def test_tracker_mean_equals_mean_of_latest_gradients_every_cycle():
+    trainer = _trainer()
+    for _ in range(3):
+        trainer.cycle()
+        t, g = trainer.tracker.tracker, trainer.tracker.last_grad
+        assert torch.allclose(t.mean(0), g.mean(0), atol=1e-6)
+        assert g.abs().max() > 0
+
+
+# --- the constraint ---------------------------------------------------------------------------
+def test_lambda_grows_with_an_unreachable_zeta_and_stays_zero_with_a_slack_one():
+    hard = _trainer(zeta=1000.0)
+    lams = [hard.cycle()["charts/lambda"] for _ in range(3)]
+    assert lams[0] > 0 and lams[0] < lams[1] < lams[2]
+    easy = _trainer(zeta=0.5)
+    assert all(easy.cycle()["charts/lambda"] == 0.0 for _ in range(2))
+    held = _trainer(zeta=1000.0, dual_update=False)
+    m = held.cycle()
+    assert m["charts/lambda"] == 0.0 and m["charts/constraint_violation"] > 900
+
+
+def test_dual_settles_where_the_constraint_is_just_met():
+    """Feedback J^C = 5 + 2 lambda [m] (a policy that keeps more distance as lambda grows):
+    with zeta = 9 m, lambda settles at 2 and J^C at zeta."""
+    dual = DualVariable(1, zeta=9.0, step_size=0.1)
+    lam = torch.zeros(1)
+    for _ in range(300):
+        lam = dual.update(5.0 + 2.0 * lam)
+    assert float(lam) == pytest.approx(2.0, abs=1e-3)
+
+
+def test_mean_form_is_in_metres_and_paper_form_is_the_discounted_sum():
+    mean = _trainer(constraint_form="mean").cycle()["charts/cost_return"]
+    paper = _trainer(constraint_form="paper").cycle()["charts/cost_return"]
+    assert paper == pytest.approx(mean / (1 - 0.9), rel=1e-5)  # same first rollout
+    assert 1.0 < mean < 100.0  # a distance [m], capped at the env's cost_cap
+    with pytest.raises(ConfigError, match="constraint_form"):
+        method_config("gt-ca2c", constraint_form="sum")
+    with pytest.raises(ConfigError, match="optimizer"):
+        method_config("gt-ca2c", optimizer="rmsprop")
+
+
+# --- agents that left the scene ---------------------------------------------------------------
+def test_an_agent_that_left_gets_no_gradient_and_does_not_count_in_jc(monkeypatch):
+    trainer = _trainer(optimizer="sgd", lr=0.01)
+    env = trainer.env
+    real_step = env.step
+
+    def step(action):
+        obs, *rest = real_step(action)
+        obs["ego"][:, 0, EGO["alive"]] = 0.0  # agent 0 "has left" in every lane
+        return (obs, *rest)
+
+    trainer.obs["ego"][:, 0, EGO["alive"]] = 0.0
+    monkeypatch.setattr(env, "step", step)
+    trainer.cycle()
+    g = trainer.tracker.last_grad
+    assert g[0].abs().max() == 0.0
+    assert g[1].abs().max() > 0 and g[2].abs().max() > 0
+
+
+# --- protocol ---------------------------------------------------------------------------------
+def test_training_seeds_and_test_seeds_are_disjoint():
+    with pytest.raises(ConfigError, match="test seed"):
+        method_config("gt-ca2c", seed=TEST_SEED_BASE)
+    method_config("gt-ca2c", seed=TEST_SEED_BASE - 1).validate()
+
+
+def test_fc_and_gt_see_the_same_history_with_parameter_budgets_within_two():
+    counts = {}
+    for method in ("gt-ca2c", "fc-ca2c"):
+        cfg = method_config(method)
+        mcfg = model_config(cfg, 7)
+        if mcfg.kind == "fc":
+            assert mcfg.fc_frames == mcfg.num_frames == cfg.num_frames
+        counts[method] = sum(p.numel() for p in build_model(mcfg).parameters())
+    ratio = counts["fc-ca2c"] / counts["gt-ca2c"]
+    assert 0.5 <= ratio <= 2.0, counts

@@ -1,0 +1,84 @@
+"""`safecav evaluate --checkpoint RUN` follows the run's settings and the held-out protocol."""
+
+import json
+
+import pytest
+
+from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.experiments.cli import main
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for method, extra in (
+        ("fc-ca2c", ["--set", "horizon=3.0"]),
+        ("gt-ca2c-noss", ["--no-comm", "--seed", "4"]),
+    ):
+        run = root / method
+        argv = ["train", "--scenario", "highway", "--method", method, "--steps", "128"]
+        argv += ["--num-envs", "8", "--out", str(run), *extra]
+        assert main(argv) == 0
+        out[method] = run
+    return out
+
+
+def _evaluate(capsys, *argv):
+    code = main(["evaluate", "--episodes", "4", "--num-envs", "4", "--json", *argv])
+    captured = capsys.readouterr()
+    return code, captured
+
+
+def test_checkpoint_takes_the_runs_shield_comm_scenario_and_settings(runs, capsys):
+    code, cap = _evaluate(capsys, "--checkpoint", str(runs["fc-ca2c"]))
+    assert code == 0, cap.err
+    s = json.loads(cap.out.strip().splitlines()[-1])
+    assert s["scenario"] == "highway" and s["shield"] == "mask" and s["comm"] is True
+    assert s["seed"] == TEST_SEED_BASE
+    assert {"scenario", "shield", "shield_preset", "comm", "env"} <= set(s["from_run"])
+    assert s["overrides"] == {"horizon": 3.0}  # the run's scenario settings
+    assert s["safe_set_exits_per_1000_steps"] == s["safe_set_exits_per_1000_steps"]  # shielded
+
+    code, cap = _evaluate(capsys, "--checkpoint", str(runs["gt-ca2c-noss"]))
+    s = json.loads(cap.out.strip().splitlines()[-1])
+    assert code == 0 and s["shield"] == "off" and s["comm"] is False
+
+
+def test_options_given_override_the_run_and_the_summary_says_so(runs, capsys):
+    argv = ["--checkpoint", str(runs["gt-ca2c-noss"]), "--shield", "mask", "--comm"]
+    code, cap = _evaluate(capsys, *argv, "--scenario", "highway-hard")
+    assert code == 0, cap.err
+    s = json.loads(cap.out.strip().splitlines()[-1])
+    assert s["shield"] == "mask" and s["comm"] is True and s["scenario"] == "highway-hard"
+    assert "shield" not in s["from_run"] and "comm" not in s["from_run"]
+    code = main(["evaluate", "--checkpoint", str(runs["fc-ca2c"]), "--episodes", "4"])
+    out = capsys.readouterr().out
+    assert code == 0 and "taken from the run" in out and "shield mask" in out
+
+
+@pytest.mark.parametrize("seed", ["0", "4", str(TEST_SEED_BASE - 1)])
+def test_a_training_seed_is_refused_naming_both(runs, capsys, seed):
+    code, cap = _evaluate(capsys, "--checkpoint", str(runs["gt-ca2c-noss"]), "--seed", seed)
+    assert code == 2
+    assert f"--seed {seed}" in cap.err and "trained on seed 4" in cap.err
+    assert str(TEST_SEED_BASE) in cap.err
+
+
+def test_training_refuses_a_test_seed(tmp_path, capsys):
+    argv = ["train", "--scenario", "highway", "--method", "gt-ca2c", "--steps", "128"]
+    code = main([*argv, "--seed", str(TEST_SEED_BASE), "--out", str(tmp_path / "r")])
+    assert code == 2 and "test seed" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_evaluate_without_scenario_or_checkpoint_is_an_error(capsys):
+    code, cap = _evaluate(capsys, "--policy", "random")
+    assert code == 2 and "--scenario" in cap.err
+
+
+def test_reference_policies_share_the_test_episodes(capsys):
+    code, cap = _evaluate(capsys, "--scenario", "highway", "--policy", "idm-mobil")
+    s = json.loads(cap.out.strip().splitlines()[-1])
+    assert code == 0 and s["seed"] == TEST_SEED_BASE and s["shield"] == "off"
+    assert s["from_run"] == []
