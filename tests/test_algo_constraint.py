@@ -182,3 +182,27 @@ def test_fc_and_gt_see_the_same_history_with_parameter_budgets_within_two():
         counts[method] = sum(p.numel() for p in build_model(mcfg).parameters())
     ratio = counts["fc-ca2c"] / counts["gt-ca2c"]
     assert 0.5 <= ratio <= 2.0, counts
+
+
+def test_lambda_jc_and_violation_are_logged_per_cycle(tmp_path):
+    import csv
+
+    from safecav.experiments.train import train
+
+    cfg = method_config(
+        "gt-ca2c", scenario="highway", num_envs=4, total_steps=4 * 16 * 2, zeta=1000.0
+    )  # every agent violates: the logged mean violation is zeta - mean J^C exactly
+    train(cfg, tmp_path / "r", progress=False)
+    with open(tmp_path / "r" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2
+    for r in rows:
+        jc, violation = float(r["charts/cost_return"]), float(r["charts/constraint_violation"])
+        assert violation == pytest.approx(max(0.0, cfg.zeta - jc), abs=1e-3)
+        assert float(r["charts/lambda"]) > 0.0
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "r" / "tb"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"charts/lambda", "charts/cost_return", "charts/constraint_violation"} <= tags
