@@ -178,7 +178,7 @@ def test_fc_and_gt_see_the_same_history_with_parameter_budgets_within_two():
         cfg = method_config(method)
         mcfg = model_config(cfg, 7)
         if mcfg.kind == "fc":
-            assert mcfg.fc_frames == mcfg.num_frames == cfg.num_frames
+            assert mcfg.fc_window == mcfg.num_frames == cfg.num_frames
         counts[method] = sum(p.numel() for p in build_model(mcfg).parameters())
     ratio = counts["fc-ca2c"] / counts["gt-ca2c"]
     assert 0.5 <= ratio <= 2.0, counts

@@ -226,7 +226,7 @@ def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
         num_actions=num_actions,
         max_vehicles=cfg.max_vehicles,
         max_map_nodes=cfg.max_map_nodes,
-        fc_frames=cfg.num_frames,  # FC and GT see the same history window (fair ablation)
+        fc_frames=0,  # FC sees all num_frames, the window GT sees (fair ablation)
     )
     return replace_checked(base, **cfg.model).validate()
 

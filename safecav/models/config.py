@@ -40,9 +40,9 @@ class ModelConfig:
     """Feed-forward width inside each Transformer layer."""
     n_near: int = 6
     """FC baseline: nearest known vehicles kept per frame (sorted by distance, zero-padded)."""
-    fc_frames: int = 5
-    """FC baseline: latest frames flattened into its input (at most num_frames; the trainer
-    sets num_frames, so that FC and GT see the same history)."""
+    fc_frames: int = 0
+    """FC baseline: latest frames flattened into its input, at most num_frames; 0 (default):
+    all num_frames, the same history the GCN-Transformer sees."""
     fc_hidden: tuple[int, ...] = (24, 64)
     """FC baseline: widths of its hidden layers; the output layer has embed_dim units (at the
     defaults about 1.5x the GCN-Transformer's parameters, see docs/benchmarks.md)."""
@@ -65,7 +65,6 @@ class ModelConfig:
             "transformer_heads",
             "transformer_ff",
             "n_near",
-            "fc_frames",
             "head_hidden",
         ):
             value = getattr(self, name)
@@ -82,9 +81,11 @@ class ModelConfig:
             f"must divide embed_dim={self.embed_dim}, got {self.transformer_heads}",
         )
         require(
-            self.fc_frames <= self.num_frames,
+            isinstance(self.fc_frames, int)
+            and not isinstance(self.fc_frames, bool)
+            and 0 <= self.fc_frames <= self.num_frames,
             "fc_frames",
-            f"must be in [1, num_frames={self.num_frames}], got {self.fc_frames}",
+            f"must be in [0, num_frames={self.num_frames}] (0: all), got {self.fc_frames!r}",
         )
         require(
             isinstance(self.neighbor_range, (int, float)) and self.neighbor_range > 0,
@@ -99,6 +100,11 @@ class ModelConfig:
             f"must be a non-empty tuple of positive integers, got {self.fc_hidden!r}",
         )
         return self
+
+    @property
+    def fc_window(self) -> int:
+        """Frames the FC baseline flattens: fc_frames, or num_frames where fc_frames is 0."""
+        return self.fc_frames or self.num_frames
 
     @property
     def num_nodes(self) -> int:

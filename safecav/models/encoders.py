@@ -138,10 +138,10 @@ class GCNTransformerEncoder(nn.Module):
 class FCEncoder(nn.Module):
     """The paper's FC-CA2C baseline: flattened node features through fully connected layers.
 
-    Input per frame, for the newest `fc_frames` frames: the ego node, the `n_near` nearest real
-    vehicle nodes sorted by distance (zero rows where fewer are known) and the `max_map_nodes`
-    map nodes: the node features the GCN-Transformer sees, without the edges. Parameters depend
-    on n_near and max_map_nodes, not on max_vehicles.
+    Input per frame, for the newest `fc_window` frames (all T by default): the ego node, the
+    `n_near` nearest real vehicle nodes sorted by distance (zero rows where fewer are known)
+    and the `max_map_nodes` map nodes: the node features the GCN-Transformer sees, without the
+    edges. Parameters depend on n_near and max_map_nodes, not on max_vehicles.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -150,7 +150,7 @@ class FCEncoder(nn.Module):
         self.node_features = num_node_features(cfg.num_actions)
         # Width of what encode_frames returns: one frame's flattened input.
         self.token_dim = (1 + cfg.n_near + cfg.max_map_nodes) * self.node_features
-        d_in = cfg.fc_frames * self.token_dim
+        d_in = cfg.fc_window * self.token_dim
         layers: list[nn.Module] = []
         for width in cfg.fc_hidden:
             layers += [nn.Linear(d_in, width), nn.ReLU()]
@@ -180,16 +180,16 @@ class FCEncoder(nn.Module):
 
     def encode_sequence(self, tokens: torch.Tensor) -> torch.Tensor:
         """Frame inputs [*, T, token_dim] (oldest first, T >= fc_frames) -> [*, embed_dim]."""
-        if tokens.shape[-2] < self.cfg.fc_frames:
+        if tokens.shape[-2] < self.cfg.fc_window:
             raise ValueError(
                 f"window has {tokens.shape[-2]} frames, FCEncoder needs fc_frames="
-                f"{self.cfg.fc_frames}"
+                f"{self.cfg.fc_window}"
             )
-        return self.mlp(tokens[..., -self.cfg.fc_frames :, :].flatten(-2))
+        return self.mlp(tokens[..., -self.cfg.fc_window :, :].flatten(-2))
 
     def forward(self, graph: Graph) -> torch.Tensor:
         """Graph window x [*, T, Nn, F], mask [*, T, Nn] (adj unused) -> [*, embed_dim]."""
-        t = self.cfg.fc_frames
+        t = self.cfg.fc_window
         newest = Graph(graph.x[..., -t:, :, :], graph.adj[..., -t:, :, :], graph.mask[..., -t:, :])
         return self.encode_sequence(self.encode_frames(newest))
 
