@@ -1,5 +1,6 @@
-"""Learning within a wall-time budget: gt-ca2c on highway and intersection against the
-shielded random and keep-lane policies on held-out episodes, with learning curves.
+"""Learning within a wall-time budget: gt-ca2c and fc-ca2c (same budget each) on highway and
+intersection against the shielded random, keep-lane and IDM-MOBIL drivers on the same
+held-out episodes, with learning curves and what each policy does (action shares).
 
 Run: python benchmarks/learning.py [--minutes 30] [--episodes 500]
 Writes docs/benchmarks.md's "learning" section and docs/figures/learning_<scenario>.png.
@@ -20,22 +21,58 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_section  # noqa: E402
 
 import safecav  # noqa: E402
-from safecav.algo.cmaa2c import method_config  # noqa: E402
+from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
+from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
 from safecav.experiments.policies import keep_lane_policy, random_policy  # noqa: E402
 from safecav.experiments.train import train, trained_policy  # noqa: E402
+from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT  # noqa: E402
+from safecav.sim.observation import EGO  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-EVAL_SEED = 100_000
-"""Evaluation seed: its episodes' random keys never appear in training (seed 0)."""
+EVAL_SEED = TEST_SEED_BASE
+"""Evaluation seed: a test seed, whose episodes never appear in training (seed 0)."""
+METHODS = ("gt-ca2c", "fc-ca2c")
+BASELINES = ("random", "keep-lane", "idm-mobil")
 
 
-def plot(run: Path, scenario: str, out: Path) -> None:
+def counting(policy, k: int, counts: torch.Tensor):
+    """`policy` that also adds each step's chosen actions into `counts` [K + 1]."""
+
+    def act(obs, info):
+        action = policy(obs, info)
+        alive = obs["ego"][..., EGO["alive"]] > 0.5
+        counts.add_(torch.bincount(action[alive], minlength=k + 1))
+        return action
+
+    return act
+
+
+def plot(runs: dict[str, Path], scenario: str, out: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    fig = Figure(figsize=(8, 3.2))
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(1, 2)
+    for method, run in runs.items():
+        _curves(run, method, ax1, ax2)
+    ax1.set(xlabel="environment transitions", ylabel="episode return", title=scenario)
+    ax2.set(xlabel="environment transitions", ylabel="collision-free rate (training)")
+    ax2.set_ylim(0.0, 1.02)
+    ax1.legend(fontsize=7)
+    fig.suptitle(
+        "moving average over 25 training cycles, weighted by finished episodes", fontsize=8
+    )
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
+def _curves(run: Path, label: str, ax1, ax2) -> None:
     with (run / "metrics.csv").open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["charts/return"]]
+    if not rows:
+        return  # no episode finished yet
     steps = [int(r["step"]) for r in rows]
     episodes = torch.tensor([float(r["charts/episodes"]) for r in rows])
 
@@ -47,85 +84,137 @@ def plot(run: Path, scenario: str, out: Path) -> None:
         den = torch.nn.functional.conv1d(episodes.view(1, 1, -1), k, padding=window - 1)[0, 0]
         return (num / den.clamp(min=1e-9))[: len(rows)].tolist()
 
-    fig = Figure(figsize=(8, 3.2))
-    FigureCanvasAgg(fig)
-    ax1, ax2 = fig.subplots(1, 2)
-    ax1.plot(steps, smooth("charts/return"), lw=1.2)
-    ax1.set(xlabel="environment transitions", ylabel="episode return", title=scenario)
-    ax2.plot(steps, smooth("charts/collision_free_rate"), lw=1.2)
-    ax2.set(xlabel="environment transitions", ylabel="collision-free rate (training)")
-    ax2.set_ylim(0.0, 1.02)
-    fig.suptitle(
-        "moving average over 25 training cycles, weighted by finished episodes", fontsize=8
-    )
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    ax1.plot(steps, smooth("charts/return"), lw=1.2, label=label)
+    ax2.plot(steps, smooth("charts/collision_free_rate"), lw=1.2, label=label)
+
+
+def _tail(run: Path) -> tuple[float, float]:
+    """Mean J^C and lambda over the last quarter of a run's training cycles."""
+    with (run / "metrics.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    tail = rows[-max(1, len(rows) // 4) :]
+    jc = sum(float(r["charts/cost_return"]) for r in tail) / len(tail)
+    lam = sum(float(r["charts/lambda"]) for r in tail) / len(tail)
+    return jc, lam
 
 
 def row(name: str, s: dict) -> str:
     lo, hi = s["collision_free_ci"]
     rlo, rhi = s["return_ci"]
+    share = s["action_share"]
     return (
         f"| {name} | {s['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) | "
-        f"{s['mean_return']:.0f} ({rlo:.0f}-{rhi:.0f}) |"
+        f"{s['mean_return']:.0f} ({rlo:.0f}-{rhi:.0f}) | {s['mean_speed']:.1f} | "
+        f"{share['throttle']:.2f} | {share['keep']:.2f} | {share['brake']:.2f} | "
+        f"{share['lane_change']:.2f} | {share['emergency']:.3f} | {s['mean_min_gap']:.1f} | "
+        f"{s['mean_distance']:.1f} |"
     )
+
+
+def shares(counts: torch.Tensor) -> dict[str, float]:
+    c = counts.float() / counts.sum().clamp(min=1)
+    k = counts.numel() - 1
+    return {
+        "keep": float(c[0]),
+        "lane_change": float(c[CHANGE_LANE_LEFT] + c[CHANGE_LANE_RIGHT]),
+        "brake": float(c[BRAKE]),
+        "throttle": float(c[BRAKE + 1 : k].sum()),
+        "emergency": float(c[k]),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--minutes", type=float, default=30.0)
+    ap.add_argument("--minutes", type=float, default=30.0, help="per method and scenario")
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--scenarios", default="highway,intersection")
+    ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--runs", default=str(ROOT / "runs" / "learning"))
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    methods = args.methods.split(",")
     parts = [
         f"Measured by `python benchmarks/learning.py --minutes {args.minutes:g} --episodes "
-        f"{args.episodes} --num-envs {args.num_envs}`: gt-ca2c trained for at most "
-        f"{args.minutes:g} minutes of wall time on this CPU (seed 0), then evaluated greedily "
-        f"with the mask shield on {args.episodes} held-out episodes (seed {EVAL_SEED}), next to "
-        "the shielded random and keep-lane policies on the same episodes. Intervals: 95% Wilson "
-        "(collision-free rate) and Student t (mean return).",
+        f"{args.episodes} --num-envs {args.num_envs}`: {', '.join(methods)} each trained for "
+        f"at most {args.minutes:g} minutes of wall time on this CPU (seed 0, one torch thread, "
+        "the machine shared with other jobs), then evaluated greedily with the mask shield on "
+        f"{args.episodes} held-out episodes (test seed {EVAL_SEED}), next to the shielded "
+        "random, keep-lane and IDM-MOBIL drivers on the same episodes. Intervals: 95% Wilson "
+        "(collision-free rate) and Student t (mean return). Speed: mean over episodes of the "
+        "episode's mean team speed (return / steps) [m/s]; action shares over the decisions of "
+        "agents still in the scene; min gap: mean over episodes of the smallest CAV distance; "
+        "mean cost: mean over episodes of the per-step cost (distance to the closest vehicle), "
+        "the undiscounted counterpart of J^C.",
     ]
     for scenario in args.scenarios.split(","):
-        run = Path(args.runs) / f"{scenario}-gt-ca2c"
-        shutil.rmtree(run, ignore_errors=True)
-        cfg = method_config(
-            "gt-ca2c",
-            scenario=scenario,
-            num_envs=args.num_envs,
-            total_steps=10**9,
-            checkpoint_every=25,
-        )
-        t0 = time.perf_counter()
-        trainer = train(cfg, run, progress=False, max_seconds=args.minutes * 60)
-        minutes = (time.perf_counter() - t0) / 60
+        runs, notes = {}, []
+        for method in methods:
+            run = Path(args.runs) / f"{scenario}-{method}"
+            shutil.rmtree(run, ignore_errors=True)
+            cfg = method_config(
+                method,
+                scenario=scenario,
+                num_envs=args.num_envs,
+                total_steps=10**9,
+                checkpoint_every=25,
+            )
+            t0 = time.perf_counter()
+            trainer = train(cfg, run, progress=False, max_seconds=args.minutes * 60)
+            minutes = (time.perf_counter() - t0) / 60
+            runs[method] = run
+            jc, lam = _tail(run)
+            notes.append(
+                f"{method}: {trainer.steps:,} transitions in {minutes:.1f} min, J^C {jc:.1f} m "
+                f"and lambda {lam:.2f} over the last quarter of training (zeta {cfg.zeta:g} m), "
+                f"{trainer.num_params:,} parameters per agent, parameter spread at the end "
+                f"{trainer.agents.spread():.2e}"
+            )
         fig = ROOT / "docs" / "figures" / f"learning_{scenario}.png"
-        plot(run, scenario, fig)
+        plot(runs, scenario, fig)
         n = min(args.episodes, 100)
         results = {}
-        for name in ("gt-ca2c", "random", "keep-lane"):
+        for name in (*methods, *BASELINES):
             env = safecav.make(scenario, num_envs=n, seed=EVAL_SEED, shield="mask")
-            if name == "gt-ca2c":
-                policy = trained_policy(run, env)
+            if name in runs:
+                policy = trained_policy(runs[name], env)
             elif name == "random":
                 policy = random_policy(env, 0)
-            else:
+            elif name == "keep-lane":
                 policy = keep_lane_policy(env)
-            results[name] = run_episodes(env, policy, args.episodes, progress=False).summary()
-            print(scenario, name, results[name])
-        best = max(results["random"]["mean_return"], results["keep-lane"]["mean_return"])
-        gain = results["gt-ca2c"]["mean_return"] / best - 1
+            else:
+                policy = idm_mobil_policy(env)
+            counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
+            result = run_episodes(
+                env, counting(policy, env.num_actions, counts), args.episodes, progress=False
+            )
+            summary = result.summary()
+            steps = result.metrics["length"].float()
+            summary["mean_speed"] = float((result.returns / steps).mean())
+            summary["mean_min_gap"] = float(result.metrics["min_gap"].mean())
+            summary["mean_distance"] = float(result.metrics["mean_cost"].mean())
+            summary["action_share"] = shares(counts)
+            results[name] = summary
+            print(scenario, name, summary, flush=True)
+        best_name = max(BASELINES, key=lambda k: results[k]["mean_return"])
+        best = results[best_name]["mean_return"]
+        gains = ", ".join(f"{m} {results[m]['mean_return'] / best - 1:+.1%}" for m in methods)
+        vs_fc = ""
+        if "gt-ca2c" in results and "fc-ca2c" in results:
+            vs_fc = (
+                f"; gt-ca2c over fc-ca2c "
+                f"{results['gt-ca2c']['mean_return'] / results['fc-ca2c']['mean_return'] - 1:+.1%}"
+            )
         parts += [
             "",
-            f"**{scenario}**: {trainer.steps:,} transitions in {minutes:.1f} min; agents' "
-            f"parameter spread at the end {trainer.agents.spread():.2e}; return "
-            f"{gain:+.1%} over the better baseline.",
+            f"**{scenario}**: " + "; ".join(notes) + ". Return against the best baseline "
+            f"({best_name}): {gains}{vs_fc}.",
             "",
-            "| policy (mask shield) | collision-free rate (95% CI) | mean return (95% CI) |",
-            "| --- | ---: | ---: |",
+            "| policy (mask shield) | collision-free rate (95% CI) | mean return (95% CI) | "
+            "speed [m/s] | throttle | keep | brake | lane change | emergency | min gap [m] | "
+            "mean cost [m] |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
             *(row(k, v) for k, v in results.items()),
             "",
             f"![learning curve {scenario}](figures/learning_{scenario}.png)",
