@@ -124,6 +124,50 @@ def run_one(arm: str, seed: int, args) -> dict:
     return record
 
 
+def rescore(arms: list[str], args) -> None:
+    """Add the sampling (non-greedy) policy's test results and the greedy policy's action
+    shares to every finished result: a greedy policy that has not learned state-dependence
+    collapses onto one action, which the greedy columns alone would hide."""
+    for arm in arms:
+        name, _, _ = parse_arm(arm)
+        for seed in map(int, args.seeds.split(",")):
+            out = Path(args.runs) / f"{name}-s{seed}"
+            path = out / "result.json"
+            if not path.exists():
+                continue
+            rec = json.loads(path.read_text())
+            cfg = json.loads((out / "config.json").read_text())
+
+            def env_(seed: int = seed, cfg: dict = cfg):
+                return safecav.make(
+                    args.scenario,
+                    num_envs=min(args.episodes, 100),
+                    seed=TEST_SEED_BASE + seed,
+                    shield=cfg["shield"],
+                    comm=cfg["comm"],
+                )
+
+            env = env_()
+            sampled = run_episodes(
+                env, trained_policy(out, env, greedy=False, seed=seed), args.episodes, False
+            )
+            rec["sampled_collision_free"] = int((~sampled.collided).sum())
+            rec["sampled_mean_return"] = float(sampled.returns.mean())
+            env = env_()
+            policy = trained_policy(out, env)
+            counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
+            obs, info = env.reset()
+            for _ in range(100):
+                action = policy(obs, info)
+                counts += torch.bincount(action.flatten(), minlength=env.num_actions + 1)
+                obs, *_, info = env.step(action)
+            top = int(counts.argmax())
+            rec["greedy_top_action"] = env.action_names[top] if top < env.num_actions else "STOP"
+            rec["greedy_top_share"] = float(counts[top] / counts.sum())
+            path.write_text(json.dumps(rec, indent=2))
+            print(json.dumps(rec), flush=True)
+
+
 def report(arms: list[str], args) -> str:
     lines = [
         f"Measured by `python benchmarks/constraint.py --scenario {args.scenario} --steps "
@@ -137,9 +181,10 @@ def report(arms: list[str], args) -> str:
         "(J^C, violation max(0, zeta - J^C) and lambda as logged per cycle).",
         "",
         "| arm | method and overrides | collision-free, pooled (95% CI) | per seed | "
-        "return (95% CI over seeds) | train collision-free | J^C [m] | violation [m] | "
-        "lambda end |",
-        "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+        "return (95% CI over seeds) | sampled policy: collision-free per seed, return | "
+        "greedy's most used action (share) per seed | train collision-free | J^C [m] | "
+        "violation [m] | lambda end |",
+        "| --- | --- | ---: | --- | ---: | --- | --- | ---: | ---: | ---: | ---: |",
     ]
     for arm in arms:
         name, method, overrides = parse_arm(arm)
@@ -163,9 +208,23 @@ def report(arms: list[str], args) -> str:
         def avg(key: str, recs: list[dict] = recs) -> float:
             return sum(r[key] for r in recs) / len(recs)
 
+        sampled = ", ".join(
+            f"{r['sampled_collision_free'] / r['episodes']:.2f}"
+            for r in recs
+            if "sampled_collision_free" in r
+        )
+        if sampled:
+            s_ret = sum(r["sampled_mean_return"] for r in recs) / len(recs)
+            sampled = f"{sampled}; {s_ret:.0f}"
+        top = ", ".join(
+            f"{r['greedy_top_action']} ({r['greedy_top_share']:.2f})"
+            for r in recs
+            if "greedy_top_action" in r
+        )
         lines.append(
             f"| {name} | {spec} | {free / n:.3f} ({lo:.3f}-{hi:.3f}) | {per_seed} | "
-            f"{m:.0f} ({rlo:.0f}-{rhi:.0f}) | {avg('train_collision_free'):.3f} | "
+            f"{m:.0f} ({rlo:.0f}-{rhi:.0f}) | {sampled} | {top} | "
+            f"{avg('train_collision_free'):.3f} | "
             f"{avg('train_cost_return'):.1f} | {avg('train_violation'):.2f} | "
             f"{avg('final_lambda'):.2f} |"
         )
@@ -190,9 +249,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--runs", default=str(ROOT / "runs" / "constraint"))
     ap.add_argument("--report", action="store_true", help="write the docs section")
+    ap.add_argument("--rescore", action="store_true", help="add sampled-policy results")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     arms = args.arms.split(",")
+    if args.rescore:
+        rescore(arms, args)
     for arm in arms:
         for seed in map(int, args.seeds.split(",")):
             rec = run_one(arm, seed, args)
