@@ -76,6 +76,8 @@ def tail_means(run: Path, fraction: float = 0.25) -> dict[str, float]:
         "train_violation": mean("charts/constraint_violation"),
         "train_lambda": mean("charts/lambda"),
         "final_lambda": float(tail[-1]["charts/lambda"]),
+        "train_return": mean("charts/return", "charts/episodes"),
+        "train_entropy": mean("losses/entropy"),
     }
 
 
@@ -182,9 +184,9 @@ def report(arms: list[str], args) -> str:
         "",
         "| arm | method and overrides | collision-free, pooled (95% CI) | per seed | "
         "return (95% CI over seeds) | sampled policy: collision-free per seed, return | "
-        "greedy's most used action (share) per seed | train collision-free | J^C [m] | "
-        "violation [m] | lambda end |",
-        "| --- | --- | ---: | --- | ---: | --- | --- | ---: | ---: | ---: | ---: |",
+        "greedy's most used action (share) per seed | train collision-free | train return | "
+        "entropy | J^C [m] | violation [m] | lambda end |",
+        "| --- | --- | ---: | --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for arm in arms:
         name, method, overrides = parse_arm(arm)
@@ -192,7 +194,9 @@ def report(arms: list[str], args) -> str:
         for seed in map(int, args.seeds.split(",")):
             path = Path(args.runs) / f"{name}-s{seed}" / "result.json"
             if path.exists():
-                recs.append(json.loads(path.read_text()))
+                rec = json.loads(path.read_text())
+                rec.update(tail_means(path.parent))  # training columns from metrics.csv
+                recs.append(rec)
         if not recs:
             continue
         free = sum(r["collision_free"] for r in recs)
@@ -224,7 +228,8 @@ def report(arms: list[str], args) -> str:
         lines.append(
             f"| {name} | {spec} | {free / n:.3f} ({lo:.3f}-{hi:.3f}) | {per_seed} | "
             f"{m:.0f} ({rlo:.0f}-{rhi:.0f}) | {sampled} | {top} | "
-            f"{avg('train_collision_free'):.3f} | "
+            f"{avg('train_collision_free'):.3f} | {avg('train_return'):.0f} | "
+            f"{avg('train_entropy'):.2f} | "
             f"{avg('train_cost_return'):.1f} | {avg('train_violation'):.2f} | "
             f"{avg('final_lambda'):.2f} |"
         )
