@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -97,6 +98,7 @@ def run_one(arm: str, seed: int, args) -> dict:
         threads=args.threads,
         **overrides,
     )
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     trainer = train(cfg, out, resume=(out / "config.json").exists(), progress=False)
     minutes = (time.perf_counter() - t0) / 60
@@ -116,6 +118,7 @@ def run_one(arm: str, seed: int, args) -> dict:
         "seed": seed,
         "steps": trainer.steps,
         "minutes": minutes,
+        "load_before": load,
         "episodes": summary["episodes"],
         "collision_free": int((~result.collided).sum()),
         "mean_return": summary["mean_return"],
