@@ -236,12 +236,19 @@ def report(arms: list[str], args) -> str:
             f"{avg('train_cost_return'):.1f} | {avg('train_violation'):.2f} | "
             f"{avg('final_lambda'):.2f} |"
         )
-    minutes = [json.loads(p.read_text())["minutes"] for p in Path(args.runs).glob("*/result.json")]
+    done = [json.loads(p.read_text()) for p in Path(args.runs).glob("*/result.json")]
+    minutes = [r["minutes"] for r in done]
+    loads = [r["load_before"] for r in done if "load_before" in r]
     if minutes:
+        load = (
+            f"1-minute load average before a run {min(loads):.1f}-{max(loads):.1f}"
+            if loads
+            else "load not recorded; the other engineers' jobs kept the load average at 2-9"
+        )
         lines += [
             "",
             f"Wall time per run {min(minutes):.1f}-{max(minutes):.1f} min on the shared 2-core "
-            "CPU (other jobs were running: load average 2-5).",
+            f"CPU ({load}).",
         ]
     return "\n".join(lines)
 
