@@ -206,3 +206,10 @@ def test_lambda_jc_and_violation_are_logged_per_cycle(tmp_path):
     events.Reload()
     tags = set(events.Tags()["scalars"])
     assert {"charts/lambda", "charts/cost_return", "charts/constraint_violation"} <= tags
+
+
+def test_a_diverging_step_is_a_clear_error():
+    trainer = _trainer(optimizer="sgd", lr=1e12)
+    with pytest.raises(FloatingPointError, match="lr"):
+        for _ in range(3):
+            trainer.cycle()

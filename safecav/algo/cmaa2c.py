@@ -338,6 +338,12 @@ class Trainer:
         """Sample actions [B, A] from the policy over the safe set; emergency stop where empty."""
         with torch.no_grad():
             logits, _, _ = self.agents.call("from_tokens", self.tokens.window()["tok"])
+        if not bool(logits.isfinite().all()):
+            c = self.cfg
+            raise FloatingPointError(
+                f"the policy's logits are not finite after cycle {self.cycles} "
+                f"(optimizer={c.optimizer!r}, lr={c.lr}): the step size is too large"
+            )
         dist = masked_distribution(logits, safe, epsilon)
         u = torch.rand(logits.shape[:-1], generator=self.gen, device=logits.device)
         action = sample_in_support(dist.probs, safe, u)
@@ -460,6 +466,15 @@ class Trainer:
             offset += n
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        finite = torch.stack(
+            [p.detach().reshape(a, -1).isfinite().all(1) for p in self.agents.stacked]
+        )
+        if not bool(finite.all()):
+            bad = (~finite.all(0)).nonzero().flatten().tolist()
+            raise FloatingPointError(
+                f"agents {bad} have non-finite parameters after cycle {self.cycles} "
+                f"(optimizer={c.optimizer!r}, lr={c.lr}): the step size is too large"
+            )
         # Dual step from each agent's measured J^C_i over the states where it was in the scene.
         measured = cost_norm * ((ret_c / c.cost_scale) * here).sum((0, 1)) / n_here  # [A]
         if c.dual_update:

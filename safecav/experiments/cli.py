@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             return _render(args)
         if args.command == "train":
             return _train(args)
-    except (ConfigError, FileExistsError, ValueError) as err:
+    except (ConfigError, FileExistsError, ValueError, FloatingPointError) as err:
         print(f"safecav: error: {err}", file=sys.stderr)
         return 2
     return 1
