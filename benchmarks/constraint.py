@@ -175,6 +175,8 @@ def rescore(arms: list[str], args) -> None:
 
 def report(arms: list[str], args) -> str:
     lines = [
+        "## Constraint: does it constrain?",
+        "",
         f"Measured by `python benchmarks/constraint.py --scenario {args.scenario} --steps "
         f"{args.steps} --num-envs {args.num_envs} --seeds {args.seeds} --episodes "
         f"{args.episodes} --arms ...` (arms below): each arm trained on seeds "

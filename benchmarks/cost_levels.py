@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(rows[-1], flush=True)
     body = "\n".join(
         [
+            "## Cost levels of the reference drivers",
+            "",
             f"Measured by `python benchmarks/cost_levels.py --episodes {args.episodes}`: "
             f"{args.episodes} test episodes (seed {TEST_SEED_BASE}) per row; cost: the mean "
             "over an episode's steps of the per-step cost (distance to the closest other CAV "

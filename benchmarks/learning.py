@@ -136,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     methods = args.methods.split(",")
     parts = [
+        "## Learning within a wall-time budget, against IDM-MOBIL",
+        "",
         f"Measured by `python benchmarks/learning.py --minutes {args.minutes:g} --episodes "
         f"{args.episodes} --num-envs {args.num_envs}`: {', '.join(methods)} each trained for "
         f"at most {args.minutes:g} minutes of wall time on this CPU (seed 0, one torch thread, "
