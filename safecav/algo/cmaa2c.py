@@ -33,8 +33,9 @@ Deviations, each for a stated reason:
   apart without doubling the encoder. Gradient tracking then runs on the summed loss.
 - `optimizer="adam"` (default) applies the tracked direction vartheta_i (norm-clipped)
   through one Adam per agent after the mixing W theta, instead of the plain step
-  -sigma vartheta_i (`optimizer="sgd"`, the paper's); docs/benchmarks.md ("constraint")
-  holds the same-budget comparison that decides the default.
+  -sigma vartheta_i (`optimizer="sgd"`, the paper's): at the same budget Adam learned faster
+  and the plain step diverged at lr 0.5 (docs/benchmarks.md, "CMAA2C constraint, optimizer
+  and baselines: measured by hand").
 - A truncated episode (horizon) bootstraps from the value of its last state before the reset
   instead of its final state's value: the final window would need a second history.
 - Agents whose vehicle has left the scene (ego feature `alive` 0 when they decided) are
@@ -70,8 +71,10 @@ from safecav.scenarios import SCENARIO_NAMES
 from safecav.sim.observation import EGO
 
 ZETA_DEFAULT = 15.0
-"""Default lower bound of the normalised discounted mean distance [m] (docs/benchmarks.md,
-"constraint": chosen from the sweep with the shield off and on)."""
+"""Default lower bound of the normalised discounted mean distance [m]: above what colliding
+episodes keep (9-11.5 m), below safe highway driving (17-25 m); binds without the shield and
+at the shielded intersection, where it costs return (docs/benchmarks.md, "Cost levels" and
+"CMAA2C constraint, optimizer and baselines: measured by hand")."""
 
 TEST_SEED_BASE = 1_000_000
 """First test seed: training seeds lie in [0, TEST_SEED_BASE), evaluation of a trained policy
