@@ -213,3 +213,11 @@ def test_a_diverging_step_is_a_clear_error():
     with pytest.raises(FloatingPointError, match="lr"):
         for _ in range(3):
             trainer.cycle()
+
+
+def test_zeta_defaults_per_preset():
+    from safecav.algo.cmaa2c import ZETA_DEFAULT, ZETA_NO_SHIELD
+
+    assert method_config("gt-ca2c").zeta == method_config("fc-ca2c").zeta == ZETA_DEFAULT == 10.0
+    assert method_config("gt-ca2c-noss").zeta == ZETA_NO_SHIELD == 15.0
+    assert method_config("gt-ca2c-noss", zeta=12.0).zeta == 12.0

@@ -70,11 +70,15 @@ from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 from safecav.sim.observation import EGO
 
-ZETA_DEFAULT = 15.0
-"""Default lower bound of the normalised discounted mean distance [m]: above what colliding
-episodes keep (9-11.5 m), below safe highway driving (17-25 m); binds without the shield and
-at the shielded intersection, where it costs return (docs/benchmarks.md, "Cost levels" and
-"CMAA2C constraint, optimizer and baselines: measured by hand")."""
+ZETA_DEFAULT = 10.0
+"""Default lower bound of the normalised discounted mean distance [m] with the shield on: at
+the shielded intersection 15 m bound where the shield already keeps the agents safe and cost
+return, 10 m did not (lambda 0.03); colliding episodes keep 9-11.5 m (docs/benchmarks.md,
+"Cost levels" and "CMAA2C constraint, optimizer and baselines: measured by hand")."""
+
+ZETA_NO_SHIELD = 15.0
+"""zeta of the unshielded preset gt-ca2c-noss [m]: between colliding (9-11.5 m) and safe
+highway driving (17-25 m); it binds there (lambda rises to 35), 10 m barely would."""
 
 TEST_SEED_BASE = 1_000_000
 """First test seed: training seeds lie in [0, TEST_SEED_BASE), evaluation of a trained policy
@@ -84,10 +88,10 @@ training."""
 CONSTRAINT_FORMS = ("mean", "paper")
 """Forms of J^C (see the module doc)."""
 
-METHODS: dict[str, dict[str, str]] = {
+METHODS: dict[str, dict[str, Any]] = {
     "gt-ca2c": {"encoder": "gt", "shield": "mask"},
     "fc-ca2c": {"encoder": "fc", "shield": "mask"},
-    "gt-ca2c-noss": {"encoder": "gt", "shield": "off"},
+    "gt-ca2c-noss": {"encoder": "gt", "shield": "off", "zeta": ZETA_NO_SHIELD},
 }
 """The paper's methods, each a preset of TrainConfig, not a code path of its own."""
 
@@ -123,7 +127,7 @@ class TrainConfig:
     constraint_form: str = "mean"
     """J^C: "mean" the normalised discounted mean distance [m], "paper" the discounted sum."""
     zeta: float = ZETA_DEFAULT
-    """Lower bound zeta_i of every agent's J^C_i ([m] in the "mean" form; paper: 10)."""
+    """Lower bound zeta_i of every agent's J^C_i ([m] in the "mean" form; gt-ca2c-noss: 15)."""
     dual_update: bool = True
     """Whether lambda follows the dual step; False holds it at 0 (the unconstrained ablation)."""
     optimizer: str = "adam"
