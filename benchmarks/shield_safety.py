@@ -18,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_section  # noqa: E402
 
 import safecav  # noqa: E402
+from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
 from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
 
@@ -27,7 +28,9 @@ GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "in
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--seed", type=int, default=7)
+    # Test seeds start at TEST_SEED_BASE (training seeds lie below it); the figures recorded
+    # in docs/benchmarks.md name the seed they were run with.
+    ap.add_argument("--seed", type=int, default=TEST_SEED_BASE + 7)
     ap.add_argument("--num-envs", type=int, default=250)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--grid", action="store_true", help="scenarios x comm x preset, with exits")

@@ -10,6 +10,13 @@ def random_actions(info, gen):
     return torch.multinomial(avail.view(-1, k), 1, generator=gen).view(b, a)
 
 
+def safe_random_actions(info, env, gen):
+    """Uniform among the shield's safe actions (the emergency stop where none), [B, A]."""
+    safe = info["safe_actions"]
+    score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
+    return torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
+
+
 def make(name, **kw):
     return safecav.make(name, **kw)
 

@@ -271,7 +271,7 @@ def test_realised_step_meets_the_condition_against_unconnected_vehicles():
 
             def pick(x, grp=grp):  # [G|1, B, A, J] -> the chosen action's group, [B, A, N]
                 x = x[..., : env.num_vehicles]  # the real vehicles' rows (then range phantoms)
-                x = x.expand(3, *x.shape[1:])
+                x = x.expand(3, *grp.shape, x.shape[-1])
                 return x.gather(0, grp.unsqueeze(0).unsqueeze(-1).expand(1, -1, -1, x.shape[-1]))[0]
 
             rows_k = rows.map(pick)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import safe_random_actions
 
 import safecav
 from safecav.safety import shield as shield_module
@@ -25,9 +26,7 @@ def _snapshots(env, steps: int, every: int, seed: int):
     gen = torch.Generator().manual_seed(seed)
     snaps = []
     for t in range(steps):
-        safe = info["safe_actions"]
-        score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
-        act = torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
+        act = safe_random_actions(info, env, gen)
         if t % every == every - 1:
             snaps.append(env.state.clone())
         _, _, _, _, _, info = env.step(act)

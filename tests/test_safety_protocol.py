@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import safe_random_actions
 
 import safecav
 import safecav.safety.relevant as relevant
@@ -25,9 +26,7 @@ def _snapshots(name: str, steps: int = 120, b: int = 24, seed: int = 11, every: 
     gen = torch.Generator().manual_seed(seed)
     snaps = []
     for t in range(steps):
-        safe = info["safe_actions"]
-        score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
-        act = torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
+        act = safe_random_actions(info, env, gen)
         obs, _, _, _, _, info = env.step(act)
         if t % every == 0:
             snaps.append(obs)

@@ -230,18 +230,19 @@ def range_phantom_rows(obs, st: Setting, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ,
     pen = BIG * (~(valid & in_group)).to(ds.dtype)
     mine = ((lane_f >= e_lo.unsqueeze(-1)) & (lane_f <= e_hi.unsqueeze(-1))).to(ds.dtype)
     fresh = (st.geometry.delta != 0).to(ds.dtype).unsqueeze(-1) * (1.0 - mine)
-    zero = torch.zeros_like(pen)
-    gap = (edge - s_e.unsqueeze(-1)).unsqueeze(0) + 0.5 * vp.length + zero
+    # Only the penalty and the fresh flag depend on the group: the rest stays [1, B, A, L].
+    gap = (edge - s_e.unsqueeze(-1)).unsqueeze(0) + 0.5 * vp.length
+    zero = torch.zeros_like(gap)
     return Rows(
         pen=pen,
-        front=torch.ones_like(pen, dtype=torch.bool),
+        front=torch.ones_like(gap, dtype=torch.bool),
         gap=gap,
         half=zero + vp.length,
         v_other=zero,
         v_next=zero,
         travel=zero,
         gdt=zero + 1.0,
-        fresh=fresh * float(st.fresh_rows) + zero,
+        fresh=fresh * float(st.fresh_rows) + torch.zeros_like(pen),
         phantom=zero + 1.0,
     )
 
@@ -275,17 +276,23 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
 
 
 def _cat(parts: list[Rows]) -> Rows:
-    shape = torch.broadcast_shapes(
-        *(r.pen.shape[:-1] for r in parts), *(r.gap.shape[:-1] for r in parts)
-    )
+    """Blocks side by side along J. Each field is broadcast only as far as its parts need (a
+    field that is [1, B, A, J] in every part stays so), so the row terms are not computed
+    once per lane-change group where they do not depend on it."""
 
-    def field(r: Rows, k: str) -> torch.Tensor:
-        x = getattr(r, k)
-        if not isinstance(x, torch.Tensor):
-            x = torch.tensor(x, dtype=r.gap.dtype, device=r.gap.device).expand(r.gap.shape)
-        return x.expand(*shape, x.shape[-1])
+    def field(k: str) -> torch.Tensor:
+        xs = []
+        for r in parts:
+            x = getattr(r, k)
+            j = r.pen.shape[-1]
+            if not isinstance(x, torch.Tensor) or x.dim() == 0:
+                x = torch.as_tensor(x, dtype=r.gap.dtype, device=r.gap.device)
+                x = x.reshape([1] * r.pen.dim())
+            xs.append(x if x.shape[-1] == j else x.expand(*x.shape[:-1], j))
+        prefix = torch.broadcast_shapes(*(x.shape[:-1] for x in xs))
+        return torch.cat([x.expand(*prefix, x.shape[-1]) for x in xs], -1)
 
-    return Rows(**{k: torch.cat([field(r, k) for r in parts], -1) for k in parts[0].__dict__})
+    return Rows(**{k: field(k) for k in parts[0].__dict__})
 
 
 def all_rows(obs, st: Setting) -> tuple[Rows, Rows]:
