@@ -31,6 +31,7 @@ from _report import write_section  # noqa: E402
 import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
+from safecav.experiments.overrides import parse_item  # noqa: E402
 from safecav.experiments.stats import mean_interval, wilson_interval  # noqa: E402
 from safecav.experiments.train import train, trained_policy  # noqa: E402
 
@@ -46,13 +47,7 @@ def parse_arm(text: str) -> tuple[str, str, dict]:
     """NAME=METHOD:K=V/K=V -> (name, method, overrides); values are JSON, else strings."""
     name, _, spec = text.partition("=")
     method, _, rest = spec.partition(":")
-    overrides = {}
-    for item in filter(None, rest.split("/")):
-        key, _, value = item.partition("=")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value
+    overrides = dict(parse_item(item) for item in filter(None, rest.split("/")))
     return name, method, overrides
 
 

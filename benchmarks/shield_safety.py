@@ -20,6 +20,7 @@ from _report import write_section  # noqa: E402
 import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
+from safecav.experiments.overrides import parse_item  # noqa: E402
 from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
 
 GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "intersection": 0.97}
@@ -88,17 +89,8 @@ def main(argv: list[str] | None = None) -> int:
 def _spec(spec: str) -> tuple[str, dict]:
     """'intersection:hazard_start=standstill,trust_red_stop=false' -> name and overrides (JSON
     values, else strings)."""
-    import json
-
     name, _, rest = spec.partition(":")
-    overrides = {}
-    for item in filter(None, rest.split(",")):
-        key, _, value = item.partition("=")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value
-    return name, overrides
+    return name, dict(parse_item(item) for item in filter(None, rest.split(",")))
 
 
 def _cell(spec: str, comm: bool, preset: str, policy: str, args) -> dict:
@@ -186,10 +178,8 @@ def grid(args: argparse.Namespace) -> int:
 def exits_breakdown(args: argparse.Namespace) -> int:
     """Where safe-set exits come from: per block (vehicle in front / behind) and by the other
     vehicle's role, for the shielded random policy (prints only)."""
-    import torch
 
-    from safecav.safety.barriers import barrier, required
-    from safecav.safety.fallback import EXIT_TOL, rows_of_group
+    from safecav.safety.fallback import EXIT_TOL, row_shortfalls
     from safecav.sim.state import ROLE_NAMES
 
     name, overrides = _spec(args.scenarios[0])
@@ -214,19 +204,12 @@ def exits_breakdown(args: argparse.Namespace) -> int:
         new = env.state
         alive = old.alive[:, :a]
         steps += int(alive.sum())
-        travel = (new.s - old.s)[:, :a].unsqueeze(-1)
-        v_next = new.speed[:, :a].unsqueeze(-1)
+        travel = (new.s - old.s)[:, :a]
+        v_next = new.speed[:, :a]
         roles = old.role.unsqueeze(1).expand(-1, a, -1)
         for block, rows in zip(("front", "rear"), res.rows, strict=True):
-            r = rows_of_group(rows, shield._group[act])
-            gap_next = r.gap + torch.where(r.front, 1.0, -1.0) * (r.travel - travel)
-            h_now = barrier(r, res.speed.unsqueeze(-1), r.v_other, r.gap, p)
-            h_next = barrier(r, v_next, r.v_next, gap_next, p)
-            short = torch.maximum(
-                required(r, h_now) - h_next,
-                required(r, r.gap - r.half - p.buffer) - (gap_next - r.half - p.buffer),
-            )
-            broke = (short > EXIT_TOL) & r.valid & alive.unsqueeze(-1)
+            short = row_shortfalls(rows, shield._group[act], res.speed, travel, v_next, p)
+            broke = (short > EXIT_TOL) & alive.unsqueeze(-1)
             key = f"{block}: any row"
             counts[key] = counts.get(key, 0) + int(broke.any(-1).sum())
             for code, role in ROLE_NAMES.items():

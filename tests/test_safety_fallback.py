@@ -165,7 +165,7 @@ def test_least_violating_fallback_brakes_fully_near_crossing_traffic():
     for _ in range(40):
         res = info["shield"]
         data = env.shield.qp_data(obs)
-        n = env.num_vehicles + int(env.road.num_lanes.max())  # same road + range phantoms
+        n = env.shield.same_road_columns
         near = torch.zeros_like(res.emergency)
         for block in ("front", "rear"):
             valid = data[block].valid[..., n:]

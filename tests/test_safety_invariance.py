@@ -119,10 +119,7 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
         check = unknown & on_crossing
         total += int(check.sum())
         misses += int((check & (~has_n | (s > ph + spacing))).sum())
-        safe = info["safe_actions"]
-        score = torch.rand(safe.shape, generator=gen).masked_fill(~safe, -1.0)
-        act = torch.where(safe.any(-1), score.argmax(-1), env.emergency_stop)
-        obs, _, _, _, _, info = env.step(act)
+        obs, _, _, _, _, info = env.step(safe_random_actions(info, env, gen))
     return misses, total
 
 

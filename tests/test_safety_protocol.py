@@ -40,15 +40,14 @@ def _valid(rows, a: int) -> torch.Tensor:
 
 def unkept_drops(env, obs) -> tuple[int, int]:
     """(dropped rows that the other CAV does not keep in all its groups, dropped rows)."""
-    a, n = env.num_agents, env.num_vehicles
+    a = env.num_agents
     resp = Shield(ShieldConfig(), env).qp_data(obs)
     worst = Shield(ShieldConfig(cav_protocol="worst-case"), env).qp_data(obs)
     front = _valid(resp["front"], a)  # [G, B, A, J]
     dropped = _valid(worst["rear"], a) & ~_valid(resp["rear"], a)
     # Crossing rows may switch block between the two shields only through the role split, which
     # does not depend on the protocol: what left the rear block was dropped.
-    lanes = int(env.road.num_lanes.max())  # the range phantoms follow the road's vehicles
-    blocks = [0] + ([n + lanes] if env.road.has_junction else [])
+    blocks = [0] + ([env.shield.same_road_columns] if env.road.has_junction else [])
     bad = total = 0
     for off in blocks:
         d = dropped[..., off : off + a]  # rows of the other agents, [G, B, A, A]

@@ -104,6 +104,28 @@ def least_violating(
     return pick, torch.where(valid, excess, 0.0).sum(-1)
 
 
+def row_shortfalls(
+    rows: Rows,  # [G, B, A, J] (broadcastable)
+    group: torch.Tensor,  # [B, A] long, the lane-change group of the executed action
+    v: torch.Tensor,  # [B, A] ego speed at the decision [m/s]
+    travel: torch.Tensor,  # [B, A] ego travel along its route over the step [m]
+    v_next: torch.Tensor,  # [B, A] ego speed after the step [m/s]
+    p: BarrierParams,
+) -> torch.Tensor:
+    """By how much each row of the executed action's group fell short of its requirement after
+    the step, [B, A, J] [m] (-inf where the row does not apply; > EXIT_TOL: broken)."""
+    r = rows_of_group(rows, group)
+    vb, vn, tr = v.unsqueeze(-1), v_next.unsqueeze(-1), travel.unsqueeze(-1)
+    sign = torch.where(r.front, 1.0, -1.0).to(v.dtype)
+    gap_next = r.gap + sign * (r.travel - tr)
+    h_now = barrier(r, vb, r.v_other, r.gap, p)
+    h_next = barrier(r, vn, r.v_next, gap_next, p)
+    gap_now = r.gap - r.half - p.buffer
+    gap_after = gap_next - r.half - p.buffer
+    short = torch.maximum(required(r, h_now) - h_next, required(r, gap_now) - gap_after)
+    return torch.where(r.valid, short, -torch.inf)
+
+
 def safe_set_exits(
     front: Rows,  # [G, B, A, J] (broadcastable)
     rear: Rows,
@@ -114,18 +136,8 @@ def safe_set_exits(
     p: BarrierParams,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per agent: whether a kept row broke [B, A] bool, and by how much at most [B, A] [m]."""
-    worst = None
-    for rows in (front, rear):
-        r = rows_of_group(rows, group)
-        vb, vn, tr = v.unsqueeze(-1), v_next.unsqueeze(-1), travel.unsqueeze(-1)
-        sign = torch.where(r.front, 1.0, -1.0).to(v.dtype)
-        gap_next = r.gap + sign * (r.travel - tr)
-        h_now = barrier(r, vb, r.v_other, r.gap, p)
-        h_next = barrier(r, vn, r.v_next, gap_next, p)
-        gap_now = r.gap - r.half - p.buffer
-        gap_after = gap_next - r.half - p.buffer
-        short = torch.maximum(required(r, h_now) - h_next, required(r, gap_now) - gap_after)
-        short = torch.where(r.valid, short, -torch.inf).amax(-1)
-        worst = short if worst is None else torch.maximum(worst, short)
-    assert worst is not None
+    worst = torch.maximum(
+        row_shortfalls(front, group, v, travel, v_next, p).amax(-1),
+        row_shortfalls(rear, group, v, travel, v_next, p).amax(-1),
+    )
     return worst > EXIT_TOL, worst.clamp(min=0.0)

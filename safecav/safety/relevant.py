@@ -32,6 +32,8 @@ trusted to stay with `trust_red_stop`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from safecav.safety.barriers import BIG, Rows
@@ -74,6 +76,24 @@ def _lane_span(
     return lo, hi
 
 
+def _occupied(lane, target, d, d_next, rel_heading, length, width, margin, lane_width):
+    """First and last lane a vehicle occupies: from its lane to its target lane, and every lane
+    its body reaches by `margin` over its sweep from `d` to `d_next` (see `_lane_span`)."""
+    lo, hi = _lane_span(d, d_next, rel_heading, length, width, margin, lane_width)
+    return (
+        torch.minimum(torch.minimum(lane, target), lo),
+        torch.maximum(torch.maximum(lane, target), hi),
+    )
+
+
+def _drift(d, lane, speed, rel_heading, st: Setting):
+    """Lateral offset after the `drift_time` sweep [m]. Only a car moving away from its lane
+    centre sweeps further out; one heading back (after a lane change) stays where it is."""
+    step = st.drift_time * speed * rel_heading.sin()
+    away = ((d - lane * st.road.lane_width) * step >= 0).to(d.dtype)
+    return d + away * step
+
+
 def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     """One row per known vehicle on the ego's road, [G, B, A, N] blocks (front: ahead of the
     ego, rear: behind), checked by the groups whose lanes the vehicle occupies."""
@@ -93,24 +113,18 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     # lane centre does not).
     d = veh(obs, "d")
     rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
-    step = st.drift_time * veh(obs, "speed") * rel.sin()
-    # Only a car moving away from its lane centre sweeps further out; one heading back (after
-    # a lane change) stays within its present extent.
-    away = ((d - lane_o * w) * step >= 0).to(d.dtype)
-    d_next = d + away * step
-    lo_d, hi_d = _lane_span(
-        d, d_next, rel, veh(obs, "length"), veh(obs, "width"), -st.drift_offset, w
+    d_next = _drift(d, lane_o, veh(obs, "speed"), rel, st)
+    lo_occ, hi_occ = _occupied(
+        lane_o, tgt_o, d, d_next, rel, veh(obs, "length"), veh(obs, "width"), -st.drift_offset, w
     )
-    lo_occ = torch.minimum(torch.minimum(lane_o, tgt_o), lo_d).unsqueeze(0)  # [1, B, A, N]
-    hi_occ = torch.maximum(torch.maximum(lane_o, tgt_o), hi_d).unsqueeze(0)
+    lo_occ, hi_occ = lo_occ.unsqueeze(0), hi_occ.unsqueeze(0)  # [1, B, A, N]
     # Lanes the ego occupies: its lane, its target lane and every lane its body comes within
     # `drift_offset` of (an unconnected follower goes by the lane of the centre only, so a
     # slow lane change must keep checking the lane it leaves).
     d_e = ego(obs, "d")
     rel_e = torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road
-    e_lo, e_hi = _lane_span(d_e, d_e, rel_e, vp.length, vp.width, st.drift_offset, w)
-    e_lo = torch.minimum(torch.minimum(lane_e, tgt_e), e_lo).unsqueeze(0)  # [1, B, A]
-    e_hi = torch.maximum(torch.maximum(lane_e, tgt_e), e_hi).unsqueeze(0)
+    e_lo, e_hi = _occupied(lane_e, tgt_e, d_e, d_e, rel_e, vp.length, vp.width, st.drift_offset, w)
+    e_lo, e_hi = e_lo.unsqueeze(0), e_hi.unsqueeze(0)  # [1, B, A]
     # Lanes each group checks, as intervals [G, B, A, 1]: keeping the lane, the ego's lanes; a
     # change to T also T and the far lane beyond it (unlike the paper, the rear of the lane
     # it leaves too: the car is in both lanes until the change is over).
@@ -158,10 +172,8 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     if st.range_phantoms:
         extra = range_phantom_rows(obs, st, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds)
         front = _cat([front, extra])
-        off = extra.map(lambda x: x)
-        off.pen = off.pen + BIG
-        off.front = ~off.front
-        rear = _cat([rear, off])
+        # The rear block has the same columns, switched off (a phantom ahead has no rear role).
+        rear = _cat([rear, dataclasses.replace(extra, pen=extra.pen + BIG, front=~extra.front)])
     return front, rear
 
 
@@ -260,18 +272,16 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     lane_o, tgt_o = veh(obs, "lane"), veh(obs, "target_lane")
     rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
     d = veh(obs, "d")
-    lo, hi = _lane_span(d, d, rel, veh(obs, "length"), veh(obs, "width"), st.drift_offset, w)
-    own_lo = torch.minimum(torch.minimum(lane_o, tgt_o), lo)
-    own_hi = torch.maximum(torch.maximum(lane_o, tgt_o), hi)
+    length, width = veh(obs, "length"), veh(obs, "width")
+    own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, st.drift_offset, w)
     # The ego as the other sees it: lane to target lane and the narrow lateral sweep.
     lane_e, tgt_e, d_e = ego(obs, "lane"), ego(obs, "target_lane"), ego(obs, "d")
     rel_e = torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road
-    step = st.drift_time * ego(obs, "speed") * rel_e.sin()
-    away = ((d_e - lane_e * w) * step >= 0).to(d_e.dtype)
-    lo_e, hi_e = _lane_span(d_e, d_e + away * step, rel_e, vp.length, vp.width, -st.drift_offset, w)
-    occ_lo = torch.minimum(torch.minimum(lane_e, tgt_e), lo_e).unsqueeze(-1)
-    occ_hi = torch.maximum(torch.maximum(lane_e, tgt_e), hi_e).unsqueeze(-1)
-    meet = (occ_lo <= own_hi) & (occ_hi >= own_lo)
+    d_next = _drift(d_e, lane_e, ego(obs, "speed"), rel_e, st)
+    occ_lo, occ_hi = _occupied(
+        lane_e, tgt_e, d_e, d_next, rel_e, vp.length, vp.width, -st.drift_offset, w
+    )
+    meet = (occ_lo.unsqueeze(-1) <= own_hi) & (occ_hi.unsqueeze(-1) >= own_lo)
     return linked(obs, st) & meet
 
 

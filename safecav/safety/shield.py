@@ -227,6 +227,11 @@ class Shield:
                 return torch.full_like(s, float(config.phantom_speed))
 
         self._geometry = Geometry.build(env.road, config.phantom_spacing, speed_at)
+        self.same_road_columns = env.num_vehicles + (
+            int(env.road.num_lanes.max()) if config.range_phantoms else 0
+        )
+        """Row columns J of the ego's road (its vehicles, then the range phantoms per lane);
+        crossing vehicles and junction phantoms follow."""
         self._bands = BandTable.build(env.actions, vp)
 
     def _setting(self) -> Setting:
@@ -416,12 +421,9 @@ class Shield:
             # Near crossing traffic (a real or an assumed crossing vehicle has a row), stopping
             # short of the conflict zone is the one recoverable option: braking less to spare
             # a car behind drove cars into the red-light runner's path (docs/benchmarks.md).
-            first = self.env.num_vehicles
-            if self.config.range_phantoms:
-                first += int(self.env.road.num_lanes.max())
             crossing = None
             for block in ("front", "rear"):
-                valid = data[block].valid[..., first:]
+                valid = data[block].valid[..., self.same_road_columns :]
                 if valid.shape[-1]:
                     near = valid.expand(3, *valid.shape[1:])[0].any(-1)[idx]
                     crossing = near if crossing is None else crossing | near
