@@ -24,6 +24,7 @@ def make(
     invalid_action: str = "raise",
     shield_preset: str = "safecav",
     compile: bool = False,
+    first_lane: int = 0,
     **overrides: Any,
 ):
     """A batched environment of scenario `name` with `num_envs` parallel episodes.
@@ -35,6 +36,8 @@ def make(
     or "paper" (the paper's shield only, see `safecav.safety.shield_preset`). `overrides` set
     fields of the scenario's config, of `WorldConfig` (e.g. `horizon=15.0`) or of `ShieldConfig`
     (e.g. `c1=0.5`); an unknown scenario or key raises `ConfigError` listing the valid ones.
+    `first_lane` shifts the batch lanes whose seeded episodes are drawn (lane b plays lane
+    `first_lane + b`'s episodes).
     """
     import dataclasses
 
@@ -70,6 +73,7 @@ def make(
         shield_config=shield_config,
         invalid_action=invalid_action,
         compile=compile,
+        first_lane=first_lane,
     )
 
 

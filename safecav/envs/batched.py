@@ -85,7 +85,11 @@ class BatchedEnv:
         shield_config: Any = None,
         invalid_action: str = "raise",
         compile: bool = False,
+        first_lane: int = 0,
     ):
+        """`first_lane`: batch lane index of lane 0 for the seeded spawns (lane b draws the
+        episodes of lane `first_lane + b`), so that a B = 1 env, such as the SUMO backend's,
+        replays the episodes of any lane of a larger batch."""
         if shield not in SHIELD_MODES:
             raise ValueError(f"shield must be one of {', '.join(SHIELD_MODES)}, got {shield!r}")
         if invalid_action not in INVALID_ACTION_MODES:
@@ -116,7 +120,9 @@ class BatchedEnv:
         self.emergency_stop = self.actions.emergency_stop
         self._roles = scenario.roles().to(self.device)
         self._lanes = lane_nodes(self.road)
-        self._lane_index = torch.arange(num_envs, device=self.device)
+        if isinstance(first_lane, bool) or not isinstance(first_lane, int) or first_lane < 0:
+            raise ValueError(f"first_lane must be a non-negative integer, got {first_lane!r}")
+        self._lane_index = torch.arange(num_envs, device=self.device) + first_lane
         self._lane_hash = lane_hash(self.seed, self._lane_index)
         self._pass_s = scenario.pass_line()
         weights = config.reward_weights
@@ -410,8 +416,15 @@ class BatchedEnv:
         throttle, brake, target_lane = self._controls(st, actions, lane_hash, shield_u, fallback_u)
         before = st.clone_shallow()
         before.target_lane = target_lane
-        a = self.num_agents
         new = physics_step(before, self.road, self.config, throttle, brake)
+        return self.step_outcome(st, new, actions)
+
+    def step_outcome(self, st: WorldState, new: WorldState, actions: torch.Tensor):
+        """`new` (the physics' result from `st`) with the step's actions, time and count, and
+        what the step's physics decides: the new state, reward [B, A], the distances for the
+        cost (smallest of now and one step ahead) and now [B, A, N], terminated and truncated
+        [B]. Shared with the SUMO backend, whose physics is SUMO's."""
+        a = self.num_agents
         new.last_action = torch.cat([actions, st.last_action[:, a:]], dim=1)
         new.time = st.time + self.config.dt
         new.step = st.step + 1
