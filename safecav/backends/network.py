@@ -38,6 +38,16 @@ class SumoRoad:
     """Edge ids from the road's start to its end."""
     starts: tuple[float, ...]
     """Progress s [m] of the map's road at which each edge's lanes begin."""
+    ends: tuple[float, ...]
+    """Progress s [m] at which each edge's lanes end."""
+
+    def edge_at(self, s: float) -> int:
+        """Index of the edge whose lanes hold progress `s` (ValueError: none, e.g. inside the
+        junction box)."""
+        for k, (lo, hi) in enumerate(zip(self.starts, self.ends, strict=True)):
+            if lo <= s < hi:
+                return k
+        raise ValueError(f"progress {s:.2f} m lies on no edge of the road")
 
 
 def sumo_home() -> Path:
@@ -59,9 +69,11 @@ def road_edges(road: RoadMap) -> list[SumoRoad]:
         if road.has_junction:
             assert road.junction_entry_s is not None
             entry = float(road.junction_entry_s[r])
-            out.append(SumoRoad((f"r{r}_in", f"r{r}_out"), (0.0, entry + 2 * road_half(road))))
+            exit_s = entry + 2 * road_half(road)
+            length = float(road.length[r])
+            out.append(SumoRoad((f"r{r}_in", f"r{r}_out"), (0.0, exit_s), (entry, length)))
         else:
-            out.append(SumoRoad((f"r{r}",), (0.0,)))
+            out.append(SumoRoad((f"r{r}",), (0.0,), (float(road.length[r]),)))
     return out
 
 
@@ -85,13 +97,8 @@ def _xml_nodes_edges(road: RoadMap) -> tuple[str, str, str]:
     edges, connections = [], []
     w = road.lane_width
     for r, sr in enumerate(road_edges(road)):
-        length = float(road.length[r])
         lanes = int(road.num_lanes[r])
-        ends = [*sr.starts[1:], length]
-        if road.has_junction:
-            entry = sr.starts[1] - 2 * road_half(road)
-            ends = [entry, length]
-        for e, (edge, s0, s1) in enumerate(zip(sr.edges, sr.starts, ends, strict=True)):
+        for e, (edge, s0, s1) in enumerate(zip(sr.edges, sr.starts, sr.ends, strict=True)):
             (x0, y0), (x1, y1) = _edge_line(road, r, s0, s1)
             start = "J" if e == 1 else f"{edge}_a"
             end = "J" if (road.has_junction and e == 0) else f"{edge}_b"

@@ -136,7 +136,12 @@ class SumoEnv:
             if network is not None
             else build_network(self.road, self.sumo.network_cache)
         )
-        self._roads: list[SumoRoad] = road_edges(self.road)
+        if network is None:
+            self._roads: list[SumoRoad] = road_edges(self.road)
+        else:
+            from safecav.backends.usernet import map_network
+
+            self._roads = map_network(network, self.road)
         self._ids = [f"v{i}" for i in range(self.num_vehicles)]
         self._folder = tempfile.mkdtemp(prefix="safecav-sumo-run-")
         self._started = False
@@ -344,18 +349,14 @@ class SumoEnv:
             r = int(spawn.road[0, i])
             sr = self._roads[r]
             front = float(spawn.s[0, i]) + vp.length / 2
-            if (
-                front > float(self.road.length[r])
-                or front < 0
-                or (len(sr.starts) > 1 and front >= sr.starts[1] - 2 * self.road.junction_half_size)
-            ):
-                raise RuntimeError(f"vehicle {i} spawns outside its first SUMO edge (s={front})")
+            first = sr.edge_at(front)
             vtype = "cav" if int(spawn.role[0, i]) == ROLE_CAV else f"t{i}"
             out.append(
                 f'<vehicle id="{vid}" type="{vtype}" depart="0" '
                 f'departLane="{int(spawn.lane[0, i])}" '
-                f'departPos="{front:.4f}" departSpeed="{float(spawn.speed[0, i]):.4f}" '
-                f'insertionChecks="none"><route edges="{" ".join(sr.edges)}"/></vehicle>'
+                f'departPos="{front - sr.starts[first]:.4f}" '
+                f'departSpeed="{float(spawn.speed[0, i]):.4f}" insertionChecks="none">'
+                f'<route edges="{" ".join(sr.edges[first:])}"/></vehicle>'
             )
         out.append("</routes>\n")
         return "\n".join(out)
@@ -374,7 +375,7 @@ class SumoEnv:
         group = []
         for link in links:
             edge = link[0][0].rsplit("_", 1)[0]
-            road_id = next(r for r, sr in enumerate(self._roads) if sr.edges[0] == edge)
+            road_id = next(r for r, sr in enumerate(self._roads) if edge in sr.edges)
             group.append(int(road.signal_group[road_id]))
         # The plan's phases: group 0 green, yellow, all red, then group 1 likewise.
         phases, bounds = [], []
@@ -406,7 +407,7 @@ class SumoEnv:
         out = torch.full((1, self.road.num_roads), SIGNAL_GREEN, dtype=torch.long)
         for link, ch in zip(lib.trafficlight.getControlledLinks(tl), text, strict=True):
             edge = link[0][0].rsplit("_", 1)[0]
-            road_id = next(r for r, sr in enumerate(self._roads) if sr.edges[0] == edge)
+            road_id = next(r for r, sr in enumerate(self._roads) if edge in sr.edges)
             out[0, road_id] = code[ch]
         return out
 

@@ -67,6 +67,24 @@ def _parser() -> argparse.ArgumentParser:
         help="CBF-QP safety shield mode (default: the run's with --checkpoint, else off)",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.add_argument(
+        "--backend",
+        default="embedded",
+        help="simulator: embedded (default) or sumo (SUMO through libsumo, one episode at a "
+        "time per process, same spawns as embedded with the same --num-envs and --seed)",
+    )
+    ev.add_argument(
+        "--jobs", type=_positive_int, default=1, help="parallel processes (--backend sumo)"
+    )
+    ev.add_argument(
+        "--ucv-model", default=None, help="SUMO car-following model of the UCVs: idm or krauss"
+    )
+    ev.add_argument(
+        "--net",
+        default=None,
+        help="FILE.net.xml: run in this SUMO network instead of the generated one (it must "
+        "hold the scenario's road map; --backend sumo)",
+    )
     _env_options(ev)
     ev.set_defaults(shield_preset=None)
 
@@ -174,19 +192,73 @@ def _run_settings(args: argparse.Namespace) -> list[str]:
     return from_run
 
 
+def _check_backend(args: argparse.Namespace) -> None:
+    """Clear errors for the backend options (field and allowed values)."""
+    from safecav.backends import BACKENDS
+
+    if args.backend not in BACKENDS:
+        raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, got {args.backend!r}")
+    if args.backend != "sumo":
+        for option, value in (
+            ("--jobs", args.jobs != 1),
+            ("--ucv-model", args.ucv_model),
+            ("--net", args.net),
+        ):
+            if value:
+                raise ConfigError(f"{option} needs --backend sumo (got --backend {args.backend})")
+
+
+def _evaluate_sumo(args: argparse.Namespace, overrides: dict):
+    from safecav.backends.runner import evaluate_sumo, jobs_for
+    from safecav.backends.sumo import SumoConfig
+    from safecav.config import replace_checked
+
+    sumo = SumoConfig()
+    if args.ucv_model is not None:
+        sumo = replace_checked(sumo, ucv_model=args.ucv_model)
+    sumo.validate()
+    network = None
+    if args.net is not None:
+        from safecav.backends.usernet import check_user_network
+
+        network = str(check_user_network(args.net, args.scenario, overrides))
+    jobs = jobs_for(
+        args.episodes,
+        args.num_envs,
+        scenario=args.scenario,
+        seed=args.seed,
+        policy=args.policy,
+        checkpoint=args.checkpoint,
+        comm=not args.no_comm,
+        shield=args.shield,
+        shield_preset=args.shield_preset,
+        overrides=overrides,
+        sumo=sumo,
+        network=network,
+    )
+    return evaluate_sumo(jobs, args.jobs)
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from safecav.experiments.evaluate import run_episodes
 
+    _check_backend(args)
     from_run = _run_settings(args)
+    # Built first on either backend: it checks the scenario, --set keys and the checkpoint.
     env, overrides = _make_env(args, num_envs=min(args.num_envs, args.episodes))
     if args.checkpoint:
         from safecav.experiments.train import trained_policy
 
         policy = trained_policy(args.checkpoint, env, seed=args.seed)
-        args.policy = f"checkpoint {args.checkpoint}"
+        policy_name = f"checkpoint {args.checkpoint}"
     else:
         policy = _policy(args.policy, env, args.seed)
-    result = run_episodes(env, policy, args.episodes)
+        policy_name = args.policy
+    if args.backend == "sumo":
+        result = _evaluate_sumo(args, overrides)
+    else:
+        result = run_episodes(env, policy, args.episodes)
+    args.policy = policy_name
     summary = result.summary()
     summary.update(
         scenario=args.scenario,
@@ -194,6 +266,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         shield_preset=args.shield_preset,
         comm=not args.no_comm,
         seed=args.seed,
+        backend=args.backend,
         from_run=from_run,
         overrides=overrides,
     )
@@ -206,7 +279,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(
             f"scenario {args.scenario}, policy {args.policy}, communication {comm}, "
             f"shield {args.shield} ({args.shield_preset} preset), "
-            f"{summary['episodes']} episodes (seed {args.seed})"
+            f"{summary['episodes']} episodes (seed {args.seed}), simulator {args.backend}"
         )
         if from_run:
             print(f"taken from the run {args.checkpoint}: {', '.join(from_run)}")
