@@ -1,0 +1,193 @@
+"""Sim-to-sim: the same shielded policies on the same spawns in the embedded simulator and in
+SUMO (safecav/backends), per scenario, with and without communication.
+
+Per cell: collision-free rate with its 95% Wilson interval, mean return with its 95% interval,
+safe-set exits per 1000 agent-steps and wall time, embedded beside SUMO; the SUMO return as a
+share of the embedded one. The embedded env runs `--num-envs` lanes at once; SUMO plays the same
+lanes' episodes one at a time (`--jobs` processes), so both see the same spawns.
+
+Run: python benchmarks/sim_to_sim.py [--episodes 300] [--checkpoint RUN]; finished cells are
+appended to --jsonl (default runs/sim_to_sim.jsonl) and reused, and the section "sim_to_sim" of
+docs/benchmarks.md is written from the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import write_section  # noqa: E402
+
+import safecav  # noqa: E402
+from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
+from safecav.backends.runner import build_policy, evaluate_sumo, jobs_for  # noqa: E402
+from safecav.backends.sumo import SumoConfig  # noqa: E402
+from safecav.experiments.evaluate import run_episodes  # noqa: E402
+
+
+def _key(cell: dict) -> str:
+    return "|".join(str(cell[k]) for k in ("scenario", "policy", "comm", "simulator", "episodes"))
+
+
+def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> dict:
+    checkpoint = args.checkpoint if policy == "gt-ca2c" else None
+    start = time.perf_counter()
+    if simulator == "embedded":
+        env = safecav.make(
+            scenario,
+            num_envs=min(args.num_envs, args.episodes),
+            seed=args.seed,
+            comm=comm,
+            shield=args.shield,
+        )
+        result = run_episodes(
+            env, build_policy(policy, checkpoint, env, args.seed), args.episodes, progress=False
+        )
+    else:
+        jobs = jobs_for(
+            args.episodes,
+            args.num_envs,
+            scenario=scenario,
+            seed=args.seed,
+            policy=policy,
+            checkpoint=checkpoint,
+            comm=comm,
+            shield=args.shield,
+            sumo=SumoConfig(ucv_model=args.ucv_model),
+        )
+        result = evaluate_sumo(jobs, args.jobs)
+    wall = time.perf_counter() - start
+    s = result.summary()
+    return {
+        "scenario": scenario,
+        "policy": policy,
+        "comm": comm,
+        "simulator": simulator,
+        "episodes": s["episodes"],
+        "free": s["collision_free_rate"],
+        "free_ci": s["collision_free_ci"],
+        "return": s["mean_return"],
+        "return_ci": s["return_ci"],
+        "exits": s["safe_set_exits_per_1000_steps"],
+        "wall": wall,
+    }
+
+
+def table(cells: list[dict]) -> str:
+    head = (
+        "| scenario | policy | comm | simulator | episodes | collision-free (95% CI) | "
+        "mean return (95% CI) | SUMO / embedded return | exits / 1000 steps | wall s |\n"
+        "| --- | --- | --- | --- | ---: | --- | --- | ---: | ---: | ---: |"
+    )
+    by = {(c["scenario"], c["policy"], c["comm"], c["simulator"]): c for c in cells}
+    rows = [head]
+    for c in cells:
+        lo, hi = c["free_ci"]
+        rlo, rhi = c["return_ci"]
+        ratio = "-"
+        emb = by.get((c["scenario"], c["policy"], c["comm"], "embedded"))
+        if c["simulator"] == "sumo" and emb and emb["return"]:
+            ratio = f"{c['return'] / emb['return']:.2f}"
+        rows.append(
+            f"| {c['scenario']} | {c['policy']} | {'on' if c['comm'] else 'off'} | "
+            f"{c['simulator']} | {c['episodes']} | {c['free']:.3f} ({lo:.3f}-{hi:.3f}) | "
+            f"{c['return']:.0f} ({rlo:.0f}-{rhi:.0f}) | {ratio} | {c['exits']:.1f} | "
+            f"{c['wall']:.0f} |"
+        )
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=300, help="episodes per cell")
+    ap.add_argument("--seed", type=int, default=TEST_SEED_BASE + 13, help="test seed")
+    ap.add_argument("--num-envs", type=int, default=20, help="batch lanes (spawn layout)")
+    ap.add_argument("--jobs", type=int, default=1, help="SUMO processes")
+    ap.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=["highway", "intersection"],
+        help="NAME or NAME:EPISODES (episodes per cell of that scenario)",
+    )
+    ap.add_argument("--policies", nargs="+", default=["random", "idm-mobil"])
+    ap.add_argument("--checkpoint", default=None, help="RUN of a trained gt-ca2c (adds it)")
+    ap.add_argument("--comm", nargs="+", default=["on", "off"], choices=["on", "off"])
+    ap.add_argument("--shield", default="mask", choices=["mask", "filter"])
+    ap.add_argument("--ucv-model", default="idm", choices=["idm", "krauss"])
+    ap.add_argument("--jsonl", default="runs/sim_to_sim.jsonl")
+    ap.add_argument("--note", default="", help="load / machine note for the section")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    default_episodes = args.episodes
+    policies = list(args.policies) + (["gt-ca2c"] if args.checkpoint else [])
+    path = Path(args.jsonl)
+    done: dict[str, dict] = {}
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                cell = json.loads(line)
+                done[_key(cell)] = cell
+    cells = []
+    for item in args.scenarios:
+        scenario, _, count = item.partition(":")
+        args.episodes = int(count) if count else default_episodes
+        for policy in policies:
+            for comm in (c == "on" for c in args.comm):
+                for simulator in ("embedded", "sumo"):
+                    want = {
+                        "scenario": scenario,
+                        "policy": policy,
+                        "comm": comm,
+                        "simulator": simulator,
+                        "episodes": args.episodes,
+                    }
+                    cell = done.get(_key(want))
+                    if cell is None:
+                        cell = run_cell(args, scenario, policy, comm, simulator)
+                        path.parent.mkdir(parents=True, exist_ok=True)
+                        with open(path, "a", encoding="utf-8") as f:
+                            f.write(json.dumps(cell) + "\n")
+                            f.flush()
+                            os.fsync(f.fileno())
+                    print(json.dumps(cell), flush=True)
+                    cells.append(cell)
+    command = (
+        f"python benchmarks/sim_to_sim.py --episodes {default_episodes} --seed {args.seed} "
+        f"--num-envs {args.num_envs} --jobs {args.jobs} --scenarios {' '.join(args.scenarios)} "
+        f"--policies {' '.join(args.policies)} --shield {args.shield} "
+        f"--ucv-model {args.ucv_model}"
+        + (f" --checkpoint {args.checkpoint}" if args.checkpoint else "")
+    )
+    body = "\n\n".join(
+        [
+            f"Measured by `{command}`: shielded ({args.shield}) policies on the same spawns "
+            f"(test seed {args.seed}, {args.num_envs} lanes' episodes) in the embedded "
+            f"simulator and in SUMO {_sumo_version()} through libsumo, UCVs on SUMO's "
+            f"{args.ucv_model.upper()} with LC2013 lane changes, the CAVs and the HAZV "
+            "commanded through TraCI. Random: uniform over the safe set; idm-mobil: the "
+            "classical driver through the same shield"
+            + ("; gt-ca2c: the trained run, greedy" if args.checkpoint else "")
+            + ". Wall time of each cell on its own"
+            + (f"; {args.note}" if args.note else "")
+            + ".",
+            table(cells),
+        ]
+    )
+    if not args.no_write:
+        print(f"wrote {write_section('sim_to_sim', body)}")
+    return 0
+
+
+def _sumo_version() -> str:
+    from importlib.metadata import version
+
+    return version("eclipse-sumo")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
