@@ -69,8 +69,10 @@ class SumoConfig:
     ucv_lane_changes: bool = True
     """Whether SUMO's lane-change model (LC2013) may move UCVs between lanes (the embedded UCVs
     keep their lane)."""
-    lane_change_duration: float = 3.0
-    """Duration of a lane change in SUMO [s] (the embedded path tracker takes 2 to 4 s)."""
+    lane_change_duration: float = 2.2
+    """Duration of a lane change in SUMO, at constant lateral speed [s]. The embedded path
+    tracker at 20-25 m/s comes within 0.5 m of the new lane's centre after 1.8 s and within
+    0.05 m after 2.3 s; SUMO at 2.2 s: after 1.9 s and 2.2 s."""
     network_cache: str | None = None
     """Folder to keep generated networks in (None: `safecav-sumo` in the temporary folder)."""
 
