@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,7 +146,7 @@ class SumoEnv:
 
             self._roads = map_network(network, self.road)
         self._ids = [f"v{i}" for i in range(self.num_vehicles)]
-        self._folder = tempfile.mkdtemp(prefix="safecav-sumo-run-")
+        self._folder: str | None = None  # this env's route files (removed by close)
         self._started = False
         self._commanded: set[int] = set()
         self._stopped: set[int] = set()
@@ -243,6 +244,9 @@ class SumoEnv:
         if _ACTIVE and _ACTIVE[0] is self:
             self._lib.close()
             _ACTIVE.clear()
+        if self._folder is not None:
+            shutil.rmtree(self._folder, ignore_errors=True)
+            self._folder = None
         self._started = False
 
     # --- SUMO ---------------------------------------------------------------------------
@@ -287,6 +291,8 @@ class SumoEnv:
         """Spawn episode `episode` of the core's lane, load it into SUMO, read it back."""
         core = self.core
         spawn = core._spawn(torch.tensor([episode], device=self.device))
+        if self._folder is None:
+            self._folder = tempfile.mkdtemp(prefix="safecav-sumo-run-")
         routes = Path(self._folder) / "episode.rou.xml"
         routes.write_text(self._routes_xml(spawn), encoding="utf-8")
         args = self._sumo_args(routes, episode)
