@@ -4,6 +4,7 @@ second simulator. Needs libsumo (installed by .ci/run through the `sumo` extra).
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 
 import pytest
@@ -162,8 +163,6 @@ def test_run_episodes_and_cli_on_sumo(capsys):
         ]
     )
     assert code == 0
-    import json
-
     summary = json.loads(capsys.readouterr().out)
     assert summary["episodes"] == 2 and summary["backend"] == "sumo"
 
@@ -233,3 +232,23 @@ def test_user_network_split_into_edges_runs(tmp_path):
     cav = emb.state.role[0] == ROLE_CAV
     assert float((sumo.state.pos[0] - emb.state.pos[0]).norm(dim=-1)[cav].max()) < CAV_BOUND
     sumo.close()
+
+
+def test_checkpoint_in_sumo_parallel_equals_serial(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["train", "--scenario", "highway", "--method", "fc-ca2c", "--steps", "128"]
+    argv += ["--num-envs", "8", "--out", str(run), "--set", "horizon=2.0"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    results = []
+    for jobs in ("1", "2"):
+        code = main(
+            ["evaluate", "--backend", "sumo", "--checkpoint", str(run), "--episodes", "2"]
+            + ["--num-envs", "2", "--jobs", jobs, "--json"]
+        )
+        assert code == 0
+        results.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
+    serial, parallel = results
+    assert serial["shield"] == "mask" and "env" in serial["from_run"]  # the run's settings
+    for key in ("collision_free_rate", "mean_return", "safe_set_exits_per_1000_steps"):
+        assert serial[key] == parallel[key], key
