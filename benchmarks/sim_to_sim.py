@@ -125,6 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     default_episodes = args.episodes
     policies = list(args.policies) + (["gt-ca2c"] if args.checkpoint else [])
+    run_scenario = None
+    if args.checkpoint:
+        from safecav.experiments.train import read_config
+
+        run_scenario = read_config(Path(args.checkpoint)).scenario
     path = Path(args.jsonl)
     done: dict[str, dict] = {}
     if path.exists():
@@ -137,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         scenario, _, count = item.partition(":")
         args.episodes = int(count) if count else default_episodes
         for policy in policies:
+            if policy == "gt-ca2c" and scenario != run_scenario:
+                continue  # a trained policy runs on the scenario it was trained on
             for comm in (c == "on" for c in args.comm):
                 for simulator in ("embedded", "sumo"):
                     want = {
@@ -171,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.ucv_model.upper()} with LC2013 lane changes, the CAVs and the HAZV "
             "commanded through TraCI. Random: uniform over the safe set; idm-mobil: the "
             "classical driver through the same shield"
-            + ("; gt-ca2c: the trained run, greedy" if args.checkpoint else "")
+            + (
+                f"; gt-ca2c: the run {args.checkpoint} (greedy, its own scenario only)"
+                if args.checkpoint
+                else ""
+            )
             + ". Wall time of each cell on its own"
             + (f"; {args.note}" if args.note else "")
             + ".",
