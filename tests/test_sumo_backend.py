@@ -252,3 +252,20 @@ def test_checkpoint_in_sumo_parallel_equals_serial(tmp_path, capsys):
     assert serial["shield"] == "mask" and "env" in serial["from_run"]  # the run's settings
     for key in ("collision_free_rate", "mean_return", "safe_set_exits_per_1000_steps"):
         assert serial[key] == parallel[key], key
+
+
+def test_krauss_ucvs_replay_the_same_episode():
+    from safecav.backends.sumo import SumoConfig
+
+    runs = []
+    for _ in range(2):
+        sumo = make_sumo("highway", seed=SEED, lane=5, sumo=SumoConfig(ucv_model="krauss"))
+        sumo.reset()
+        keep = torch.full((1, sumo.num_agents), KEEP, dtype=torch.long)
+        trace = []
+        for _ in range(20):
+            sumo.step(keep)
+            trace.append(sumo.state.pos.clone())
+        sumo.close()
+        runs.append(torch.stack(trace))
+    assert torch.equal(runs[0], runs[1])  # SUMO's driver noise is seeded by the episode
