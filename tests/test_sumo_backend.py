@@ -269,3 +269,20 @@ def test_krauss_ucvs_replay_the_same_episode():
         sumo.close()
         runs.append(torch.stack(trace))
     assert torch.equal(runs[0], runs[1])  # SUMO's driver noise is seeded by the episode
+
+
+@pytest.mark.parametrize("name", ["highway", "intersection"])
+def test_generated_network_lanes_lie_on_the_road_map(name, tmp_path):
+    import sumolib
+
+    from safecav.backends.network import lane_centre_error, road_edges
+
+    road = safecav.make(name).scenario.road_map()
+    net = sumolib.net.readNet(str(build_network(road, tmp_path)))
+    for r, sr in enumerate(road_edges(road)):
+        for edge, s0, s1 in zip(sr.edges, sr.starts, sr.ends, strict=True):
+            lanes = net.getEdge(edge).getLanes()
+            assert len(lanes) == int(road.num_lanes[r])
+            for index, lane in enumerate(lanes):  # SUMO lane 0 is the map's lane 0
+                assert lane_centre_error(road, r, index, lane.getShape()) < 1e-3
+                assert abs(lane.getLength() - (s1 - s0)) < 1e-3

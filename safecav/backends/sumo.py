@@ -38,10 +38,10 @@ from typing import Any
 import torch
 
 from safecav.backends.network import SumoRoad, build_network, road_edges, sumo_home
+from safecav.backends.signal import install_plan, sumo_signal
 from safecav.config import ConfigError, require
 from safecav.envs.batched import BatchedEnv
 from safecav.sim.collision import box_overlap
-from safecav.sim.road import SIGNAL_GREEN, SIGNAL_RED, SIGNAL_YELLOW
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, WorldState
 from safecav.sim.vehicle import powertrain_accel
 
@@ -150,7 +150,7 @@ class SumoEnv:
         self._started = False
         self._commanded: set[int] = set()
         self._stopped: set[int] = set()
-        self._links: list[int] | None = None
+        self._has_light = False
 
     # --- contract of BatchedEnv at B = 1 -------------------------------------------------
     @property
@@ -371,53 +371,19 @@ class SumoEnv:
 
     def _align_signal(self, offset: float) -> None:
         """Give the junction's light the scenario's plan, at the episode's phase offset."""
-        plan, road = self.core.signal_plan, self.road
-        lib = self._lib
-        if plan is None or road.signal_group is None:
+        plan = self.core.signal_plan
+        if plan is None or self.road.signal_group is None:
+            self._has_light = False
             return
-        tls = lib.trafficlight.getIDList()
-        if len(tls) != 1:
-            raise RuntimeError(f"expected one traffic light in the network, found {len(tls)}")
-        tl = tls[0]
-        links = lib.trafficlight.getControlledLinks(tl)
-        group = []
-        for link in links:
-            edge = link[0][0].rsplit("_", 1)[0]
-            road_id = next(r for r, sr in enumerate(self._roads) if edge in sr.edges)
-            group.append(int(road.signal_group[road_id]))
-        # The plan's phases: group 0 green, yellow, all red, then group 1 likewise.
-        phases, bounds = [], []
-        t = 0.0
-        for g in (0, 1):
-            for dur, sig in ((plan.green, "G"), (plan.yellow, "y"), (plan.all_red, "r")):
-                state = "".join(sig if k == g else "r" for k in group)
-                phases.append(lib.trafficlight.Phase(dur, state))
-                bounds.append((t, t + dur))
-                t += dur
-        logic = lib.trafficlight.Logic("safecav", 0, 0, phases)
-        lib.trafficlight.setProgramLogic(tl, logic)
-        lib.trafficlight.setProgram(tl, "safecav")
-        pos = math.fmod(offset, plan.cycle)
-        idx = next(i for i, (a, b) in enumerate(bounds) if a <= pos < b)
-        lib.trafficlight.setPhase(tl, idx)
-        lib.trafficlight.setPhaseDuration(tl, bounds[idx][1] - pos)
-        self._links = group
+        install_plan(self._lib, plan, self.road, self._roads, offset)
+        self._has_light = True
 
     def sumo_signal(self) -> torch.Tensor | None:
         """Signal state (SIGNAL_*) of every road's approach as SUMO shows it, [1, R] long
         (None without a light)."""
-        if self._links is None:
+        if not self._has_light:
             return None
-        lib = self._lib
-        tl = lib.trafficlight.getIDList()[0]
-        text = lib.trafficlight.getRedYellowGreenState(tl)
-        code = {"G": SIGNAL_GREEN, "g": SIGNAL_GREEN, "y": SIGNAL_YELLOW, "r": SIGNAL_RED}
-        out = torch.full((1, self.road.num_roads), SIGNAL_GREEN, dtype=torch.long)
-        for link, ch in zip(lib.trafficlight.getControlledLinks(tl), text, strict=True):
-            edge = link[0][0].rsplit("_", 1)[0]
-            road_id = next(r for r, sr in enumerate(self._roads) if edge in sr.edges)
-            out[0, road_id] = code[ch]
-        return out
+        return sumo_signal(self._lib, self.road, self._roads)
 
     def _command(self, st: WorldState, throttle, brake, target) -> None:
         """TraCI commands of one step: CAVs' speeds and lane changes, the hazard vehicle's
