@@ -78,6 +78,7 @@ VEHICLE_FEATURES = (
     "x",
     "y",
     "heading",
+    "age",
 )
 MAP_FEATURES = (
     "rel_x",
@@ -103,6 +104,8 @@ SPEED_SCALE = 30.0
 """Speeds and relative velocities are divided by this [m/s]."""
 ACCEL_SCALE = 5.0
 """Accelerations are divided by this [m/s^2]."""
+AGE_SCALE = 1.0
+"""Ages of knowledge (V2X channel) are divided by this [s]."""
 
 NODE_TYPES = ("ego", "cav", "other", "lane", "junction")
 """One-hot node types, in column order."""
@@ -120,6 +123,7 @@ BASE_FEATURES = (
     "in_junction",
     "lane_change",
     "ego_alive",
+    "age",
     *(f"type_{t}" for t in NODE_TYPES),
 )
 TAIL_FEATURES = (
@@ -211,6 +215,7 @@ def _projections(num_actions: int, device: torch.device) -> _Projections:
     for name in ("rel_vx", "rel_vy", "speed"):
         pv[VEH[name], col[name]] = 1.0 / SPEED_SCALE
     pv[VEH["accel"], col["accel"]] = 1.0 / ACCEL_SCALE
+    pv[VEH["age"], col["age"]] = 1.0 / AGE_SCALE
     for name in ("cos_rel_heading", "sin_rel_heading", "accel_known", "connected", "in_junction"):
         pv[VEH[name], col[name]] = 1.0
     pv[VEH["target_lane"], col["lane_change"]] = 1.0

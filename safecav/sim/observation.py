@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from safecav.sim.channel import F as CHANNEL_FIELDS
+from safecav.sim.channel import UNKNOWN_AGE, Received
 from safecav.sim.road import RoadMap
 from safecav.sim.sensing import Knowledge
 from safecav.sim.state import ROLE_CAV, WorldState
@@ -54,6 +56,7 @@ VEHICLE_FEATURES = (
     "x",
     "y",
     "heading",
+    "age",
 )
 MAP_FEATURES = (
     "rel_x",
@@ -96,6 +99,51 @@ def _to_ego_frame(vec: torch.Tensor, cos_h: torch.Tensor, sin_h: torch.Tensor) -
     return torch.stack([cos_h * x + sin_h * y, -sin_h * x + cos_h * y], dim=-1)
 
 
+def _vehicle_view(state: WorldState, received: Received | None, comm: bool) -> dict:
+    """Per-vehicle fields as the agents know them, [B, V, N] each: V = 1 (every agent sees the
+    true state, masked later by `known`) without a channel, V = A (what each agent received)
+    with one."""
+    if received is None:
+        connected = state.role == ROLE_CAV
+        fields = {
+            "pos": state.pos,
+            "heading": state.heading,
+            "speed": state.speed,
+            "accel": state.accel,
+            "road": state.road,
+            "lane": state.lane,
+            "target_lane": state.target_lane,
+            "s": state.s,
+            "d": state.d,
+            "length": state.length,
+            "width": state.width,
+            "connected": connected,
+            "accel_known": connected & comm,
+            "last_action": state.last_action,
+        }
+        return {k: v.unsqueeze(1) for k, v in fields.items()}
+    vals = received.values
+    col = CHANNEL_FIELDS
+    as_long = vals[..., [col["road"], col["lane"], col["target_lane"], col["last_action"]]]
+    road_id, lane, target, last = as_long.to(torch.long).unbind(-1)
+    return {
+        "pos": vals[..., [col["x"], col["y"]]],
+        "heading": vals[..., col["heading"]],
+        "speed": vals[..., col["speed"]],
+        "accel": vals[..., col["accel"]],
+        "road": road_id,
+        "lane": lane,
+        "target_lane": target,
+        "s": vals[..., col["s"]],
+        "d": vals[..., col["d"]],
+        "length": vals[..., col["length"]],
+        "width": vals[..., col["width"]],
+        "connected": (state.role == ROLE_CAV).unsqueeze(1) & received.known,
+        "accel_known": received.shared,
+        "last_action": last,
+    }
+
+
 def observe(
     state: WorldState,
     road: RoadMap,
@@ -105,9 +153,12 @@ def observe(
     comm: bool,
     time_scale: float,
     lanes: tuple[torch.Tensor, torch.Tensor],
+    received: Received | None = None,
 ) -> dict[str, torch.Tensor]:
     """Build the observation dict (see docs/design.md "Observations") for every agent.
 
+    Without a V2X channel (`received` None) every known vehicle is seen as it is; with one, as
+    the agent received it (`safecav.sim.channel`), with the age of that knowledge in `age`.
     Built from a few large ops (the simulator is dispatch-bound): the per-vehicle features are
     stacked once per vehicle and broadcast over the agents, integer and boolean features are
     converted to float in one op each.
@@ -117,37 +168,45 @@ def observe(
     dev = state.pos.device
     f32 = torch.float32
     known = knowledge.known
-    signal = road_signal.gather(1, state.road)  # [B, N]
-    pos, heading = state.pos, state.heading
-    ego_pos = pos[:, :a]  # [B, A, 2]
-    ego_h = heading[:, :a]
+    ego_pos = state.pos[:, :a]  # [B, A, 2]
+    ego_h = state.heading[:, :a]
     cos_h, sin_h = torch.cos(ego_h), torch.sin(ego_h)
     ego_road = state.road[:, :a]
-    in_junction = road.in_junction(pos)  # [B, N]
     if road.has_junction:
         stop = road.stop_line_s[ego_road] - (state.s[:, :a] + 0.5 * state.length[:, :a])
         stop = torch.where(stop >= -0.5, stop.clamp(max=FAR), torch.full_like(stop, FAR))
     else:
         stop = torch.full_like(ego_h, FAR)
-    connected = state.role == ROLE_CAV  # [B, N]
-    accel_known = connected & comm
-    target_lane = torch.where(accel_known, state.target_lane, state.lane)
-    # Integer and boolean per-vehicle features, converted to float together: [B, N, 8].
+    view = _vehicle_view(state, received, comm)
+    pos, heading = view["pos"], view["heading"]  # [B, V, N, 2], [B, V, N]
+    v = pos.shape[1]
+    signal = road_signal.unsqueeze(1).expand(b, v, -1).gather(2, view["road"])  # [B, V, N]
+    in_junction = road.in_junction(pos)  # [B, V, N]
+    accel_known = view["accel_known"]
+    target_lane = torch.where(accel_known, view["target_lane"], view["lane"])
+    # Integer and boolean per-vehicle features, converted to float together: [B, V, N, 6].
     discrete = torch.stack(
         [
-            state.road,
-            state.lane,
+            view["road"],
+            view["lane"],
             target_lane,
-            state.target_lane,
-            signal,
             accel_known.long(),
-            connected.long(),
+            view["connected"].long(),
             in_junction.long(),
         ],
         dim=-1,
     ).to(f32)
-    d_road, d_lane, d_target_known, _, _, d_ak, d_conn, d_junc = discrete.unbind(-1)
-    ego_discrete = discrete[:, :a]
+    d_road, d_lane, d_target_known, d_ak, d_conn, d_junc = discrete.unbind(-1)
+    ego_discrete = torch.stack(
+        [
+            ego_road,
+            state.lane[:, :a],
+            state.target_lane[:, :a],
+            road_signal.gather(1, ego_road),
+            road.in_junction(ego_pos).long(),
+        ],
+        dim=-1,
+    ).to(f32)
     ego = torch.stack(
         [
             ego_pos[..., 0],
@@ -159,25 +218,26 @@ def observe(
             state.steering[:, :a],
             ego_discrete[..., 0],
             ego_discrete[..., 1],
-            ego_discrete[..., 3],
+            ego_discrete[..., 2],
             road.num_lanes[ego_road].to(f32),
             state.s[:, :a],
             state.d[:, :a],
-            ego_discrete[..., 4],
+            ego_discrete[..., 3],
             stop,
-            ego_discrete[..., 7],
+            ego_discrete[..., 4],
             state.alive[:, :a].to(f32),
             (state.time / time_scale).unsqueeze(1).expand(b, a),
         ],
         dim=-1,
     )
-    # Vehicles, relative to each agent: 6 relative features [B, A, N, 6], then 15 features of
-    # the vehicle itself [B, N, 15] broadcast over the agents.
-    rel = pos.unsqueeze(1) - ego_pos.unsqueeze(2)  # [B, A, N, 2]
+    # Vehicles, relative to each agent: 6 relative features [B, A, N, 6], then the features
+    # of the vehicle itself [B, V, N, 16] broadcast over the agents.
+    rel = pos - ego_pos.unsqueeze(2)  # [B, A, N, 2]
     c1, s1 = cos_h.unsqueeze(2), sin_h.unsqueeze(2)
-    vel = state.speed.unsqueeze(-1) * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
-    rel_v = vel.unsqueeze(1) - vel[:, :a].unsqueeze(2)
-    dh = heading.unsqueeze(1) - ego_h.unsqueeze(2)
+    vel = view["speed"].unsqueeze(-1) * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
+    ego_vel = state.speed[:, :a].unsqueeze(-1) * torch.stack([cos_h, sin_h], -1)
+    rel_v = vel - ego_vel.unsqueeze(2)
+    dh = heading - ego_h.unsqueeze(2)
     rx, ry, vx, vy = rel[..., 0], rel[..., 1], rel_v[..., 0], rel_v[..., 1]
     relative = torch.stack(
         [
@@ -190,19 +250,20 @@ def observe(
         ],
         dim=-1,
     )
+    age = torch.zeros_like(known, dtype=f32) if received is None else received.age
     own = torch.stack(
         [
-            state.speed,
-            state.accel * accel_known,
+            view["speed"],
+            view["accel"] * accel_known,
             d_ak,
-            state.length,
-            state.width,
+            view["length"],
+            view["width"],
             d_conn,
             d_road,
             d_lane,
             d_target_known,
-            state.s,
-            state.d,
+            view["s"],
+            view["d"],
             d_junc,
             pos[..., 0],
             pos[..., 1],
@@ -210,11 +271,10 @@ def observe(
         ],
         dim=-1,
     )
-    vehicles = torch.cat([relative, own.unsqueeze(1).expand(b, a, n, own.shape[-1])], dim=-1)
+    own = own.expand(b, a, n, own.shape[-1])
+    vehicles = torch.cat([relative, own, age.unsqueeze(-1)], dim=-1)
     vehicles = vehicles * known.unsqueeze(-1)
-    intention = torch.where(
-        accel_known.unsqueeze(1) & known, state.last_action.unsqueeze(1), NO_INTENTION
-    )
+    intention = torch.where(accel_known & known, view["last_action"], NO_INTENTION)
     # Map nodes: every lane (nearest centre-line point to the ego) and the junction.
     lane_road, lane_idx = lanes
     s_on = ((ego_pos.unsqueeze(2) - road.origin[lane_road]) * road.direction[lane_road]).sum(-1)
@@ -267,6 +327,16 @@ def observe(
         "known": known,
         "source": knowledge.source,
         "intention": intention,
+        "age": age * known,
+        "radar_age": (
+            torch.full(
+                (b, a),
+                0.0 if comm and road.radar_position is not None else UNKNOWN_AGE,
+                device=dev,
+            )
+            if received is None
+            else received.radar_age
+        ),
         "map": map_nodes,
         "map_mask": map_mask,
     }

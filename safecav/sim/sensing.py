@@ -91,6 +91,14 @@ def own_detection(
     return visible & ~self_mask
 
 
+def radar_view(pos: torch.Tensor, alive: torch.Tensor, road: RoadMap) -> torch.Tensor:
+    """Vehicles in the roadside radar's disc, [B, N] bool (none without a radar)."""
+    if road.radar_position is None:
+        return torch.zeros_like(alive)
+    radar = torch.tensor(road.radar_position, dtype=pos.dtype, device=pos.device)
+    return (((pos - radar) ** 2).sum(-1) <= road.radar_range**2) & alive
+
+
 def knowledge(
     pos: torch.Tensor,  # [B, N, 2]
     width: torch.Tensor,  # [B, N]
@@ -119,7 +127,7 @@ def knowledge(
     infra = torch.zeros_like(own)
     if road.radar_position is not None:
         radar = torch.tensor(road.radar_position, dtype=pos.dtype, device=pos.device)
-        seen = (((pos - radar) ** 2).sum(-1) <= road.radar_range**2) & alive  # [B, N]
+        seen = radar_view(pos, alive, road)  # [B, N]
         served = ((cav - radar) ** 2).sum(-1) <= params.comm_range**2  # [B, A]
         infra = seen.unsqueeze(1) & (served & cav_alive).unsqueeze(2)
     # Lowest priority first, so that each better source overwrites a worse one.

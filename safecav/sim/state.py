@@ -13,8 +13,67 @@ ROLE_CAV, ROLE_UCV, ROLE_HAZV = 0, 1, 2
 ROLE_NAMES = {ROLE_CAV: "CAV", ROLE_UCV: "UCV", ROLE_HAZV: "HAZV"}
 
 
+class BatchOps:
+    """Per-episode operations of a dataclass whose tensor fields all have the batch first."""
+
+    def clone(self):
+        return type(self)(
+            **{f.name: getattr(self, f.name).clone() for f in dataclasses.fields(self)}
+        )
+
+    def clone_shallow(self):
+        """A new object holding the same tensors (fields can be rebound, not mutated)."""
+        return dataclasses.replace(self)
+
+    def where(self, mask: torch.Tensor, other):
+        """Per episode, `other` where `mask` [B] is True and `self` elsewhere (a new object)."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            mine = getattr(self, f.name)
+            m = mask.view(-1, *([1] * (mine.dim() - 1)))
+            fields[f.name] = torch.where(m, getattr(other, f.name), mine)
+        return type(self)(**fields)
+
+    def index_copy(self, index: torch.Tensor, other):
+        """A copy of `self` whose episodes at `index` [E] are those of `other` (batch E)."""
+        return type(self)(
+            **{
+                f.name: getattr(self, f.name).index_copy(0, index, getattr(other, f.name))
+                for f in dataclasses.fields(self)
+            }
+        )
+
+    @classmethod
+    def concat(cls, parts: list):
+        """The episodes of `parts` one after the other (batch sizes add up)."""
+        return cls(
+            **{
+                f.name: torch.cat([getattr(p, f.name) for p in parts])
+                for f in dataclasses.fields(parts[0])
+            }
+        )
+
+    def select(self, index: torch.Tensor):
+        """The episodes at `index` [E] (a copy)."""
+        return type(self)(
+            **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)}
+        )
+
+    def assign(self, index: torch.Tensor, other) -> None:
+        """Overwrite the episodes at `index` [E] with `other` (batch E), in place."""
+        for f in dataclasses.fields(self):
+            getattr(self, f.name)[index] = getattr(other, f.name)
+
+    def nbytes(self) -> int:
+        """Memory held by the tensors [bytes]."""
+        return sum(
+            getattr(self, f.name).element_size() * getattr(self, f.name).nelement()
+            for f in dataclasses.fields(self)
+        )
+
+
 @dataclass
-class WorldState:
+class WorldState(BatchOps):
     """Everything that changes during an episode. Vehicle slots 0..A-1 are the CAV agents."""
 
     pos: torch.Tensor  # [B, N, 2] centre of gravity [m]
@@ -47,58 +106,3 @@ class WorldState:
     @property
     def num_vehicles(self) -> int:
         return int(self.pos.shape[1])
-
-    def clone(self) -> WorldState:
-        return WorldState(
-            **{f.name: getattr(self, f.name).clone() for f in dataclasses.fields(self)}
-        )
-
-    def clone_shallow(self) -> WorldState:
-        """A new state object holding the same tensors (fields can be rebound, not mutated)."""
-        return dataclasses.replace(self)
-
-    def where(self, mask: torch.Tensor, other: WorldState) -> WorldState:
-        """Per episode, `other` where `mask` [B] is True and `self` elsewhere (a new state)."""
-        fields = {}
-        for f in dataclasses.fields(self):
-            mine = getattr(self, f.name)
-            m = mask.view(-1, *([1] * (mine.dim() - 1)))
-            fields[f.name] = torch.where(m, getattr(other, f.name), mine)
-        return WorldState(**fields)
-
-    def index_copy(self, index: torch.Tensor, other: WorldState) -> WorldState:
-        """A copy of `self` whose episodes at `index` [E] are those of `other` (batch E)."""
-        return WorldState(
-            **{
-                f.name: getattr(self, f.name).index_copy(0, index, getattr(other, f.name))
-                for f in dataclasses.fields(self)
-            }
-        )
-
-    @staticmethod
-    def concat(states: list[WorldState]) -> WorldState:
-        """The episodes of `states` one after the other (batch sizes add up)."""
-        return WorldState(
-            **{
-                f.name: torch.cat([getattr(st, f.name) for st in states])
-                for f in dataclasses.fields(states[0])
-            }
-        )
-
-    def select(self, index: torch.Tensor) -> WorldState:
-        """The episodes at `index` [E] (a copy)."""
-        return WorldState(
-            **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)}
-        )
-
-    def assign(self, index: torch.Tensor, other: WorldState) -> None:
-        """Overwrite the episodes at `index` [E] with `other` (batch E), in place."""
-        for f in dataclasses.fields(self):
-            getattr(self, f.name)[index] = getattr(other, f.name)
-
-    def nbytes(self) -> int:
-        """Memory held by the state's tensors [bytes]."""
-        return sum(
-            getattr(self, f.name).element_size() * getattr(self, f.name).nelement()
-            for f in dataclasses.fields(self)
-        )

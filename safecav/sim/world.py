@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import torch
 
 from safecav.config import require
+from safecav.sim.channel import FAULTS, LOSS_MODELS, ChannelParams
 from safecav.sim.collision import box_overlap
 from safecav.sim.control import ControlParams, pure_pursuit_steering
 from safecav.sim.road import RoadMap
@@ -39,6 +41,34 @@ class WorldConfig:
     """V2V and infrastructure radio range [m]."""
     vehicle_occlusion: bool = True
     """Whether vehicles hide what lies behind them from on-board sensors."""
+    v2x_latency: float = 0.0
+    """V2X delay from send to receipt, rounded to whole steps [s] (0: the perfect channel)."""
+    v2x_loss: float = 0.0
+    """V2X packet loss: probability (iid), scale (distance) or stationary rate (bursty) [0-1]."""
+    v2x_loss_model: str = "iid"
+    """How packets are lost: iid, distance or bursty (see `safecav.sim.channel`)."""
+    v2x_burst_length: float = 0.5
+    """Mean length of a bad spell of the bursty loss model [s]."""
+    v2x_pdr_midpoint: float = 70.0
+    """Link distance at which the distance loss model delivers half the packets [m]."""
+    v2x_pdr_width: float = 10.0
+    """Width of the distance loss model's fall-off [m]."""
+    v2x_position_noise: float = 0.0
+    """Standard deviation of shared positions along and across the road [m]."""
+    v2x_speed_noise: float = 0.0
+    """Standard deviation of shared speeds [m/s]."""
+    v2x_max_age: float = 1.0
+    """Received knowledge older than this is forgotten [s]."""
+    v2x_randomize: bool = False
+    """Draw each episode's latency in [0, v2x_latency] and loss in [0, v2x_loss] (training)."""
+    v2x_fault: str = "none"
+    """Injected fault: none, shifted-position, silent-sender or silent-radar."""
+    v2x_fault_sender: int = 0
+    """The faulty CAV (agent index) of shifted-position and silent-sender [-]."""
+    v2x_fault_shift: float = 10.0
+    """Shift of the faulty CAV's shared position along its road [m]."""
+    v2x_fault_onset: float = 0.0
+    """Time from which the fault acts [s]."""
     cost_cap: float = 100.0
     """Cost (distance) reported when an agent knows of no other vehicle [m]."""
     reward_weights: tuple[tuple[float, ...], ...] | None = None
@@ -57,11 +87,59 @@ class WorldConfig:
         require(0 <= lo <= hi <= 1, "brake_band", "0 <= low <= high <= 1")
         require(self.hold_band >= 0, "hold_band", "non-negative [m/s^2]")
         require(self.sensor_range > 0 and self.comm_range > 0, "sensor_range", "ranges positive")
+        require(self.v2x_latency >= 0, "v2x_latency", "non-negative [s]")
+        require(0 <= self.v2x_loss <= 1, "v2x_loss", "in [0, 1]")
+        require(
+            self.v2x_loss_model in LOSS_MODELS,
+            "v2x_loss_model",
+            f"one of {', '.join(LOSS_MODELS)}, got {self.v2x_loss_model!r}",
+        )
+        require(self.v2x_burst_length > 0, "v2x_burst_length", "positive [s]")
+        require(self.v2x_pdr_width > 0, "v2x_pdr_width", "positive [m]")
+        require(self.v2x_position_noise >= 0, "v2x_position_noise", "non-negative [m]")
+        require(self.v2x_speed_noise >= 0, "v2x_speed_noise", "non-negative [m/s]")
+        require(
+            self.v2x_max_age >= self.v2x_latency,
+            "v2x_max_age",
+            f"at least v2x_latency ({self.v2x_latency} s), or nothing received is ever used",
+        )
+        require(
+            self.v2x_fault in FAULTS,
+            "v2x_fault",
+            f"one of {', '.join(FAULTS)}, got {self.v2x_fault!r}",
+        )
+        require(self.v2x_fault_sender >= 0, "v2x_fault_sender", "an agent index (>= 0)")
         self.vehicle.validate()
 
     @property
     def horizon_steps(self) -> int:
         return int(round(self.horizon / self.dt))
+
+    @property
+    def channel(self) -> ChannelParams | None:
+        """The V2X channel's settings, or None for the perfect channel (every packet at once,
+        exact)."""
+        params = ChannelParams(
+            dt=self.dt,
+            comm_range=self.comm_range,
+            latency=self.v2x_latency,
+            loss=self.v2x_loss,
+            loss_model=self.v2x_loss_model,
+            burst_length=self.v2x_burst_length,
+            pdr_midpoint=self.v2x_pdr_midpoint,
+            pdr_width=self.v2x_pdr_width,
+            position_noise=self.v2x_position_noise,
+            speed_noise=self.v2x_speed_noise,
+            max_age=self.v2x_max_age,
+            randomize=self.v2x_randomize,
+            fault=self.v2x_fault,
+            fault_sender=self.v2x_fault_sender,
+            fault_shift=self.v2x_fault_shift,
+            fault_onset=self.v2x_fault_onset,
+        )
+        perfect = ChannelParams(dt=self.dt, comm_range=self.comm_range)
+        impaired = dataclasses.replace(params, max_age=perfect.max_age) != perfect
+        return params if impaired else None
 
     @property
     def sensing(self) -> SensingParams:
