@@ -31,7 +31,8 @@ from safecav.sim.control import (
 )
 from safecav.sim.observation import lane_nodes, observe
 from safecav.sim.road import SIGNAL_GREEN
-from safecav.sim.sensing import Knowledge, knowledge
+from safecav.sim.channel import ChannelState, Received, empty_state, receive
+from safecav.sim.sensing import Knowledge, knowledge, own_detection, radar_view
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, WorldState
 from safecav.sim.vehicle import powertrain_accel, throttle_brake_for
 from safecav.sim.world import WorldConfig, physics_step
@@ -128,7 +129,23 @@ class BatchedEnv:
             if mu.shape != (a, a) or (mu < 0).any():
                 raise ValueError(f"reward_weights must be a non-negative {a}x{a} matrix")
             self._mu = mu
+        self.channel = config.channel if comm else None
+        if self.channel is not None:
+            if compile:
+                raise ValueError(
+                    "compile=True does not support a V2X channel yet (v2x_* keys); "
+                    "use compile=False"
+                )
+            if config.v2x_fault_sender >= self.num_agents:
+                raise ValueError(
+                    f"v2x_fault_sender must be an agent index in [0, {self.num_agents - 1}], "
+                    f"got {config.v2x_fault_sender}"
+                )
         self.state: WorldState = self._spawn(torch.zeros_like(self._lane_index))
+        # The channel's memory before this step's receipt, and after it (a cache).
+        self._chan_pre: ChannelState | None = self._empty_channel(self.state.episode)
+        self._chan_post: ChannelState | None = None
+        self._chan_next: tuple[ChannelState, ChannelState] | None = None
         self._stats = self._fresh_stats(num_envs)
         self._started = False
         self.shield_mode = shield
@@ -227,6 +244,7 @@ class BatchedEnv:
             episode = self.state.episode + 1
         self._started = True
         self.state = self._spawn(episode)
+        self._chan_pre, self._chan_post = self._empty_channel(episode), None
         self._stats = self._fresh_stats(self.num_envs)
         obs = self._observe(self.state)
         return obs, self._action_info(obs, self.state)
@@ -236,16 +254,25 @@ class BatchedEnv:
         return self._observe(self.state if state is None else state)
 
     def state_dict(self) -> dict[str, Any]:
-        """World state and running episode statistics, as tensors (for checkpoints)."""
-        return {
+        """World state, running episode statistics and the channel's memory, as tensors (for
+        checkpoints)."""
+        out = {
             "state": {f.name: getattr(self.state, f.name) for f in dataclasses.fields(self.state)},
             "stats": dict(self._stats),
         }
+        if self._chan_pre is not None:
+            pre = self._chan_pre
+            out["channel"] = {f.name: getattr(pre, f.name) for f in dataclasses.fields(pre)}
+        return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Continue exactly from `state_dict()` of an env built with the same arguments."""
         self.state = WorldState(**state["state"])
         self._stats = dict(state["stats"])
+        if self.channel is not None:
+            if "channel" not in state:
+                raise ValueError("state_dict has no channel memory but this env has a channel")
+            self._chan_pre, self._chan_post = ChannelState(**state["channel"]), None
         self._started = True
         self._decision = None
 
@@ -260,6 +287,9 @@ class BatchedEnv:
         if not bool(mask.any()):
             return
         self.state = self._with_reset(self.state, mask)
+        if self._chan_pre is not None:
+            self._chan_pre = self._chan_pre.where(mask, self._empty_channel(self.state.episode))
+            self._chan_post = None
         self._decision = None
         self._stats = self._restart_stats(self._stats, mask)
 
@@ -298,10 +328,66 @@ class BatchedEnv:
         return avail
 
     def knowledge(self, state: WorldState | None = None) -> Knowledge:
-        st = self.state if state is None else state
-        return knowledge(
-            st.pos, st.width, st.alive, self.num_agents, self.road, self.config.sensing, self.comm
+        """What each agent knows of each vehicle in `state` (default: the current state; with a
+        channel, a foreign state is received on the current channel memory)."""
+        return self._sense(self.state if state is None else state)[0]
+
+    def _empty_channel(self, episode: torch.Tensor, lanes: torch.Tensor | None = None):
+        """The channel at the start of episodes `episode` [E] of `lanes` (default: all)."""
+        if self.channel is None:
+            return None
+        lane_hash = self._lane_hash if lanes is None else self._lane_hash[lanes]
+        return empty_state(
+            self.channel,
+            episode.shape[0],
+            self.num_agents,
+            self.num_vehicles,
+            lane_hash,
+            episode,
+            self.device,
         )
+
+    def _sense(
+        self,
+        st: WorldState,
+        pre: ChannelState | None = None,
+        lane_hash: torch.Tensor | None = None,
+    ) -> tuple[Knowledge, Received | None, ChannelState | None]:
+        """Knowledge of `st`, what came through the channel and the channel after receipt.
+
+        Without a channel, own sensing, V2V and the radar as they are now. With one, `pre`
+        (default: the current memory) receives this step's packets; for the current state the
+        result is cached.
+        """
+        sp = self.config.sensing
+        if self.channel is None:
+            know = knowledge(st.pos, st.width, st.alive, self.num_agents, self.road, sp, self.comm)
+            return know, None, None
+        current = pre is None and st is self.state
+        pre = self._chan_pre if pre is None else pre
+        lane_hash = self._lane_hash if lane_hash is None else lane_hash
+        own = own_detection(st.pos, st.width, st.alive, self.num_agents, self.road, sp)
+        got, post = receive(
+            self.channel,
+            st,
+            own,
+            radar_view(st.pos, st.alive, self.road),
+            self.road,
+            self.config.vehicle,
+            pre,
+            lane_hash,
+        )
+        know = Knowledge(known=got.known, source=got.source, own=own)
+        if current:
+            self._chan_post = post
+        return know, got, post
+
+    def _channel_after(self) -> ChannelState:
+        """The channel after the current step's receipt (the next step's memory)."""
+        if self._chan_post is None:
+            self._sense(self.state)
+        assert self._chan_post is not None
+        return self._chan_post
 
     def step(
         self, actions: torch.Tensor
@@ -344,6 +430,8 @@ class BatchedEnv:
             info["episode"] = self._episode_metrics(idx, new, final_stats)
         self._stats = stats
         self.state = post
+        if self._chan_next is not None:
+            (self._chan_pre, self._chan_post), self._chan_next = self._chan_next, None
         info.update(self._action_info(obs, post, avail))
         return obs, reward, cost, terminated, truncated, info
 
@@ -459,7 +547,7 @@ class BatchedEnv:
         observed (B + E episodes of work instead of 2B; the same results)."""
         fresh = self._spawn(new.episode[idx] + 1, idx)
         post = new.index_copy(idx, fresh)
-        know_new, obs_new, obs_fresh = self._sense_both(new, fresh)
+        know_new, obs_new, obs_fresh = self._sense_both(new, fresh, idx)
         obs_post = {k: v.index_copy(0, idx, obs_fresh[k]) for k, v in obs_new.items()}
         return self._settle_tail(
             st,
@@ -476,12 +564,31 @@ class BatchedEnv:
             stats,
         )
 
-    def _sense_both(self, new: WorldState, fresh: WorldState):
-        """Knowledge of `new` and observations of `new` and `fresh`, computed as one batch."""
+    def _sense_both(self, new: WorldState, fresh: WorldState, lanes: torch.Tensor | None = None):
+        """Knowledge of `new` and observations of `new` and `fresh` (the next episodes of
+        `lanes`, default all), computed as one batch. With a channel, `new` receives on the
+        memory of the current step and `fresh` on an empty one; the channel of the next step
+        is left in `_chan_next`."""
         b = new.batch_size
         both = WorldState.concat([new, fresh])
-        know = self.knowledge(both)
-        obs = self._observe(both, know)
+        if self.channel is None:
+            know, got, _ = self._sense(both)
+        else:
+            pre_new = self._channel_after()
+            idx = self._lane_index if lanes is None else lanes
+            pre_fresh = self._empty_channel(fresh.episode, idx)
+            know, got, post = self._sense(
+                both,
+                ChannelState.concat([pre_new, pre_fresh]),
+                torch.cat([self._lane_hash, self._lane_hash[idx]]),
+            )
+            self._chan_next = (
+                pre_new.index_copy(idx, pre_fresh),
+                post.select(torch.arange(b, device=self.device)).index_copy(
+                    idx, post.select(torch.arange(b, post.sent.shape[0], device=self.device))
+                ),
+            )
+        obs = self._observe(both, know, got)
         know_new = Knowledge(known=know.known[:b], source=know.source[:b], own=know.own[:b])
         return know_new, {k: v[:b] for k, v in obs.items()}, {k: v[b:] for k, v in obs.items()}
 
@@ -508,8 +615,13 @@ class BatchedEnv:
 
     def _settle_running(self, st, new, distances, dist_now, reward, exits, stats):
         """`_settle` when no lane finished (eager only): the same results, without the spawn."""
-        know = self.knowledge(new)
-        obs = self._observe(new, know)
+        if self.channel is None:
+            know, got, _ = self._sense(new)
+        else:
+            pre_new = self._channel_after()
+            know, got, post = self._sense(new, pre_new)
+            self._chan_next = (pre_new, post)
+        obs = self._observe(new, know, got)
         cost = self._cost(distances, new, know.known)
         stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
         return new, obs, obs, self.available_actions(new), cost, stats, stats
@@ -543,8 +655,11 @@ class BatchedEnv:
         assert self._decision is not None
         return self._decision
 
-    def _observe(self, state: WorldState, know: Knowledge | None = None) -> Obs:
-        know = self.knowledge(state) if know is None else know
+    def _observe(
+        self, state: WorldState, know: Knowledge | None = None, got: Received | None = None
+    ) -> Obs:
+        if know is None:
+            know, got, _ = self._sense(state)
         return observe(
             state,
             self.road,
@@ -554,6 +669,7 @@ class BatchedEnv:
             self.comm,
             self.config.horizon,
             self._lanes,
+            got,
         )
 
     def _check_actions(self, actions: torch.Tensor, st: WorldState) -> torch.Tensor:

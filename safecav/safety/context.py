@@ -12,8 +12,10 @@ from dataclasses import dataclass
 import torch
 
 from safecav.safety.barriers import BarrierParams
+from safecav.sim.channel import ChannelParams, lateral_reach, reach
 from safecav.sim.observation import EGO, VEH
 from safecav.sim.road import RoadMap
+from safecav.sim.sensing import SOURCE_OWN
 from safecav.sim.vehicle import VehicleParams, engine_accel, resistance
 
 GROUP_DELTAS = (0, 1, -1)
@@ -123,6 +125,7 @@ class Setting:
     vehicle_occlusion: bool  # the sensors' occlusion model, see `safecav.sim.sensing`
     occluder_radius_factor: float
     comm: bool
+    channel: ChannelParams | None  # None: the perfect channel (everything known is exact, now)
     far_lane: bool
     phantoms: bool
     range_phantoms: bool
@@ -152,14 +155,43 @@ def veh(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
     return obs["vehicles"][..., VEH[name]]
 
 
-def worst_accels(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
-    """Acceleration of each known vehicle as a front and as a rear vehicle, [B, A, N] each."""
-    v = veh(obs, "speed")
+def worst_accels(obs, st: Setting, v_front, v_rear) -> tuple[torch.Tensor, torch.Tensor]:
+    """Acceleration of each known vehicle as a front and as a rear vehicle at speeds
+    `v_front`, `v_rear` [m/s], [B, A, N] each."""
     known_a = (veh(obs, "accel_known") > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel")
-    a_front = torch.where(known_a, shared, full_brake(st.vehicle, v))
-    a_rear = torch.where(known_a, shared, full_throttle(st.vehicle, v))
+    a_front = torch.where(known_a, shared, full_brake(st.vehicle, v_front))
+    a_rear = torch.where(known_a, shared, full_throttle(st.vehicle, v_rear))
     return a_front, a_rear
+
+
+@dataclass
+class Trusted:
+    """What the shield may assume of each known vehicle now, [B, A, N] each: progress s and
+    speed as a front vehicle (furthest back, slowest) and as a rear one (furthest ahead,
+    fastest), and how far its lateral offset may be from the one reported [m]. Exact (the
+    reported values) without a channel; with one, a vehicle known through a packet of age
+    tau is propagated to now at its worst case over tau, widened by the noise bounds."""
+
+    s_front: torch.Tensor
+    s_rear: torch.Tensor
+    v_front: torch.Tensor
+    v_rear: torch.Tensor
+    lateral: torch.Tensor | float
+    own: torch.Tensor | bool  # known through own sensing now (exact)
+
+
+def trusted(obs, st: Setting) -> Trusted:
+    """The worst cases of every known vehicle (see `Trusted`)."""
+    s, v = veh(obs, "s"), veh(obs, "speed")
+    if st.channel is None:
+        return Trusted(s_front=s, s_rear=s, v_front=v, v_rear=v, lateral=0.0, own=True)
+    own = obs["source"] == SOURCE_OWN
+    noisy = (~own).to(s.dtype)
+    age = obs["age"]
+    s_lo, s_hi, v_lo, v_hi = reach(s, v, age, st.channel, st.vehicle, noisy)
+    lateral = lateral_reach(age, st.channel, noisy)
+    return Trusted(s_front=s_lo, s_rear=s_hi, v_front=v_lo, v_rear=v_hi, lateral=lateral, own=own)
 
 
 def flag(value: bool, like: torch.Tensor) -> torch.Tensor:

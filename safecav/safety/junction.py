@@ -28,6 +28,7 @@ from safecav.safety.context import (
     ego,
     linked,
     predict,
+    trusted,
     veh,
     worst_accels,
 )
@@ -75,37 +76,58 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     pos_o = torch.stack([veh(obs, "x"), veh(obs, "y")], -1)
     dist_e, dist_o = _conflict(pos_o - pos_e, dir_e, dir_o, crossing)
     v_o = veh(obs, "speed")
+    # As the vehicle the ego follows through the conflict, the other is at its rearmost and
+    # slowest; as the one that must not reach the ego, at its foremost and fastest (the same
+    # without a V2X channel).
+    tr = trusted(obs, st)
+    s_o = veh(obs, "s")
+    dist_of, dist_or = dist_o + (s_o - tr.s_front), dist_o - (tr.s_rear - s_o)
     len_o, wid_o = veh(obs, "length"), veh(obs, "width")
     # The other's remaining sideways motion shifts the conflict point along the ego's path.
-    m_o = (road.lane_offset(as_index(veh(obs, "target_lane"))) - veh(obs, "d")).abs()
+    m_o = (road.lane_offset(as_index(veh(obs, "target_lane"))) - veh(obs, "d")).abs() + tr.lateral
     if st.trust_red_stop:
         node = st.geometry.first_node[road_o]
         green = obs["map"][..., MAP["signal_green"]].gather(2, node) > 0.5
         before = veh(obs, "s") + 0.5 * len_o <= road.stop_line_s[road_o] + 0.5
         unconnected = veh(obs, "accel_known") < 0.5
-        waiting = unconnected & (v_o <= st.stopped_speed) & before & ~green
+        waiting = unconnected & (v_o <= st.stopped_speed) & before & ~green & tr.own
         crossing = crossing & ~waiting
     m_e = _ego_lateral_margin(obs, st)  # [G, B, A, 1]
 
     def exp(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [1, B, A, N]
         return x.unsqueeze(0)
 
-    passed_o = exp(dist_o) < -(exp(0.5 * len_o) + 0.5 * vp.width + m_e)
+    passed_o = exp(dist_of) < -(exp(0.5 * len_o) + 0.5 * vp.width + m_e)
     passed_e = exp(dist_e) < -(0.5 * vp.length + exp(0.5 * wid_o + m_o))
     pen = BIG * (~(exp(crossing) & ~passed_o & ~passed_e)).to(dist_e.dtype)
     # Bodies cross at right angles: each needs its half length plus the other's half width.
     half = exp(0.5 * (len_o + wid_o) + m_o) + 0.5 * (vp.length + vp.width) + m_e
-    a_front, a_rear = worst_accels(obs, st)
-    tr_f, vn_f = predict(v_o, a_front, p.dt, st.substeps)
-    tr_r, vn_r = predict(v_o, a_rear, p.dt, st.substeps)
-    gap = exp(dist_e - dist_o)
+    a_front, a_rear = worst_accels(obs, st, tr.v_front, tr.v_rear)
+    tr_f, vn_f = predict(tr.v_front, a_front, p.dt, st.substeps)
+    tr_r, vn_r = predict(tr.v_rear, a_rear, p.dt, st.substeps)
     ones = torch.ones_like(pen, dtype=torch.bool)
-    common = dict(half=half, v_other=exp(v_o), gdt=st.gamma_dt)
-    front = Rows(pen=pen, front=ones, gap=gap, v_next=exp(vn_f), travel=exp(tr_f), **common)
-    rear = Rows(pen=pen, front=~ones, gap=-gap, v_next=exp(vn_r), travel=exp(tr_r), **common)
+    common = dict(half=half, gdt=st.gamma_dt)
+    front = Rows(
+        pen=pen,
+        front=ones,
+        gap=exp(dist_e - dist_of),
+        v_other=exp(tr.v_front),
+        v_next=exp(vn_f),
+        travel=exp(tr_f),
+        **common,
+    )
+    rear = Rows(
+        pen=pen,
+        front=~ones,
+        gap=-exp(dist_e - dist_or),
+        v_other=exp(tr.v_rear),
+        v_next=exp(vn_r),
+        travel=exp(tr_r),
+        **common,
+    )
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
     front, rear = _split_roles(front, rear, v, p)
-    if st.cav_protocol == "responsibility":
+    if st.cav_protocol == "responsibility" and st.channel is None:
         # Both sides pick their roles by the same barriers of the same shared states, so a
         # linked vehicle that yields to the ego checks it as its front vehicle; the ego drops
         # its row while keeping its lane (a lane change moves the conflict point further than
@@ -132,11 +154,21 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     rel = pts - pos_e.unsqueeze(2).unsqueeze(2)  # [B, A, M, P, 2]
     seen = ((rel * rel).sum(-1) <= st.sensor_range**2) & lanes.unsqueeze(-1) & geo.point_ok
     radar_seen = torch.zeros_like(seen)
-    if st.comm and road.radar_position is not None:
+    if st.comm and road.radar_position is not None and st.channel is None:
         radar = torch.tensor(road.radar_position, dtype=pos_e.dtype, device=pos_e.device)
         in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
         served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
         radar_seen = in_disc & served.unsqueeze(-1).unsqueeze(-1)
+    elif road.radar_position is not None and st.channel is not None:
+        # The radar's view is its newest packet's, tau old: a vehicle outside its disc then
+        # may have driven up to tau * v_top into it since.
+        radar = torch.tensor(road.radar_position, dtype=pos_e.dtype, device=pos_e.device)
+        age = obs["radar_age"]  # [B, A]
+        reach_in = road.radar_range - st.vehicle.engine_top_speed * age
+        fresh = (age <= st.channel.max_age) & (reach_in > 0)
+        dist2 = ((pts - radar) ** 2).sum(-1)  # [M, P]
+        radius2 = (reach_in.clamp(min=0.0) ** 2).unsqueeze(-1).unsqueeze(-1)
+        radar_seen = (dist2 <= radius2) & fresh.unsqueeze(-1).unsqueeze(-1)
     has_buildings = road.buildings is not None and road.buildings.numel() > 0
     if not (has_buildings or st.vehicle_occlusion):
         return seen | radar_seen

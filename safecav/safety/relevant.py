@@ -48,9 +48,11 @@ from safecav.safety.context import (
     full_throttle,
     linked,
     predict,
+    trusted,
     veh,
 )
 from safecav.safety.junction import crossing_rows, phantom_rows
+from safecav.sim.sensing import SOURCE_OWN
 
 __all__ = ["GROUP_DELTAS", "Geometry", "Setting", "all_rows", "follower_keeps", "same_road_rows"]
 
@@ -104,7 +106,11 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     road_e, lane_e, tgt_e = ego(obs, "road"), ego(obs, "lane"), ego(obs, "target_lane")
     alive = ego(obs, "alive") > 0.5
     lane_o, tgt_o = veh(obs, "lane"), veh(obs, "target_lane")
-    ds = veh(obs, "s") - ego(obs, "s").unsqueeze(-1)
+    # Where each vehicle may be now: as a front vehicle its rearmost, as a rear vehicle its
+    # foremost position (the same without a V2X channel).
+    tr = trusted(obs, st)
+    s_e = ego(obs, "s").unsqueeze(-1)
+    ds_f, ds_r = tr.s_front - s_e, tr.s_rear - s_e
     same = known & (veh(obs, "road") == road_e.unsqueeze(-1)) & alive.unsqueeze(-1)
     psi_road = road.heading[as_index(road_e)]
     # Lanes the other vehicles occupy: from the lane to the known target lane, and every lane
@@ -114,8 +120,9 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     d = veh(obs, "d")
     rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
     d_next = _drift(d, lane_o, veh(obs, "speed"), rel, st)
+    margin = -st.drift_offset + tr.lateral  # a stale or noisy d may be off by `lateral`
     lo_occ, hi_occ = _occupied(
-        lane_o, tgt_o, d, d_next, rel, veh(obs, "length"), veh(obs, "width"), -st.drift_offset, w
+        lane_o, tgt_o, d, d_next, rel, veh(obs, "length"), veh(obs, "width"), margin, w
     )
     lo_occ, hi_occ = lo_occ.unsqueeze(0), hi_occ.unsqueeze(0)  # [1, B, A, N]
     # Lanes the ego occupies: its lane, its target lane and every lane its body comes within
@@ -134,32 +141,36 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     g_lo = torch.minimum(e_lo, torch.minimum(target, far_end)).unsqueeze(-1)
     g_hi = torch.maximum(e_hi, torch.maximum(target, far_end)).unsqueeze(-1)
     # Penalties: off the road or on the wrong side of the ego, and lanes that do not meet.
-    ahead = (ds > 0).to(ds.dtype)
-    off = BIG * (1.0 - same.to(ds.dtype))
+    # A vehicle that may be ahead is in the front block, one that may be behind in the rear
+    # block (both while its position is uncertain across the ego's).
+    ahead = (ds_r > 0).to(ds_r.dtype)
+    behind = (ds_f <= 0).to(ds_r.dtype)
+    off = BIG * (1.0 - same.to(ds_r.dtype))
     apart = BIG * ((lo_occ - g_hi).clamp(min=0.0) + (g_lo - hi_occ).clamp(min=0.0))
     pen_f = (off + BIG * (1.0 - ahead)).unsqueeze(0) + apart
-    pen_r = (off + BIG * ahead).unsqueeze(0) + apart
+    pen_r = (off + BIG * (1.0 - behind)).unsqueeze(0) + apart
     # A lane change brings in every vehicle it checks except those already in the ego's lanes.
-    mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds.dtype)
-    fresh = (delta != 0).to(ds.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
-    if st.cav_protocol == "responsibility":
-        # Strictly behind: at ds = 0 both would see the other in the rear block.
-        keeps = follower_keeps(obs, st) & (ds < 0)
+    mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds_r.dtype)
+    fresh = (delta != 0).to(ds_r.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
+    if st.cav_protocol == "responsibility" and st.channel is None:
+        # Strictly behind: at ds = 0 both would see the other in the rear block. (Over an
+        # impaired channel the ego cannot know that the follower knows it now: no handover.)
+        keeps = follower_keeps(obs, st) & (ds_f < 0)
         pen_r = pen_r + BIG * (keeps.unsqueeze(0) & (mine > 0.5))
-    v_o = veh(obs, "speed").unsqueeze(0)
     half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
     known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel").unsqueeze(0)
-    gap = ds.unsqueeze(0)
 
     def block(pen, is_front: bool) -> Rows:
+        v_o = (tr.v_front if is_front else tr.v_rear).unsqueeze(0)
+        gap = (ds_f if is_front else -ds_r).unsqueeze(0)
         worst = full_brake(vp, v_o) if is_front else full_throttle(vp, v_o)
         accel = torch.where(known_a, shared, worst)
         travel, v_next = predict(v_o, accel, st.params.dt, st.substeps)
         return Rows(
             pen=pen,
             front=flag(is_front, gap),
-            gap=gap if is_front else -gap,
+            gap=gap,
             half=half,
             v_other=v_o,
             v_next=v_next,
@@ -170,7 +181,9 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
 
     front, rear = block(pen_f, True), block(pen_r, False)
     if st.range_phantoms:
-        extra = range_phantom_rows(obs, st, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds)
+        extra = range_phantom_rows(
+            obs, st, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds_f, tr.s_rear
+        )
         front = _cat([front, extra])
         # The rear block has the same columns, switched off (a phantom ahead has no rear role).
         rear = _cat([rear, dataclasses.replace(extra, pen=extra.pen + BIG, front=~extra.front)])
@@ -197,8 +210,28 @@ def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     lat2 = (off.view(1, 1, -1, 1) - d_c.unsqueeze(2)).square()  # [B, A, L, C]
     half = (r * r - lat2).clamp(min=0.0).sqrt()
     on = use.unsqueeze(2) & (lat2 < r * r)
-    start = torch.where(on, s_c.unsqueeze(2) - half, torch.inf)
-    end = torch.where(on, s_c.unsqueeze(2) + half, -torch.inf)
+    start = s_c.unsqueeze(2) - half
+    end = s_c.unsqueeze(2) + half
+    if st.channel is not None:
+        # A linked CAV's stretch is what it saw when it sent its packet, tau ago, where it
+        # reported itself: an unseen vehicle behind the stretch may have driven tau * v_top
+        # into it since (nothing leaves a stretch backwards), and the position may be off by
+        # the noise bound.
+        # Seen by the ego's own sensors, a CAV is where it is now, up to (v + b tau) tau ahead
+        # of where it sent from.
+        ch, vp = st.channel, st.vehicle
+        zero = torch.zeros_like(s_e.unsqueeze(-1))
+        age_o = obs["shared_age"]  # linked CAVs: the age of the packet of their stretch
+        decel = vp.max_decel + vp.air_drag * vp.engine_top_speed**2
+        own = obs["source"] == SOURCE_OWN
+        moved_o = torch.where(own, (veh(obs, "speed") + decel * age_o) * age_o, ch.position_bound)
+        age = torch.cat([zero, age_o], -1)
+        moved = torch.cat([zero, moved_o], -1)
+        start = start + (vp.engine_top_speed * age + moved).unsqueeze(2)
+        end = end - moved.unsqueeze(2)
+        on = on & (end > start)
+    start = torch.where(on, start, torch.inf)
+    end = torch.where(on, end, -torch.inf)
     start, order = start.sort(-1)
     end = end.gather(-1, order).cummax(-1).values
     nxt = torch.cat([start[..., 1:], torch.full_like(start[..., :1], torch.inf)], -1)
@@ -212,11 +245,14 @@ def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     return torch.where(on[..., 0], edge, s_e.unsqueeze(-1))
 
 
-def range_phantom_rows(obs, st: Setting, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds) -> Rows:
+def range_phantom_rows(
+    obs, st: Setting, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds, s_far
+) -> Rows:
     """A standing vehicle just beyond the edge of what the ego knows of each lane of its road
     (`coverage_edge`), [G, B, A, L] front rows, checked by the groups whose lanes include it;
     none where a known vehicle ahead in that lane stands between (its own row covers what lies
-    behind it: the barrier lets it brake no harder than the ego can). A lane change brings the
+    behind it: the barrier lets it brake no harder than the ego can; `ds` [m] is its nearest
+    possible distance ahead, `s_far` its furthest possible progress). A lane change brings the
     phantoms of lanes outside the ego's in as fresh rows. A phantom is placed afresh at the
     edge every step and the edge only moves on, so its row asks h(x_{t+1}) >= 0 (gamma dt = 1):
     the ego can always still stop before it."""
@@ -231,7 +267,7 @@ def range_phantom_rows(obs, st: Setting, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ,
         hi_occ.squeeze(0).unsqueeze(-1) >= lane_f
     )  # [B, A, N, L]
     before = same & (ds > 0)
-    covered = occ & before.unsqueeze(-1) & (veh(obs, "s").unsqueeze(-1) < edge.unsqueeze(2))
+    covered = occ & before.unsqueeze(-1) & (s_far.unsqueeze(-1) < edge.unsqueeze(2))
     covered = covered.any(2)
     road_e = as_index(ego(obs, "road"))
     exists = lanes.view(1, 1, -1) < road.num_lanes[road_e].unsqueeze(-1)

@@ -247,6 +247,7 @@ class Shield:
             vehicle_occlusion=env.config.sensing.vehicle_occlusion,
             occluder_radius_factor=env.config.sensing.occluder_radius_factor,
             comm=bool(env.comm),
+            channel=env.channel,
             far_lane=c.far_lane,
             phantoms=c.phantoms,
             range_phantoms=c.range_phantoms,

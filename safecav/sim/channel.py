@@ -149,6 +149,7 @@ class Received:
     age: torch.Tensor  # time since the values were measured [s] (0 for own sensing)
     shared: torch.Tensor  # bool, the vehicle's own packet of this step arrived (its
     # acceleration, target lane and last action are known)
+    shared_age: torch.Tensor  # age of that packet [s] (0 where not `shared`)
     radar_age: torch.Tensor  # [B, A] age of the newest radar packet [s] (UNKNOWN_AGE: none)
 
 
@@ -218,13 +219,19 @@ def shared_fields(state: WorldState) -> torch.Tensor:
 
 
 def reach(
-    s: torch.Tensor, v: torch.Tensor, age: torch.Tensor, params: ChannelParams, p: VehicleParams
+    s: torch.Tensor,
+    v: torch.Tensor,
+    age: torch.Tensor,
+    params: ChannelParams,
+    p: VehicleParams,
+    noisy: torch.Tensor | float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Where a vehicle shared at progress `s` [m] and speed `v` [m/s], `age` [s] ago, can be now:
-    s_lo, s_hi [m] and v_lo, v_hi [m/s] (noise bounds included). Braking at most
-    `max_decel` plus air drag at top speed (stopping at zero, no reverse), accelerating at most
-    `max_accel`. With zero age and noise it returns s and v unchanged."""
-    pb, sb = params.position_bound, params.speed_bound
+    s_lo, s_hi [m] and v_lo, v_hi [m/s], with the noise bounds where `noisy` (1: a received
+    value, 0: own sensing). Braking at most `max_decel` plus air drag at top speed (stopping
+    at zero, no reverse), accelerating at most `max_accel`. With zero age and noise it returns
+    s and v unchanged."""
+    pb, sb = params.position_bound * noisy, params.speed_bound * noisy
     decel = p.max_decel + p.air_drag * p.engine_top_speed**2
     v0 = (v - sb).clamp(min=0.0)
     t_stop = (v0 / decel).clamp(max=age)
@@ -238,9 +245,11 @@ def reach(
     return s_lo, s_hi, v_lo, v_hi
 
 
-def lateral_reach(age: torch.Tensor, params: ChannelParams) -> torch.Tensor:
+def lateral_reach(
+    age: torch.Tensor, params: ChannelParams, noisy: torch.Tensor | float = 1.0
+) -> torch.Tensor:
     """How far a shared lateral offset d can be from the vehicle's d now [m]."""
-    return params.position_bound + params.lateral_speed * age
+    return params.position_bound * noisy + params.lateral_speed * age
 
 
 def _truncated_normal(u: torch.Tensor) -> torch.Tensor:
@@ -415,6 +424,7 @@ def receive(
         own=own,
         age=age,
         shared=shared,
+        shared_age=age_pkt.view(b, 1, 1) * shared,
         radar_age=radar_age,
     )
     return received, new_chan

@@ -328,6 +328,7 @@ def observe(
         "source": knowledge.source,
         "intention": intention,
         "age": age * known,
+        "shared_age": age * 0.0 if received is None else received.shared_age,
         "radar_age": (
             torch.full(
                 (b, a),
