@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from safecav.config import ConfigError
 from safecav.scenarios import Scenario, SpawnKeys
 from safecav.scenarios.base import lane_hash
 from safecav.sim.actions import (
@@ -23,6 +24,7 @@ from safecav.sim.actions import (
     make_action_table,
     pedals_for_action,
 )
+from safecav.sim.channel import ChannelState, Received, empty_state, receive
 from safecav.sim.control import (
     idm_free_accel,
     idm_interaction_accel,
@@ -31,7 +33,6 @@ from safecav.sim.control import (
 )
 from safecav.sim.observation import lane_nodes, observe
 from safecav.sim.road import SIGNAL_GREEN
-from safecav.sim.channel import ChannelState, Received, empty_state, receive
 from safecav.sim.sensing import Knowledge, knowledge, own_detection, radar_view
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, WorldState
 from safecav.sim.vehicle import powertrain_accel, throttle_brake_for
@@ -131,13 +132,18 @@ class BatchedEnv:
             self._mu = mu
         self.channel = config.channel if comm else None
         if self.channel is not None:
+            # How fast a vehicle can move sideways, from this road and the path tracker (see
+            # `ChannelParams.lateral_speed`).
+            self.channel = dataclasses.replace(
+                self.channel, lateral_speed=self.road.lane_width / config.control.lookahead_time
+            )
             if compile:
                 raise ValueError(
                     "compile=True does not support a V2X channel yet (v2x_* keys); "
                     "use compile=False"
                 )
             if config.v2x_fault_sender >= self.num_agents:
-                raise ValueError(
+                raise ConfigError(
                     f"v2x_fault_sender must be an agent index in [0, {self.num_agents - 1}], "
                     f"got {config.v2x_fault_sender}"
                 )

@@ -38,8 +38,8 @@ from dataclasses import dataclass
 
 import torch
 
+from safecav.sim.rng import combine, hash_streams, mix_key, to_unit
 from safecav.sim.road import RoadMap
-from safecav.sim.rng import combine, mix_key, to_unit, hash_streams
 from safecav.sim.sensing import SOURCE_INFRA, SOURCE_NONE, SOURCE_OWN, SOURCE_RELAY, SOURCE_V2V
 from safecav.sim.state import ROLE_CAV, BatchOps, WorldState
 from safecav.sim.vehicle import VehicleParams
@@ -100,9 +100,11 @@ class ChannelParams:
     """Shift of the faulty CAV's shared position along its road [m]."""
     fault_onset: float = 0.0
     """Time from which the fault acts [s]."""
-    lateral_speed: float = 2.0
-    """Bound on any vehicle's lateral speed, for the reach of stale knowledge [m/s] (a lane
-    change of 3.5 m in 2 to 4 s; `tests/test_channel.py` measures the simulator's peak)."""
+    lateral_speed: float = 3.5
+    """Bound on any vehicle's lateral speed, for the reach of stale knowledge [m/s]: the path
+    tracker steers at most towards its look-ahead point, at least `lookahead_time` ahead, one
+    lane away, so v |sin psi| <= lane_width / lookahead_time (the env sets it from its road;
+    `tests/test_channel.py` measures the simulator's peak)."""
 
     @property
     def latency_steps(self) -> int:

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from safecav.sim.channel import F as CHANNEL_FIELDS
 from safecav.sim.channel import UNKNOWN_AGE, Received
+from safecav.sim.channel import F as CHANNEL_FIELDS
 from safecav.sim.road import RoadMap
 from safecav.sim.sensing import Knowledge
 from safecav.sim.state import ROLE_CAV, WorldState
@@ -179,8 +179,6 @@ def observe(
         stop = torch.full_like(ego_h, FAR)
     view = _vehicle_view(state, received, comm)
     pos, heading = view["pos"], view["heading"]  # [B, V, N, 2], [B, V, N]
-    v = pos.shape[1]
-    signal = road_signal.unsqueeze(1).expand(b, v, -1).gather(2, view["road"])  # [B, V, N]
     in_junction = road.in_junction(pos)  # [B, V, N]
     accel_known = view["accel_known"]
     target_lane = torch.where(accel_known, view["target_lane"], view["lane"])
