@@ -18,17 +18,28 @@ from safecav.safety import shield as shield_module
 
 CASES = [(name, comm, "mask") for name in safecav.SCENARIO_NAMES for comm in (True, False)]
 CASES += [("intersection", True, "filter"), ("highway-hard", False, "filter")]
+CHANNEL_FAULTS = {
+    "loss-latency-noise": dict(
+        v2x_loss=0.3, v2x_latency=0.2, v2x_position_noise=0.5, v2x_speed_noise=0.3
+    ),
+    "loss-only": dict(v2x_loss=0.3, v2x_loss_model="bursty"),
+    "shifted-sender": dict(v2x_fault="shifted-position", v2x_loss=0.1),
+    "silent-radar": dict(v2x_fault="silent-radar", v2x_fault_onset=1.0, v2x_latency=0.1),
+}
+"""Impaired V2X channels the property must hold over too."""
 
 
 def _snapshots(env, steps: int, every: int, seed: int):
-    """States visited by the shielded random policy (emergency stop where nothing is safe)."""
+    """States visited by the shielded random policy (emergency stop where nothing is safe),
+    with the channel's memory where there is one."""
     _, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
     snaps = []
     for t in range(steps):
         act = safe_random_actions(info, env, gen)
         if t % every == every - 1:
-            snaps.append(env.state.clone())
+            chan = None if env._chan_pre is None else env._chan_pre.clone()
+            snaps.append((env.state.clone(), chan))
         _, _, _, _, _, info = env.step(act)
     return snaps
 
@@ -37,9 +48,11 @@ def exits_of_safe_actions(env, snaps) -> tuple[int, int]:
     """(safe agent-actions whose next state leaves the safe set, safe agent-actions checked)."""
     bad = checked = 0
     k_all = env.num_actions
-    for snap in snaps:
+    for snap, chan in snaps:
         for k in range(k_all):
             env.state = snap.clone()
+            if chan is not None:
+                env._chan_pre, env._chan_post = chan.clone(), None
             env._decision = None  # recompute the shield's verdict for this state
             safe = env._current_decision(env.state)["shield"].safe[..., k]
             alive = env.state.alive[:, : env.num_agents]
@@ -59,6 +72,25 @@ def test_no_action_in_the_safe_set_leaves_it(name, comm, mode):
     snaps = _snapshots(env, steps=48, every=12, seed=5)
     bad, checked = exits_of_safe_actions(env, snaps)
     assert checked > 500, checked
+    assert bad == 0, (bad, checked)
+
+
+@pytest.mark.parametrize(
+    "name, fault",
+    [("intersection", f) for f in CHANNEL_FAULTS] + [("highway-hard", "loss-latency-noise")],
+)
+def test_no_safe_action_leaves_the_safe_set_over_an_impaired_channel(name, fault):
+    env = safecav.make(
+        name,
+        num_envs=24,
+        seed=101,
+        shield="mask",
+        invalid_action="substitute",
+        **CHANNEL_FAULTS[fault],
+    )
+    snaps = _snapshots(env, steps=36, every=12, seed=5)
+    bad, checked = exits_of_safe_actions(env, snaps)
+    assert checked > 300, checked
     assert bad == 0, (bad, checked)
 
 
@@ -123,9 +155,19 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
     return misses, total
 
 
-def test_no_hidden_vehicle_is_nearer_the_junction_than_its_phantom():
-    # Without communication (with it, the radar sees every approach near the junction).
-    env = safecav.make("intersection", num_envs=64, seed=303, comm=False, shield="mask")
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(comm=False),
+        dict(v2x_latency=0.5, v2x_loss=0.3),
+        dict(v2x_fault="silent-radar", v2x_fault_onset=1.0),
+    ],
+    ids=["no-comm", "radar-late-and-lossy", "radar-silent"],
+)
+def test_no_hidden_vehicle_is_nearer_the_junction_than_its_phantom(kw):
+    # Without communication, or with a radar whose view comes late, lost or not at all (with
+    # a perfect one, the radar sees every approach near the junction).
+    env = safecav.make("intersection", num_envs=64, seed=303, shield="mask", **kw)
     misses, total = phantom_misses(env)
     assert total > 200, total
     assert misses == 0, (misses, total)

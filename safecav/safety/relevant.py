@@ -152,9 +152,8 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     # A lane change brings in every vehicle it checks except those already in the ego's lanes.
     mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds_r.dtype)
     fresh = (delta != 0).to(ds_r.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
-    if st.cav_protocol == "responsibility" and st.channel is None:
-        # Strictly behind: at ds = 0 both would see the other in the rear block. (Over an
-        # impaired channel the ego cannot know that the follower knows it now: no handover.)
+    if st.cav_protocol == "responsibility":
+        # Strictly behind: at ds = 0 both would see the other in the rear block.
         keeps = follower_keeps(obs, st) & (ds_f < 0)
         pen_r = pen_r + BIG * (keeps.unsqueeze(0) & (mine > 0.5))
     half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
@@ -309,7 +308,9 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
     d = veh(obs, "d")
     length, width = veh(obs, "length"), veh(obs, "width")
-    own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, st.drift_offset, w)
+    # (narrowed by what a noisy report of the other's offset may be off by)
+    margin = st.drift_offset - trusted(obs, st).lateral
+    own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, margin, w)
     # The ego as the other sees it: lane to target lane and the narrow lateral sweep.
     lane_e, tgt_e, d_e = ego(obs, "lane"), ego(obs, "target_lane"), ego(obs, "d")
     rel_e = torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road
@@ -318,6 +319,10 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
         lane_e, tgt_e, d_e, d_next, rel_e, vp.length, vp.width, -st.drift_offset, w
     )
     meet = (occ_lo.unsqueeze(-1) <= own_hi) & (occ_hi.unsqueeze(-1) >= own_lo)
+    if st.channel is not None:
+        # Over an impaired channel only a CAV whose packet of this very step says its own
+        # sensors detect the ego is known to check it now (with a latency, none is).
+        return obs["sees_ego"] & obs["known"] & meet
     return linked(obs, st) & meet
 
 

@@ -152,6 +152,8 @@ class Received:
     shared: torch.Tensor  # bool, the vehicle's own packet of this step arrived (its
     # acceleration, target lane and last action are known)
     shared_age: torch.Tensor  # age of that packet [s] (0 where not `shared`)
+    sees_ego: torch.Tensor  # bool, the CAV's packet of this very step (latency 0) reports that
+    # its own sensors detect the agent: it knows the agent exactly now
     radar_age: torch.Tensor  # [B, A] age of the newest radar packet [s] (UNKNOWN_AGE: none)
 
 
@@ -419,6 +421,12 @@ def receive(
     shared = got & (best == 3) & known & cav & valid.view(b, 1, 1)
     radar_age = (state.step.view(b, 1) - radar_step).to(torch.float32) * params.dt
     radar_age = radar_age.clamp(max=UNKNOWN_AGE)
+    sees_ego = torch.zeros_like(known)
+    sees_ego[:, :, :a] = (
+        shared[:, :, :a]
+        & pkt_contains[:, :a, :a].transpose(1, 2)
+        & (chan.latency_steps == 0).view(b, 1, 1)
+    )
     received = Received(
         values=values,
         known=known,
@@ -427,6 +435,7 @@ def receive(
         age=age,
         shared=shared,
         shared_age=age_pkt.view(b, 1, 1) * shared,
+        sees_ego=sees_ego,
         radar_age=radar_age,
     )
     return received, new_chan
