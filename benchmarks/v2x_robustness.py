@@ -164,6 +164,30 @@ def plot(rows: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
+def overhead(batch: int, steps: int, repeats: int) -> dict:
+    """Step time [ms] of `highway-hard` at `batch` without a shield, perfect channel beside an
+    impaired one (loss 0.3, latency 0.3 s, noise), interleaved so that both see the same load."""
+    import torch
+
+    torch.set_num_threads(2)
+    impaired = dict(v2x_loss=0.3, v2x_latency=0.3, v2x_position_noise=1.0, v2x_speed_noise=0.5)
+    envs = {
+        "perfect": safecav.make("highway-hard", num_envs=batch, seed=SEED),
+        "impaired": safecav.make("highway-hard", num_envs=batch, seed=SEED, **impaired),
+    }
+    best = {name: float("inf") for name in envs}
+    for env in envs.values():
+        env.reset()
+    act = torch.zeros(batch, envs["perfect"].num_agents, dtype=torch.long)
+    for _ in range(repeats):
+        for name, env in envs.items():
+            start = time.perf_counter()
+            for _ in range(steps):
+                env.step(act)
+            best[name] = min(best[name], 1000 * (time.perf_counter() - start) / steps)
+    return {**best, "added": best["impaired"] / best["perfect"] - 1.0}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=500)
@@ -175,7 +199,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--write-only", action="store_true", help="write from --jsonl, run nothing")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--command", default=None, help="the command to cite in the docs")
+    ap.add_argument(
+        "--overhead", action="store_true", help="time the channel's cost per step, run nothing else"
+    )
     args = ap.parse_args(argv)
+    if args.overhead:
+        res = overhead(batch=512, steps=20, repeats=5)
+        body = (
+            "Measured by `python benchmarks/v2x_robustness.py --overhead`: `highway-hard`, "
+            "B = 512, no shield, 2 threads, eager step, best of 5 x 20 steps, interleaved: "
+            f"perfect channel {res['perfect']:.1f} ms per step, impaired channel (loss 0.3, "
+            f"latency 0.3 s, noise 1 m / 0.5 m/s) {res['impaired']:.1f} ms per step: the "
+            f"channel adds {100 * res['added']:.0f}% (goal: under 15%)."
+        )
+        print(body)
+        if not args.no_write:
+            write_section("v2x_overhead", body)
+        return 0
     done: list[dict] = []
     if args.jsonl and Path(args.jsonl).exists():
         done = [json.loads(line) for line in Path(args.jsonl).read_text().splitlines() if line]

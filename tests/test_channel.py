@@ -305,3 +305,14 @@ def test_a_silent_sender_stops_being_heard(fault):
         before += int(heard[~late].sum())
         after += int(heard[late].sum())
     assert before > 0 and after == 0, (before, after)
+
+
+def test_channel_keys_reach_train_and_evaluate_through_set():
+    from safecav.experiments.overrides import split_overrides
+
+    training, env = split_overrides(
+        [("v2x_loss", 0.3), ("v2x_latency", 0.3), ("zeta", 5.0)], "highway", train=True
+    )
+    assert env == {"v2x_loss": 0.3, "v2x_latency": 0.3} and training == {"zeta": 5.0}
+    with pytest.raises(ConfigError, match="v2x_lost"):
+        split_overrides([("v2x_lost", 0.3)], "highway")
