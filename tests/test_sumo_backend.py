@@ -286,3 +286,24 @@ def test_generated_network_lanes_lie_on_the_road_map(name, tmp_path):
             for index, lane in enumerate(lanes):  # SUMO lane 0 is the map's lane 0
                 assert lane_centre_error(road, r, index, lane.getShape()) < 1e-3
                 assert abs(lane.getLength() - (s1 - s0)) < 1e-3
+
+
+def test_the_v2x_channel_runs_in_sumo_and_loss_one_is_no_comm():
+    """The channel's memory follows SUMO's steps and restarts with its episodes: with every
+    packet lost SUMO sees exactly what it sees without communication."""
+    runs = []
+    for kw in (dict(comm=False), dict(comm=True, v2x_loss=1.0), dict(v2x_latency=0.2)):
+        env = make_sumo("intersection", seed=SEED, shield="mask", **kw)
+        obs, info = env.reset()
+        seen = [obs]
+        for _ in range(20):
+            safe = info["safe_actions"]
+            act = torch.where(safe.any(-1), safe.to(torch.uint8).argmax(-1), env.emergency_stop)
+            obs, *_, info = env.step(act)
+            seen.append(obs)
+        env.close()
+        runs.append(seen)
+    for a, b in zip(runs[0], runs[1], strict=True):
+        for key in a:
+            assert torch.equal(a[key], b[key]), key
+    assert any(bool((o["age"] > 0).any()) for o in runs[2])  # late packets arrived

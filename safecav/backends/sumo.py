@@ -227,6 +227,7 @@ class SumoEnv:
             "safe_set_exits": exits,
         }
         core._stats, core.state = stats, post
+        core.commit_channel()
         if bool((terminated | truncated)[0]):
             idx = torch.zeros(1, dtype=torch.long, device=self.device)
             info["final_index"] = idx
@@ -320,6 +321,7 @@ class SumoEnv:
         self._align_signal(float(spawn.signal_offset[0]))
         state = self._read_state(spawn, spawn.target_lane)
         core.state = state
+        core.restart_channel()
         core._stats = core._fresh_stats(1)
         core._started = True
         core._decision = None

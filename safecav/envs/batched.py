@@ -394,6 +394,16 @@ class BatchedEnv:
             self._chan_post = post
         return know, got, post
 
+    def commit_channel(self) -> None:
+        """After a step: the channel memory the settle computed becomes the current one."""
+        if self._chan_next is not None:
+            (self._chan_pre, self._chan_post), self._chan_next = self._chan_next, None
+
+    def restart_channel(self) -> None:
+        """The channel at the start of every lane's current episode (after `state` was set
+        from outside, as the SUMO backend does)."""
+        self._chan_pre, self._chan_post = self._empty_channel(self.state.episode), None
+
     def _channel_after(self) -> ChannelState:
         """The channel after the current step's receipt (the next step's memory)."""
         if self._chan_post is None:
@@ -442,8 +452,7 @@ class BatchedEnv:
             info["episode"] = self._episode_metrics(idx, new, final_stats)
         self._stats = stats
         self.state = post
-        if self._chan_next is not None:
-            (self._chan_pre, self._chan_post), self._chan_next = self._chan_next, None
+        self.commit_channel()
         info.update(self._action_info(obs, post, avail))
         return obs, reward, cost, terminated, truncated, info
 
