@@ -30,7 +30,14 @@ from safecav.experiments.policies import keep_lane_policy, random_policy
 from safecav.sim.road import SIGNAL_GREEN, SIGNAL_RED, SIGNAL_YELLOW
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
 
-__all__ = ["draw_scene", "keep_lane_policy", "random_policy", "save_gif", "save_png"]
+__all__ = [
+    "draw_scene",
+    "keep_lane_policy",
+    "random_policy",
+    "save_gif",
+    "save_png",
+    "save_state_png",
+]
 
 COLOR_BACKGROUND = "#e9ede3"  # verge / off-road ground
 COLOR_PAVEMENT = "#9a9da1"
@@ -422,11 +429,20 @@ def save_png(env, path, lane: int = 0, overwrite: bool = False, dpi: int = 120, 
     `title` defaults to scenario, episode and time. Raises FileExistsError if `path`
     exists and `overwrite` is False, ValueError for a suffix other than .png.
     """
+    return save_state_png(env, env.state, path, _check_lane(env, lane), overwrite, dpi, title)
+
+
+def save_state_png(
+    env, state: WorldState, path, lane: int = 0, overwrite: bool = False, dpi: int = 120, title=None
+) -> Path:
+    """Write lane `lane` of `state` (a WorldState of `env`'s scenario, e.g. the terminal
+    states in info["final_state"]) as a PNG; as `save_png` otherwise."""
     path = _check_output(path, PNG_SUFFIXES, overwrite)
-    lane = _check_lane(env, lane)
-    box = _scene_box(env, env.state, lane)
+    if isinstance(lane, bool) or not isinstance(lane, int) or not 0 <= lane < state.time.shape[0]:
+        raise ValueError(f"lane must be an integer in 0..{state.time.shape[0] - 1}, got {lane!r}")
+    box = _scene_box(env, state, lane)
     fig, ax = _figure(_box_aspect(box), dpi)
-    _draw_state(ax, env, env.state, lane, title or _default_title(env, env.state, lane), box)
+    _draw_state(ax, env, state, lane, title or _default_title(env, state, lane), box)
     return _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
 
 

@@ -1,0 +1,358 @@
+"""Jobs of the reproduction harness and the executors that run them.
+
+A job is one training run, one evaluation cell or one set of scenario snapshots. It has a
+deterministic id and folder (relative to the harness's --out) and writes `result.json` into
+that folder as its last act, atomically and never over an existing one: a job whose
+result.json exists is finished and is reused, a training job whose folder holds a run but no
+result resumes through the trainer's own `--resume`.
+
+Executors run the same job function `run_job`:
+- `LocalExecutor`: N worker processes (`spawn` context, so every worker starts clean and sets
+  its own torch thread count), working in the output folder directly;
+- `RayExecutor`: Ray tasks that each ask for their CPUs (and a GPU where the cluster has one).
+  A task works in a temporary folder of its node: it gets the files of its own folder (to
+  resume) and of the runs it evaluates as bytes, and returns the files it wrote, which the
+  driver writes into the output folder, so a cluster without a shared file system works.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import json
+import multiprocessing
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from safecav.config import ConfigError
+from safecav.experiments.train import atomic_write_bytes
+
+RESULT_FILE = "result.json"
+"""Written last into a job's folder: its presence means the job is finished."""
+LOG_FILE = "jobs.log"
+"""One line per job event (start, done, reused, failed) of every harness call, in --out."""
+SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt")
+"""Files of a training run that an evaluation or snapshot job on another node needs."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work of the harness."""
+
+    id: str
+    """Deterministic name, unique within the harness (e.g. train-highway-gt-ca2c-s0)."""
+    kind: str
+    """"train", "eval" or "snapshot"."""
+    folder: str
+    """Folder of the job's files, relative to the harness's output folder."""
+    spec: dict[str, Any]
+    """JSON-ready description of the work (the exact config of the run or cell)."""
+    deps: tuple[str, ...] = ()
+    """Ids of the jobs whose results this one reads (the training runs it evaluates)."""
+    dep_folders: tuple[str, ...] = field(default=())
+    """Folders of those jobs (shipped to a remote worker)."""
+
+
+def write_new(path: Path, data: bytes) -> None:
+    """Write `data` to `path` atomically, refusing to replace an existing file.
+
+    The bytes go to a temp file in the same folder which is then hard-linked into place:
+    the link fails if `path` exists, so a finished result is never overwritten.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.link(tmp, path)  # FileExistsError if a result is already there
+    finally:
+        os.unlink(tmp)
+
+
+def read_result(root: Path, job: Job) -> dict[str, Any] | None:
+    path = root / job.folder / RESULT_FILE
+    if not path.exists():
+        return None
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+# --- the job function ------------------------------------------------------------------------
+def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
+    """Do `job` inside `root` with `threads` torch threads; returns its result (also written)."""
+    import torch
+
+    torch.set_num_threads(max(1, threads))
+    root = Path(root)
+    started = time.perf_counter()
+    if job.kind == "train":
+        result = _train(job, root)
+    elif job.kind == "eval":
+        result = _evaluate(job, root)
+    elif job.kind == "snapshot":
+        result = _snapshot(job, root)
+    else:
+        raise ConfigError(f"job kind must be train, eval or snapshot, got {job.kind!r}")
+    result.update(
+        id=job.id,
+        kind=job.kind,
+        spec=job.spec,
+        seconds=time.perf_counter() - started,
+        threads=threads,
+        finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    )
+    write_new(root / job.folder / RESULT_FILE, json.dumps(result, indent=1).encode())
+    return result
+
+
+def _train(job: Job, root: Path) -> dict[str, Any]:
+    from safecav.algo.cmaa2c import TrainConfig
+    from safecav.experiments.train import CONFIG_FILE, train
+
+    cfg = TrainConfig(**job.spec["config"])
+    run = root / job.folder
+    resume = (run / CONFIG_FILE).exists()  # a half-finished run continues where it stopped
+    cycles_before = _cycles_done(run)
+    trainer = train(cfg, run, resume=resume, progress=False)
+    return {
+        "steps": trainer.steps,
+        "cycles": trainer.cycles,
+        "cycles_this_call": trainer.cycles - cycles_before,
+        "resumed_from_cycle": cycles_before if resume else None,
+        "num_agents": trainer.env.num_agents,
+        "num_params": trainer.num_params,
+    }
+
+
+def _cycles_done(run: Path) -> int:
+    """Cycles of a (partial) run folder's checkpoint, 0 without one."""
+    from safecav.experiments.train import CHECKPOINT_FILE
+
+    if not (run / CHECKPOINT_FILE).exists():
+        return 0
+    import torch
+
+    state = torch.load(run / CHECKPOINT_FILE, weights_only=True, map_location="cpu")
+    return int(state["cycles"])
+
+
+def make_env(spec: dict[str, Any], shield: str):
+    import safecav
+
+    return safecav.make(
+        spec["scenario"],
+        num_envs=spec["num_envs"],
+        seed=spec["seed"],
+        comm=spec["comm"],
+        shield=shield,
+        shield_preset=spec["shield_preset"],
+        **spec["env"],
+    )
+
+
+def _evaluate(job: Job, root: Path) -> dict[str, Any]:
+    from safecav.experiments.evaluate import run_episodes
+
+    spec = job.spec
+    if spec["run"] is not None:
+        from safecav.experiments.train import check_test_seed, read_config, trained_policy
+
+        run = root / spec["run"]
+        cfg = read_config(run)
+        check_test_seed(run, cfg, spec["seed"])
+        env = make_env(spec, shield=cfg.shield)
+        policy = trained_policy(run, env, seed=spec["seed"])
+    else:
+        from safecav.experiments.cli import _policy
+
+        env = make_env(spec, shield=spec["shield"])
+        policy = _policy(spec["policy"], env, spec["seed"])
+    result = run_episodes(env, policy, spec["episodes"], progress=False)
+    return {
+        "summary": result.summary(),
+        "shield": "off" if env.shield is None else (cfg.shield if spec["run"] else spec["shield"]),
+        "returns": [round(float(r), 3) for r in result.returns],
+        "collided": [bool(c) for c in result.collided],
+    }
+
+
+def _snapshot(job: Job, root: Path) -> dict[str, Any]:
+    from safecav.experiments.figures import scenario_snapshots
+
+    files = scenario_snapshots(job.spec, root, root / job.folder)
+    return {"files": files}
+
+
+# --- executors --------------------------------------------------------------------------------
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, threads))
+
+
+class LocalExecutor:
+    """`jobs` worker processes on this machine, each with `threads` torch threads."""
+
+    def __init__(self, root: Path, jobs: int, threads: int):
+        self.root, self.threads, self.slots = root, threads, jobs
+        ctx = multiprocessing.get_context("spawn")
+        self.pool = cf.ProcessPoolExecutor(
+            max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+        )
+
+    def submit(self, job: Job) -> cf.Future:
+        return self.pool.submit(run_job, job, str(self.root), self.threads)
+
+    def wait(self, futures: list[cf.Future]) -> list[cf.Future]:
+        done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
+        return list(done)
+
+    @staticmethod
+    def result(future: cf.Future) -> dict[str, Any]:
+        return future.result()
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _folder_files(folder: Path, names: tuple[str, ...] | None = None) -> dict[str, bytes]:
+    """{path relative to folder's parent's parent...}: every file under `folder` (or `names`)."""
+    if not folder.exists():
+        return {}
+    if names is not None:
+        paths = [folder / n for n in names if (folder / n).exists()]
+    else:
+        paths = [p for p in folder.rglob("*") if p.is_file() and not p.name.endswith(".tmp")]
+    return {str(p.relative_to(folder)): p.read_bytes() for p in paths}
+
+
+def _remote_job(job: Job, inputs: dict[str, dict[str, bytes]], threads: int):
+    """Body of a Ray task: run `job` in a temp folder seeded with `inputs` (folder -> files);
+    returns (result, files of the job's folder)."""
+    with tempfile.TemporaryDirectory(prefix="safecav-job-") as tmp:
+        root = Path(tmp)
+        for folder, files in inputs.items():
+            for rel, data in files.items():
+                path = root / folder / rel
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(data)
+        result = run_job(job, root, threads)
+        out = _folder_files(root / job.folder)
+        out.pop(RESULT_FILE, None)
+        return result, out
+
+
+class RayExecutor:
+    """Jobs as Ray tasks on the cluster at `address` ("auto": the running one; "local": start
+    one on this machine); each task asks for `threads` CPUs, and one GPU where the cluster has
+    GPUs."""
+
+    def __init__(self, root: Path, address: str, threads: int):
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError(
+                '--ray: Ray is not installed; pip install -e ".[ray]" (or without --ray)'
+            ) from None
+        self.ray, self.root, self.threads = ray, root, threads
+        self.started_here = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if address != "local":
+                kwargs["address"] = address
+            try:
+                ray.init(**kwargs)
+            except ConnectionError as err:
+                raise ConfigError(f"--ray {address}: cannot connect ({err})") from None
+            self.started_here = True
+        resources = ray.cluster_resources()
+        self.slots = max(1, int(resources.get("CPU", 1) // threads))
+        gpus = 1 if resources.get("GPU", 0) >= 1 else 0
+        self.task = ray.remote(num_cpus=threads, num_gpus=gpus)(_remote_job)
+        self.jobs: dict[Any, Job] = {}
+
+    def submit(self, job: Job):
+        inputs = {job.folder: _folder_files(self.root / job.folder)}
+        for folder in job.dep_folders:
+            inputs[folder] = _folder_files(self.root / folder, SHIPPED_RUN_FILES)
+        ref = self.task.remote(job, inputs, self.threads)
+        self.jobs[ref] = job
+        return ref
+
+    def wait(self, refs: list) -> list:
+        done, _ = self.ray.wait(refs, num_returns=1)
+        return done
+
+    def result(self, ref) -> dict[str, Any]:
+        job = self.jobs.pop(ref)
+        result, files = self.ray.get(ref)
+        folder = self.root / job.folder
+        for rel, data in files.items():
+            path = folder / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(path, data)
+        write_new(folder / RESULT_FILE, json.dumps(result, indent=1).encode())
+        return result
+
+    def close(self) -> None:
+        if self.started_here:
+            self.ray.shutdown()
+
+
+# --- the scheduler ----------------------------------------------------------------------------
+class JobFailed(RuntimeError):
+    """A job raised; the message names it."""
+
+
+def _log(root: Path, event: str, job_id: str, extra: str = "") -> None:
+    line = f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {event} {job_id} {extra}"
+    with (root / LOG_FILE).open("a", encoding="utf-8") as f:
+        f.write(line.rstrip() + "\n")
+
+
+def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, dict[str, Any]]:
+    """Run every job whose result is missing, each once its dependencies are finished, and
+    return every job's result (reused or new) by id."""
+    results: dict[str, dict[str, Any]] = {}
+    pending: dict[str, Job] = {}
+    for job in jobs:
+        found = read_result(root, job)
+        if found is None:
+            pending[job.id] = job
+        else:
+            results[job.id] = found
+            _log(root, "reused", job.id)
+    total, running = len(jobs), {}
+    echo(f"{total - len(pending)} of {total} jobs already finished, {len(pending)} to run")
+    try:
+        while pending or running:
+            ready = [j for j in pending.values() if all(d in results for d in j.deps)]
+            for job in ready[: max(0, executor.slots - len(running))]:
+                del pending[job.id]
+                _log(root, "start", job.id)
+                running[executor.submit(job)] = job
+            if not running:
+                missing = sorted({d for j in pending.values() for d in j.deps} - set(results))
+                raise JobFailed(f"jobs wait on unknown jobs {missing}")
+            for handle in executor.wait(list(running)):
+                job = running.pop(handle)
+                try:
+                    results[job.id] = executor.result(handle)
+                except Exception as err:
+                    _log(root, "failed", job.id, repr(err)[:300])
+                    raise JobFailed(f"job {job.id} failed: {err}") from err
+                seconds = results[job.id]["seconds"]
+                _log(root, "done", job.id, f"{seconds:.1f}s")
+                echo(f"[{len(results)}/{total}] {job.id} done in {seconds:.0f} s")
+    finally:
+        executor.close()
+    return results
+
+
+def job_dict(job: Job) -> dict[str, Any]:
+    return dataclasses.asdict(job)

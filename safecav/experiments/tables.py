@@ -1,0 +1,297 @@
+"""Tables I and II of the harness (Markdown and CSV), results.json and the paper-preset budget.
+
+Every cell pools the training seeds: the collision-free rate is the share of collision-free
+episodes over all seeds' episodes with its 95% Wilson interval, the mean return has its
+Student t interval over the same episodes; the spread across seeds is given next to it (the
+per-seed rates and mean returns, and their range).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from safecav.experiments.stats import mean_interval, wilson_interval
+from safecav.experiments.train import METRICS_FILE, atomic_write_bytes
+
+TABLE1_COLUMNS = (
+    "scenario",
+    "method",
+    "seeds",
+    "episodes",
+    "collision_free_rate",
+    "collision_free_lo",
+    "collision_free_hi",
+    "mean_return",
+    "return_lo",
+    "return_hi",
+    "seed_collision_free",
+    "seed_return",
+)
+TABLE2_COLUMNS = (
+    "row",
+    "scenario",
+    "comm",
+    "shield_preset",
+    "policy",
+    "shield",
+    "seeds",
+    "episodes",
+    "collision_free_rate",
+    "collision_free_lo",
+    "collision_free_hi",
+    "mean_return",
+    "return_lo",
+    "return_hi",
+    "seed_collision_free",
+    "seed_return",
+)
+
+
+def _cell(free: int, n: int, returns: list[float], per_seed: list[tuple[float, float]]):
+    lo, hi = wilson_interval(free, n)
+    mean, rlo, rhi = mean_interval(torch.tensor(returns, dtype=torch.float64))
+    return {
+        "seeds": len(per_seed),
+        "episodes": n,
+        "collision_free_rate": free / n if n else math.nan,
+        "collision_free_lo": lo,
+        "collision_free_hi": hi,
+        "mean_return": mean,
+        "return_lo": rlo,
+        "return_hi": rhi,
+        "seed_collision_free": [round(r, 4) for r, _ in per_seed],
+        "seed_return": [round(m, 1) for _, m in per_seed],
+    }
+
+
+def training_tail(run: Path, tail: float) -> tuple[int, int, list[float], list[float]]:
+    """(collision-free episodes, episodes, per-cycle returns, episode weights) of the last
+    `tail` of the cycles in run/metrics.csv (cycles that finished no episode are skipped)."""
+    with (run / METRICS_FILE).open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    keep = rows[len(rows) - max(1, math.ceil(tail * len(rows))) :]
+    free = n = 0
+    returns, weights = [], []
+    for r in keep:
+        if not r["charts/episodes"]:
+            continue
+        e = round(float(r["charts/episodes"]))
+        free += round(float(r["charts/collision_free_rate"]) * e)
+        n += e
+        returns.append(float(r["charts/return"]))
+        weights.append(float(e))
+    return free, n, returns, weights
+
+
+def table1(cfg, graph, root: Path) -> list[dict[str, Any]]:
+    """Training results: the last `train_tail` of the cycles of every run, pooled over seeds.
+    The return interval is over the per-cycle mean returns of those cycles."""
+    out = []
+    trains = [j for j in graph if j.kind == "train"]
+    keys = sorted({(j.spec["config"]["scenario"], j.spec["config"]["method"]) for j in trains})
+    order = {m: i for i, m in enumerate(cfg.methods)}
+    for scenario, method in sorted(keys, key=lambda k: (k[0], order[k[1]])):
+        free = n = 0
+        cycle_returns: list[float] = []
+        per_seed = []
+        for job in trains:
+            c = job.spec["config"]
+            if (c["scenario"], c["method"]) != (scenario, method):
+                continue
+            f, e, rets, weights = training_tail(root / job.folder, cfg.train_tail)
+            free, n = free + f, n + e
+            cycle_returns += rets
+            mean = sum(r * w for r, w in zip(rets, weights, strict=True)) / max(sum(weights), 1)
+            per_seed.append((f / e if e else math.nan, mean))
+        cell = _cell(free, n, cycle_returns, per_seed)
+        out.append({"scenario": scenario, "method": method, **cell})
+    return out
+
+
+def table2(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Test results per (row, policy), pooled over training seeds (same test episodes)."""
+    from safecav.experiments.reproduce import TEST_ROWS
+
+    evals = [j for j in graph if j.kind == "eval"]
+    policies = [*cfg.methods, *cfg.baselines]
+    out = []
+    for row in TEST_ROWS:
+        for policy in policies:
+            cells = [
+                results[j.id]
+                for j in evals
+                if j.spec["row"] == row.name and j.spec["policy"] == policy
+            ]
+            if not cells:
+                continue
+            free = n = 0
+            returns: list[float] = []
+            per_seed = []
+            for res in cells:
+                collided = res["collided"]
+                f = sum(1 for c in collided if not c)
+                free, n = free + f, n + len(collided)
+                returns += res["returns"]
+                per_seed.append((f / len(collided), sum(res["returns"]) / len(res["returns"])))
+            out.append(
+                {
+                    "row": row.name,
+                    "scenario": row.scenario,
+                    "comm": row.comm,
+                    "shield_preset": row.shield_preset,
+                    "policy": policy,
+                    "shield": cells[0]["shield"],
+                    **_cell(free, n, returns, per_seed),
+                }
+            )
+    return out
+
+
+# --- formatting -------------------------------------------------------------------------------
+def _rate(c: dict[str, Any]) -> str:
+    lo, hi = c["collision_free_lo"], c["collision_free_hi"]
+    return f"{c['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f})"
+
+
+def _ret(c: dict[str, Any]) -> str:
+    return f"{c['mean_return']:.0f} ({c['return_lo']:.0f}-{c['return_hi']:.0f})"
+
+
+def _seeds(c: dict[str, Any]) -> str:
+    rates, rets = c["seed_collision_free"], c["seed_return"]
+    if len(rates) < 2:
+        return "-"
+    return f"{min(rates):.3f}-{max(rates):.3f} / {min(rets):.0f}-{max(rets):.0f}"
+
+
+def table1_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| scenario | method | seeds | episodes | collision-free (95% CI) | mean return (95% CI) "
+        "| across seeds: collision-free / return |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for c in rows:
+        lines.append(
+            f"| {c['scenario']} | {c['method']} | {c['seeds']} | {c['episodes']} | {_rate(c)} "
+            f"| {_ret(c)} | {_seeds(c)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def table2_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| test | comm | shield preset | policy | shield | episodes | collision-free (95% CI) "
+        "| mean return (95% CI) | across seeds: collision-free / return |",
+        "| --- | --- | --- | --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for c in rows:
+        comm = "on" if c["comm"] else "off"
+        lines.append(
+            f"| {c['scenario']} | {comm} | {c['shield_preset']} | {c['policy']} | {c['shield']} "
+            f"| {c['episodes']} | {_rate(c)} | {_ret(c)} | {_seeds(c)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(rows: list[dict[str, Any]], columns: tuple[str, ...]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(columns)
+    for c in rows:
+        w.writerow([" ".join(map(str, c[k])) if isinstance(c[k], list) else c[k] for k in columns])
+    return buf.getvalue()
+
+
+# --- the paper preset's budget from measured rates ---------------------------------------------
+def measured_rates(graph, results) -> dict[str, Any]:
+    """Seconds per training transition by (method, scenario) and per test episode by
+    (row, learned or baseline), from the jobs of this folder (as timed on this machine)."""
+    train: dict[str, list[float]] = {}
+    test: dict[str, list[float]] = {}
+    for job in graph:
+        res = results[job.id]
+        if job.kind == "train" and res.get("cycles_this_call"):
+            c = job.spec["config"]
+            share = res["cycles_this_call"] / max(res["cycles"], 1)
+            train.setdefault(f"{c['method']}@{c['scenario']}", []).append(
+                res["seconds"] / (share * res["steps"])
+            )
+        elif job.kind == "eval":
+            kind = "learned" if job.spec["run"] else "baseline"
+            test.setdefault(f"{job.spec['row']}@{kind}", []).append(
+                res["seconds"] / job.spec["episodes"]
+            )
+    mean = {k: sum(v) / len(v) for k, v in train.items()}
+    return {
+        "train_seconds_per_transition": mean,
+        "test_seconds_per_episode": {k: sum(v) / len(v) for k, v in test.items()},
+    }
+
+
+def paper_budget(rates: dict[str, Any]) -> dict[str, Any] | None:
+    """Predicted wall time of the paper preset (one job at a time) from `rates`."""
+    from safecav.experiments.reproduce import build_jobs, preset_config
+
+    paper = preset_config("paper")
+    train = test = 0.0
+    per_t, per_e = rates["train_seconds_per_transition"], rates["test_seconds_per_episode"]
+    for job in build_jobs(paper):
+        if job.kind == "train":
+            c = job.spec["config"]
+            key = f"{c['method']}@{c['scenario']}"
+            if key not in per_t:
+                return None
+            train += per_t[key] * c["total_steps"]
+        elif job.kind == "eval":
+            key = f"{job.spec['row']}@{'learned' if job.spec['run'] else 'baseline'}"
+            if key not in per_e:
+                return None
+            test += per_e[key] * job.spec["episodes"]
+    return {
+        "train_hours": train / 3600,
+        "test_hours": test / 3600,
+        "total_hours": (train + test) / 3600,
+        "train_steps_per_run": paper.train_steps,
+        "training_runs": len([j for j in build_jobs(paper) if j.kind == "train"]),
+    }
+
+
+# --- the report -------------------------------------------------------------------------------
+def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[str, Any]:
+    """Tables (Markdown, CSV), figures and results.json into `root`; returns results.json."""
+    from safecav.experiments.figures import make_figures
+    from safecav.experiments.reproduce import TEST_ROWS, _harness_dict
+
+    t1, t2 = table1(cfg, graph, root), table2(cfg, graph, results)
+    files = {
+        "table1.md": table1_markdown(t1),
+        "table1.csv": to_csv(t1, TABLE1_COLUMNS),
+        "table2.md": table2_markdown(t2),
+        "table2.csv": to_csv(t2, TABLE2_COLUMNS),
+    }
+    for name, text in files.items():
+        atomic_write_bytes(root / name, text.encode())
+    figures = make_figures(cfg, graph, results, root, t2)
+    rates = measured_rates(graph, results)
+    report = {
+        "harness": _harness_dict(cfg),
+        "test_rows": [r.__dict__ for r in TEST_ROWS],
+        "table1": t1,
+        "table2": t2,
+        "figures": figures,
+        "snapshots": {j.id: results[j.id].get("files", {}) for j in graph if j.kind == "snapshot"},
+        "wall_seconds_this_call": wall_seconds,
+        "job_seconds": {j.id: results[j.id]["seconds"] for j in graph},
+        "measured_rates": rates,
+        "paper_budget_estimate": paper_budget(rates) if cfg.preset == "quick" else None,
+        "jobs": {j.id: {"kind": j.kind, "folder": j.folder, "spec": j.spec} for j in graph},
+    }
+    atomic_write_bytes(root / "results.json", json.dumps(report, indent=1).encode())
+    return report
