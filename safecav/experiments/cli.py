@@ -90,6 +90,10 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--shield", default="off", choices=SHIELD_MODES)
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
     _env_options(rd)
+
+    from safecav.experiments.reproduce import add_reproduce_parser
+
+    add_reproduce_parser(sub, _positive_int)
     return p
 
 
@@ -249,6 +253,10 @@ def main(argv: list[str] | None = None) -> int:
             return _render(args)
         if args.command == "train":
             return _train(args)
+        if args.command == "reproduce":
+            from safecav.experiments.reproduce import main as reproduce_main
+
+            return reproduce_main(args)
     except (ConfigError, FileExistsError, ValueError, FloatingPointError) as err:
         print(f"safecav: error: {err}", file=sys.stderr)
         return 2

@@ -34,7 +34,7 @@ from safecav.experiments.train import atomic_write_bytes
 RESULT_FILE = "result.json"
 """Written last into a job's folder: its presence means the job is finished."""
 LOG_FILE = "jobs.log"
-"""One line per job event (start, done, reused, failed) of every harness call, in --out."""
+"""One line per harness call ("call") and job event (start, done, reused, failed), in --out."""
 SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt")
 """Files of a training run that an evaluation or snapshot job on another node needs."""
 
@@ -320,6 +320,7 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
     return every job's result (reused or new) by id."""
     results: dict[str, dict[str, Any]] = {}
     pending: dict[str, Job] = {}
+    _log(root, "call", "-", f"{len(jobs)} jobs, pid {os.getpid()}")
     for job in jobs:
         found = read_result(root, job)
         if found is None:

@@ -308,3 +308,45 @@ def reproduce(
     results = run_graph(graph, out, executor, echo=echo)
     report = write_report(cfg, graph, results, out, wall_seconds=time.perf_counter() - started)
     return report
+
+
+# --- command line -----------------------------------------------------------------------------
+def add_reproduce_parser(sub, positive_int) -> None:
+    """`safecav reproduce` options (the CLI's subparsers `sub`)."""
+    from safecav.experiments.overrides import add_set_option
+
+    rp = sub.add_parser("reproduce", help="train, evaluate and tabulate the paper's protocol")
+    rp.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)}")
+    rp.add_argument("--out", default=None, help="output folder (default results/PRESET)")
+    rp.add_argument("--seeds", type=positive_int, default=None, help="training seeds")
+    rp.add_argument(
+        "--jobs", type=int, default=None, help="parallel local jobs (default one per 2 cores)"
+    )
+    rp.add_argument("--ray", default=None, metavar="ADDRESS", help="Ray address, auto or local")
+    add_set_option(rp)  # ReproduceConfig keys, e.g. --set test_episodes=200
+
+
+def main(args) -> int:
+    """Run `safecav reproduce` and print Table II."""
+    overrides = dict(args.overrides)
+    if args.seeds is not None:
+        overrides["seeds"] = args.seeds
+    cfg = preset_config(args.preset, **overrides)
+    out = Path(args.out or f"results/{cfg.preset}")
+    from safecav.experiments.jobs import JobFailed
+
+    try:
+        report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray)
+    except JobFailed as err:
+        print(f"safecav: error: {err} (see {out / 'jobs.log'}; a second call continues)")
+        return 1
+    print()
+    print((out / "table2.md").read_text(encoding="utf-8"))
+    budget = report.get("paper_budget_estimate")
+    if budget:
+        print(
+            f"the paper preset would take about {budget['total_hours']:.1f} h at the rates "
+            "measured here, one job at a time"
+        )
+    print(f"tables, figures and results.json in {out}")
+    return 0

@@ -290,7 +290,7 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
         "wall_seconds_this_call": wall_seconds,
         "job_seconds": {j.id: results[j.id]["seconds"] for j in graph},
         "measured_rates": rates,
-        "paper_budget_estimate": paper_budget(rates) if cfg.preset == "quick" else None,
+        "paper_budget_estimate": paper_budget(rates),
         "jobs": {j.id: {"kind": j.kind, "folder": j.folder, "spec": j.spec} for j in graph},
     }
     atomic_write_bytes(root / "results.json", json.dumps(report, indent=1).encode())

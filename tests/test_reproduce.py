@@ -1,0 +1,185 @@
+"""The reproduction harness: jobs reused, a half-finished run resumed, only a deleted result
+rerun, the Ray executor giving the local executor's tables, and bad input refused by name."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from safecav.algo.cmaa2c import TEST_SEED_BASE, TrainConfig
+from safecav.config import ConfigError
+from safecav.experiments.jobs import LOG_FILE, RESULT_FILE
+from safecav.experiments.reproduce import (
+    TEST_ROWS,
+    build_jobs,
+    claim_folder,
+    preset_config,
+    reproduce,
+)
+from safecav.experiments.stats import wilson_interval
+from safecav.experiments.train import METRICS_FILE, train
+
+# Two cycles of 128 transitions per run, 8 test episodes of at most 2 s per cell.
+TINY = {
+    "train_steps": 256,
+    "train_num_envs": 8,
+    "test_episodes": 8,
+    "test_num_envs": 8,
+    "snapshot_episodes": 4,
+    "env": {"horizon": 2.0},
+    "methods": ("gt-ca2c", "gt-ca2c-noss"),
+    "baselines": ("keep-lane",),
+}
+RESUMED = "train-highway-gt-ca2c-s0"
+
+
+def _tiny():
+    return preset_config("quick", **TINY)
+
+
+def _started(root: Path) -> list[list[str]]:
+    """Job ids started by each harness call, from jobs.log."""
+    calls: list[list[str]] = []
+    for line in (root / LOG_FILE).read_text().splitlines():
+        _, event, job = line.split()[:3]
+        if event == "call":
+            calls.append([])
+        elif event == "start":
+            calls[-1].append(job)
+    return calls
+
+
+def _metric_rows(run: Path) -> list[dict[str, str]]:
+    with (run / METRICS_FILE).open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    """The tiny harness through 2 local processes, one training run interrupted beforehand
+    after 1 of its 2 cycles (as if killed after a checkpoint)."""
+    cfg = _tiny()
+    out = tmp_path_factory.mktemp("local") / "out"
+    claim_folder(cfg, out)
+    job = next(j for j in build_jobs(cfg) if j.id == RESUMED)
+    train(TrainConfig(**job.spec["config"]), out / job.folder, max_seconds=0.0, progress=False)
+    assert len(_metric_rows(out / job.folder)) == 1
+    report = reproduce(cfg, out, jobs=2, threads=1, echo=lambda *_: None)
+    return cfg, out, report
+
+
+def test_harness_tables_figures_and_protocol(local_run):
+    cfg, out, report = local_run
+    graph = build_jobs(cfg)
+    for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "results.json"):
+        assert (out / name).stat().st_size > 0
+    for fig in report["figures"].values():
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    snaps = report["snapshots"]["snapshot-intersection"]
+    assert snaps["initial"] and snaps["success"]
+    # Every row has a cell per policy, and no shield-less method in a paper-preset row.
+    cells = {(c["row"], c["policy"]) for c in report["table2"]}
+    for row in TEST_ROWS:
+        assert (row.name, "gt-ca2c") in cells and (row.name, "keep-lane") in cells
+        assert ((row.name, "gt-ca2c-noss") in cells) == (row.shield_preset == "safecav")
+    # Each cell's interval is the Wilson interval of its episodes, read back from the jobs.
+    for c in report["table2"]:
+        episodes = [
+            e
+            for j in graph
+            if j.kind == "eval" and (j.spec["row"], j.spec["policy"]) == (c["row"], c["policy"])
+            for e in json.loads((out / j.folder / RESULT_FILE).read_text())["collided"]
+        ]
+        free = sum(not e for e in episodes)
+        assert c["episodes"] == len(episodes) == cfg.test_episodes
+        assert (c["collision_free_lo"], c["collision_free_hi"]) == wilson_interval(
+            free, len(episodes)
+        )
+    # Test episodes never come from training seeds; every run's exact config is in the JSON.
+    seeds = {j.spec["config"]["seed"] for j in graph if j.kind == "train"}
+    for j in graph:
+        if j.kind == "eval":
+            assert j.spec["seed"] >= TEST_SEED_BASE and j.spec["seed"] not in seeds
+    assert report["jobs"][RESUMED]["spec"]["config"]["total_steps"] == cfg.train_steps
+
+
+def test_half_finished_run_resumed_not_retrained(local_run):
+    cfg, out, _ = local_run
+    job = next(j for j in build_jobs(cfg) if j.id == RESUMED)
+    result = json.loads((out / job.folder / RESULT_FILE).read_text())
+    assert result["resumed_from_cycle"] == 1 and result["cycles_this_call"] == 1
+    assert [int(r["cycle"]) for r in _metric_rows(out / job.folder)] == [1, 2]
+
+
+def test_second_call_reruns_only_the_deleted_result(local_run):
+    cfg, out, report = local_run
+    graph = build_jobs(cfg)
+    victim = next(j for j in graph if j.id == "eval-highway-hard-gt-ca2c-s0")
+    trains = [out / j.folder / RESULT_FILE for j in graph if j.kind == "train"]
+    stamps = [p.stat().st_mtime_ns for p in trains]
+    (out / victim.folder / RESULT_FILE).unlink()
+    again = reproduce(cfg, out, jobs=2, threads=1, echo=lambda *_: None)
+    assert _started(out)[-1] == [victim.id]
+    assert [p.stat().st_mtime_ns for p in trains] == stamps  # nothing trained twice
+    assert again["table2"] == report["table2"]  # the rerun cell is the same
+    with pytest.raises(FileExistsError):  # a finished result is never overwritten
+        from safecav.experiments.jobs import run_job
+
+        run_job(victim, out, threads=1)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='ray not installed (".[ray]")')
+def test_ray_executor_gives_the_local_tables(local_run, tmp_path):
+    import ray
+
+    cfg, out, report = local_run
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = reproduce(cfg, tmp_path / "ray", ray="auto", threads=1, echo=lambda *_: None)
+    finally:
+        ray.shutdown()
+    assert remote["table2"] == report["table2"]
+    # The local run's resumed training equals Ray's uninterrupted one (resume is exact).
+    assert remote["table1"] == report["table1"]
+    for name in ("table1.csv", "table2.csv"):
+        assert (tmp_path / "ray" / name).read_text() == (out / name).read_text()
+    job = next(j for j in build_jobs(cfg) if j.id == RESUMED)
+    assert (tmp_path / "ray" / job.folder / "checkpoint.pt").exists()
+
+
+def test_bad_input_names_the_field(local_run, tmp_path, capsys):
+    from safecav.experiments.cli import main
+
+    cfg, out, _ = local_run
+    with pytest.raises(ConfigError, match="preset"):
+        preset_config("fast")
+    with pytest.raises(ConfigError, match="jobs"):
+        reproduce(cfg, tmp_path / "a", jobs=0)
+    with pytest.raises(ConfigError, match="test_episodes"):
+        reproduce(preset_config("quick", **{**TINY, "test_episodes": 9}), out, jobs=1)
+    with pytest.raises(ConfigError, match="test_episod"):
+        preset_config("quick", test_episods=5)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not empty"):
+        reproduce(cfg, tmp_path / "b", jobs=1)
+    assert (tmp_path / "b" / "notes.txt").read_text() == "mine"
+    assert main(["reproduce", "--jobs", "0", "--out", str(tmp_path / "c")]) == 2
+    assert "jobs" in capsys.readouterr().err
+    assert main(["reproduce", "--preset", "fast", "--out", str(tmp_path / "c")]) == 2
+    assert "preset" in capsys.readouterr().err
+
+
+def test_paper_preset_follows_the_protocol():
+    cfg = preset_config("paper")
+    graph = build_jobs(cfg)
+    assert len({j.id for j in graph}) == len(graph) and len({j.folder for j in graph}) == len(graph)
+    trains = [j for j in graph if j.kind == "train"]
+    assert len(trains) == 3 * 2 * cfg.seeds and cfg.seeds == 3
+    evals = [j for j in graph if j.kind == "eval"]
+    assert all(j.spec["episodes"] >= 500 for j in evals)
+    assert build_jobs(cfg) == graph  # deterministic ids, folders and specs
