@@ -84,6 +84,7 @@ def normal_bars(table2: list[dict[str, Any]], path: Path) -> str:
     fig = _figure(7.0, 3.8)
     ax = fig.add_subplot()
     width = 0.8 / max(1, len(policies))
+    labelled: set[str] = set()
     for i, policy in enumerate(policies):
         for x, row in enumerate(rows):
             cell = next((c for c in table2 if c["row"] == row and c["policy"] == policy), None)
@@ -91,20 +92,23 @@ def normal_bars(table2: list[dict[str, Any]], path: Path) -> str:
                 continue
             rate = cell["collision_free_rate"]
             err = [[rate - cell["collision_free_lo"]], [cell["collision_free_hi"] - rate]]
+            where = x + (i - (len(policies) - 1) / 2) * width
             ax.bar(
-                x + (i - (len(policies) - 1) / 2) * width,
+                where,
                 rate,
                 width,
                 yerr=err,
                 capsize=3,
                 color=METHOD_COLORS.get(policy, "#333333"),
-                label=policy if x == 0 or policy not in ax.get_legend_handles_labels()[1] else None,
+                label=None if policy in labelled else policy,
             )
+            labelled.add(policy)
+            ax.text(where, 0.02, f"{rate:.2f}", ha="center", va="bottom", fontsize=7, color="white")
     ax.set_xticks(range(len(rows)), rows)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("collision-free rate (95% Wilson interval)")
-    ax.set_title("Scenarios without a hazard vehicle: collision-free test episodes")
-    ax.legend(loc="lower right", fontsize=8, ncol=2)
+    ax.set_title("Scenarios without a hazard vehicle: collision-free test episodes", fontsize=10)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), fontsize=8, ncol=len(policies))
     ax.grid(axis="y", alpha=0.3)
     return _save(fig, path)
 
