@@ -159,6 +159,8 @@ def test_bad_input_names_the_field(local_run, tmp_path, capsys):
         preset_config("fast")
     with pytest.raises(ConfigError, match="jobs"):
         reproduce(cfg, tmp_path / "a", jobs=0)
+    with pytest.raises(ConfigError, match="jobs"):
+        reproduce(cfg, tmp_path / "a", jobs=2, ray="auto")
     with pytest.raises(ConfigError, match="test_episodes"):
         reproduce(preset_config("quick", **{**TINY, "test_episodes": 9}), out, jobs=1)
     with pytest.raises(ConfigError, match="test_episod"):

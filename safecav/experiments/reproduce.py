@@ -292,6 +292,8 @@ def reproduce(
         raise ConfigError(f"threads: a positive number of torch threads, got {threads!r}")
     if ray is not None and (not isinstance(ray, str) or not ray):
         raise ConfigError(f"ray: an address, 'auto' or 'local', got {ray!r}")
+    if ray is not None and jobs is not None:
+        raise ConfigError("jobs: --jobs sets local processes; with --ray, Ray schedules the tasks")
     out = Path(out)
     claim_folder(cfg, out)
     graph = build_jobs(cfg)
