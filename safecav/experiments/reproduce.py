@@ -280,8 +280,10 @@ def reproduce(
     """Run (or continue) the harness into `out`; returns the contents of results.json.
 
     `jobs`: local worker processes (default one per two cores); `ray`: a Ray address, "auto"
-    or "local" instead; `threads`: torch threads per job (default: cores / jobs locally, 2 on
-    Ray, where each task asks for that many CPUs).
+    or "local" instead; `threads`: torch threads per job, and the CPUs each Ray task asks for
+    (default 1: on a loaded machine two threads per job ran training about ten times slower
+    than one, docs/benchmarks.md "CMAA2C constraint, optimizer and baselines", while on a
+    quiet one they gained only 25%).
     """
     from safecav.experiments.tables import write_report
 
@@ -299,11 +301,11 @@ def reproduce(
     graph = build_jobs(cfg)
     started = time.perf_counter()
     if ray is not None:
-        executor = RayExecutor(out, ray, threads or 2)
+        executor = RayExecutor(out, ray, threads or 1)
         where = f"Ray ({ray}, {executor.slots} tasks at a time)"
     else:
         jobs = jobs or default_jobs()
-        per_job = threads or max(1, (os.cpu_count() or 1) // jobs)
+        per_job = threads or 1
         executor = LocalExecutor(out, jobs, per_job)
         where = f"{jobs} local process(es), {per_job} torch thread(s) each"
     echo(f"safecav reproduce --preset {cfg.preset}: {len(graph)} jobs on {where}; output {out}")
