@@ -91,7 +91,11 @@ def normal_bars(table2: list[dict[str, Any]], path: Path) -> str:
             if cell is None:
                 continue
             rate = cell["collision_free_rate"]
-            err = [[rate - cell["collision_free_lo"]], [cell["collision_free_hi"] - rate]]
+            # Clamped at 0: the Wilson bound of a rate of 1 can round to just below 1.
+            err = [
+                [max(0.0, rate - cell["collision_free_lo"])],
+                [max(0.0, cell["collision_free_hi"] - rate)],
+            ]
             where = x + (i - (len(policies) - 1) / 2) * width
             ax.bar(
                 where,
@@ -130,6 +134,7 @@ def learning_curves(cfg, graph, root: Path, path: Path) -> str:
     )
     fig = _figure(11.0, 7.0)
     axes = fig.subplots(2, len(TRAIN_SCENARIOS), squeeze=False)
+    fig.subplots_adjust(hspace=0.3)
     for col, scenario in enumerate(TRAIN_SCENARIOS):
         for row, (key, label) in enumerate(keys):
             ax = axes[row][col]
@@ -148,11 +153,12 @@ def learning_curves(cfg, graph, root: Path, path: Path) -> str:
                 steps = curves[0][0][:n]
                 ys = np.stack([_smooth(c[1][:n]) for c in curves])
                 color = METHOD_COLORS.get(method)
-                ax.plot(steps, ys.mean(0), color=color, label=f"{method} ({len(runs)} seeds)")
+                ax.plot(steps, ys.mean(0), color=color, label=f"{method} (seeds: {len(runs)})")
                 if len(runs) > 1:
                     ax.fill_between(steps, ys.min(0), ys.max(0), color=color, alpha=0.2)
             ax.set_title(f"{scenario}: {label}", fontsize=10)
-            ax.set_xlabel("environment transitions")
+            if row == len(keys) - 1:
+                ax.set_xlabel("environment transitions")
             ax.grid(alpha=0.3)
             if key == "charts/collision_free_rate":
                 ax.set_ylim(-0.02, 1.02)
