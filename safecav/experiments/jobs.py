@@ -18,7 +18,6 @@ Executors run the same job function `run_job`:
 from __future__ import annotations
 
 import concurrent.futures as cf
-import dataclasses
 import json
 import multiprocessing
 import os
@@ -221,7 +220,7 @@ class LocalExecutor:
 
 
 def _folder_files(folder: Path, names: tuple[str, ...] | None = None) -> dict[str, bytes]:
-    """{path relative to folder's parent's parent...}: every file under `folder` (or `names`)."""
+    """{path relative to `folder`: bytes} of every file under `folder` (only `names` if given)."""
     if not folder.exists():
         return {}
     if names is not None:
@@ -353,7 +352,3 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
     finally:
         executor.close()
     return results
-
-
-def job_dict(job: Job) -> dict[str, Any]:
-    return dataclasses.asdict(job)
