@@ -50,15 +50,19 @@ class SumoRoad:
         raise ValueError(f"progress {s:.2f} m lies on no edge of the road")
 
 
+SUMO_MISSING = (
+    "backend 'sumo' needs the eclipse-sumo and libsumo packages: "
+    'pip install -c constraints.txt -e ".[sumo]"'
+)
+"""The error when SUMO is not installed."""
+
+
 def sumo_home() -> Path:
     """SUMO_HOME of the installed `eclipse-sumo` package (ConfigError without it)."""
     try:
         import sumo
     except ImportError:
-        raise ConfigError(
-            "backend 'sumo' needs the eclipse-sumo and libsumo packages: "
-            'pip install -c constraints.txt -e ".[sumo]"'
-        ) from None
+        raise ConfigError(SUMO_MISSING) from None
     return Path(sumo.SUMO_HOME)
 
 

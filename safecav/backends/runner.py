@@ -99,15 +99,7 @@ def evaluate_sumo(jobs: list[SumoJob], workers: int = 1) -> EvalResult:
         ctx = get_context("spawn")  # no fork of a process that holds torch threads or libsumo
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
             parts = list(pool.map(run_job, jobs))
-    metrics = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-    order = torch.argsort(metrics["lane"] * (1 << 32) + metrics["episode"])
-    metrics = {k: v[order] for k, v in metrics.items()}
-    return EvalResult(
-        collided=metrics["collided"],
-        returns=metrics["return"],
-        metrics=metrics,
-        shielded=jobs[0].shield != "off",
-    )
+    return EvalResult.from_rows(parts, shielded=jobs[0].shield != "off")
 
 
 def jobs_for(episodes: int, lanes: int, **common: Any) -> list[SumoJob]:

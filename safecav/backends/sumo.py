@@ -37,7 +37,13 @@ from typing import Any
 
 import torch
 
-from safecav.backends.network import SumoRoad, build_network, road_edges, sumo_home
+from safecav.backends.network import (
+    SUMO_MISSING,
+    SumoRoad,
+    build_network,
+    road_edges,
+    sumo_home,
+)
 from safecav.backends.signal import install_plan, sumo_signal
 from safecav.config import ConfigError, require
 from safecav.envs.batched import BatchedEnv
@@ -90,10 +96,7 @@ def _libsumo():
     try:
         import libsumo
     except ImportError:
-        raise ConfigError(
-            "backend 'sumo' needs the eclipse-sumo and libsumo packages: "
-            'pip install -c constraints.txt -e ".[sumo]"'
-        ) from None
+        raise ConfigError(SUMO_MISSING) from None
     return libsumo
 
 

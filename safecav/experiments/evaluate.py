@@ -25,6 +25,20 @@ class EvalResult:
     ]  # every per-episode metric, [E] each, ordered by (lane, episode)
     shielded: bool = False  # the env had a shield (safe-set exits are measured)
 
+    @staticmethod
+    def from_rows(rows: list[dict[str, torch.Tensor]], shielded: bool) -> EvalResult:
+        """The result of per-episode metric rows (dicts of [E_i] tensors), ordered by
+        (lane, episode)."""
+        metrics = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
+        order = torch.argsort(metrics["lane"] * (1 << 32) + metrics["episode"])
+        metrics = {k: v[order] for k, v in metrics.items()}
+        return EvalResult(
+            collided=metrics["collided"],
+            returns=metrics["return"],
+            metrics=metrics,
+            shielded=shielded,
+        )
+
     @property
     def episodes(self) -> int:
         return int(self.collided.numel())
@@ -91,12 +105,4 @@ def run_episodes(env, policy: Policy, episodes: int, progress: bool | None = Non
                 bar.set_postfix(collision_free=f"{float(free):.3f}")
     if bar is not None:
         bar.close()
-    metrics = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
-    order = torch.argsort(metrics["lane"] * (1 << 32) + metrics["episode"])
-    metrics = {k: v[order] for k, v in metrics.items()}
-    return EvalResult(
-        collided=metrics["collided"],
-        returns=metrics["return"],
-        metrics=metrics,
-        shielded=getattr(env, "shield", None) is not None,
-    )
+    return EvalResult.from_rows(rows, shielded=getattr(env, "shield", None) is not None)

@@ -63,15 +63,7 @@ def write_new(path: Path, data: bytes) -> None:
     the link fails if `path` exists, so a finished result is never overwritten.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.link(tmp, path)  # FileExistsError if a result is already there
-    finally:
-        os.unlink(tmp)
+    atomic_write_bytes(path, data, overwrite=False)
 
 
 def read_result(root: Path, job: Job) -> dict[str, Any] | None:

@@ -49,19 +49,23 @@ METRIC_KEYS = (
 """Columns of metrics.csv after `step` and `cycle`, in order."""
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temp file in the same folder and a rename."""
+def atomic_write_bytes(path: Path, data: bytes, overwrite: bool = True) -> None:
+    """Write `data` to `path` through a temp file in the same folder and a rename; with
+    `overwrite=False` a hard link instead, which fails (FileExistsError) if `path` exists, so
+    a finished file is never replaced."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            os.link(tmp, path)
+    finally:
+        if os.path.exists(tmp):  # after a link, or a failure
             os.unlink(tmp)
-        raise
 
 
 def save_checkpoint(trainer: Trainer, path: Path) -> None:
