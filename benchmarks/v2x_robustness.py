@@ -169,7 +169,7 @@ def overhead(batch: int, steps: int, repeats: int) -> dict:
     impaired one (loss 0.3, latency 0.3 s, noise), interleaved so that both see the same load."""
     import torch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # on a loaded 2-core machine one thread is the steadier
     impaired = dict(v2x_loss=0.3, v2x_latency=0.3, v2x_position_noise=1.0, v2x_speed_noise=0.5)
     envs = {
         "perfect": safecav.make("highway-hard", num_envs=batch, seed=SEED),
@@ -204,10 +204,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.overhead:
-        res = overhead(batch=512, steps=20, repeats=5)
+        res = overhead(batch=512, steps=10, repeats=7)
         body = (
             "Measured by `python benchmarks/v2x_robustness.py --overhead`: `highway-hard`, "
-            "B = 512, no shield, 2 threads, eager step, best of 5 x 20 steps, interleaved: "
+            "B = 512, no shield, 1 thread, eager step, best of 7 x 10 steps, interleaved: "
             f"perfect channel {res['perfect']:.1f} ms per step, impaired channel (loss 0.3, "
             f"latency 0.3 s, noise 1 m / 0.5 m/s) {res['impaired']:.1f} ms per step: the "
             f"channel adds {100 * res['added']:.0f}% (goal: under 15%)."

@@ -55,7 +55,8 @@ UNKNOWN_AGE = 1.0e4
 CHECK_TOLERANCE = 0.05
 """Slack of the consistency check for float rounding [m]."""
 
-# Fields of a shared vehicle state, as columns of one float tensor (small integers are exact).
+# Fields of a shared vehicle state, as columns of one float tensor (small integers are exact;
+# x, y and road .. last_action stay adjacent: observations read them as slices).
 FIELDS = ("x", "y", "s", "d", "heading", "speed", "accel", "road", "lane", "target_lane",
           "last_action", "length", "width")  # fmt: skip
 F = {name: i for i, name in enumerate(FIELDS)}
@@ -313,11 +314,15 @@ def receive(
     link = (dist <= params.comm_range) & sender_on.unsqueeze(1) & pkt_alive[:, :a].unsqueeze(2)
     link = link & ~torch.eye(a, s_count, dtype=torch.bool, device=dev)
     # 4. Loss, per link and receive step; the Gilbert-Elliott chain moves on first.
+    # Only the draws a cell needs (the simulator is dispatch-bound; a draw's value does not
+    # depend on how many others are made).
     keys = combine(combine(lane_hash, mix_key(state.episode)), mix_key(state.step))
-    m = max(a * s_count, 3 * s_count * n)
-    u = to_unit(hash_streams(keys, (_S_LOSS, _S_BURST, _S_NOISE), torch.arange(m, device=dev)))
-    u_loss = u[:, 0, : a * s_count].view(b, a, s_count)
-    u_burst = u[:, 1, : a * s_count].view(b, a, s_count)
+    links = torch.arange(a * s_count, device=dev)
+    if params.loss_model == "bursty":
+        u = to_unit(hash_streams(keys, (_S_LOSS, _S_BURST), links))
+        u_loss, u_burst = u[:, 0].view(b, a, s_count), u[:, 1].view(b, a, s_count)
+    else:
+        u_loss = to_unit(hash_streams(keys, (_S_LOSS,), links))[:, 0].view(b, a, s_count)
     loss = chan.loss.view(b, 1, 1)
     bad = chan.bad
     if params.loss_model == "iid":
@@ -338,9 +343,15 @@ def receive(
     elif params.fault == "silent-radar":
         delivered[:, :, a] &= ~on_fault.view(b, 1)
     # 5. Packet values: noisy s, d and speed per (sender, vehicle); a shifted faulty sender.
-    vals = pkt.unsqueeze(1).expand(b, s_count, n, len(FIELDS)).clone()  # [B, S, N, F]
-    if params.position_noise > 0 or params.speed_noise > 0:
-        z = _truncated_normal(u[:, 2, : 3 * s_count * n]).view(b, s_count, n, 3)
+    vals = pkt.unsqueeze(1).expand(b, s_count, n, len(FIELDS))  # [B, S, N, F]
+    noisy = params.position_noise > 0 or params.speed_noise > 0
+    altered = noisy or params.fault == "shifted-position"
+    if altered:
+        vals = vals.clone()
+    if noisy:
+        cells = torch.arange(3 * s_count * n, device=dev)
+        z = _truncated_normal(to_unit(hash_streams(keys, (_S_NOISE,), cells))[:, 0])
+        z = z.view(b, s_count, n, 3)
         vals[..., F["s"]] += params.position_noise * z[..., 0]
         vals[..., F["d"]] += params.position_noise * z[..., 1]
         vals[..., F["speed"]] = (vals[..., F["speed"]] + params.speed_noise * z[..., 2]).clamp(
@@ -351,9 +362,10 @@ def receive(
         acting = send_step.to(torch.float32) * params.dt >= params.fault_onset - 1e-6
         shift = params.fault_shift * acting.to(torch.float32)
         vals[:, k, k, F["s"]] += shift
-    road_v = vals[..., F["road"]].to(torch.long).clamp(0, road.num_roads - 1)
-    xy = road.cartesian(vals[..., F["s"]], vals[..., F["d"]], road_v)
-    vals[..., F["x"]], vals[..., F["y"]] = xy[..., 0], xy[..., 1]
+    if altered:
+        road_v = vals[..., F["road"]].to(torch.long).clamp(0, road.num_roads - 1)
+        xy = road.cartesian(vals[..., F["s"]], vals[..., F["d"]], road_v)
+        vals[..., F["x"]], vals[..., F["y"]] = xy[..., 0], xy[..., 1]
     # 6. Consistency with own sensing: a packet that reports a vehicle the receiver sees
     # where it cannot be flags its sender.
     age_b = age_pkt.view(b, 1, 1)
@@ -370,11 +382,12 @@ def receive(
     flagged = chan.flagged | (delivered & wrong.any(-1))
     delivered = delivered & ~flagged
     # 7. The best packet about each vehicle: its own, else a CAV's relay, else the radar's.
-    rank = torch.ones(s_count, n, dtype=torch.long, device=dev)  # radar row: infra
+    rank = torch.ones(s_count, n, dtype=torch.uint8, device=dev)  # radar row: infra
     rank[:a] = 2
     rank[:a, :a] = torch.where(torch.eye(a, dtype=torch.bool, device=dev), 3, 2)
-    score = (delivered.unsqueeze(-1) & pkt_contains.unsqueeze(1)) * rank  # [B, A, S, N]
+    score = (delivered.unsqueeze(-1) & pkt_contains.unsqueeze(1)).to(torch.uint8) * rank
     best, chosen = score.max(2)  # [B, A, N]
+    best = best.long()
     got = best > 0
     code = torch.tensor([SOURCE_NONE, SOURCE_INFRA, SOURCE_RELAY, SOURCE_V2V], device=dev)
     picked = vals.gather(1, chosen.unsqueeze(-1).expand(b, a, n, len(FIELDS)))

@@ -124,10 +124,11 @@ def _vehicle_view(state: WorldState, received: Received | None, comm: bool) -> d
         return {k: v.unsqueeze(1) for k, v in fields.items()}
     vals = received.values
     col = CHANNEL_FIELDS
-    as_long = vals[..., [col["road"], col["lane"], col["target_lane"], col["last_action"]]]
-    road_id, lane, target, last = as_long.to(torch.long).unbind(-1)
+    # Adjacent columns are read as slices (views), not gathered.
+    as_long = vals[..., col["road"] : col["last_action"] + 1].to(torch.long)
+    road_id, lane, target, last = as_long.unbind(-1)
     return {
-        "pos": vals[..., [col["x"], col["y"]]],
+        "pos": vals[..., col["x"] : col["y"] + 1],
         "heading": vals[..., col["heading"]],
         "speed": vals[..., col["speed"]],
         "accel": vals[..., col["accel"]],
