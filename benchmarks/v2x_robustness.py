@@ -89,15 +89,15 @@ def _fmt(row: dict) -> str:
     lo, hi = row["collision_free_ci"]
     rlo, rhi = row["return_ci"]
     return (
-        f"{row['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) | {row['mean_return']:.0f} "
-        f"({rlo:.0f}-{rhi:.0f}) | {row['safe_set_exits_per_1000_steps']:.1f}"
+        f"{row['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) / {row['mean_return']:.0f} "
+        f"({rlo:.0f}-{rhi:.0f}) / {row['safe_set_exits_per_1000_steps']:.1f}"
     )
 
 
 def section(rows: list[dict], command: str) -> str:
     lines = [
         f"Measured by `{command}` (mask mode, the safecav shield preset; test seeds from "
-        f"{SEED}). Each cell: collision-free rate (Wilson 95%) | mean return (95%) | "
+        f"{SEED}). Each cell: collision-free rate (Wilson 95%) / mean return (95%) / "
         "safe-set exits per 1000 agent-steps.",
         "",
     ]
