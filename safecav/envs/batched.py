@@ -555,20 +555,8 @@ class BatchedEnv:
             k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_fresh[k], v)
             for k, v in obs_new.items()
         }
-        return self._settle_tail(
-            st,
-            new,
-            post,
-            done,
-            know_new,
-            obs_new,
-            obs_post,
-            distances,
-            dist_now,
-            reward,
-            exits,
-            stats,
-        )
+        outcome = (distances, dist_now, reward, exits, stats)
+        return self._settle_tail(st, new, post, done, know_new, obs_new, obs_post, outcome)
 
     def _settle_lanes(self, st, new, idx, done, distances, dist_now, reward, exits, stats):
         """`_settle` for eager mode: only the finished lanes `idx` [E] are spawned, sensed and
@@ -577,20 +565,8 @@ class BatchedEnv:
         post = new.index_copy(idx, fresh)
         know_new, obs_new, obs_fresh = self._sense_both(new, fresh, idx)
         obs_post = {k: v.index_copy(0, idx, obs_fresh[k]) for k, v in obs_new.items()}
-        return self._settle_tail(
-            st,
-            new,
-            post,
-            done,
-            know_new,
-            obs_new,
-            obs_post,
-            distances,
-            dist_now,
-            reward,
-            exits,
-            stats,
-        )
+        outcome = (distances, dist_now, reward, exits, stats)
+        return self._settle_tail(st, new, post, done, know_new, obs_new, obs_post, outcome)
 
     def _sense_both(self, new: WorldState, fresh: WorldState, lanes: torch.Tensor | None = None):
         """Knowledge of `new` and observations of `new` and `fresh` (the next episodes of
@@ -620,21 +596,10 @@ class BatchedEnv:
         know_new = Knowledge(known=know.known[:b], source=know.source[:b], own=know.own[:b])
         return know_new, {k: v[:b] for k, v in obs.items()}, {k: v[b:] for k, v in obs.items()}
 
-    def _settle_tail(
-        self,
-        st,
-        new,
-        post,
-        done,
-        know_new,
-        obs_new,
-        obs_post,
-        distances,
-        dist_now,
-        reward,
-        exits,
-        stats,
-    ):
+    def _settle_tail(self, st, new, post, done, know_new, obs_new, obs_post, outcome):
+        """Cost, statistics and available actions after a step; `outcome` is the step's
+        (distances, dist_now, reward, exits, stats)."""
+        distances, dist_now, reward, exits, stats = outcome
         cost = self._cost(distances, new, know_new.known)
         final_stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
         carried = self._restart_stats(final_stats, done)

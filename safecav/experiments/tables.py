@@ -20,9 +20,7 @@ import torch
 from safecav.experiments.stats import mean_interval, wilson_interval
 from safecav.experiments.train import METRICS_FILE, atomic_write_bytes
 
-TABLE1_COLUMNS = (
-    "scenario",
-    "method",
+CELL_COLUMNS = (
     "seeds",
     "episodes",
     "collision_free_rate",
@@ -34,24 +32,9 @@ TABLE1_COLUMNS = (
     "seed_collision_free",
     "seed_return",
 )
-TABLE2_COLUMNS = (
-    "row",
-    "scenario",
-    "comm",
-    "shield_preset",
-    "policy",
-    "shield",
-    "seeds",
-    "episodes",
-    "collision_free_rate",
-    "collision_free_lo",
-    "collision_free_hi",
-    "mean_return",
-    "return_lo",
-    "return_hi",
-    "seed_collision_free",
-    "seed_return",
-)
+"""Columns of every cell (see `_cell`), after the columns that name it."""
+TABLE1_COLUMNS = ("scenario", "method", *CELL_COLUMNS)
+TABLE2_COLUMNS = ("row", "scenario", "comm", "shield_preset", "policy", "shield", *CELL_COLUMNS)
 
 
 def _cell(free: int, n: int, returns: list[float], per_seed: list[tuple[float, float]]):
