@@ -41,7 +41,6 @@ from safecav.safety.context import (
     GROUP_DELTAS,
     Geometry,
     Setting,
-    Trusted,
     as_index,
     ego,
     flag,
@@ -155,7 +154,7 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     fresh = (delta != 0).to(ds_r.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
     if st.cav_protocol == "responsibility":
         # Strictly behind: at ds = 0 both would see the other in the rear block.
-        keeps = follower_keeps(obs, st, tr) & (ds_f < 0)
+        keeps = follower_keeps(obs, st) & (ds_f < 0)
         pen_r = pen_r + BIG * (keeps.unsqueeze(0) & (mine > 0.5))
     half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
     known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & (st.cav_protocol == "last-shared")
@@ -295,7 +294,7 @@ def range_phantom_rows(
     )
 
 
-def follower_keeps(obs, st: Setting, tr: Trusted | None = None) -> torch.Tensor:
+def follower_keeps(obs, st: Setting) -> torch.Tensor:
     """Connected vehicles whose own shield checks the ego as a front vehicle on their road in
     every action, [B, A, N] bool: linked, and the lanes the ego occupies as they see it (its
     lane, its shared target lane, its lateral sweep) meet the lanes they occupy themselves (the
@@ -310,8 +309,7 @@ def follower_keeps(obs, st: Setting, tr: Trusted | None = None) -> torch.Tensor:
     d = veh(obs, "d")
     length, width = veh(obs, "length"), veh(obs, "width")
     # (narrowed by what a noisy report of the other's offset may be off by)
-    tr = trusted(obs, st) if tr is None else tr
-    margin = st.drift_offset - tr.lateral
+    margin = st.drift_offset - trusted(obs, st).lateral
     own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, margin, w)
     # The ego as the other sees it: lane to target lane and the narrow lateral sweep.
     lane_e, tgt_e, d_e = ego(obs, "lane"), ego(obs, "target_lane"), ego(obs, "d")
