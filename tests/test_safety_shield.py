@@ -196,9 +196,13 @@ def _junction_scene(ego_dist: float, speed: float, comm: bool, cross=None):
     return env
 
 
-def _junction_safe(env, **cfg):
+def _junction_result(env, **cfg):
     obs = env._observe(env.state)
-    return Shield(ShieldConfig(**cfg), env).solve(obs, env.available_actions()).safe[0, 0]
+    return Shield(ShieldConfig(**cfg), env).solve(obs, env.available_actions())
+
+
+def _junction_safe(env, **cfg):
+    return _junction_result(env, **cfg).safe[0, 0]
 
 
 def test_phantoms_slow_a_blind_approach_and_the_radar_lifts_them():
@@ -213,26 +217,39 @@ def test_phantoms_slow_a_blind_approach_and_the_radar_lifts_them():
 
 
 def test_crossing_vehicle_is_a_virtual_front_or_rear_vehicle():
-    # The crossing car is much nearer the conflict point: a virtual front vehicle. The ego may
-    # hold its speed or brake, not speed up towards it (it might stop in the junction).
+    # The crossing car is much nearer the conflict point. 37 m out the ego may even speed up:
+    # it can still stop before the other's path. With the paper's roles alone (follow it as a
+    # virtual front vehicle, which may brake to a stop in the junction, or stay ahead of it)
+    # it may hold its speed or brake, not speed up towards it.
     env = _junction_scene(37.0, 10.0, comm=True, cross=(15.0, 12.0))
     safe = _junction_safe(env)
-    assert bool(safe[KEEP_LANE_SPEED]) and bool(safe[BRAKE]) and not bool(safe[-1])
-    assert not bool(_junction_safe(env, phantoms=False)[-1])  # the real car, not a phantom
+    assert bool(safe[KEEP_LANE_SPEED]) and bool(safe[BRAKE]) and bool(safe[-1])
+    paper_roles = _junction_safe(env, crossing_rear="brake")
+    assert bool(paper_roles[KEEP_LANE_SPEED]) and not bool(paper_roles[-1])
+    # The real car, not a phantom:
+    assert not bool(_junction_safe(env, phantoms=False, crossing_rear="brake")[-1])
     # The ego is nearly through while the crossing car is still far: it goes first.
     env = _junction_scene(-2.0, 10.0, comm=True, cross=(45.0, 12.0))
     assert bool(_junction_safe(env)[KEEP_LANE_SPEED])
-    # Side by side, 20 m out each: no action is safe any more (an emergency stop follows).
+    # Side by side, 20 m out each: no action is safe any more (an emergency stop follows) ...
     env = _junction_scene(20.0, 10.0, comm=True, cross=(20.0, 12.0))
     assert not bool(_junction_safe(env).any())
-    # A car standing at its red light is trusted to stay, unless told otherwise (phantoms off:
-    # at 10 m/s, 20 m out, the hidden cars beyond the radar would already ask for braking).
+    # ... and full braking still stops the ego before the other's path, which the paper's
+    # roles do not see (they ask to follow the other or to stay ahead of it as if it braked).
+    assert bool(_junction_result(env).emergency_feasible[0, 0])
+    assert not bool(_junction_result(env, crossing_rear="brake").emergency_feasible[0, 0])
+    # A car standing at its red light: not trusted to stay, the ego goes first only if it
+    # clears before the car, starting now at full throttle, could reach its path. At 10 m/s,
+    # 20 m out it does; at 3 m/s, 8 m out it must stop, unless it trusts the car (phantoms
+    # off: the hidden cars beyond the radar would ask for braking too).
     road, vp = env.road, env.config.vehicle
     front_at = float(road.stop_line_s[1]) - 0.2  # its front 0.2 m before its stop line
     stop_dist = _conflict_s(road)[1] - (front_at - 0.5 * vp.length)
     env = _junction_scene(20.0, 10.0, comm=True, cross=(stop_dist, 0.0))
     assert bool(_junction_safe(env, phantoms=False)[KEEP_LANE_SPEED])
-    assert not bool(_junction_safe(env, phantoms=False, trust_red_stop=False)[KEEP_LANE_SPEED])
+    env = _junction_scene(8.0, 3.0, comm=True, cross=(stop_dist, 0.0))
+    assert not bool(_junction_safe(env, phantoms=False)[KEEP_LANE_SPEED])
+    assert bool(_junction_safe(env, phantoms=False, trust_red_stop=True)[KEEP_LANE_SPEED])
 
 
 @pytest.mark.parametrize("name", ["highway-normal", "intersection-normal"])

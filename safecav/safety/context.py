@@ -131,6 +131,8 @@ class Setting:
     range_phantoms: bool
     trust_red_stop: bool
     cav_protocol: str
+    crossing_rear: str  # ShieldConfig.crossing_rear
+    clear_accel: torch.Tensor | None  # [R] the ego's backup acceleration of "clear" rows [m/s^2]
     fresh_rows: bool
     lookahead_time: float  # the path tracker's look-ahead time [s]
     lookahead_min: float  # and its shortest look-ahead distance [m]

@@ -2,12 +2,14 @@
 
 - `least_violating`: Algorithm 2's emergency stop brakes fully whatever follows. Here the agent
   keeps its lane with the acceleration between full brake and none (it slows down or holds its
-  speed, never speeds up into what it cannot keep) that violates the keep-lane barrier rows
-  least, lexicographically: no front row (real or assumed vehicle) may be violated more than at
-  full brake (a car in front cannot be undone), then the rear rows least (a car behind can
-  still brake), then the firmest braking. Front violations only grow with u and rear ones only
-  shrink, so the answer is closed-form: the largest u no front row objects to, lowered to the
-  smallest u the rear rows are content with. Full braking wins whenever a front row is broken.
+  speed, never speeds up into what it cannot keep; the shield widens that to full throttle for
+  an ego going first at a crossing, `ShieldConfig.fallback`) that violates the keep-lane
+  barrier rows least, lexicographically: no front row (real or assumed vehicle) may be
+  violated more than at full brake (a car in front cannot be undone), then the rear rows least
+  (a car behind can still brake), then the firmest braking. Front violations only grow with u
+  and rear ones only shrink, so the answer is closed-form: the largest u no front row objects
+  to, lowered to the smallest u the rear rows are content with. Full braking wins whenever a
+  front row is broken.
 - `safe_set_exits`: whether the state after a step breaks a barrier row the agent had to keep,
   from the ego's actual motion (travel along its route and speed from the simulator) and the
   other vehicles at the worst case the rows assumed; with executed = verified this happens only

@@ -3,17 +3,30 @@
 - crossing, N rows per block: every known vehicle on a road perpendicular to the ego's,
   mapped onto the ego's path as a virtual vehicle at the conflict point of the two paths. Its
   role is the one whose barrier is larger now: enforcing the discrete CBF condition on the
-  larger of h_f and h_b keeps max(h_f, h_b) >= 0 invariant, i.e. the ego either yields or goes
+  larger of the two keeps their maximum >= 0 invariant, i.e. the ego either yields or goes
   first, whichever it is currently consistent with; a fixed order (by distance) would leave
   dead zones where neither barrier holds. A vehicle's row applies in the block of its role.
+  Yielding (front role) is the paper's h_f against the virtual vehicle. Going first (rear
+  role) is, by default (`crossing_rear="clear"`), a clearing condition: the ego, keeping at
+  least its backup acceleration, leaves the other's path before the other, at full throttle
+  and never braking, could reach it (`clearing_rows`). The paper's h_b = gap - D_l assumes
+  the other brakes behind the ego, which a car running its red light never does: with it, a
+  CAV let through first and then slowed in the conflict zone was hit (about one shielded
+  random episode in a hundred at `intersection`).
 - phantoms, M rows per block: for every crossing approach lane, a vehicle at the nearest point
   of the lane the ego cannot see (sensor range, buildings; with communication also the roadside
   radar; other vehicles hide what lies behind them), moving at the fastest speed a vehicle can
   have there (`phantom_speed`). Against a hidden vehicle the ego must either be able to stop
-  before the crossing (front role: a standing obstacle at the conflict point) or be so far
-  ahead of the phantom that it could brake behind the ego (rear role). A phantom is placed
-  afresh at the edge of what is seen every step, so its rear row asks only h(x_{t+1}) >= 0
-  (gamma dt = 1).
+  before the crossing (front role: a standing obstacle at the conflict point) or go first as
+  against a known one (rear role). A phantom is placed afresh at the edge of what is seen
+  every step, so its rows ask only h(x_{t+1}) >= 0 (gamma dt = 1).
+
+Clearing rows (`clearing_rows`) fit the rear block's linear rows: the ego's one-step progress
+v dt + kappa u dt^2 grows with u as its next speed does, so "the ego clears in time from its
+next state" is equivalent to a least progress this step, which a rear row's gap barrier
+expresses exactly (gap = h + D, the other standing, travel = that progress + h). Its paper
+barrier then holds whenever its gap barrier does, so exits, fallback and export treat these
+rows like any other.
 """
 
 from __future__ import annotations
@@ -26,6 +39,7 @@ from safecav.safety.context import (
     as_index,
     cross2,
     ego,
+    full_throttle,
     linked,
     predict,
     trusted,
@@ -43,11 +57,14 @@ def _ego_lateral_margin(obs, st: Setting) -> torch.Tensor:
     return (target * st.road.lane_width - ego(obs, "d")).abs().unsqueeze(-1)
 
 
-def _split_roles(front: Rows, rear: Rows, v: torch.Tensor, p: BarrierParams) -> tuple[Rows, Rows]:
-    """Keep each row in the block of the candidate role with the larger barrier now."""
-    take_front = barrier(front, v, front.v_other, front.gap, p) >= barrier(
-        rear, v, rear.v_other, rear.gap, p
-    )
+def _split_roles(
+    front: Rows, rear: Rows, v: torch.Tensor, p: BarrierParams, h_rear: torch.Tensor | None = None
+) -> tuple[Rows, Rows]:
+    """Keep each row in the block of the candidate role with the larger barrier now (the rear
+    role's barrier `h_rear` [m], or its paper barrier)."""
+    if h_rear is None:
+        h_rear = barrier(rear, v, rear.v_other, rear.gap, p)
+    take_front = barrier(front, v, front.v_other, front.gap, p) >= h_rear
     take = take_front.to(front.gap.dtype)
     front.pen = front.pen + BIG * (1.0 - take)
     rear.pen = rear.pen + BIG * take
@@ -59,6 +76,74 @@ def _conflict(rel: torch.Tensor, dir_e: torch.Tensor, dir_o: torch.Tensor, cross
     den = cross2(dir_e, dir_o)
     den = torch.where(crossing, den, torch.ones_like(den))
     return cross2(rel, dir_o) / den, cross2(rel, dir_e) / den
+
+
+def _arrival(dist: torch.Tensor, v: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Earliest time [s] to cover `dist` [m] (none: 0) from speed `v` [m/s] at a constant
+    acceleration `a` [m/s^2] >= 0 (never later than a car whose acceleration stays below)."""
+    d = dist.clamp(min=0.0)
+    return 2.0 * d / (v + torch.sqrt(v * v + (2.0 * a) * d) + 1e-9)
+
+
+def clearing_rows(
+    remaining: torch.Tensor,
+    reach_now: torch.Tensor,
+    reach_next: torch.Tensor,
+    v_other: torch.Tensor,
+    v_other_next: torch.Tensor,
+    pen: torch.Tensor,
+    obs,
+    st: Setting,
+    phantom: float = 0.0,
+) -> tuple[Rows, torch.Tensor]:
+    """Rear rows of "the ego goes first": the ego, from its state after this step and keeping
+    at least its backup acceleration a_e (`Setting.clear_accel`), leaves the other's path
+    before the other, from its worst state after the step at full throttle and never
+    braking (with no speed limit), could reach it. Returns the rows and their barrier now,
+    h [m]: how much further than `remaining` the ego gets under the backup before the other's
+    earliest arrival.
+
+    `remaining` [m]: ego path left until its rear has left the other's path; `reach_now`,
+    `reach_next` [m]: how far the other's front is from the ego's path now and after its worst
+    step; `v_other`, `v_other_next` [m/s]: its speed then. Broadcast to [G, B, A, J].
+
+    The ego travels v dt + kappa u dt^2 in a step of the simulator (Euler sub-steps), so over
+    a time t at a constant a_e it covers v t + a_e (t^2 / 2 - (1/2 - kappa) dt t). Holding
+    the backup keeps the row: the other's earliest arrival comes at most one step nearer per
+    step, and the ego's lead under a_e only grows with a stronger control.
+    """
+    p, vp = st.params, st.vehicle
+    assert st.clear_accel is not None
+    v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)  # [1, B, A, 1]
+    a_e = st.clear_accel[as_index(ego(obs, "road"))].unsqueeze(-1).unsqueeze(0)
+    euler = (0.5 - p.kappa) * p.dt
+
+    def lead(t: torch.Tensor) -> torch.Tensor:  # what the backup adds to v t by time t [m]
+        return a_e * (0.5 * t * t - euler * t).clamp(min=0.0)
+
+    # Full throttle only weakens as a car speeds up, so its value at a speed bounds the
+    # acceleration from then on.
+    t_now = _arrival(reach_now, v_other, full_throttle(vp, v_other).clamp(min=0.0))
+    t_next = _arrival(reach_next, v_other_next, full_throttle(vp, v_other_next).clamp(min=0.0))
+    h = v * t_now + lead(t_now) - remaining
+    # Least progress this step: with u from progress = v dt + kappa u dt^2, the next speed is
+    # v + (progress - v dt) / (kappa dt); solving progress + v_next t_next + lead(t_next) =
+    # remaining for the progress gives:
+    k = p.kappa
+    need = (k * (remaining - lead(t_next) - v * t_next) + v * t_next) / (k + t_next / p.dt)
+    zero = torch.zeros_like(h)
+    rows = Rows(
+        pen=pen,
+        front=torch.zeros_like(pen, dtype=torch.bool),
+        gap=h + p.buffer,
+        half=zero,
+        v_other=zero,
+        v_next=zero,
+        travel=need + h,
+        gdt=1.0,
+        phantom=phantom,
+    )
+    return rows, h
 
 
 def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
@@ -126,15 +211,64 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         **common,
     )
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
+    respond = st.cav_protocol == "responsibility" and st.channel is None
+    if st.crossing_rear == "brake":
+        front, rear = _split_roles(front, rear, v, p)
+        if respond:
+            rear.pen = rear.pen + BIG * (exp(linked(obs, st)) & _keeping(st))
+        return front, rear
+    # Yielding to a vehicle that may never brake: follow it through the conflict (the paper's
+    # row) or stop before its path, whichever holds better now. Going first: the ego's rear
+    # leaves the other's lane strip (its half width and sideways motion) before the other's
+    # front, at its foremost and fastest, reaches the ego's (with the buffer D).
+    stand = Rows(
+        pen=pen,
+        front=ones,
+        gap=exp(dist_e),
+        half=exp(0.5 * wid_o + m_o) + 0.5 * vp.length,
+        v_other=torch.zeros_like(pen),
+        v_next=torch.zeros_like(pen),
+        travel=torch.zeros_like(pen),
+        gdt=st.gamma_dt,
+    )
+    follow_better = barrier(front, v, front.v_other, front.gap, p) >= barrier(
+        stand, v, stand.v_other, stand.gap, p
+    )
+    yield_row = _choose(follow_better, front, stand)
+    remaining = exp(dist_e + 0.5 * wid_o + m_o) + 0.5 * vp.length
+    reach = exp(dist_or - 0.5 * len_o) - (0.5 * vp.width + p.buffer) - m_e
+    clear, h_clear = clearing_rows(
+        remaining, reach, reach - exp(tr_r), exp(tr.v_rear), exp(vn_r), pen, obs, st
+    )
+    yield_row, clear = _split_roles(yield_row, clear, v, p, h_clear)
+    if not respond:
+        return yield_row, clear
+    # Both sides of a V2V link pick their roles by the same barriers of the same shared states
+    # (the paper's pair, whose h_f of one is the other's h_b), so a linked vehicle that yields
+    # to the ego checks it as its front vehicle, and will brake: the ego keeps the paper's
+    # roles with it and drops its rear row while keeping its lane (a lane change moves the
+    # conflict point further than the other's rows allow for).
     front, rear = _split_roles(front, rear, v, p)
-    if st.cav_protocol == "responsibility" and st.channel is None:
-        # Both sides pick their roles by the same barriers of the same shared states, so a
-        # linked vehicle that yields to the ego checks it as its front vehicle; the ego drops
-        # its row while keeping its lane (a lane change moves the conflict point further than
-        # the other's rows allow for).
-        keep = (st.geometry.delta == 0).unsqueeze(-1)  # [G, 1, 1, 1]
-        rear.pen = rear.pen + BIG * (exp(linked(obs, st)) & keep)
-    return front, rear
+    rear.pen = rear.pen + BIG * _keeping(st)
+    link = exp(linked(obs, st))
+    return _choose(link, front, yield_row), _choose(link, rear, clear)
+
+
+def _keeping(st: Setting) -> torch.Tensor:
+    """The keep-lane group, [G, 1, 1, 1] bool."""
+    return (st.geometry.delta == 0).unsqueeze(-1)
+
+
+def _choose(mask: torch.Tensor, a: Rows, b: Rows) -> Rows:
+    """Row by row `a` where `mask`, else `b` (fields broadcast)."""
+    out = {}
+    for k, x in a.__dict__.items():
+        y = getattr(b, k)
+        if not isinstance(x, torch.Tensor) and not isinstance(y, torch.Tensor) and x == y:
+            out[k] = x
+        else:
+            out[k] = torch.where(mask, torch.as_tensor(x), torch.as_tensor(y))
+    return Rows(**out)
 
 
 def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
@@ -252,4 +386,10 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         phantom=zero + 1.0,
     )
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
-    return _split_roles(stand, ahead, v, p)
+    if st.crossing_rear != "clear":
+        return _split_roles(stand, ahead, v, p)
+    # A hidden vehicle is as long and wide as the ego's model of a vehicle.
+    remaining = exp(dist_e) + 0.5 * (vp.length + vp.width)
+    reach = exp(dist_o) - (0.5 * (vp.length + vp.width) + p.buffer) - m_e
+    ahead, h_rear = clearing_rows(remaining, reach, reach - travel, v_ph, v_next, pen, obs, st, 1.0)
+    return _split_roles(stand, ahead, v, p, h_rear)

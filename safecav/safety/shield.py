@@ -23,7 +23,7 @@ from safecav.safety.barriers import (
     block_slopes,
     row_terms,
 )
-from safecav.safety.context import fastest_speed, full_brake
+from safecav.safety.context import fastest_speed, full_brake, full_throttle
 from safecav.safety.fallback import least_violating, safe_set_exits
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
@@ -34,6 +34,9 @@ FALLBACKS = ("full-brake", "least-violating")
 
 CAV_PROTOCOLS = ("responsibility", "worst-case", "last-shared")
 """Values of ShieldConfig.cav_protocol."""
+
+CROSSING_REARS = ("clear", "brake")
+"""Values of ShieldConfig.crossing_rear."""
 
 
 @dataclass(frozen=True)
@@ -61,12 +64,13 @@ class ShieldConfig:
     throttle from the farthest spawn point; `context.fastest_speed`)."""
     phantom_spacing: float = 2.0
     """Spacing of the points where hidden vehicles are looked for along each lane [m]."""
-    trust_red_stop: bool = True
+    trust_red_stop: bool = False
     """Trust an unconnected crossing vehicle standing before its stop line at red to stay there.
-    Not a worst case: kept because the shielded CAVs measure safe against a red-light runner
-    that starts from standstill (`hazard_start="standstill"`, tests/test_safety_red_runner.py,
-    docs/benchmarks.md), while switching it off costs about two thirds of the shielded random
-    policy's return at the intersection (every car waiting at red would hold the CAVs back)."""
+    Not a worst case, so off by default: a red-light runner that starts from standstill
+    (`hazard_start="standstill"`) hit a CAV in 2 of 200 shielded random episodes with it on
+    (tests/test_safety_red_runner.py, docs/benchmarks.md). With the "clear" crossing rows not
+    trusting costs about a tenth of the return at the intersection (with the paper's rear
+    barrier it cost two thirds); the paper preset trusts them."""
     cav_protocol: str = "responsibility"
     """How a connected vehicle's rows treat what it decides at the same moment as the ego
     (`CAV_PROTOCOLS`): "responsibility": a connected vehicle in front may make its emergency
@@ -74,11 +78,17 @@ class ShieldConfig:
     a front vehicle at full brake, for every action), so the ego drops that row unless its own
     lane change brings the vehicle in; "worst-case": full brake in front, full throttle behind;
     "last-shared": the acceleration it shared in the previous step (the paper)."""
+    crossing_rear: str = "clear"
+    """What lets the ego go first at a crossing (`CROSSING_REARS`): "clear": the ego must
+    clear the other's path before the other could reach it at full throttle, never braking
+    (the red-light runner's worst case; `junction.clearing_rows`); "brake": the paper's rear
+    barrier h_b = gap - D_l, which assumes the other can and will brake behind the ego."""
     fallback: str = "least-violating"
     """Control of an agent without a safe action: "full-brake" (the paper's emergency stop) or
     "least-violating" (the acceleration, full brake to none, that breaks no front row more
-    than full braking would and the rear rows least; `fallback.py`), except near crossing
-    traffic, where it brakes fully."""
+    than full braking would and the rear rows least; `fallback.py`). Near crossing traffic it
+    brakes fully, unless the ego is going first at a crossing ("clear" rows): then it may
+    accelerate up to full throttle to clear, as far as the rows in front allow."""
     fresh_rows: bool = True
     """Vehicles a lane change newly brings in must be safe after the step (h(x_{t+1}) >= 0),
     not only approached at the CBF's rate."""
@@ -128,6 +138,11 @@ class ShieldConfig:
             f"must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}",
         )
         require(
+            self.crossing_rear in CROSSING_REARS,
+            "crossing_rear",
+            f"must be one of {', '.join(CROSSING_REARS)}, got {self.crossing_rear!r}",
+        )
+        require(
             self.cav_protocol in CAV_PROTOCOLS,
             "cav_protocol",
             f"must be one of {', '.join(CAV_PROTOCOLS)}, got {self.cav_protocol!r}",
@@ -143,8 +158,9 @@ def shield_preset(name: str) -> ShieldConfig:
     "paper": the paper's shield only: its barriers and QP over detected and shared vehicles, none
     of this project's extra assumptions (no phantom vehicles, no lateral drift sweep, no fresh
     lane-change rows, no vehicles assumed beyond sensor range; the accelerations connected
-    vehicles shared in the previous step are trusted, so are cars waiting at red; no safe
-    action: the emergency stop).
+    vehicles shared in the previous step are trusted, so are cars waiting at red; the ego goes
+    first at a crossing when the other could still brake behind it; no safe action: the
+    emergency stop).
     """
     if name not in SHIELD_PRESETS:
         raise ConfigError(f"shield_preset must be one of {', '.join(SHIELD_PRESETS)}, got {name!r}")
@@ -158,6 +174,7 @@ SHIELD_PRESETS: dict[str, ShieldConfig] = {
         range_phantoms=False,
         drift_time=0.0,
         cav_protocol="last-shared",
+        crossing_rear="brake",
         fallback="full-brake",
         fresh_rows=False,
         trust_red_stop=True,
@@ -233,6 +250,32 @@ class Shield:
         """Row columns J of the ego's road (its vehicles, then the range phantoms per lane);
         crossing vehicles and junction phantoms follow."""
         self._bands = BandTable.build(env.actions, vp)
+        self._clear_accel = self._clearing_accel() if env.road.has_junction else None
+
+    def _clearing_accel(self) -> torch.Tensor | None:
+        """Per road [R]: an acceleration the ego can always command until it has left the
+        junction box, for the "clear" crossing rows [m/s^2]: the top keep-lane action's nominal
+        acceleration at the fastest speed a vehicle of the scenario can have at the box's exit
+        (its fastest spawn, then full throttle; the nominal only falls with speed), never
+        below 0. None with the "brake" rows."""
+        if self.config.crossing_rear != "clear":
+            return None
+        env, vp = self.env, self.env.config.vehicle
+        # The rows bound the ego's acceleration through its one-step travel v dt + kappa u dt^2;
+        # with one sub-step kappa = 0 and the travel says nothing about u.
+        require(
+            env.config.substeps >= 2,
+            "substeps",
+            'must be >= 2 for crossing_rear="clear" (or set crossing_rear="brake")',
+        )
+        road = env.road
+        spawn_speed, spawn_s = env.scenario.spawn_bounds()
+        exit_s = road.junction_entry_s + 2.0 * road.junction_half_size
+        v_top = fastest_speed(vp, spawn_speed.to(exit_s.dtype), spawn_s.to(exit_s.dtype), exit_s)
+        _, _, nominal = action_bands(self._bands, vp, v_top)  # [K+1, R]
+        keep = (self._group[: self.num_actions] == 0).unsqueeze(-1)
+        best = torch.where(keep, nominal[: self.num_actions], -torch.inf).amax(0)
+        return best.clamp(min=0.0)
 
     def _setting(self) -> Setting:
         env, c = self.env, self.config
@@ -253,6 +296,8 @@ class Shield:
             range_phantoms=c.range_phantoms,
             trust_red_stop=c.trust_red_stop,
             cav_protocol=c.cav_protocol,
+            crossing_rear=c.crossing_rear,
+            clear_accel=self._clear_accel,
             fresh_rows=c.fresh_rows,
             lookahead_time=env.config.control.lookahead_time,
             lookahead_min=env.config.control.lookahead_min,
@@ -412,9 +457,9 @@ class Shield:
         vp, dt = self.env.config.vehicle, self.params.dt
         ve = v[idx]
         lb = torch.maximum(full_brake(vp, ve), -ve / dt)
-        # The fallback slows down or holds its speed, never accelerates: measured at the
-        # intersection, accelerating to stay ahead of a crossing car's worst case drove cars
-        # into the junction in front of the red-light runner (docs/benchmarks.md).
+        # The fallback slows down or holds its speed: measured at the intersection with the
+        # paper's rear barrier, accelerating to stay ahead of a crossing car's worst case drove
+        # cars into the junction in front of the red-light runner (docs/benchmarks.md).
         ub = torch.maximum(torch.zeros_like(ve), lb)
         if self.config.fallback == "full-brake":
             ub = lb
@@ -422,14 +467,19 @@ class Shield:
             # Near crossing traffic (a real or an assumed crossing vehicle has a row), stopping
             # short of the conflict zone is the one recoverable option: braking less to spare
             # a car behind drove cars into the red-light runner's path (docs/benchmarks.md).
-            crossing = None
+            # Unless the ego goes first ("clear" rows): then braking stops it in the other's
+            # path, and it may accelerate to clear as far as the rows in front allow.
+            near = {}
             for block in ("front", "rear"):
                 valid = data[block].valid[..., self.same_road_columns :]
                 if valid.shape[-1]:
-                    near = valid.expand(3, *valid.shape[1:])[0].any(-1)[idx]
-                    crossing = near if crossing is None else crossing | near
-            if crossing is not None:
+                    near[block] = valid.expand(3, *valid.shape[1:])[0].any(-1)[idx]
+            if near:
+                crossing = near["front"] | near["rear"]
                 ub = torch.where(crossing, lb, ub)
+                if self.config.crossing_rear == "clear":
+                    top = torch.maximum(full_throttle(vp, ve), lb)
+                    ub = torch.where(near["rear"], top, ub)
         tf, tr = data["terms_front"], data["terms_rear"]
         u_e, viol_e = least_violating(
             tf.c[0][idx], tr.c[0][idx], tf.h_gap[0][idx], tr.h_gap[0][idx], ve, lb, ub, self.params
