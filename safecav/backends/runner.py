@@ -46,6 +46,12 @@ class SumoJob:
     """`SumoConfig` (None: defaults)."""
     network: str | None = None
     """User network file (None: generated from the road map)."""
+    routes: str | None = None
+    """User routes file in `network` (None: the scenario's seeded spawns)."""
+    cav_type: str = "cav"
+    """vType id of the agents in `routes`."""
+    ucv_slots: int = 16
+    """UCV slots with `routes` [-]."""
 
 
 def lane_quotas(episodes: int, lanes: int) -> list[int]:
@@ -66,11 +72,44 @@ def build_policy(name: str, checkpoint: str | None, env, seed: int):
 
 def run_job(job: SumoJob) -> dict[str, torch.Tensor]:
     """Run one lane's episodes in SUMO; their metrics, with `lane` set to the job's lane."""
-    from safecav.backends.sumo import make_sumo
     from safecav.experiments.evaluate import run_episodes
 
     torch.set_num_threads(1)  # one core per worker process
-    env = make_sumo(
+    if job.routes is not None:
+        from safecav.backends.routes import make_routes
+
+        assert job.network is not None
+        env = make_routes(
+            job.scenario,
+            job.network,
+            job.routes,
+            cav_type=job.cav_type,
+            ucv_slots=job.ucv_slots,
+            seed=job.seed,
+            comm=job.comm,
+            shield=job.shield,
+            shield_preset=job.shield_preset,
+            lane=job.lane,
+            sumo=job.sumo,
+            **job.overrides,
+        )
+    else:
+        env = _make_spawned(job)
+    try:
+        policy = build_policy(job.policy, job.checkpoint, env, job.seed + job.lane)
+        result = run_episodes(env, policy, job.episodes, progress=False)
+    finally:
+        env.close()
+    metrics = dict(result.metrics)
+    metrics["lane"] = torch.full_like(metrics["lane"], job.lane)
+    return metrics
+
+
+def _make_spawned(job: SumoJob):
+    """The SUMO env of a job with the scenario's seeded spawns."""
+    from safecav.backends.sumo import make_sumo
+
+    return make_sumo(
         job.scenario,
         seed=job.seed,
         comm=job.comm,
@@ -81,14 +120,6 @@ def run_job(job: SumoJob) -> dict[str, torch.Tensor]:
         network=job.network,
         **job.overrides,
     )
-    try:
-        policy = build_policy(job.policy, job.checkpoint, env, job.seed + job.lane)
-        result = run_episodes(env, policy, job.episodes, progress=False)
-    finally:
-        env.close()
-    metrics = dict(result.metrics)
-    metrics["lane"] = torch.full_like(metrics["lane"], job.lane)
-    return metrics
 
 
 def evaluate_sumo(jobs: list[SumoJob], workers: int = 1) -> EvalResult:

@@ -124,7 +124,10 @@ class SumoEnv:
         core: BatchedEnv,
         sumo: SumoConfig | None = None,
         network: str | os.PathLike | None = None,
+        roads: list[SumoRoad] | None = None,
     ):
+        """`roads`: the edges of every road of the map in `network`, when the caller mapped
+        them already (default: `safecav.backends.usernet.map_network`)."""
         if core.num_envs != 1:
             raise ValueError(f"SumoEnv needs a core env with num_envs=1, got {core.num_envs}")
         self.sumo = sumo or SumoConfig()
@@ -144,6 +147,8 @@ class SumoEnv:
         )
         if network is None:
             self._roads: list[SumoRoad] = road_edges(self.road)
+        elif roads is not None:
+            self._roads = roads
         else:
             from safecav.backends.usernet import map_network
 
@@ -213,6 +218,7 @@ class SumoEnv:
         new, reward, distances, dist_now, terminated, truncated = core.step_outcome(
             st, new, actions
         )
+        terminated, truncated = self._episode_end(new, terminated, truncated)
         a = self.num_agents
         if result is not None:
             exits, _ = core.shield.exits(
@@ -252,6 +258,11 @@ class SumoEnv:
             shutil.rmtree(self._folder, ignore_errors=True)
             self._folder = None
         self._started = False
+
+    def _episode_end(self, new: WorldState, terminated, truncated):
+        """Terminated and truncated [1] of the step to `new` (the core's rule: an agent crashed
+        or none is left; the horizon)."""
+        return terminated, truncated
 
     # --- SUMO ---------------------------------------------------------------------------
     @property

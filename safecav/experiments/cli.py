@@ -85,6 +85,23 @@ def _parser() -> argparse.ArgumentParser:
         help="FILE.net.xml: run in this SUMO network instead of the generated one (it must "
         "hold the scenario's road map; --backend sumo)",
     )
+    ev.add_argument(
+        "--routes",
+        default=None,
+        help="FILE.rou.xml: SUMO's own demand in the --net network instead of the scenario's "
+        "spawns; the vehicles of --cav-type are the shielded agents (--backend sumo --net)",
+    )
+    ev.add_argument(
+        "--cav-type",
+        default=None,
+        help="vType id of the agents in --routes (default cav)",
+    )
+    ev.add_argument(
+        "--ucv-slots",
+        type=_positive_int,
+        default=None,
+        help="most vehicles other than agents on the mapped roads at once (--routes; default 16)",
+    )
     _env_options(ev)
     ev.set_defaults(shield_preset=None)
 
@@ -210,6 +227,11 @@ def _check_backend(args: argparse.Namespace) -> None:
         ):
             if value:
                 raise ConfigError(f"{option} needs --backend sumo (got --backend {args.backend})")
+    if args.routes is not None and args.net is None:
+        raise ConfigError("--routes needs --net FILE.net.xml (the network the routes drive on)")
+    for option, value in (("--cav-type", args.cav_type), ("--ucv-slots", args.ucv_slots)):
+        if value is not None and args.routes is None:
+            raise ConfigError(f"{option} needs --routes FILE.rou.xml")
 
 
 def _evaluate_sumo(args: argparse.Namespace, overrides: dict):
@@ -221,8 +243,17 @@ def _evaluate_sumo(args: argparse.Namespace, overrides: dict):
     if args.ucv_model is not None:
         sumo = replace_checked(sumo, ucv_model=args.ucv_model)
     sumo.validate()
-    network = None
-    if args.net is not None:
+    network, routes = None, {}
+    if args.routes is not None:
+        from safecav.backends.routes import DEFAULT_UCV_SLOTS, check_routes_setup
+
+        routes = dict(
+            routes=args.routes,
+            cav_type=args.cav_type or "cav",
+            ucv_slots=args.ucv_slots or DEFAULT_UCV_SLOTS,
+        )
+        network = str(check_routes_setup(args.scenario, args.net, overrides=overrides, **routes))
+    elif args.net is not None:
         from safecav.backends.usernet import check_user_network
 
         network = str(check_user_network(args.net, args.scenario, overrides))
@@ -239,6 +270,7 @@ def _evaluate_sumo(args: argparse.Namespace, overrides: dict):
         overrides=overrides,
         sumo=sumo,
         network=network,
+        **routes,
     )
     return evaluate_sumo(jobs, args.jobs)
 

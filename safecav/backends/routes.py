@@ -1,0 +1,545 @@
+"""A user's SUMO demand (`--routes FILE.rou.xml`) in a user's network: SUMO's own vehicles, the
+ones of one vType (`--cav-type`) shielded agents.
+
+Who drives whom: every vehicle the routes file departs is driven by SUMO (its vType's
+car-following and lane-change models) until it is on the mapped roads (the edges that carry
+the road map's roads, `safecav.backends.usernet`). There a vehicle of the CAV type takes a free
+agent slot: from then on it carries out the chosen actions through TraCI with SUMO's safety
+checks off (speed mode 0, lane-change mode 0), as the scenario's CAVs do in `SumoEnv`, until it
+leaves the mapped roads, when its slot is free again and SUMO's default modes drive it on. Every
+other vehicle on the mapped roads (and a CAV that found no free agent slot) takes a UCV slot and
+is driven by SUMO. Slots without a vehicle are not alive.
+
+An episode is the routes file's demand from time 0 for the scenario's horizon (`--set
+horizon=...`); it ends early only when an agent crashes. Every episode replays the same demand
+with its own SUMO seed (the vTypes' speed factors and the driver models' randomness).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from safecav.backends.network import SumoRoad
+from safecav.backends.sumo import (
+    _ACTIVE,
+    COMMANDED_LANE_CHANGE_MODE,
+    COMMANDED_SPEED_MODE,
+    SumoConfig,
+    SumoEnv,
+)
+from safecav.config import ConfigError
+from safecav.scenarios import Scenario, Spawn, SpawnKeys
+from safecav.sim.actions import KEEP_LANE_SPEED
+from safecav.sim.collision import box_overlap
+from safecav.sim.road import RoadMap, SignalPlan
+from safecav.sim.state import ROLE_CAV, ROLE_UCV, WorldState
+
+SUMO_DEFAULT_TYPES = frozenset(
+    {
+        "DEFAULT_VEHTYPE",
+        "DEFAULT_PEDTYPE",
+        "DEFAULT_BIKETYPE",
+        "DEFAULT_CONTAINERTYPE",
+        "DEFAULT_TAXITYPE",
+        "DEFAULT_RAILTYPE",
+    }
+)
+"""vType ids SUMO knows without a definition in the routes file."""
+
+DEFAULT_SPEED_MODE = 31
+"""SUMO's default speed mode (every safety check on) [bit field]: restored for a CAV that leaves
+the mapped roads."""
+
+DEFAULT_LANE_CHANGE_MODE = 1621
+"""SUMO's default lane-change mode [bit field]: restored for a CAV that leaves the mapped
+roads."""
+
+DEFAULT_UCV_SLOTS = 16
+"""Default number of UCV slots (vehicles other than agents on the mapped roads at once) [-]."""
+
+_DEMAND_TAGS = ("vehicle", "trip", "flow")
+"""Elements of a routes file that depart vehicles (and carry a `type`)."""
+
+
+@dataclass(frozen=True)
+class Demand:
+    """What a routes file holds, as far as the SUMO backend needs it."""
+
+    path: Path
+    """The routes file."""
+    vtypes: tuple[str, ...]
+    """vType ids defined in it."""
+    cav_type: str
+    """vType id of the shielded agents."""
+    num_cav: int
+    """Vehicles, trips and flows of the CAV type (a flow counts once) [-]."""
+
+
+def read_demand(path: str | Path, cav_type: str) -> Demand:
+    """The routes file at `path` checked for `cav_type` (ConfigError naming what is wrong)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--routes {path}: no such file (expected a SUMO FILE.rou.xml)")
+    try:
+        # The routes file is the user's own input; expat resolves no external entities.
+        root = ET.parse(path).getroot()
+    except ET.ParseError as err:
+        raise ConfigError(f"--routes {path}: not a readable SUMO routes file ({err})") from None
+    if root.tag != "routes":
+        raise ConfigError(
+            f"--routes {path}: the root element is <{root.tag}>, a SUMO routes file has <routes>"
+        )
+    vtypes = tuple(el.get("id", "") for el in root.iter("vType"))
+    dists = {el.get("id", "") for el in root.iter("vTypeDistribution")}
+    known = set(vtypes) | dists | SUMO_DEFAULT_TYPES
+    used: dict[str, int] = {}
+    for tag in _DEMAND_TAGS:
+        for el in root.iter(tag):
+            kind = el.get("type", "DEFAULT_VEHTYPE")
+            if kind not in known:
+                raise ConfigError(
+                    f"--routes {path}: {tag} {el.get('id')!r} has type {kind!r}, which the file "
+                    f"does not define (vTypes there: {', '.join(vtypes) or 'none'})"
+                )
+            used[kind] = used.get(kind, 0) + 1
+    if cav_type not in known:
+        raise ConfigError(
+            f"--cav-type {cav_type!r}: no such vType in {path}; must be one of "
+            f"{', '.join(vtypes) or '(the file defines no vType)'}"
+        )
+    if used.get(cav_type, 0) == 0:
+        raise ConfigError(
+            f"--routes {path}: no vehicle, trip or flow of the CAV type {cav_type!r} "
+            f"(vehicles there by type: {', '.join(f'{k} {v}' for k, v in used.items()) or 'none'})"
+        )
+    return Demand(path=path, vtypes=vtypes, cav_type=cav_type, num_cav=used[cav_type])
+
+
+class RoutesScenario:
+    """A scenario family's rules on a user's road map with slots for SUMO's own vehicles.
+
+    Agent slots 0..A-1 (the family's `num_cavs`) and `ucv_slots` UCV slots after them; no
+    hazard vehicle (the demand is the user's). The spawn is a placeholder that `RoutesEnv`
+    replaces by what SUMO holds at the start of each episode.
+    """
+
+    def __init__(self, base: Scenario, road: RoadMap, ucv_slots: int):
+        if ucv_slots < 0:
+            raise ConfigError(f"--ucv-slots must be at least 0, got {ucv_slots}")
+        self.base = base
+        self.name = f"{base.name}@user-network"
+        self.num_agents = base.num_agents
+        self.num_vehicles = base.num_agents + ucv_slots
+        self.hazard = False
+        self._road = road
+        self.vehicle = getattr(base, "vehicle", None)
+
+    def road_map(self) -> RoadMap:
+        return self._road
+
+    def roles(self) -> torch.Tensor:
+        a, n = self.num_agents, self.num_vehicles
+        return torch.tensor([ROLE_CAV] * a + [ROLE_UCV] * (n - a))
+
+    def signal_plan(self) -> SignalPlan | None:
+        return self.base.signal_plan() if self._road.has_junction else None
+
+    def spawn(self, keys: SpawnKeys) -> Spawn:
+        e, n = keys.lane_index.shape[0], self.num_vehicles
+        dev = keys.lane_index.device
+        zeros = torch.zeros(e, n, device=dev)
+        return Spawn(
+            road=torch.zeros(e, n, dtype=torch.long, device=dev),
+            lane=torch.zeros(e, n, dtype=torch.long, device=dev),
+            s=torch.arange(n, device=dev, dtype=torch.float32).expand(e, n) * 10.0,
+            speed=zeros,
+            behavior=zeros.clone(),
+            hazard_onset=torch.full((e,), math.inf, device=dev),
+            signal_offset=torch.zeros(e, device=dev),
+        )
+
+    def hazard_pedals(self, state: WorldState, step_keys: SpawnKeys):
+        zero = torch.zeros_like(state.time)
+        return zero, zero, torch.zeros_like(state.time, dtype=torch.bool)
+
+    def desired_speed(self, behavior: torch.Tensor) -> torch.Tensor:
+        return self.base.desired_speed(behavior)
+
+    def pass_line(self) -> float:
+        """The end of the shortest mapped road [m]: there is no scene to pass in the user's
+        demand, so `time_to_pass` is when every agent slot's vehicle reached a road's end."""
+        return float(self._road.length.min())
+
+    def spawn_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vehicles enter the mapped roads from anywhere upstream: the shield's phantoms may
+        drive at any speed up to the engine's top speed (spawned at -inf)."""
+        r = self._road.num_roads
+        return torch.full((r,), 1.0e3), torch.full((r,), -math.inf)
+
+
+def make_routes_core(
+    name: str,
+    road: RoadMap,
+    ucv_slots: int,
+    seed: int = 0,
+    comm: bool = True,
+    shield: str = "off",
+    shield_preset: str = "safecav",
+    invalid_action: str = "raise",
+    lane: int = 0,
+    **overrides: Any,
+):
+    """The `BatchedEnv` at B = 1 of scenario `name`'s rules on `road` with `ucv_slots` UCV slots
+    (arguments as `safecav.make`)."""
+    from safecav.config import replace_checked
+    from safecav.envs.batched import BatchedEnv
+    from safecav.safety import ShieldConfig
+    from safecav.safety import shield_preset as preset_config
+    from safecav.scenarios import build_scenario
+
+    shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
+    shield_overrides = {k: v for k, v in overrides.items() if k in shield_keys}
+    rest = {k: v for k, v in overrides.items() if k not in shield_keys}
+    if shield_overrides and shield == "off":
+        raise ConfigError(f"shield settings {sorted(shield_overrides)} given with shield='off'")
+    base, world = build_scenario(name, extra_keys=shield_keys, **rest)
+    scenario = RoutesScenario(base, road, ucv_slots)
+    return BatchedEnv(
+        scenario,
+        world,
+        num_envs=1,
+        seed=seed,
+        comm=comm,
+        shield=shield,
+        shield_config=replace_checked(preset_config(shield_preset), **shield_overrides),
+        invalid_action=invalid_action,
+        first_lane=lane,
+    )
+
+
+def _forget_slots(chan, slots: list[int], num_agents: int):
+    """The channel memory `chan` with everything about the vehicles in `slots` forgotten (a new
+    vehicle took them): no packet in flight reports them, no agent remembers them, and an agent
+    slot's own memory and sender state start empty."""
+    from safecav.sim.channel import NEVER
+
+    if chan is None or not slots:
+        return chan
+    cols = torch.tensor(slots, dtype=torch.long)
+    agents = cols[cols < num_agents]
+    contains = chan.contains.clone()
+    contains[..., cols] = False
+    sent_alive = chan.sent_alive.clone()
+    sent_alive[:, :, cols] = False
+    memory_step = chan.memory_step.clone()
+    memory_step[:, :, cols] = NEVER
+    memory_sender = chan.memory_sender.clone()
+    memory_sender[:, :, cols] = -1
+    radar_step, flagged = chan.radar_step.clone(), chan.flagged.clone()
+    if agents.numel():
+        contains[:, :, agents] = False  # the packets the slot's former vehicle sent
+        memory_step[:, agents] = NEVER
+        memory_sender[:, agents] = -1
+        radar_step[:, agents] = NEVER
+        flagged[:, agents] = False
+        flagged[:, :, agents] = False
+    return dataclasses.replace(
+        chan,
+        contains=contains,
+        sent_alive=sent_alive,
+        memory_step=memory_step,
+        memory_sender=memory_sender,
+        radar_step=radar_step,
+        flagged=flagged,
+    )
+
+
+class RoutesEnv(SumoEnv):
+    """SUMO's own demand from a routes file on a user's network (see the module docstring),
+    with the batched env's contract at B = 1 (`core` from `make_routes_core`)."""
+
+    def __init__(
+        self,
+        core,
+        network: str | Path,
+        roads: list[SumoRoad],
+        demand: Demand,
+        sumo: SumoConfig | None = None,
+    ):
+        super().__init__(core, sumo, network, roads)
+        self.demand = demand
+        self._edge_road = {e: r for r, sr in enumerate(roads) for e in sr.edges}
+        self._ids: list[str | None] = [None] * self.num_vehicles  # type: ignore[assignment]
+        self._slot_of: dict[str, int] = {}
+        self._dims: dict[str, tuple[float, float]] = {}
+        self._starting = False
+
+    def agent_ids(self) -> list[str | None]:
+        """SUMO id of the vehicle in each agent slot (None: empty slot)."""
+        return list(self._ids[: self.num_agents])
+
+    def slot_ids(self) -> list[str | None]:
+        """SUMO id of the vehicle in every slot (agents first; None: empty slot)."""
+        return list(self._ids)
+
+    def _episode_end(self, new: WorldState, terminated, truncated):
+        """An agent crashed (an empty road is no end: more vehicles may come), or the
+        horizon."""
+        terminated = new.crashed[:, : self.num_agents].any(1)
+        truncated = (new.step >= self.config.horizon_steps) & ~terminated
+        return terminated, truncated
+
+    def _start_episode(self, episode: int) -> None:
+        """Load the demand into SUMO with the episode's seed; the slots start empty."""
+        core = self.core
+        args = self._sumo_args(self.demand.path, episode)
+        lib = self._lib
+        if _ACTIVE and _ACTIVE[0] is not self:
+            _ACTIVE[0].close()
+        if _ACTIVE:
+            lib.load(args[1:])
+        else:
+            lib.start(args)
+            _ACTIVE.append(self)
+        self._ids = [None] * self.num_vehicles
+        self._slot_of, self._dims = {}, {}
+        self._commanded, self._stopped = set(), set()
+        blank = core._spawn(torch.tensor([episode], device=self.device))
+        blank.alive = torch.zeros_like(blank.alive)
+        lib.simulationStep()  # inserts the vehicles that depart at time 0
+        self._align_signal(float(blank.signal_offset[0]))
+        core.state = blank
+        self._starting = True
+        core.state = self._read_state(blank, blank.target_lane)
+        self._starting = False
+        core.restart_channel()
+        core._stats = core._fresh_stats(1)
+        core._started = True
+        core._decision = None
+
+    def _take_slot(self, vid: str, edge: str) -> int:
+        """A free slot for `vid` (an agent slot for the CAV type); ConfigError when the mapped
+        roads hold more vehicles than slots."""
+        lib, a = self._lib, self.num_agents
+        free = [k for k, v in enumerate(self._ids) if v is None]
+        slot = None
+        if lib.vehicle.getTypeID(vid) == self.demand.cav_type:
+            slot = next((k for k in free if k < a), None)
+            if slot is not None:
+                self._check_straight(vid)
+        if slot is None:
+            slot = next((k for k in free if k >= a), None)
+        if slot is None:
+            raise ConfigError(
+                f"--ucv-slots: vehicle {vid!r} entered the mapped roads (edge {edge!r}) at "
+                f"t = {lib.simulation.getTime():g} s while all {self.num_vehicles - a} UCV slots "
+                "were taken; raise --ucv-slots (every vehicle on the mapped roads must be "
+                "tracked for the shield)"
+            )
+        self._ids[slot] = vid
+        self._slot_of[vid] = slot
+        self._dims[vid] = (lib.vehicle.getLength(vid), lib.vehicle.getWidth(vid))
+        if slot < a:
+            lib.vehicle.setSpeedMode(vid, COMMANDED_SPEED_MODE)
+            lib.vehicle.setLaneChangeMode(vid, COMMANDED_LANE_CHANGE_MODE)
+            self._commanded.add(slot)
+        elif not self.sumo.ucv_lane_changes:
+            lib.vehicle.setLaneChangeMode(vid, COMMANDED_LANE_CHANGE_MODE)
+        return slot
+
+    def _check_straight(self, vid: str) -> None:
+        """ConfigError when a CAV's route leaves one mapped road for another (a turn: the
+        shield's road model has straight roads and straight crossings only)."""
+        route = self._lib.vehicle.getRoute(vid)
+        mapped = [(e, self._edge_road[e]) for e in route if e in self._edge_road]
+        for (e0, r0), (e1, r1) in zip(mapped, mapped[1:], strict=False):
+            if r0 != r1:
+                raise ConfigError(
+                    f"--routes {self.demand.path}: CAV {vid!r} (vType {self.demand.cav_type!r}) "
+                    f"turns from edge {e0!r} onto edge {e1!r}: the shield's road model has "
+                    "straight roads and straight crossings only; give the CAV type straight "
+                    "routes through the mapped roads"
+                )
+
+    def _release(self, vid: str, present: bool) -> None:
+        slot = self._slot_of.pop(vid)
+        self._ids[slot] = None
+        self._commanded.discard(slot)
+        self._stopped.discard(slot)
+        if slot < self.num_agents and present:  # SUMO drives it on, with its checks
+            self._lib.vehicle.setSpeed(vid, -1.0)
+            self._lib.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+            self._lib.vehicle.setLaneChangeMode(vid, DEFAULT_LANE_CHANGE_MODE)
+
+    def _read_state(self, st: WorldState, target: torch.Tensor) -> WorldState:
+        """The slots after SUMO's step: vehicles that left the mapped roads free theirs, new
+        ones take free ones (in id order), every occupied slot's state read from SUMO."""
+        lib, road = self._lib, self.road
+        present = lib.vehicle.getIDList()
+        where: dict[str, int] = {}
+        for vid in present:
+            edge = lib.vehicle.getRoadID(vid)
+            r = self._edge_road.get(edge)
+            if r is None and edge.startswith(":") and vid in self._slot_of:
+                r = int(st.road[0, self._slot_of[vid]])  # crossing the junction
+            if r is not None:
+                where[vid] = r
+        alive_now = set(present)
+        for vid in [v for v in self._slot_of if v not in where]:
+            self._release(vid, vid in alive_now)
+        fresh = [
+            self._take_slot(vid, lib.vehicle.getRoadID(vid))
+            for vid in sorted(v for v in where if v not in self._slot_of)
+        ]
+        slots = [k for k, v in enumerate(self._ids) if v is not None]
+        new = st.clone_shallow()
+        occupied = torch.zeros_like(st.alive)
+        if slots:
+            rows = []
+            for k in slots:
+                vid = self._ids[k]
+                fx, fy = lib.vehicle.getPosition(vid)  # front bumper
+                psi = math.pi / 2 - math.radians(lib.vehicle.getAngle(vid))
+                length, width = self._dims[vid]
+                rows.append(
+                    (
+                        fx - length / 2 * math.cos(psi),
+                        fy - length / 2 * math.sin(psi),
+                        math.atan2(math.sin(psi), math.cos(psi)),
+                        lib.vehicle.getSpeed(vid),
+                        lib.vehicle.getAcceleration(vid),
+                        length,
+                        width,
+                        float(where[vid]),
+                    )
+                )
+            idx = torch.tensor(slots, dtype=torch.long, device=self.device)
+            val = torch.tensor(rows, dtype=torch.float32, device=self.device)
+            occupied[0, idx] = True
+            new.pos = st.pos.clone()
+            new.pos[0, idx] = val[:, :2]
+            for name, col in (("heading", 2), ("speed", 3), ("accel", 4)):
+                t = getattr(st, name).clone()
+                t[0, idx] = val[:, col]
+                setattr(new, name, t)
+            new.length, new.width = st.length.clone(), st.width.clone()
+            new.length[0, idx], new.width[0, idx] = val[:, 5], val[:, 6]
+            new.road = st.road.clone()
+            new.road[0, idx] = val[:, 7].long()
+        is_new = torch.zeros_like(st.alive)
+        is_new[0, fresh] = True
+        new.steering = torch.zeros_like(st.steering)
+        s, d = road.frenet(new.pos, new.road)
+        new.s = torch.where(occupied, s, st.s)
+        new.d = torch.where(occupied, d, st.d)
+        new.lane = road.lane_of(new.d, new.road)
+        cav = st.role == ROLE_CAV
+        keep = cav & ~is_new
+        new.target_lane = torch.where(keep, target, new.lane)
+        new.last_action = torch.where(cav & is_new, KEEP_LANE_SPEED, st.last_action)
+        new.alive = occupied
+        crashed = st.crashed & ~is_new & occupied
+        hit = box_overlap(new.pos, new.heading, new.length, new.width, new.alive).any(-1)
+        offroad = cav & new.alive & ~road.on_pavement(new.pos)
+        new.crashed = crashed | hit | offroad
+        new.speed = torch.where(new.crashed, torch.zeros_like(new.speed), new.speed)
+        if fresh and self.core.channel is not None and not self._starting:
+            core = self.core
+            core._chan_post = _forget_slots(core._channel_after(), fresh, self.num_agents)
+        return new
+
+
+def user_road_map(name: str, network: str | Path, **overrides: Any):
+    """The road map of scenario `name` (with its `--set` overrides) in `network` and its edges
+    there (ConfigError when the network does not hold it)."""
+    from safecav.backends.usernet import map_network
+    from safecav.safety import ShieldConfig
+    from safecav.scenarios import build_scenario
+
+    shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
+    rest = {k: v for k, v in overrides.items() if k not in shield_keys}
+    scenario, _ = build_scenario(name, extra_keys=shield_keys, **rest)
+    road = scenario.road_map()
+    return road, map_network(network, road)
+
+
+def make_routes(
+    name: str,
+    network: str | Path,
+    routes: str | Path,
+    cav_type: str = "cav",
+    ucv_slots: int = DEFAULT_UCV_SLOTS,
+    seed: int = 0,
+    comm: bool = True,
+    shield: str = "off",
+    shield_preset: str = "safecav",
+    invalid_action: str = "raise",
+    lane: int = 0,
+    sumo: SumoConfig | None = None,
+    **overrides: Any,
+) -> RoutesEnv:
+    """A `RoutesEnv`: the demand of `routes` in `network` under scenario `name`'s rules (its
+    family's road model, horizon, shield and V2X settings; `overrides` as `safecav.make`), the
+    vehicles of vType `cav_type` the agents; `lane` picks the episodes' SUMO seeds."""
+    demand = read_demand(routes, cav_type)
+    road, roads = user_road_map(name, network, **overrides)
+    core = make_routes_core(
+        name,
+        road,
+        ucv_slots,
+        seed=seed,
+        comm=comm,
+        shield=shield,
+        shield_preset=shield_preset,
+        invalid_action=invalid_action,
+        lane=lane,
+        **overrides,
+    )
+    return RoutesEnv(core, network, roads, demand, sumo)
+
+
+def _check_edges(demand: Demand, network: Path) -> None:
+    """ConfigError when the demand names an edge the network does not have (SUMO would stop
+    with its own error at the first episode)."""
+    from safecav.backends.usernet import _read
+
+    edges = {e.getID() for e in _read(network).getEdges()}
+    root = ET.parse(demand.path).getroot()
+    for el in root.iter():
+        names = (el.get("edges") or "").split() if el.tag == "route" else []
+        names += [el.get(k) for k in ("from", "to") if el.get(k)]
+        names += (el.get("via") or "").split()
+        missing = [e for e in names if e not in edges]
+        if missing:
+            raise ConfigError(
+                f"--routes {demand.path}: <{el.tag} id={el.get('id')!r}> names edge "
+                f"{missing[0]!r}, which the network --net {network} does not have"
+            )
+
+
+def check_routes_setup(
+    name: str,
+    network: str | Path,
+    routes: str | Path,
+    cav_type: str,
+    ucv_slots: int,
+    overrides: dict[str, Any],
+) -> Path:
+    """Every input of `make_routes` checked in the calling process (ConfigError naming the
+    option and what is wrong), before any SUMO job starts; returns the network's path."""
+    network = Path(network)
+    if not network.is_file():
+        raise ConfigError(f"--net {network}: no such file (expected a SUMO FILE.net.xml)")
+    demand = read_demand(routes, cav_type)
+    user_road_map(name, network, **overrides)
+    _check_edges(demand, network)
+    if ucv_slots < 0:
+        raise ConfigError(f"--ucv-slots must be at least 0, got {ucv_slots}")
+    return network
