@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from safecav.backends.network import SumoRoad
+from safecav.backends.netmap import NetworkMap
 from safecav.backends.sumo import (
     _ACTIVE,
     COMMANDED_LANE_CHANGE_MODE,
@@ -80,6 +80,8 @@ class Demand:
     """vType id of the shielded agents."""
     num_cav: int
     """Vehicles, trips and flows of the CAV type (a flow counts once) [-]."""
+    cav_first_edges: tuple[str, ...]
+    """The edges the CAV type's vehicles, trips and flows depart from."""
 
 
 def read_demand(path: str | Path, cav_type: str) -> Demand:
@@ -100,9 +102,17 @@ def read_demand(path: str | Path, cav_type: str) -> Demand:
     dists = {el.get("id", "") for el in root.iter("vTypeDistribution")}
     known = set(vtypes) | dists | SUMO_DEFAULT_TYPES
     used: dict[str, int] = {}
+    named = {el.get("id"): (el.get("edges") or "").split() for el in root.iter("route")}
+    first: list[str] = []
     for tag in _DEMAND_TAGS:
         for el in root.iter(tag):
             kind = el.get("type", "DEFAULT_VEHTYPE")
+            if kind == cav_type:
+                inline = el.find("route")
+                edges = (inline.get("edges") or "").split() if inline is not None else []
+                edges = edges or named.get(el.get("route"), []) or [el.get("from", "")]
+                if edges[0] and edges[0] not in first:
+                    first.append(edges[0])
             if kind not in known:
                 raise ConfigError(
                     f"--routes {path}: {tag} {el.get('id')!r} has type {kind!r}, which the file "
@@ -119,7 +129,13 @@ def read_demand(path: str | Path, cav_type: str) -> Demand:
             f"--routes {path}: no vehicle, trip or flow of the CAV type {cav_type!r} "
             f"(vehicles there by type: {', '.join(f'{k} {v}' for k, v in used.items()) or 'none'})"
         )
-    return Demand(path=path, vtypes=vtypes, cav_type=cav_type, num_cav=used[cav_type])
+    return Demand(
+        path=path,
+        vtypes=vtypes,
+        cav_type=cav_type,
+        num_cav=used[cav_type],
+        cav_first_edges=tuple(first),
+    )
 
 
 class RoutesScenario:
@@ -269,12 +285,14 @@ class RoutesEnv(SumoEnv):
         self,
         core,
         network: str | Path,
-        roads: list[SumoRoad],
+        mapped: NetworkMap,
         demand: Demand,
         sumo: SumoConfig | None = None,
     ):
-        super().__init__(core, sumo, network, roads)
+        super().__init__(core, sumo, network, mapped.roads)
         self.demand = demand
+        self.frame = mapped.frame
+        roads = mapped.roads
         self._edge_road = {e: r for r, sr in enumerate(roads) for e in sr.edges}
         self._ids: list[str | None] = [None] * self.num_vehicles  # type: ignore[assignment]
         self._slot_of: dict[str, int] = {}
@@ -405,8 +423,8 @@ class RoutesEnv(SumoEnv):
             rows = []
             for k in slots:
                 vid = self._ids[k]
-                fx, fy = lib.vehicle.getPosition(vid)  # front bumper
-                psi = math.pi / 2 - math.radians(lib.vehicle.getAngle(vid))
+                fx, fy = self.frame.to_map(*lib.vehicle.getPosition(vid))  # front bumper
+                psi = math.pi / 2 - math.radians(lib.vehicle.getAngle(vid)) - self.frame.angle
                 length, width = self._dims[vid]
                 rows.append(
                     (
@@ -456,18 +474,30 @@ class RoutesEnv(SumoEnv):
         return new
 
 
-def user_road_map(name: str, network: str | Path, **overrides: Any):
-    """The road map of scenario `name` (with its `--set` overrides) in `network` and its edges
-    there (ConfigError when the network does not hold it)."""
-    from safecav.backends.usernet import map_network
-    from safecav.safety import ShieldConfig
-    from safecav.scenarios import build_scenario
+ROAD_KEYS = frozenset({"num_lanes", "lane_width", "road_length", "approach_length", "exit_length"})
+"""Scenario keys of the road's size, which `--routes` reads from the network instead."""
 
+
+def user_road_map(name: str, network: str | Path, demand: Demand, **overrides: Any):
+    """The road map of scenario `name`'s family in `network`, where the CAVs of `demand`
+    drive (a `NetworkMap`; ConfigError when the network lacks what the shield needs)."""
+    from safecav.backends.netmap import highway_map, intersection_map
+    from safecav.safety import ShieldConfig
+    from safecav.scenarios import Intersection, build_scenario
+
+    sized = sorted(ROAD_KEYS & set(overrides))
+    if sized:
+        raise ConfigError(
+            f"--set {sized[0]}: with --routes the road's size is read from the network "
+            f"(--net); leave out {', '.join(sized)}"
+        )
     shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
     rest = {k: v for k, v in overrides.items() if k not in shield_keys}
     scenario, _ = build_scenario(name, extra_keys=shield_keys, **rest)
-    road = scenario.road_map()
-    return road, map_network(network, road)
+    if isinstance(scenario, Intersection):
+        c = scenario.config
+        return intersection_map(network, c.building_setback, c.radar_range)
+    return highway_map(network, list(demand.cav_first_edges))
 
 
 def make_routes(
@@ -489,10 +519,10 @@ def make_routes(
     family's road model, horizon, shield and V2X settings; `overrides` as `safecav.make`), the
     vehicles of vType `cav_type` the agents; `lane` picks the episodes' SUMO seeds."""
     demand = read_demand(routes, cav_type)
-    road, roads = user_road_map(name, network, **overrides)
+    mapped = user_road_map(name, network, demand, **overrides)
     core = make_routes_core(
         name,
-        road,
+        mapped.road,
         ucv_slots,
         seed=seed,
         comm=comm,
@@ -502,7 +532,7 @@ def make_routes(
         lane=lane,
         **overrides,
     )
-    return RoutesEnv(core, network, roads, demand, sumo)
+    return RoutesEnv(core, network, mapped, demand, sumo)
 
 
 def _check_edges(demand: Demand, network: Path) -> None:
@@ -538,8 +568,8 @@ def check_routes_setup(
     if not network.is_file():
         raise ConfigError(f"--net {network}: no such file (expected a SUMO FILE.net.xml)")
     demand = read_demand(routes, cav_type)
-    user_road_map(name, network, **overrides)
     _check_edges(demand, network)
+    user_road_map(name, network, demand, **overrides)
     if ucv_slots < 0:
         raise ConfigError(f"--ucv-slots must be at least 0, got {ucv_slots}")
     return network
