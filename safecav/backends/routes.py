@@ -138,6 +138,16 @@ def read_demand(path: str | Path, cav_type: str) -> Demand:
     )
 
 
+PARKING_DISTANCE = 1000.0
+"""How far beyond road 0's end the empty slots are parked [m]: off the map, out of every
+sensor's and the channel's range, so that no empty slot occludes, is sensed or is sent."""
+
+
+def parking_s(road: RoadMap, n: int) -> torch.Tensor:
+    """Progress on road 0 of the parking places of `n` slots, 10 m apart [n] [m]."""
+    return float(road.length[0]) + PARKING_DISTANCE + 10.0 * torch.arange(n, dtype=torch.float32)
+
+
 class RoutesScenario:
     """A scenario family's rules on a user's road map with slots for SUMO's own vehicles.
 
@@ -174,7 +184,7 @@ class RoutesScenario:
         return Spawn(
             road=torch.zeros(e, n, dtype=torch.long, device=dev),
             lane=torch.zeros(e, n, dtype=torch.long, device=dev),
-            s=torch.arange(n, device=dev, dtype=torch.float32).expand(e, n) * 10.0,
+            s=parking_s(self._road, n).to(dev).expand(e, n),
             speed=zeros,
             behavior=zeros.clone(),
             hazard_onset=torch.full((e,), math.inf, device=dev),
@@ -298,6 +308,7 @@ class RoutesEnv(SumoEnv):
         self._slot_of: dict[str, int] = {}
         self._dims: dict[str, tuple[float, float]] = {}
         self._starting = False
+        self._parking = parking_s(self.road, self.num_vehicles).to(self.device).unsqueeze(0)
 
     def agent_ids(self) -> list[str | None]:
         """SUMO id of the vehicle in each agent slot (None: empty slot)."""
@@ -453,10 +464,16 @@ class RoutesEnv(SumoEnv):
             new.road[0, idx] = val[:, 7].long()
         is_new = torch.zeros_like(st.alive)
         is_new[0, fresh] = True
+        # Empty slots wait off the map (a vehicle that left leaves no ghost on the road).
+        zero_road = torch.zeros_like(st.road)
+        parked = road.cartesian(self._parking, road.lane_offset(zero_road), zero_road)
+        new.pos = torch.where(occupied.unsqueeze(-1), new.pos, parked)
+        new.road = torch.where(occupied, new.road, zero_road)
+        new.heading = torch.where(occupied, new.heading, road.heading[zero_road])
+        new.speed = torch.where(occupied, new.speed, torch.zeros_like(new.speed))
+        new.accel = torch.where(occupied, new.accel, torch.zeros_like(new.accel))
         new.steering = torch.zeros_like(st.steering)
-        s, d = road.frenet(new.pos, new.road)
-        new.s = torch.where(occupied, s, st.s)
-        new.d = torch.where(occupied, d, st.d)
+        new.s, new.d = road.frenet(new.pos, new.road)
         new.lane = road.lane_of(new.d, new.road)
         cav = st.role == ROLE_CAV
         keep = cav & ~is_new
