@@ -343,3 +343,20 @@ def test_too_few_ucv_slots_is_a_clear_error(tmp_path):
                 env.step(keep)
     finally:
         env.close()
+
+
+def test_same_seed_replays_the_same_users_episode(tmp_path):
+    net = _highway(tmp_path, 50.0, 50.0, -120.0)
+    routes = _routes(tmp_path, HIGHWAY_FLOWS)
+    traces = []
+    for _ in range(2):
+        env = make_routes("highway", net, routes, seed=11, lane=2, horizon=4.0)
+        env.reset()
+        keep = torch.zeros(1, env.num_agents, dtype=torch.long)
+        trace = []
+        for _ in range(30):
+            env.step(keep)
+            trace.append(env.state.pos.clone())
+        env.close()
+        traces.append(torch.stack(trace))
+    assert torch.equal(traces[0], traces[1])

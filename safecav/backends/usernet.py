@@ -7,7 +7,9 @@ straight two-lane approaches and exits around a traffic-light junction at the or
 may be split into several edges, and the network may hold anything else besides. Geometry the
 map does not describe (curves, other junction layouts, a road elsewhere or turned) is refused
 with an error naming the road that is missing; the scenario's `--set` keys (`num_lanes`,
-`lane_width`, `road_length`, ...) move the map onto a network of another size.
+`lane_width`, `road_length`, ...) move the map onto a network of another size. With a user's
+demand (`--routes`) the map is read from the network instead, at any position and angle
+(`safecav.backends.netmap`, `safecav.backends.routes`).
 """
 
 from __future__ import annotations

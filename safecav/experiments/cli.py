@@ -83,7 +83,7 @@ def _parser() -> argparse.ArgumentParser:
         "--net",
         default=None,
         help="FILE.net.xml: run in this SUMO network instead of the generated one (it must "
-        "hold the scenario's road map; --backend sumo)",
+        "hold the scenario's road map; with --routes the map is read from it; --backend sumo)",
     )
     ev.add_argument(
         "--routes",
