@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         default=list(safecav.SCENARIO_NAMES),
         help="NAME or NAME:KEY=VALUE,... (scenario and shield overrides)",
     )
-    ap.add_argument("--presets", nargs="+", default=["safecav", "paper"])
+    ap.add_argument("--presets", nargs="+", default=["safecav", "strict", "paper"])
     ap.add_argument("--policies", nargs="+", default=["random", "aggressive"])
     ap.add_argument("--jsonl", default=None, help="append finished grid cells here, reuse them")
     ap.add_argument(

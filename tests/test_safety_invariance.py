@@ -94,6 +94,24 @@ def test_no_safe_action_leaves_the_safe_set_over_an_impaired_channel(name, fault
     assert bad == 0, (bad, checked)
 
 
+@pytest.mark.parametrize("comm", [True, False])
+def test_no_safe_action_leaves_the_safe_set_with_the_strict_preset(comm):
+    # Every crossing car, seen or hidden, may be a runner: clearing rows for the phantoms too.
+    env = safecav.make(
+        "intersection",
+        num_envs=24,
+        seed=101,
+        comm=comm,
+        shield="mask",
+        shield_preset="strict",
+        invalid_action="substitute",
+    )
+    snaps = _snapshots(env, steps=36, every=12, seed=5)
+    bad, checked = exits_of_safe_actions(env, snaps)
+    assert checked > 300, checked
+    assert bad == 0, (bad, checked)
+
+
 def test_a_broken_shield_fails_the_property(monkeypatch):
     # Broken: mask mode accepts an action when some control in its band is safe, while the env
     # carries out the nominal control (checked one control, applied another).

@@ -238,18 +238,18 @@ def test_crossing_vehicle_is_a_virtual_front_or_rear_vehicle():
     # roles do not see (they ask to follow the other or to stay ahead of it as if it braked).
     assert bool(_junction_result(env).emergency_feasible[0, 0])
     assert not bool(_junction_result(env, crossing_rear="brake").emergency_feasible[0, 0])
-    # A car standing at its red light: not trusted to stay, the ego goes first only if it
-    # clears before the car, starting now at full throttle, could reach its path. At 10 m/s,
-    # 20 m out it does; at 3 m/s, 8 m out it must stop, unless it trusts the car (phantoms
+    # A car standing at its red light is trusted to stay (`trust_red_stop`). Not trusted, the
+    # ego goes first only if it clears before the car, starting now at full throttle, could
+    # reach its path: at 10 m/s, 20 m out it does; at 3 m/s, 8 m out it must stop (phantoms
     # off: the hidden cars beyond the radar would ask for braking too).
     road, vp = env.road, env.config.vehicle
     front_at = float(road.stop_line_s[1]) - 0.2  # its front 0.2 m before its stop line
     stop_dist = _conflict_s(road)[1] - (front_at - 0.5 * vp.length)
     env = _junction_scene(20.0, 10.0, comm=True, cross=(stop_dist, 0.0))
-    assert bool(_junction_safe(env, phantoms=False)[KEEP_LANE_SPEED])
+    assert bool(_junction_safe(env, phantoms=False, trust_red_stop=False)[KEEP_LANE_SPEED])
     env = _junction_scene(8.0, 3.0, comm=True, cross=(stop_dist, 0.0))
-    assert not bool(_junction_safe(env, phantoms=False)[KEEP_LANE_SPEED])
-    assert bool(_junction_safe(env, phantoms=False, trust_red_stop=True)[KEEP_LANE_SPEED])
+    assert bool(_junction_safe(env, phantoms=False)[KEEP_LANE_SPEED])
+    assert not bool(_junction_safe(env, phantoms=False, trust_red_stop=False)[KEEP_LANE_SPEED])
 
 
 @pytest.mark.parametrize("name", ["highway-normal", "intersection-normal"])

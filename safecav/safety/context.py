@@ -132,6 +132,7 @@ class Setting:
     trust_red_stop: bool
     cav_protocol: str
     crossing_rear: str  # ShieldConfig.crossing_rear
+    phantom_rear: str  # ShieldConfig.phantom_rear
     clear_accel: torch.Tensor | None  # [R] the ego's backup acceleration of "clear" rows [m/s^2]
     fresh_rows: bool
     lookahead_time: float  # the path tracker's look-ahead time [s]

@@ -17,9 +17,12 @@
   of the lane the ego cannot see (sensor range, buildings; with communication also the roadside
   radar; other vehicles hide what lies behind them), moving at the fastest speed a vehicle can
   have there (`phantom_speed`). Against a hidden vehicle the ego must either be able to stop
-  before the crossing (front role: a standing obstacle at the conflict point) or go first as
-  against a known one (rear role). A phantom is placed afresh at the edge of what is seen
-  every step, so its rows ask only h(x_{t+1}) >= 0 (gamma dt = 1).
+  before the crossing (front role: a standing obstacle at the conflict point) or go first
+  (rear role): by default so far ahead of it that it could brake behind the ego (the paper's
+  h_b; a hidden car is assumed to be one that brakes for the CAV once it sees it), or, with
+  `phantom_rear="clear"`, clearing its path as against a known car. A phantom is placed afresh
+  at the edge of what is seen every step, so its rear row asks only h(x_{t+1}) >= 0
+  (gamma dt = 1).
 
 Clearing rows (`clearing_rows`) fit the rear block's linear rows: the ego's one-step progress
 v dt + kappa u dt^2 grows with u as its next speed does, so "the ego clears in time from its
@@ -386,7 +389,7 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         phantom=zero + 1.0,
     )
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
-    if st.crossing_rear != "clear":
+    if st.phantom_rear != "clear":
         return _split_roles(stand, ahead, v, p)
     # A hidden vehicle is as long and wide as the ego's model of a vehicle.
     remaining = exp(dist_e) + 0.5 * (vp.length + vp.width)

@@ -36,7 +36,7 @@ CAV_PROTOCOLS = ("responsibility", "worst-case", "last-shared")
 """Values of ShieldConfig.cav_protocol."""
 
 CROSSING_REARS = ("clear", "brake")
-"""Values of ShieldConfig.crossing_rear."""
+"""Values of ShieldConfig.crossing_rear and phantom_rear."""
 
 
 @dataclass(frozen=True)
@@ -64,13 +64,15 @@ class ShieldConfig:
     throttle from the farthest spawn point; `context.fastest_speed`)."""
     phantom_spacing: float = 2.0
     """Spacing of the points where hidden vehicles are looked for along each lane [m]."""
-    trust_red_stop: bool = False
+    trust_red_stop: bool = True
     """Trust an unconnected crossing vehicle standing before its stop line at red to stay there.
-    Not a worst case, so off by default: a red-light runner that starts from standstill
-    (`hazard_start="standstill"`) hit a CAV in 2 of 200 shielded random episodes with it on
-    (tests/test_safety_red_runner.py, docs/benchmarks.md). With the "clear" crossing rows not
-    trusting costs about a tenth of the return at the intersection (with the paper's rear
-    barrier it cost two thirds); the paper preset trusts them."""
+    An assumption, not a worst case: against a car standing at its line that may launch at any
+    moment no CAV can cross from standstill in front of it (both start from rest, and the other
+    has the shorter way), so without it a CAV that once stops before the junction waits there
+    for the rest of the episode (the intersection's return falls by 60-80%, docs/benchmarks.md).
+    A red-light runner that starts from standstill (`hazard_start="standstill"`) breaks it: 1
+    shielded random episode in 100 ended in a collision (tests/test_safety_red_runner.py).
+    `shield_preset="strict"` does not trust."""
     cav_protocol: str = "responsibility"
     """How a connected vehicle's rows treat what it decides at the same moment as the ego
     (`CAV_PROTOCOLS`): "responsibility": a connected vehicle in front may make its emergency
@@ -83,6 +85,14 @@ class ShieldConfig:
     clear the other's path before the other could reach it at full throttle, never braking
     (the red-light runner's worst case; `junction.clearing_rows`); "brake": the paper's rear
     barrier h_b = gap - D_l, which assumes the other can and will brake behind the ego."""
+    phantom_rear: str = "brake"
+    """The same for the assumed hidden vehicles (phantoms) at a junction: "brake" (the paper's
+    h_b: a hidden car is one that will brake behind the ego once it can see it) or "clear" (a
+    hidden car may be a red-light runner). An assumption by default, like `trust_red_stop`:
+    against a runner at the fastest speed just beyond what the CAV sees, a CAV that once stops
+    before the junction can never clear in time (the intersection's return falls by about
+    70%); a runner becomes a known vehicle, with "clear" rows, once it is seen.
+    `shield_preset="strict"` assumes the worst."""
     fallback: str = "least-violating"
     """Control of an agent without a safe action: "full-brake" (the paper's emergency stop) or
     "least-violating" (the acceleration, full brake to none, that breaks no front row more
@@ -143,6 +153,11 @@ class ShieldConfig:
             f"must be one of {', '.join(CROSSING_REARS)}, got {self.crossing_rear!r}",
         )
         require(
+            self.phantom_rear in CROSSING_REARS,
+            "phantom_rear",
+            f"must be one of {', '.join(CROSSING_REARS)}, got {self.phantom_rear!r}",
+        )
+        require(
             self.cav_protocol in CAV_PROTOCOLS,
             "cav_protocol",
             f"must be one of {', '.join(CAV_PROTOCOLS)}, got {self.cav_protocol!r}",
@@ -154,7 +169,12 @@ class ShieldConfig:
 def shield_preset(name: str) -> ShieldConfig:
     """The ShieldConfig of preset `name` (one of SHIELD_PRESETS); fields can be overridden after.
 
-    "safecav": this project's shield (worst cases for what is unseen or not yet decided).
+    "safecav": this project's shield (worst cases for what is unseen or not yet decided, with
+    two stated assumptions: a hidden crossing car brakes for the CAV once it can see it, and a
+    car standing at its red light stays).
+    "strict": the same without those two assumptions (every crossing car, seen or assumed, may
+    be a red-light runner at any moment); sound against a runner that starts from standstill,
+    but a CAV that stops before a junction then waits there.
     "paper": the paper's shield only: its barriers and QP over detected and shared vehicles, none
     of this project's extra assumptions (no phantom vehicles, no lateral drift sweep, no fresh
     lane-change rows, no vehicles assumed beyond sensor range; the accelerations connected
@@ -169,12 +189,14 @@ def shield_preset(name: str) -> ShieldConfig:
 
 SHIELD_PRESETS: dict[str, ShieldConfig] = {
     "safecav": ShieldConfig(),
+    "strict": ShieldConfig(phantom_rear="clear", trust_red_stop=False),
     "paper": ShieldConfig(
         phantoms=False,
         range_phantoms=False,
         drift_time=0.0,
         cav_protocol="last-shared",
         crossing_rear="brake",
+        phantom_rear="brake",
         fallback="full-brake",
         fresh_rows=False,
         trust_red_stop=True,
@@ -252,13 +274,24 @@ class Shield:
         self._bands = BandTable.build(env.actions, vp)
         self._clear_accel = self._clearing_accel() if env.road.has_junction else None
 
+    def _clear_columns(self) -> slice | None:
+        """Row columns of the "clear" rows (crossing vehicles, phantoms), None: none."""
+        start = self.same_road_columns
+        mid = start + self.env.num_vehicles
+        known, hidden = self.config.crossing_rear == "clear", self.config.phantom_rear == "clear"
+        if not self.env.road.has_junction or not (known or hidden):
+            return None
+        if not self.config.phantoms:
+            hidden = False
+        return slice(start if known else mid, None if hidden else mid)
+
     def _clearing_accel(self) -> torch.Tensor | None:
         """Per road [R]: an acceleration the ego can always command until it has left the
         junction box, for the "clear" crossing rows [m/s^2]: the top keep-lane action's nominal
         acceleration at the fastest speed a vehicle of the scenario can have at the box's exit
         (its fastest spawn, then full throttle; the nominal only falls with speed), never
         below 0. None with the "brake" rows."""
-        if self.config.crossing_rear != "clear":
+        if "clear" not in (self.config.crossing_rear, self.config.phantom_rear):
             return None
         env, vp = self.env, self.env.config.vehicle
         # The rows bound the ego's acceleration through its one-step travel v dt + kappa u dt^2;
@@ -266,7 +299,8 @@ class Shield:
         require(
             env.config.substeps >= 2,
             "substeps",
-            'must be >= 2 for crossing_rear="clear" (or set crossing_rear="brake")',
+            'must be >= 2 for "clear" crossing rows (or set crossing_rear and phantom_rear to '
+            '"brake")',
         )
         road = env.road
         spawn_speed, spawn_s = env.scenario.spawn_bounds()
@@ -297,6 +331,7 @@ class Shield:
             trust_red_stop=c.trust_red_stop,
             cav_protocol=c.cav_protocol,
             crossing_rear=c.crossing_rear,
+            phantom_rear=c.phantom_rear,
             clear_accel=self._clear_accel,
             fresh_rows=c.fresh_rows,
             lookahead_time=env.config.control.lookahead_time,
@@ -477,9 +512,12 @@ class Shield:
             if near:
                 crossing = near["front"] | near["rear"]
                 ub = torch.where(crossing, lb, ub)
-                if self.config.crossing_rear == "clear":
+                clear = self._clear_columns()
+                if clear is not None:
+                    going = data["rear"].valid[..., clear]
+                    going = going.expand(3, *going.shape[1:])[0].any(-1)[idx]
                     top = torch.maximum(full_throttle(vp, ve), lb)
-                    ub = torch.where(near["rear"], top, ub)
+                    ub = torch.where(going, top, ub)
         tf, tr = data["terms_front"], data["terms_rear"]
         u_e, viol_e = least_violating(
             tf.c[0][idx], tr.c[0][idx], tf.h_gap[0][idx], tr.h_gap[0][idx], ve, lb, ub, self.params
