@@ -20,6 +20,7 @@ from _report import write_section  # noqa: E402
 import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
+from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
 from safecav.experiments.overrides import parse_item  # noqa: E402
 from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
 
@@ -42,7 +43,12 @@ def main(argv: list[str] | None = None) -> int:
         help="NAME or NAME:KEY=VALUE,... (scenario and shield overrides)",
     )
     ap.add_argument("--presets", nargs="+", default=["safecav", "strict", "paper"])
-    ap.add_argument("--policies", nargs="+", default=["random", "aggressive"])
+    ap.add_argument(
+        "--policies",
+        nargs="+",
+        default=["random", "aggressive"],
+        choices=["random", "aggressive", "idm-mobil"],
+    )
     ap.add_argument("--jsonl", default=None, help="append finished grid cells here, reuse them")
     ap.add_argument(
         "--write-only", action="store_true", help="write the section from --jsonl, run nothing"
@@ -104,8 +110,11 @@ def _cell(spec: str, comm: bool, preset: str, policy: str, args) -> dict:
         shield_preset=preset,
         **overrides,
     )
-    make_policy = aggressive_policy if policy == "aggressive" else random_policy
-    s = run_episodes(env, make_policy(env, args.seed), args.episodes, progress=False).summary()
+    if policy == "idm-mobil":
+        driver = idm_mobil_policy(env)
+    else:
+        driver = (aggressive_policy if policy == "aggressive" else random_policy)(env, args.seed)
+    s = run_episodes(env, driver, args.episodes, progress=False).summary()
     return {"scenario": spec, "comm": comm, "preset": preset, "policy": policy, **s}
 
 
@@ -159,9 +168,11 @@ def grid(args: argparse.Namespace) -> int:
     episodes = sorted({r["episodes"] for r in done})
     lines = [
         f"Measured by `python benchmarks/shield_safety.py --grid --episodes {args.episodes} "
-        f"--seed {args.seed}` ({', '.join(map(str, episodes))} held-out episodes per cell): "
-        "shielded random and aggressive policies (`safecav evaluate --policy aggressive`: a lane "
-        "change whenever one is safe, else the strongest throttle), mask mode. Exits: "
+        f"--seed {args.seed}` ({', '.join(map(str, episodes))} held-out episodes per cell; "
+        "the cells with scenario overrides or the idm-mobil policy by the same command with "
+        "`--scenarios NAME:KEY=VALUE` / `--policies idm-mobil` and `--jsonl`): shielded "
+        "random, aggressive (`safecav evaluate --policy aggressive`: a lane change whenever one "
+        "is safe, else the strongest throttle) and IDM-MOBIL policies, mask mode. Exits: "
         "agent-steps whose next state breaks a barrier row of the executed action (others at "
         "the rows' worst case), per 1000 agent-steps; emergency: share of agent-steps with no "
         "safe action.",
