@@ -28,7 +28,6 @@ import torch
 
 from safecav.backends.netmap import NetworkMap
 from safecav.backends.sumo import (
-    _ACTIVE,
     COMMANDED_LANE_CHANGE_MODE,
     COMMANDED_SPEED_MODE,
     SumoConfig,
@@ -328,15 +327,8 @@ class RoutesEnv(SumoEnv):
     def _start_episode(self, episode: int) -> None:
         """Load the demand into SUMO with the episode's seed; the slots start empty."""
         core = self.core
-        args = self._sumo_args(self.demand.path, episode)
+        self._launch(self._sumo_args(self.demand.path, episode))
         lib = self._lib
-        if _ACTIVE and _ACTIVE[0] is not self:
-            _ACTIVE[0].close()
-        if _ACTIVE:
-            lib.load(args[1:])
-        else:
-            lib.start(args)
-            _ACTIVE.append(self)
         self._ids = [None] * self.num_vehicles
         self._slot_of, self._dims = {}, {}
         self._commanded, self._stopped = set(), set()

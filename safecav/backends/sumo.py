@@ -302,6 +302,17 @@ class SumoEnv:
         key = f"{self.core.seed}:{int(self.core._lane_index[0])}:{episode}".encode()
         return int.from_bytes(hashlib.sha256(key).digest()[:4], "little") % (2**31 - 1)
 
+    def _launch(self, args: list[str]) -> None:
+        """Start SUMO with `args`, or load them into the running instance (libsumo holds one
+        simulation per process: another env's is closed first)."""
+        if _ACTIVE and _ACTIVE[0] is not self:
+            _ACTIVE[0].close()
+        if _ACTIVE:
+            self._lib.load(args[1:])
+        else:
+            self._lib.start(args)
+            _ACTIVE.append(self)
+
     def _start_episode(self, episode: int) -> None:
         """Spawn episode `episode` of the core's lane, load it into SUMO, read it back."""
         core = self.core
@@ -310,15 +321,8 @@ class SumoEnv:
             self._folder = tempfile.mkdtemp(prefix="safecav-sumo-run-")
         routes = Path(self._folder) / "episode.rou.xml"
         routes.write_text(self._routes_xml(spawn), encoding="utf-8")
-        args = self._sumo_args(routes, episode)
+        self._launch(self._sumo_args(routes, episode))
         lib = self._lib
-        if _ACTIVE and _ACTIVE[0] is not self:
-            _ACTIVE[0].close()
-        if _ACTIVE:
-            lib.load(args[1:])
-        else:
-            lib.start(args)
-            _ACTIVE.append(self)
         self._commanded, self._stopped = set(), set()
         lib.simulationStep()  # inserts every vehicle at its spawn (no movement yet)
         missing = [vid for vid in self._ids if vid not in set(lib.vehicle.getIDList())]
