@@ -417,6 +417,8 @@ class SumoEnv:
         crashed = st.crashed[0].tolist()
         old_target = st.target_lane[0].tolist()
         new_target = target[0].tolist()
+        lat_top = self.road.lane_width / self.sumo.lane_change_duration
+        lat_per_speed = self.road.lane_width / core.config.control.lookahead_min
         for i, vid in enumerate(self._ids):
             if not alive[i]:
                 continue
@@ -428,6 +430,13 @@ class SumoEnv:
                 continue
             if i in self._commanded:
                 lib.vehicle.setSpeed(vid, v_next[i])
+            if role[i] == ROLE_CAV:
+                # SUMO moves a changing car sideways at lane width / duration whatever its
+                # speed; the embedded path tracker steers at most towards a point
+                # lookahead_min ahead, so its lateral speed is at most v * lane width /
+                # lookahead_min. Capped at that, a CAV no longer slides sideways at a
+                # standstill (it did, and was hit in the lane it left, docs/benchmarks.md).
+                lib.vehicle.setMaxSpeedLat(vid, max(min(lat_top, lat_per_speed * v_next[i]), 1e-3))
             if role[i] == ROLE_CAV and new_target[i] != old_target[i]:
                 lib.vehicle.changeLane(vid, int(new_target[i]), core.config.horizon)
 
