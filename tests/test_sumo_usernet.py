@@ -146,7 +146,8 @@ def _check_slots(env) -> None:
         assert alive == (vid is not None)
         if vid is None:
             continue
-        is_cav = libsumo.vehicle.getTypeID(vid) == "cav"
+        # A vehicle whose type TraCI changed (the CAVs' lateral speed) gets its own copy of it.
+        is_cav = libsumo.vehicle.getTypeID(vid).split("@")[0] == "cav"
         assert (slot < env.num_agents) == is_cav, (slot, vid)  # enough agent slots here
         centre = env.frame.to_network(st.pos[0, slot].double())
         heading = float(st.heading[0, slot]) + env.frame.angle

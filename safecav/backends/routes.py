@@ -351,7 +351,8 @@ class RoutesEnv(SumoEnv):
         lib, a = self._lib, self.num_agents
         free = [k for k, v in enumerate(self._ids) if v is None]
         slot = None
-        if lib.vehicle.getTypeID(vid) == self.demand.cav_type:
+        # A vehicle whose type TraCI changed runs on its own copy, named TYPE@VEHICLE.
+        if lib.vehicle.getTypeID(vid).split("@")[0] == self.demand.cav_type:
             slot = next((k for k in free if k < a), None)
             if slot is not None:
                 self._check_straight(vid)
