@@ -99,6 +99,21 @@ def test_cli_train_then_evaluate_checkpoint(tmp_path, capsys):
     assert out["episodes"] == 4 and 0.0 <= out["collision_free_rate"] <= 1.0
 
 
+def test_a_checkpoint_that_does_not_fit_is_a_clear_error(tmp_path, capsys):
+    # A run trained by a version with other observation features: one weight of another shape.
+    run = tmp_path / "old"
+    train(_cfg(total_steps=8 * 16), run, progress=False)
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    name = next(iter(state["agents"]))
+    weight = state["agents"][name]
+    state["agents"][name] = torch.zeros(*weight.shape[:-1], weight.shape[-1] + 1)
+    torch.save(state, run / "checkpoint.pt")
+    code = main(["evaluate", "--checkpoint", str(run), "--episodes", "2"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "do not fit this version" in err and "retrain" in err and name in err
+
+
 def test_short_training_improves_return_on_highway(tmp_path):
     cfg = method_config(
         "gt-ca2c",

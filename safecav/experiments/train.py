@@ -90,10 +90,23 @@ def save_checkpoint(trainer: Trainer, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _load_agents(agents, state: dict, where: Path) -> None:
+    """The checkpoint's networks into `agents`; ConfigError when their shapes do not fit
+    (a run trained by a version of safecav with other observation features)."""
+    try:
+        agents.load_state_dict(state["agents"])
+    except RuntimeError as err:
+        detail = str(err).strip().splitlines()
+        raise ConfigError(
+            f"{where}: its networks do not fit this version of safecav (the observation or "
+            f"model layout changed since it was trained; retrain it): {detail[-1].strip()}"
+        ) from None
+
+
 def load_checkpoint(trainer: Trainer, path: Path) -> None:
     """Restore a Trainer built from the same config to the checkpoint's exact state."""
     state = torch.load(path, weights_only=True, map_location=trainer.cfg.device)
-    trainer.agents.load_state_dict(state["agents"])
+    _load_agents(trainer.agents, state, path)
     trainer.optimizer.load_state_dict(state["optimizer"])
     trainer.tracker.load_state_dict(state["tracker"])
     trainer.dual.load_state_dict(state["dual"])
@@ -118,7 +131,7 @@ def load_policy(run_dir: Path | str, device: str = "cpu"):
     state = torch.load(run / CHECKPOINT_FILE, weights_only=True, map_location=device)
     mcfg = model_config(cfg, int(state["num_actions"]))
     agents = PerAgent(build_model(mcfg), int(state["num_agents"])).to(device)
-    agents.load_state_dict(state["agents"])
+    _load_agents(agents, state, run)
     agents.eval()
     return cfg, agents, mcfg
 
