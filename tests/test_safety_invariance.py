@@ -44,6 +44,13 @@ def _snapshots(env, steps: int, every: int, seed: int):
     return snaps
 
 
+def _assert_no_exits(env, steps: int, least_checked: int) -> None:
+    """The property over `steps` steps of the shielded random policy (a state every 12)."""
+    bad, checked = exits_of_safe_actions(env, _snapshots(env, steps=steps, every=12, seed=5))
+    assert checked > least_checked, checked
+    assert bad == 0, (bad, checked)
+
+
 def exits_of_safe_actions(env, snaps) -> tuple[int, int]:
     """(safe agent-actions whose next state leaves the safe set, safe agent-actions checked)."""
     bad = checked = 0
@@ -88,10 +95,7 @@ def test_no_safe_action_leaves_the_safe_set_over_an_impaired_channel(name, fault
         invalid_action="substitute",
         **CHANNEL_FAULTS[fault],
     )
-    snaps = _snapshots(env, steps=36, every=12, seed=5)
-    bad, checked = exits_of_safe_actions(env, snaps)
-    assert checked > 300, checked
-    assert bad == 0, (bad, checked)
+    _assert_no_exits(env, steps=36, least_checked=300)
 
 
 @pytest.mark.parametrize("comm", [True, False])
@@ -106,10 +110,7 @@ def test_no_safe_action_leaves_the_safe_set_with_the_strict_preset(comm):
         shield_preset="strict",
         invalid_action="substitute",
     )
-    snaps = _snapshots(env, steps=36, every=12, seed=5)
-    bad, checked = exits_of_safe_actions(env, snaps)
-    assert checked > 300, checked
-    assert bad == 0, (bad, checked)
+    _assert_no_exits(env, steps=36, least_checked=300)
 
 
 def test_a_broken_shield_fails_the_property(monkeypatch):
