@@ -12,7 +12,9 @@ Who drives whom:
 - the CAVs carry out the chosen actions through TraCI: the speed their action's pedals reach
   through the project's powertrain over the step (`vehicle.setSpeed`, speed mode 0: no safe-speed,
   acceleration, right-of-way or red-light check) and lane changes by `vehicle.changeLane`
-  (lane-change mode 0: no change of SUMO's own, no gap check), so the shield alone protects them.
+  (lane-change mode 0: no change of SUMO's own, no gap check), so the shield alone protects them;
+  their lateral speed is capped at the embedded path tracker's bound (`vehicle.setMaxSpeedLat`),
+  since SUMO would otherwise move a changing car sideways at a standstill.
 
 States are read back from SUMO after every step into the project's `WorldState` layout, and the
 embedded env's own code (held as `core`, a `BatchedEnv` at B = 1) builds from them the
