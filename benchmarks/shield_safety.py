@@ -23,6 +23,7 @@ from safecav.experiments.evaluate import run_episodes  # noqa: E402
 from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
 from safecav.experiments.overrides import parse_item  # noqa: E402
 from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
+from safecav.experiments.stats import mean_text, rate_text  # noqa: E402
 
 GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "intersection": 0.97}
 
@@ -119,12 +120,10 @@ def _cell(spec: str, comm: bool, preset: str, policy: str, args) -> dict:
 
 
 def _row(r: dict) -> str:
-    lo, hi = r["collision_free_ci"]
-    rlo, rhi = r["return_ci"]
     return (
         f"| {r['scenario']} | {'on' if r['comm'] else 'off'} | {r['preset']} | {r['policy']} | "
-        f"{r['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) | "
-        f"{r['mean_return']:.0f} ({rlo:.0f}-{rhi:.0f}) | "
+        f"{rate_text(r['collision_free_rate'], r['collision_free_ci'])} | "
+        f"{mean_text(r['mean_return'], r['return_ci'])} | "
         f"{r['safe_set_exits_per_1000_steps']:.1f} | {r['emergency_share']:.3f} |"
     )
 

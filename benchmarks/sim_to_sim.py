@@ -28,6 +28,7 @@ from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
 from safecav.backends.runner import build_policy, evaluate_sumo, jobs_for  # noqa: E402
 from safecav.backends.sumo import SumoConfig  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
+from safecav.experiments.stats import mean_text, rate_text  # noqa: E402
 
 
 def _key(cell: dict) -> str:
@@ -87,16 +88,14 @@ def table(cells: list[dict]) -> str:
     by = {(c["scenario"], c["policy"], c["comm"], c["simulator"]): c for c in cells}
     rows = [head]
     for c in cells:
-        lo, hi = c["free_ci"]
-        rlo, rhi = c["return_ci"]
         ratio = "-"
         emb = by.get((c["scenario"], c["policy"], c["comm"], "embedded"))
         if c["simulator"] == "sumo" and emb and emb["return"]:
             ratio = f"{c['return'] / emb['return']:.2f}"
         rows.append(
             f"| {c['scenario']} | {c['policy']} | {'on' if c['comm'] else 'off'} | "
-            f"{c['simulator']} | {c['episodes']} | {c['free']:.3f} ({lo:.3f}-{hi:.3f}) | "
-            f"{c['return']:.0f} ({rlo:.0f}-{rhi:.0f}) | {ratio} | {c['exits']:.1f} | "
+            f"{c['simulator']} | {c['episodes']} | {rate_text(c['free'], c['free_ci'])} | "
+            f"{mean_text(c['return'], c['return_ci'])} | {ratio} | {c['exits']:.1f} | "
             f"{c['wall']:.0f} |"
         )
     return "\n".join(rows)

@@ -28,6 +28,7 @@ import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
 from safecav.experiments.policies import random_policy  # noqa: E402
+from safecav.experiments.stats import mean_text, rate_text  # noqa: E402
 
 CELLS: dict[str, dict] = {
     "perfect": {},
@@ -86,11 +87,10 @@ def run_cell(scenario: str, policy: str, cell: str, episodes: int, num_envs: int
 
 
 def _fmt(row: dict) -> str:
-    lo, hi = row["collision_free_ci"]
-    rlo, rhi = row["return_ci"]
     return (
-        f"{row['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) / {row['mean_return']:.0f} "
-        f"({rlo:.0f}-{rhi:.0f}) / {row['safe_set_exits_per_1000_steps']:.1f}"
+        f"{rate_text(row['collision_free_rate'], row['collision_free_ci'])} / "
+        f"{mean_text(row['mean_return'], row['return_ci'])} / "
+        f"{row['safe_set_exits_per_1000_steps']:.1f}"
     )
 
 

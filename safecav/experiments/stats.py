@@ -56,3 +56,15 @@ def mean_interval(values: torch.Tensor) -> tuple[float, float, float]:
         return mean, mean, mean
     half = _t_quantile_975(n - 1) * float(v.std(unbiased=True)) / math.sqrt(n)
     return mean, mean - half, mean + half
+
+
+def rate_text(rate: float, interval: tuple[float, float] | list[float]) -> str:
+    """A rate with its interval as the tables print it, "0.990 (0.946-0.998)"."""
+    lo, hi = interval
+    return f"{rate:.3f} ({lo:.3f}-{hi:.3f})"
+
+
+def mean_text(mean: float, interval: tuple[float, float] | list[float]) -> str:
+    """A mean return with its interval as the tables print it, "1125 (1052-1198)"."""
+    lo, hi = interval
+    return f"{mean:.0f} ({lo:.0f}-{hi:.0f})"

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from safecav.experiments.stats import mean_interval, wilson_interval
+from safecav.experiments.stats import mean_interval, mean_text, rate_text, wilson_interval
 from safecav.experiments.train import METRICS_FILE, atomic_write_bytes
 
 CELL_COLUMNS = (
@@ -139,12 +139,11 @@ def table2(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, Any
 
 # --- formatting -------------------------------------------------------------------------------
 def _rate(c: dict[str, Any]) -> str:
-    lo, hi = c["collision_free_lo"], c["collision_free_hi"]
-    return f"{c['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f})"
+    return rate_text(c["collision_free_rate"], (c["collision_free_lo"], c["collision_free_hi"]))
 
 
 def _ret(c: dict[str, Any]) -> str:
-    return f"{c['mean_return']:.0f} ({c['return_lo']:.0f}-{c['return_hi']:.0f})"
+    return mean_text(c["mean_return"], (c["return_lo"], c["return_hi"]))
 
 
 def _seeds(c: dict[str, Any]) -> str:
