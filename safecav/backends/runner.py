@@ -75,26 +75,7 @@ def run_job(job: SumoJob) -> dict[str, torch.Tensor]:
     from safecav.experiments.evaluate import run_episodes
 
     torch.set_num_threads(1)  # one core per worker process
-    if job.routes is not None:
-        from safecav.backends.routes import make_routes
-
-        assert job.network is not None
-        env = make_routes(
-            job.scenario,
-            job.network,
-            job.routes,
-            cav_type=job.cav_type,
-            ucv_slots=job.ucv_slots,
-            seed=job.seed,
-            comm=job.comm,
-            shield=job.shield,
-            shield_preset=job.shield_preset,
-            lane=job.lane,
-            sumo=job.sumo,
-            **job.overrides,
-        )
-    else:
-        env = _make_spawned(job)
+    env = _make_env(job)
     try:
         policy = build_policy(job.policy, job.checkpoint, env, job.seed + job.lane)
         result = run_episodes(env, policy, job.episodes, progress=False)
@@ -105,21 +86,33 @@ def run_job(job: SumoJob) -> dict[str, torch.Tensor]:
     return metrics
 
 
-def _make_spawned(job: SumoJob):
-    """The SUMO env of a job with the scenario's seeded spawns."""
-    from safecav.backends.sumo import make_sumo
-
-    return make_sumo(
-        job.scenario,
+def _make_env(job: SumoJob):
+    """The SUMO env of a job: the user's demand with --routes, else the scenario's seeded
+    spawns."""
+    common = dict(
         seed=job.seed,
         comm=job.comm,
         shield=job.shield,
         shield_preset=job.shield_preset,
         lane=job.lane,
         sumo=job.sumo,
-        network=job.network,
         **job.overrides,
     )
+    if job.routes is not None:
+        from safecav.backends.routes import make_routes
+
+        assert job.network is not None
+        return make_routes(
+            job.scenario,
+            job.network,
+            job.routes,
+            cav_type=job.cav_type,
+            ucv_slots=job.ucv_slots,
+            **common,
+        )
+    from safecav.backends.sumo import make_sumo
+
+    return make_sumo(job.scenario, network=job.network, **common)
 
 
 def evaluate_sumo(jobs: list[SumoJob], workers: int = 1) -> EvalResult:
