@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import multiprocessing as mp
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import torch
@@ -123,6 +125,60 @@ def shares(counts: torch.Tensor) -> dict[str, float]:
     }
 
 
+def _train_job(job: tuple[str, str, int, float, str]) -> str:
+    """Train one (scenario, method) for `minutes` in its own process; returns its note."""
+    scenario, method, num_envs, minutes_budget, runs = job
+    torch.set_num_threads(1)
+    run = Path(runs) / f"{scenario}-{method}"
+    shutil.rmtree(run, ignore_errors=True)
+    cfg = method_config(
+        method, scenario=scenario, num_envs=num_envs, total_steps=10**9, checkpoint_every=25
+    )
+    t0 = time.perf_counter()
+    trainer = train(cfg, run, progress=False, max_seconds=minutes_budget * 60)
+    minutes = (time.perf_counter() - t0) / 60
+    jc, lam = _tail(run)
+    note = (
+        f"{method}: {trainer.steps:,} transitions in {minutes:.1f} min, J^C {jc:.1f} m "
+        f"and lambda {lam:.2f} over the last quarter of training (zeta {cfg.zeta:g} m), "
+        f"{trainer.num_params:,} parameters per agent, parameter spread at the end "
+        f"{trainer.agents.spread():.2e}"
+    )
+    print(scenario, note, flush=True)
+    return note
+
+
+def _evaluate_job(job: tuple[str, list[str], int, str]) -> dict[str, dict]:
+    """Evaluate the trained methods and the baselines of one scenario on the test episodes."""
+    scenario, methods, episodes, runs = job
+    torch.set_num_threads(1)
+    n = min(episodes, 100)
+    results = {}
+    for name in (*methods, *BASELINES):
+        env = safecav.make(scenario, num_envs=n, seed=EVAL_SEED, shield="mask")
+        if name in methods:
+            policy = trained_policy(Path(runs) / f"{scenario}-{name}", env)
+        elif name == "random":
+            policy = random_policy(env, 0)
+        elif name == "keep-lane":
+            policy = keep_lane_policy(env)
+        else:
+            policy = idm_mobil_policy(env)
+        counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
+        result = run_episodes(
+            env, counting(policy, env.num_actions, counts), episodes, progress=False
+        )
+        summary = result.summary()
+        steps = result.metrics["length"].float()
+        summary["mean_speed"] = float((result.returns / steps).mean())
+        summary["mean_min_gap"] = float(result.metrics["min_gap"].mean())
+        summary["mean_distance"] = float(result.metrics["mean_cost"].mean())
+        summary["action_share"] = shares(counts)
+        results[name] = summary
+        print(scenario, name, summary, flush=True)
+    return results
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=30.0, help="per method and scenario")
@@ -132,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--runs", default=str(ROOT / "runs" / "learning"))
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--jobs", type=int, default=2, help="parallel processes, one torch thread each")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     methods = args.methods.split(",")
@@ -139,9 +196,10 @@ def main(argv: list[str] | None = None) -> int:
         "## Learning within a wall-time budget, against IDM-MOBIL",
         "",
         f"Measured by `python benchmarks/learning.py --minutes {args.minutes:g} --episodes "
-        f"{args.episodes} --num-envs {args.num_envs}`: {', '.join(methods)} each trained for "
-        f"at most {args.minutes:g} minutes of wall time on this CPU (seed 0, one torch thread, "
-        "the machine shared with other jobs), then evaluated greedily with the mask shield on "
+        f"{args.episodes} --num-envs {args.num_envs} --jobs {args.jobs}`: {', '.join(methods)} "
+        f"each trained for at most {args.minutes:g} minutes of wall time on this CPU (seed 0, "
+        f"one torch thread per run, {args.jobs} runs at a time in their own processes), "
+        "then evaluated greedily with the mask shield on "
         f"{args.episodes} held-out episodes (test seed {EVAL_SEED}), next to the shielded "
         "random, keep-lane and IDM-MOBIL drivers on the same episodes. Intervals: 95% Wilson "
         "(collision-free rate) and Student t (mean return). Speed: mean over episodes of the "
@@ -150,55 +208,35 @@ def main(argv: list[str] | None = None) -> int:
         "mean cost: mean over episodes of the per-step cost (distance to the closest vehicle), "
         "the undiscounted counterpart of J^C.",
     ]
-    for scenario in args.scenarios.split(","):
-        runs, notes = {}, []
-        for method in methods:
-            run = Path(args.runs) / f"{scenario}-{method}"
-            shutil.rmtree(run, ignore_errors=True)
-            cfg = method_config(
-                method,
-                scenario=scenario,
-                num_envs=args.num_envs,
-                total_steps=10**9,
-                checkpoint_every=25,
+    scenarios = args.scenarios.split(",")
+    jobs = [(scenario, method) for scenario in scenarios for method in methods]
+    with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
+        trained = dict(
+            zip(
+                jobs,
+                pool.map(
+                    _train_job,
+                    [(s, m, args.num_envs, args.minutes, args.runs) for s, m in jobs],
+                ),
+                strict=True,
             )
-            t0 = time.perf_counter()
-            trainer = train(cfg, run, progress=False, max_seconds=args.minutes * 60)
-            minutes = (time.perf_counter() - t0) / 60
-            runs[method] = run
-            jc, lam = _tail(run)
-            notes.append(
-                f"{method}: {trainer.steps:,} transitions in {minutes:.1f} min, J^C {jc:.1f} m "
-                f"and lambda {lam:.2f} over the last quarter of training (zeta {cfg.zeta:g} m), "
-                f"{trainer.num_params:,} parameters per agent, parameter spread at the end "
-                f"{trainer.agents.spread():.2e}"
+        )
+        evaluated = dict(
+            zip(
+                scenarios,
+                pool.map(
+                    _evaluate_job,
+                    [(s, methods, args.episodes, args.runs) for s in scenarios],
+                ),
+                strict=True,
             )
+        )
+    for scenario in scenarios:
+        runs = {m: Path(args.runs) / f"{scenario}-{m}" for m in methods}
+        notes = [trained[(scenario, m)] for m in methods]
         fig = ROOT / "docs" / "figures" / f"learning_{scenario}.png"
         plot(runs, scenario, fig)
-        n = min(args.episodes, 100)
-        results = {}
-        for name in (*methods, *BASELINES):
-            env = safecav.make(scenario, num_envs=n, seed=EVAL_SEED, shield="mask")
-            if name in runs:
-                policy = trained_policy(runs[name], env)
-            elif name == "random":
-                policy = random_policy(env, 0)
-            elif name == "keep-lane":
-                policy = keep_lane_policy(env)
-            else:
-                policy = idm_mobil_policy(env)
-            counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
-            result = run_episodes(
-                env, counting(policy, env.num_actions, counts), args.episodes, progress=False
-            )
-            summary = result.summary()
-            steps = result.metrics["length"].float()
-            summary["mean_speed"] = float((result.returns / steps).mean())
-            summary["mean_min_gap"] = float(result.metrics["min_gap"].mean())
-            summary["mean_distance"] = float(result.metrics["mean_cost"].mean())
-            summary["action_share"] = shares(counts)
-            results[name] = summary
-            print(scenario, name, summary, flush=True)
+        results = evaluated[scenario]
         best_name = max(BASELINES, key=lambda k: results[k]["mean_return"])
         best = results[best_name]["mean_return"]
         gains = ", ".join(f"{m} {results[m]['mean_return'] / best - 1:+.1%}" for m in methods)
