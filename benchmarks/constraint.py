@@ -6,6 +6,8 @@ Arms (NAME=METHOD:OVERRIDES, overrides as KEY=VALUE joined by "/"), for example
   noss-z15=gt-ca2c-noss:zeta=15                the binding constraint, shield off
   mask-z15=gt-ca2c:zeta=15                     the same with the mask shield
   mask-sgd=gt-ca2c:optimizer="sgd"/lr=0.05     the paper's plain step
+  noss-coll=gt-ca2c-noss:constraint_form="collision"/zeta=0.01/gamma_c=0.97/dual_lr=1.0
+                                               the collision-probability upper bound
 
 Run: python benchmarks/constraint.py --arms ARM,ARM --seeds 0,1,2 --steps 98304
 Each finished (arm, seed) is kept as RUNS/ARM-sSEED/result.json and reused by a later call,
@@ -180,12 +182,14 @@ def report(arms: list[str], args) -> str:
         f"{TEST_SEED_BASE} + training seed). Collision-free: pooled over the seeds with its "
         "95% Wilson interval, then each seed's rate; return: mean of the seeds' means with "
         "its Student t interval over seeds. Training columns: the last quarter of the cycles "
-        "(J^C, violation max(0, zeta - J^C) and lambda as logged per cycle).",
+        "(J^C, violation and lambda as logged per cycle; J^C is a distance [m] in the "
+        "distance forms, with violation max(0, zeta - J^C), and a discounted collision "
+        "probability in the collision form, with violation max(0, J^C - zeta)).",
         "",
         "| arm | method and overrides | collision-free, pooled (95% CI) | per seed | "
         "return (95% CI over seeds) | sampled policy: collision-free per seed, return | "
         "greedy's most used action (share) per seed | train collision-free | train return | "
-        "entropy | J^C [m] | violation [m] | lambda end |",
+        "entropy | J^C | violation | lambda end |",
         "| --- | --- | ---: | --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for arm in arms:
@@ -230,7 +234,7 @@ def report(arms: list[str], args) -> str:
             f"{m:.0f} ({rlo:.0f}-{rhi:.0f}) | {sampled} | {top} | "
             f"{avg('train_collision_free'):.3f} | {avg('train_return'):.0f} | "
             f"{avg('train_entropy'):.2f} | "
-            f"{avg('train_cost_return'):.1f} | {avg('train_violation'):.2f} | "
+            f"{avg('train_cost_return'):.3g} | {avg('train_violation'):.3g} | "
             f"{avg('final_lambda'):.2f} |"
         )
     done = [json.loads(p.read_text()) for p in Path(args.runs).glob("*/result.json")]

@@ -17,10 +17,10 @@ from safecav.models import build_model
 from safecav.sim.observation import EGO
 
 
-def _trainer(**kw):
+def _trainer(method="gt-ca2c", **kw):
     base = dict(scenario="highway", num_envs=8, total_steps=8 * 16 * 10, seed=3)
     base.update(kw)
-    return Trainer(method_config(kw.pop("method", "gt-ca2c"), **base))
+    return Trainer(method_config(method, **base))
 
 
 def _flat(trainer):
@@ -221,3 +221,59 @@ def test_zeta_defaults_per_preset():
     assert method_config("gt-ca2c").zeta == method_config("fc-ca2c").zeta == ZETA_DEFAULT == 10.0
     assert method_config("gt-ca2c-noss").zeta == ZETA_NO_SHIELD == 15.0
     assert method_config("gt-ca2c-noss", zeta=12.0).zeta == 12.0
+
+
+# --- the collision form (an upper bound on the discounted collision probability) ---------------
+def test_upper_bound_dual_grows_while_jc_is_above_zeta_and_settles_where_it_is_met():
+    dual = DualVariable(2, zeta=0.05, step_size=1.0, upper=True)
+    for _ in range(5):
+        lam = dual.update(torch.tensor([0.3, 0.01]))  # agent 0 above the bound, agent 1 below
+    assert lam[0] == pytest.approx(5 * 0.25) and lam[1] == 0.0
+    # feedback J^C = 0.3 - 0.1 lambda (a policy that collides less as lambda grows)
+    dual = DualVariable(1, zeta=0.1, step_size=0.5, upper=True)
+    lam = torch.zeros(1)
+    for _ in range(300):
+        lam = dual.update(0.3 - 0.1 * lam)
+    assert float(lam) == pytest.approx(2.0, abs=1e-3)
+
+
+def test_collision_cost_is_one_exactly_at_each_crashing_agents_collision_step():
+    import safecav
+    from safecav.sim.actions import FIRST_THROTTLE
+
+    env = safecav.make("highway", num_envs=16, seed=5, shield="off")
+    _, info = env.reset()
+    a = env.num_agents
+    full = torch.full((16, a), FIRST_THROTTLE + 2)  # THROTTLE_3: runs into the braking HAZV
+    costs, collided = 0.0, 0
+    for _ in range(300):
+        _, _, _, term, trunc, info = env.step(full)
+        cost = Trainer._collision_cost(info, 16, a)
+        assert cost.shape == (16, a) and set(cost.unique().tolist()) <= {0.0, 1.0}
+        hit = cost.sum(1) > 0
+        ended = torch.zeros(16, dtype=torch.bool)
+        if "final_index" in info:
+            ended[info["final_index"]] = info["episode"]["collided"]
+        assert torch.equal(hit, ended)  # the cost marks exactly the colliding episodes' last step
+        costs += float(cost.sum())
+        collided += int(ended.sum())
+    assert collided > 0 and costs >= collided
+
+
+def test_collision_form_lambda_grows_above_zeta_and_needs_a_probability():
+    trainer = _trainer(
+        method="gt-ca2c-noss", constraint_form="collision", zeta=1e-4, gamma_c=0.97, seed=5
+    )
+    seen = []
+    for _ in range(25):
+        m = trainer.cycle()
+        seen.append((m["charts/cost_return"], m["charts/lambda"], m["charts/constraint_violation"]))
+        if m["charts/cost_return"] > 1e-4:
+            break
+    jc, lam, violation = seen[-1]
+    assert 1e-4 < jc <= 1.0  # a discounted probability, not a distance
+    assert lam > 0 and violation == pytest.approx(jc - 1e-4, rel=1e-4)
+    assert all(lam_ == 0.0 for jc_, lam_, _ in seen[:-1] if jc_ == 0.0)  # no collision, no push
+    for bad in (0.0, 1.0, 10.0):
+        with pytest.raises(ConfigError, match="zeta"):
+            method_config("gt-ca2c-noss", constraint_form="collision", zeta=bad).validate()

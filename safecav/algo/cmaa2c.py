@@ -19,6 +19,14 @@ of agents still in the scene, so that zeta is a distance [m], and weighs the obj
 normalised means too: the advantage is A^R + lambda (1 - gamma_c) / (1 - gamma_r) A^C, so
 lambda is the team speed [m/s] traded for one metre of discounted mean distance. "paper"
 keeps the literal form (J^C the discounted sum, advantage A^R + lambda A^C).
+"collision" replaces the distance by what a distance bound cannot see (docs/benchmarks.md,
+"Cost levels": calm states dominate the mean distance, and a collision only removes an
+episode's last states from it): the cost of agent i is 1 at the step its vehicle collides and
+0 otherwise, J^C_i = E[sum_t gamma_c^t c_t] over its visited states is the discounted
+probability that it collides from there (at most one collision per episode, so J^C is in
+[0, 1]), and the constraint is an upper bound J^C_i <= zeta_i, zeta a probability: the policy
+ascends J^R - lambda (J^C - zeta), advantage A^R - lambda A^C, and lambda grows while
+J^C > zeta. This is the indicator cost of Safety Gym and OmniSafe.
 
 Safe Dec-PG (Lu et al.) as the paper writes it, in the order track, then step: with g_i the
 newest gradient of agent i's loss (at the parameters that collected this cycle's data),
@@ -85,8 +93,9 @@ TEST_SEED_BASE = 1_000_000
 in [TEST_SEED_BASE, ...), so no test episode (keyed by seed, lane, episode) was seen in
 training."""
 
-CONSTRAINT_FORMS = ("mean", "paper")
-"""Forms of J^C (see the module doc)."""
+CONSTRAINT_FORMS = ("mean", "paper", "collision")
+"""Forms of J^C (see the module doc): distance lower bounds ("mean", "paper") or the
+collision-probability upper bound ("collision")."""
 
 METHODS: dict[str, dict[str, Any]] = {
     "gt-ca2c": {"encoder": "gt", "shield": "mask"},
@@ -125,9 +134,11 @@ class TrainConfig:
     gamma_c: float = 0.9
     """Discount of the cost."""
     constraint_form: str = "mean"
-    """J^C: "mean" the normalised discounted mean distance [m], "paper" the discounted sum."""
+    """J^C: "mean" normalised discounted mean distance [m], "paper" its discounted sum,
+    "collision" the discounted collision probability (an upper bound)."""
     zeta: float = ZETA_DEFAULT
-    """Lower bound zeta_i of every agent's J^C_i ([m] in the "mean" form; gt-ca2c-noss: 15)."""
+    """Bound zeta_i of every agent's J^C_i: lower bound [m] in the distance forms (gt-ca2c-noss:
+    15), upper bound on the probability in (0, 1) in the "collision" form."""
     dual_update: bool = True
     """Whether lambda follows the dual step; False holds it at 0 (the unconstrained ablation)."""
     optimizer: str = "adam"
@@ -153,7 +164,8 @@ class TrainConfig:
     reward_scale: float = 0.01
     """Multiplier of the reward before the critic sees it (speeds of ~20 m/s) [s/m]."""
     cost_scale: float = 0.01
-    """Multiplier of the cost before the cost critic sees it (distances of ~10-100 m) [1/m]."""
+    """Multiplier of the distance cost before the cost critic sees it (distances of ~10-100 m)
+    [1/m]; the collision cost (0 or 1) is not scaled."""
     max_grad_norm: float = 1.0
     """Clip of each agent's tracked direction norm before the Adam step."""
     num_frames: int = 5
@@ -198,6 +210,12 @@ class TrainConfig:
             "constraint_form",
             f"one of {', '.join(CONSTRAINT_FORMS)}, got {self.constraint_form!r}",
         )
+        if self.constraint_form == "collision":
+            require(
+                0.0 < self.zeta < 1.0,
+                "zeta",
+                f"a probability in (0, 1) with constraint_form='collision', got {self.zeta}",
+            )
         require(
             self.optimizer in ("adam", "sgd"), "optimizer", f"adam or sgd, got {self.optimizer!r}"
         )
@@ -316,7 +334,9 @@ class Trainer:
         self.tracker = GradientTracker(
             uniform_weights(a, cfg.consensus_self_weight), self.num_params
         )
-        self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay)
+        self.dual = DualVariable(
+            a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.constraint_form == "collision"
+        )
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
         self.graphs = GraphHistory(self.model_cfg)
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
@@ -374,6 +394,8 @@ class Trainer:
             action = self.act(safe, emergency, eps)
             present.append(self.obs["ego"][..., EGO["alive"]] > 0.5)  # [B, A] in the scene
             obs, reward, cost, term, trunc, info = env.step(action)
+            if c.constraint_form == "collision":
+                cost = self._collision_cost(info, b, a)
             done = term | trunc
             if "shield" in self.info:
                 interventions += float((self.info["available_actions"] & ~safe).sum())
@@ -429,9 +451,13 @@ class Trainer:
         logits = logits.view(s_len, b, a, -1)
         values, cost_values = values.view(s_len, b, a), cost_values.view(s_len, b, a)
         mean_form = c.constraint_form == "mean"
+        upper = c.constraint_form == "collision"
         # J^C per unit of the discounted cost sum: 1 - gamma_c for the normalised mean [m].
         cost_norm = (1.0 - c.gamma_c) if mean_form else 1.0
         cost_weight = cost_norm / (1.0 - c.gamma_r) if mean_form else 1.0
+        cost_scale = 1.0 if upper else c.cost_scale
+        # the sign of the constraint's term: lower bounds reward more J^C, upper bounds less
+        cost_weight = -cost_weight if upper else cost_weight
         here = present.to(values.dtype)  # [S, B, A]
         n_here = here.sum((0, 1)).clamp(min=1.0)  # per agent
         with torch.no_grad():
@@ -440,10 +466,10 @@ class Trainer:
                 rewards * c.reward_scale, dones, truncs, values.detach(), boot_v, c.gamma_r
             )
             ret_c = n_step_returns(
-                costs * c.cost_scale, dones, truncs, cost_values.detach(), boot_c, c.gamma_c
+                costs * cost_scale, dones, truncs, cost_values.detach(), boot_c, c.gamma_c
             )
             lam = self.dual.value.to(actions.device)  # [A]
-            # ascend J^R + lam (J^C - zeta), both in the chosen form's units
+            # ascend J^R + lam (J^C - zeta) (lower bound) or J^R - lam (J^C - zeta) (upper)
             adv = (ret_r - values) + lam * cost_weight * (ret_c - cost_values)
             valid = safes.any(-1) & present  # emergency stops are not the policy's choice
             mean = adv[valid].mean() if valid.any() else adv.mean()
@@ -483,7 +509,8 @@ class Trainer:
                 f"(optimizer={c.optimizer!r}, lr={c.lr}): the step size is too large"
             )
         # Dual step from each agent's measured J^C_i over the states where it was in the scene.
-        measured = cost_norm * ((ret_c / c.cost_scale) * here).sum((0, 1)) / n_here  # [A]
+        measured = cost_norm * ((ret_c / cost_scale) * here).sum((0, 1)) / n_here  # [A]
+        violation = (measured - c.zeta) if upper else (c.zeta - measured)
         if c.dual_update:
             lam = self.dual.update(measured)
         return {
@@ -492,12 +519,24 @@ class Trainer:
             "losses/cost_critic": float(cost_critic.mean().detach()),
             "losses/entropy": float(entropy.mean().detach()),
             "charts/cost_return": float(measured.mean()),
-            "charts/constraint_violation": float((c.zeta - measured).clamp(min=0.0).mean()),
+            "charts/constraint_violation": float(violation.clamp(min=0.0).mean()),
             "charts/lambda": float(lam.mean()),
             "charts/step_reward": float(rewards.mean()),
             "charts/step_cost": float(costs[present].mean()) if present.any() else float("nan"),
             "consensus/param_spread": self.agents.spread(),
         }
+
+    @staticmethod
+    def _collision_cost(info: dict[str, Any], b: int, a: int) -> torch.Tensor:
+        """The collision cost [B, A]: 1 for an agent whose vehicle collided in this step.
+
+        A collision ends the episode, so only the lanes that just finished can hold one, and
+        their final state says which agents crashed."""
+        cost = torch.zeros(b, a, device=info["available_actions"].device)
+        if "final_index" in info:
+            crashed = info["final_state"].crashed[:, :a].to(cost.dtype)
+            cost = cost.index_copy(0, info["final_index"], crashed)
+        return cost
 
     def refresh_tokens(self) -> None:
         """Recompute the cached frame tokens with the current parameters."""

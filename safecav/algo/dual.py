@@ -1,4 +1,4 @@
-"""The per-agent dual variable of the lower-bound cost constraint J^C_i >= zeta_i."""
+"""The per-agent dual variable of a cost constraint: J^C_i >= zeta_i or J^C_i <= zeta_i."""
 
 from __future__ import annotations
 
@@ -8,13 +8,21 @@ import torch
 class DualVariable:
     """lambda_i >= 0, fed the measured cost return J^C_i once per training cycle.
 
-    lambda <- max(0, (1 - rho decay^tau) lambda + rho (zeta - J^C)): the constraint is a lower
-    bound (the cost is a distance), so lambda grows while J^C < zeta and shrinks to 0 once the
-    constraint holds with room to spare. `decay` in [0, 1) is the paper's regularising gamma;
+    lambda <- max(0, (1 - rho decay^tau) lambda + rho (zeta - J^C)) for a lower bound (the cost
+    is a distance): lambda grows while J^C < zeta and shrinks to 0 once the constraint holds
+    with room to spare. With `upper` (the cost is a collision indicator, J^C <= zeta) the step
+    is rho (J^C - zeta) instead. `decay` in [0, 1) is the paper's regularising gamma;
     0 gives the plain projected update (0^0 = 1 at tau = 0 is avoided: tau counts from 1).
     """
 
-    def __init__(self, num_agents: int, zeta: float, step_size: float, decay: float = 0.0):
+    def __init__(
+        self,
+        num_agents: int,
+        zeta: float,
+        step_size: float,
+        decay: float = 0.0,
+        upper: bool = False,
+    ):
         if step_size <= 0:
             raise ValueError(f"dual step_size rho must be positive, got {step_size!r}")
         if not 0.0 <= decay < 1.0:
@@ -22,6 +30,7 @@ class DualVariable:
         self.zeta = float(zeta)
         self.step_size = float(step_size)
         self.decay = float(decay)
+        self.upper = bool(upper)
         self.value = torch.zeros(num_agents)
         self.updates = 0
 
@@ -30,6 +39,7 @@ class DualVariable:
         self.updates += 1
         shrink = 1.0 - self.step_size * self.decay**self.updates
         grad = self.zeta - measured_cost.detach().to(self.value)
+        grad = -grad if self.upper else grad
         self.value = (shrink * self.value + self.step_size * grad).clamp(min=0.0)
         return self.value
 
