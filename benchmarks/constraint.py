@@ -172,7 +172,7 @@ def rescore(arms: list[str], args) -> None:
 
 def report(arms: list[str], args) -> str:
     lines = [
-        "## Constraint: does it constrain?",
+        f"## Constraint: does it constrain? ({args.scenario})",
         "",
         f"Measured by `python benchmarks/constraint.py --scenario {args.scenario} --steps "
         f"{args.steps} --num-envs {args.num_envs} --seeds {args.seeds} --episodes "
@@ -278,7 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     body = report(arms, args)
     print(body)
     if args.report:
-        write_section("constraint", body)
+        # one section per scenario: the highway sweep (shield off) keeps the old name
+        name = "constraint" if args.scenario == "highway" else f"constraint_{args.scenario}"
+        write_section(name, body)
     return 0
 
 
