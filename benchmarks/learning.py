@@ -2,7 +2,11 @@
 intersection against the shielded random, keep-lane and IDM-MOBIL drivers on the same
 held-out episodes, with learning curves and what each policy does (action shares).
 
-Run: python benchmarks/learning.py [--minutes 30] [--episodes 500]
+Run: python benchmarks/learning.py [--minutes 30] [--episodes 500] [--jobs 2] [--reuse]
+Each trained method is evaluated twice: greedily (the policy's most likely safe action, as
+`safecav evaluate` does) and sampled (its distribution over the safe set), since a greedy
+policy that has not learned state-dependence collapses onto one action. `--reuse` keeps the
+runs already trained in the runs folder (their note.txt) and only evaluates.
 Writes docs/benchmarks.md's "learning" section and docs/figures/learning_<scenario>.png.
 """
 
@@ -36,6 +40,8 @@ EVAL_SEED = TEST_SEED_BASE
 """Evaluation seed: a test seed, whose episodes never appear in training (seed 0)."""
 METHODS = ("gt-ca2c", "fc-ca2c")
 BASELINES = ("random", "keep-lane", "idm-mobil")
+NOTE_FILE = "learning_note.txt"
+"""A finished run's training summary, kept in its folder for `--reuse`."""
 
 
 def counting(policy, k: int, counts: torch.Tensor):
@@ -127,9 +133,11 @@ def shares(counts: torch.Tensor) -> dict[str, float]:
 
 def _train_job(job: tuple[str, str, int, float, str]) -> str:
     """Train one (scenario, method) for `minutes` in its own process; returns its note."""
-    scenario, method, num_envs, minutes_budget, runs = job
+    scenario, method, num_envs, minutes_budget, runs, reuse = job
     torch.set_num_threads(1)
     run = Path(runs) / f"{scenario}-{method}"
+    if reuse and (run / NOTE_FILE).exists():
+        return (run / NOTE_FILE).read_text()
     shutil.rmtree(run, ignore_errors=True)
     cfg = method_config(
         method, scenario=scenario, num_envs=num_envs, total_steps=10**9, checkpoint_every=25
@@ -145,6 +153,7 @@ def _train_job(job: tuple[str, str, int, float, str]) -> str:
         f"{trainer.agents.spread():.2e}"
     )
     print(scenario, note, flush=True)
+    (run / NOTE_FILE).write_text(note)
     return note
 
 
@@ -154,10 +163,13 @@ def _evaluate_job(job: tuple[str, list[str], int, str]) -> dict[str, dict]:
     torch.set_num_threads(1)
     n = min(episodes, 100)
     results = {}
-    for name in (*methods, *BASELINES):
+    for name in (*methods, *(f"{m} (sampled)" for m in methods), *BASELINES):
         env = safecav.make(scenario, num_envs=n, seed=EVAL_SEED, shield="mask")
         if name in methods:
             policy = trained_policy(Path(runs) / f"{scenario}-{name}", env)
+        elif name.endswith(" (sampled)"):
+            method = name.removesuffix(" (sampled)")
+            policy = trained_policy(Path(runs) / f"{scenario}-{method}", env, greedy=False)
         elif name == "random":
             policy = random_policy(env, 0)
         elif name == "keep-lane":
@@ -188,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--runs", default=str(ROOT / "runs" / "learning"))
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--reuse", action="store_true", help="keep finished runs, only evaluate")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes, one torch thread each")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -199,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.episodes} --num-envs {args.num_envs} --jobs {args.jobs}`: {', '.join(methods)} "
         f"each trained for at most {args.minutes:g} minutes of wall time on this CPU (seed 0, "
         f"one torch thread per run, {args.jobs} runs at a time in their own processes), "
-        "then evaluated greedily with the mask shield on "
+        "then evaluated with the mask shield, greedily and sampled (the rows "
+        "marked sampled draw from the policy's distribution over the safe set), on "
         f"{args.episodes} held-out episodes (test seed {EVAL_SEED}), next to the shielded "
         "random, keep-lane and IDM-MOBIL drivers on the same episodes. Intervals: 95% Wilson "
         "(collision-free rate) and Student t (mean return). Speed: mean over episodes of the "
@@ -216,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                 jobs,
                 pool.map(
                     _train_job,
-                    [(s, m, args.num_envs, args.minutes, args.runs) for s, m in jobs],
+                    [(s, m, args.num_envs, args.minutes, args.runs, args.reuse) for s, m in jobs],
                 ),
                 strict=True,
             )
