@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import multiprocessing as mp
 import shutil
 import sys
@@ -30,6 +31,7 @@ import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
 from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
+from safecav.experiments.overrides import add_set_option  # noqa: E402
 from safecav.experiments.policies import keep_lane_policy, random_policy  # noqa: E402
 from safecav.experiments.train import train, trained_policy  # noqa: E402
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT  # noqa: E402
@@ -40,6 +42,8 @@ EVAL_SEED = TEST_SEED_BASE
 """Evaluation seed: a test seed, whose episodes never appear in training (seed 0)."""
 METHODS = ("gt-ca2c", "fc-ca2c")
 BASELINES = ("random", "keep-lane", "idm-mobil")
+CHECKPOINT_EVERY = 25
+"""Cycles between checkpoints; a --cycles budget ends on one."""
 NOTE_FILE = "learning_note.txt"
 """A finished run's training summary, kept in its folder for `--reuse`."""
 
@@ -131,19 +135,28 @@ def shares(counts: torch.Tensor) -> dict[str, float]:
     }
 
 
-def _train_job(job: tuple[str, str, int, float, str]) -> str:
-    """Train one (scenario, method) for `minutes` in its own process; returns its note."""
-    scenario, method, num_envs, minutes_budget, runs, reuse = job
+def _train_job(job: tuple) -> str:
+    """Train one (scenario, method) for `minutes` (or `cycles`) in its own process; returns
+    its note."""
+    scenario, method, num_envs, minutes_budget, runs, reuse, overrides, cycles = job
     torch.set_num_threads(1)
     run = Path(runs) / f"{scenario}-{method}"
     if reuse and (run / NOTE_FILE).exists():
         return (run / NOTE_FILE).read_text()
     shutil.rmtree(run, ignore_errors=True)
     cfg = method_config(
-        method, scenario=scenario, num_envs=num_envs, total_steps=10**9, checkpoint_every=25
+        method,
+        scenario=scenario,
+        num_envs=num_envs,
+        total_steps=10**9,
+        checkpoint_every=CHECKPOINT_EVERY,
+        **overrides,
     )
     t0 = time.perf_counter()
-    trainer = train(cfg, run, progress=False, max_seconds=minutes_budget * 60)
+    if cycles:  # a budget in transitions: the same for every run whatever the load
+        trainer = train(cfg, run, progress=False, stop_after_cycles=cycles)
+    else:
+        trainer = train(cfg, run, progress=False, max_seconds=minutes_budget * 60)
     minutes = (time.perf_counter() - t0) / 60
     jc, lam = _tail(run)
     note = (
@@ -201,16 +214,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", default=str(ROOT / "runs" / "learning"))
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="keep finished runs, only evaluate")
+    ap.add_argument(
+        "--cycles", type=int, default=0, help="train this many cycles instead of --minutes"
+    )
+    add_set_option(ap)  # TrainConfig overrides of every run, e.g. --set dual_update=false
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes, one torch thread each")
     args = ap.parse_args(argv)
+    if args.cycles % CHECKPOINT_EVERY:
+        ap.error(f"--cycles must be a multiple of {CHECKPOINT_EVERY} (the checkpoint period)")
     torch.set_num_threads(1)
     methods = args.methods.split(",")
+    sets = dict(args.overrides)
+    budget = f"--cycles {args.cycles}" if args.cycles else f"--minutes {args.minutes:g}"
+    extra = "".join(f" --set {k}={json.dumps(v)}" for k, v in sets.items())
     parts = [
         "## Learning within a wall-time budget, against IDM-MOBIL",
         "",
-        f"Measured by `python benchmarks/learning.py --minutes {args.minutes:g} --episodes "
-        f"{args.episodes} --num-envs {args.num_envs} --jobs {args.jobs}`: {', '.join(methods)} "
-        f"each trained for at most {args.minutes:g} minutes of wall time on this CPU (seed 0, "
+        f"Measured by `python benchmarks/learning.py {budget} --episodes "
+        f"{args.episodes} --num-envs {args.num_envs} --jobs {args.jobs}{extra}`: "
+        f"{', '.join(methods)} each trained for "
+        + (
+            f"{args.cycles} cycles of 16 steps"
+            if args.cycles
+            else f"at most {args.minutes:g} minutes of wall time"
+        )
+        + " on this CPU (seed 0, "
         f"one torch thread per run, {args.jobs} runs at a time in their own processes), "
         "then evaluated with the mask shield, greedily and sampled (the rows "
         "marked sampled draw from the policy's distribution over the safe set), on "
@@ -230,7 +258,19 @@ def main(argv: list[str] | None = None) -> int:
                 jobs,
                 pool.map(
                     _train_job,
-                    [(s, m, args.num_envs, args.minutes, args.runs, args.reuse) for s, m in jobs],
+                    [
+                        (
+                            s,
+                            m,
+                            args.num_envs,
+                            args.minutes,
+                            args.runs,
+                            args.reuse,
+                            sets,
+                            args.cycles,
+                        )
+                        for s, m in jobs
+                    ],
                 ),
                 strict=True,
             )
@@ -249,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
         runs = {m: Path(args.runs) / f"{scenario}-{m}" for m in methods}
         notes = [trained[(scenario, m)] for m in methods]
         fig = ROOT / "docs" / "figures" / f"learning_{scenario}.png"
-        plot(runs, scenario, fig)
+        if not args.no_write:
+            plot(runs, scenario, fig)
         results = evaluated[scenario]
         best_name = max(BASELINES, key=lambda k: results[k]["mean_return"])
         best = results[best_name]["mean_return"]
