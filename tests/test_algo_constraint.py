@@ -216,11 +216,16 @@ def test_a_diverging_step_is_a_clear_error():
 
 
 def test_zeta_defaults_per_preset():
-    from safecav.algo.cmaa2c import ZETA_DEFAULT, ZETA_NO_SHIELD
+    from safecav.algo.cmaa2c import ZETA_COLLISION, ZETA_DEFAULT
 
     assert method_config("gt-ca2c").zeta == method_config("fc-ca2c").zeta == ZETA_DEFAULT == 10.0
-    assert method_config("gt-ca2c-noss").zeta == ZETA_NO_SHIELD == 15.0
-    assert method_config("gt-ca2c-noss", zeta=12.0).zeta == 12.0
+    assert method_config("gt-ca2c").constraint_form == "mean"
+    noss = method_config("gt-ca2c-noss")
+    assert noss.constraint_form == "collision" and noss.zeta == ZETA_COLLISION == 0.01
+    assert (noss.gamma_c, noss.dual_lr) == (0.97, 1.0)
+    assert method_config("gt-ca2c-noss", zeta=0.05).zeta == 0.05
+    back = method_config("gt-ca2c-noss", constraint_form="mean", zeta=15.0, gamma_c=0.9)
+    assert back.constraint_form == "mean" and back.zeta == 15.0  # the distance form stays
 
 
 # --- the collision form (an upper bound on the discounted collision probability) ---------------

@@ -26,7 +26,8 @@ episode's last states from it): the cost of agent i is 1 at the step its vehicle
 probability that it collides from there (at most one collision per episode, so J^C is in
 [0, 1]), and the constraint is an upper bound J^C_i <= zeta_i, zeta a probability: the policy
 ascends J^R - lambda (J^C - zeta), advantage A^R - lambda A^C, and lambda grows while
-J^C > zeta. This is the indicator cost of Safety Gym and OmniSafe.
+J^C > zeta. This is the indicator cost of Safety Gym and OmniSafe, and the preset of
+gt-ca2c-noss (the distance bound did not lower its collisions; docs/benchmarks.md).
 
 Safe Dec-PG (Lu et al.) as the paper writes it, in the order track, then step: with g_i the
 newest gradient of agent i's loss (at the parameters that collected this cycle's data),
@@ -79,14 +80,28 @@ from safecav.scenarios import SCENARIO_NAMES
 from safecav.sim.observation import EGO
 
 ZETA_DEFAULT = 10.0
-"""Default lower bound of the normalised discounted mean distance [m] with the shield on: at
-the shielded intersection 15 m bound where the shield already keeps the agents safe and cost
-return, 10 m did not (lambda 0.03); colliding episodes keep 9-11.5 m (docs/benchmarks.md,
-"Cost levels" and "CMAA2C constraint, optimizer and baselines: measured by hand")."""
+"""Default lower bound of the normalised discounted mean distance [m] with the shield on. At
+the shielded intersection (3 seeds, docs/benchmarks.md "Constraint: does it constrain?
+(intersection)") 10 m does not bind and 15 m binds and costs return; on the shielded highway
+10 m binds late in a 30-minute run (a platoon follower keeps less) and costs 19% of the test
+return against lambda held at 0 (learning section); colliding episodes keep 9-11.5 m
+("Cost levels")."""
 
-ZETA_NO_SHIELD = 15.0
-"""zeta of the unshielded preset gt-ca2c-noss [m]: between colliding (9-11.5 m) and safe
-highway driving (17-25 m); it binds there (lambda rises to 35), 10 m barely would."""
+ZETA_COLLISION = 0.01
+"""zeta of the unshielded preset gt-ca2c-noss: an upper bound on the discounted collision
+probability (constraint_form "collision"). Measured on highway, 3 seeds: it binds and its
+greedy policies are collision-free in 596 of 600 test episodes, against 400 with lambda held
+at 0 and 200 with the distance bound of 15 m (docs/benchmarks.md, "Constraint: does it
+constrain? (highway)")."""
+
+GAMMA_C_COLLISION = 0.97
+"""Cost discount of gt-ca2c-noss: 33 decision steps (3.3 s at 0.1 s per step), about the time
+a CAV at highway speed needs to brake to a stop, so that the collision ahead is seen early
+enough to avoid it (gamma_c = 0.9 looks 1 s ahead)."""
+
+DUAL_LR_COLLISION = 1.0
+"""Dual step of gt-ca2c-noss [lambda per unit of probability per cycle]: violations are of
+order 0.1 (not metres), so 0.01 would need thousands of cycles to bind."""
 
 TEST_SEED_BASE = 1_000_000
 """First test seed: training seeds lie in [0, TEST_SEED_BASE), evaluation of a trained policy
@@ -100,7 +115,14 @@ collision-probability upper bound ("collision")."""
 METHODS: dict[str, dict[str, Any]] = {
     "gt-ca2c": {"encoder": "gt", "shield": "mask"},
     "fc-ca2c": {"encoder": "fc", "shield": "mask"},
-    "gt-ca2c-noss": {"encoder": "gt", "shield": "off", "zeta": ZETA_NO_SHIELD},
+    "gt-ca2c-noss": {
+        "encoder": "gt",
+        "shield": "off",
+        "constraint_form": "collision",
+        "zeta": ZETA_COLLISION,
+        "gamma_c": GAMMA_C_COLLISION,
+        "dual_lr": DUAL_LR_COLLISION,
+    },
 }
 """The paper's methods, each a preset of TrainConfig, not a code path of its own."""
 
@@ -135,10 +157,10 @@ class TrainConfig:
     """Discount of the cost."""
     constraint_form: str = "mean"
     """J^C: "mean" normalised discounted mean distance [m], "paper" its discounted sum,
-    "collision" the discounted collision probability (an upper bound)."""
+    "collision" the discounted collision probability (an upper bound; gt-ca2c-noss)."""
     zeta: float = ZETA_DEFAULT
-    """Bound zeta_i of every agent's J^C_i: lower bound [m] in the distance forms (gt-ca2c-noss:
-    15), upper bound on the probability in (0, 1) in the "collision" form."""
+    """Bound zeta_i of every agent's J^C_i: lower bound [m] in the distance forms, upper bound
+    on the probability in (0, 1) in the "collision" form (gt-ca2c-noss: 0.01)."""
     dual_update: bool = True
     """Whether lambda follows the dual step; False holds it at 0 (the unconstrained ablation)."""
     optimizer: str = "adam"
