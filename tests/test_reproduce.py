@@ -132,6 +132,24 @@ def test_second_call_reruns_only_the_deleted_result(local_run):
         run_job(victim, out, threads=1)
 
 
+def test_a_result_made_with_other_settings_is_refused_not_reused(local_run, tmp_path):
+    """A finished training job whose method preset has changed since (here: its zeta) is an
+    error naming the job and the setting, not a stale row in the tables."""
+    import shutil
+
+    cfg, out, _ = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    job = next(j for j in build_jobs(cfg) if j.id == "train-highway-gt-ca2c-noss-s0")
+    path = copy / job.folder / RESULT_FILE
+    result = json.loads(path.read_text())
+    result["spec"]["config"]["zeta"] = 15.0  # as if trained under the old preset
+    path.write_text(json.dumps(result))
+    with pytest.raises(ConfigError, match=r"train-highway-gt-ca2c-noss-s0.*config\.zeta: 15\.0"):
+        reproduce(cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    assert json.loads(path.read_text())["spec"]["config"]["zeta"] == 15.0  # left as it was
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='ray not installed (".[ray]")')
 def test_ray_executor_gives_the_local_tables(local_run, tmp_path):
     import ray

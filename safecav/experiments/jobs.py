@@ -67,10 +67,32 @@ def write_new(path: Path, data: bytes) -> None:
 
 
 def read_result(root: Path, job: Job) -> dict[str, Any] | None:
+    """The finished result of `job`, None if it has not run; a result made with other settings
+    (e.g. a method preset changed since) is an error naming them, never silently reused."""
     path = root / job.folder / RESULT_FILE
     if not path.exists():
         return None
-    return json.loads(path.read_text(encoding="utf-8"))
+    result = json.loads(path.read_text(encoding="utf-8"))
+    now = json.loads(json.dumps(job.spec))  # the form it takes in result.json
+    saved = result.get("spec", {})
+    if saved != now:
+        differ = _differences(saved, now)
+        raise ConfigError(
+            f"{path} was made with other settings than job {job.id} has now "
+            f"({'; '.join(differ)}); use another --out to run it again"
+        )
+    return result
+
+
+def _differences(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(saved) | set(now)):
+        a, b = saved.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} there, {b!r} now")
+    return out
 
 
 # --- the job function ------------------------------------------------------------------------
