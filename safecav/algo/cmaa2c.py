@@ -207,6 +207,11 @@ class TrainConfig:
     env: dict[str, Any] = field(default_factory=dict)
     """Extra safecav.make overrides (scenario, world and shield config keys)."""
 
+    @property
+    def upper_bound(self) -> bool:
+        """Whether the constraint is J^C <= zeta (the collision form), not J^C >= zeta."""
+        return self.constraint_form == "collision"
+
     def validate(self) -> None:
         require(self.scenario in SCENARIO_NAMES, "scenario", f"one of {', '.join(SCENARIO_NAMES)}")
         require(self.method in METHODS, "method", f"one of {', '.join(METHODS)}")
@@ -232,7 +237,7 @@ class TrainConfig:
             "constraint_form",
             f"one of {', '.join(CONSTRAINT_FORMS)}, got {self.constraint_form!r}",
         )
-        if self.constraint_form == "collision":
+        if self.upper_bound:
             require(
                 0.0 < self.zeta < 1.0,
                 "zeta",
@@ -356,9 +361,7 @@ class Trainer:
         self.tracker = GradientTracker(
             uniform_weights(a, cfg.consensus_self_weight), self.num_params
         )
-        self.dual = DualVariable(
-            a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.constraint_form == "collision"
-        )
+        self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.upper_bound)
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
         self.graphs = GraphHistory(self.model_cfg)
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
@@ -416,7 +419,7 @@ class Trainer:
             action = self.act(safe, emergency, eps)
             present.append(self.obs["ego"][..., EGO["alive"]] > 0.5)  # [B, A] in the scene
             obs, reward, cost, term, trunc, info = env.step(action)
-            if c.constraint_form == "collision":
+            if c.upper_bound:
                 cost = self._collision_cost(info, b, a)
             done = term | trunc
             if "shield" in self.info:
@@ -473,7 +476,7 @@ class Trainer:
         logits = logits.view(s_len, b, a, -1)
         values, cost_values = values.view(s_len, b, a), cost_values.view(s_len, b, a)
         mean_form = c.constraint_form == "mean"
-        upper = c.constraint_form == "collision"
+        upper = c.upper_bound
         # J^C per unit of the discounted cost sum: 1 - gamma_c for the normalised mean [m].
         cost_norm = (1.0 - c.gamma_c) if mean_form else 1.0
         cost_weight = cost_norm / (1.0 - c.gamma_r) if mean_form else 1.0
@@ -532,7 +535,6 @@ class Trainer:
             )
         # Dual step from each agent's measured J^C_i over the states where it was in the scene.
         measured = cost_norm * ((ret_c / cost_scale) * here).sum((0, 1)) / n_here  # [A]
-        violation = (measured - c.zeta) if upper else (c.zeta - measured)
         if c.dual_update:
             lam = self.dual.update(measured)
         return {
@@ -541,7 +543,9 @@ class Trainer:
             "losses/cost_critic": float(cost_critic.mean().detach()),
             "losses/entropy": float(entropy.mean().detach()),
             "charts/cost_return": float(measured.mean()),
-            "charts/constraint_violation": float(violation.clamp(min=0.0).mean()),
+            "charts/constraint_violation": float(
+                self.dual.shortfall(measured).clamp(min=0.0).mean()
+            ),
             "charts/lambda": float(lam.mean()),
             "charts/step_reward": float(rewards.mean()),
             "charts/step_cost": float(costs[present].mean()) if present.any() else float("nan"),

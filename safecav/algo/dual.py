@@ -38,10 +38,14 @@ class DualVariable:
         """One projected dual step from J^C_i [A]; returns the new lambda [A]."""
         self.updates += 1
         shrink = 1.0 - self.step_size * self.decay**self.updates
-        grad = self.zeta - measured_cost.detach().to(self.value)
-        grad = -grad if self.upper else grad
+        grad = self.shortfall(measured_cost)
         self.value = (shrink * self.value + self.step_size * grad).clamp(min=0.0)
         return self.value
+
+    def shortfall(self, measured_cost: torch.Tensor) -> torch.Tensor:
+        """How far each J^C_i [A] is on the wrong side of zeta (negative: room to spare)."""
+        gap = self.zeta - measured_cost.detach().to(self.value)
+        return -gap if self.upper else gap
 
     def state_dict(self) -> dict[str, torch.Tensor | int]:
         return {"value": self.value, "updates": torch.tensor(self.updates)}
