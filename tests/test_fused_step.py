@@ -231,6 +231,37 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         assert torch.equal(compiled.state.pos, trajectory[t])
 
 
+@pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
+def test_compiled_shield_matches_the_eager_shield():
+    """At a junction (crossing rows, phantoms, sight lines, the fallback) with an emergency:
+    the compiled shield's verdicts equal the eager ones, its numbers to float rounding."""
+    kw = {"num_envs": 3, "seed": 5, "shield": "mask", "invalid_action": "substitute"}
+    eager = safecav.make("intersection", **kw)
+    compiled = safecav.make("intersection", compile=True, **kw)
+    _, info_e = eager.reset()
+    _, info_c = compiled.reset()
+    emergencies = 0
+    for t in range(30):
+        for key in ("safe_actions", "emergency"):
+            assert torch.equal(info_c[key], info_e[key]), (t, key)
+        se, sc = info_e["shield"], info_c["shield"]
+        for field in ("feasible", "safe", "nominal_safe", "binding", "emergency_feasible"):
+            assert torch.equal(getattr(sc, field), getattr(se, field)), (t, field)
+        for field in ("u", "fallback_u", "fallback_violation", "h_min"):
+            torch.testing.assert_close(
+                getattr(sc, field), getattr(se, field), rtol=1e-5, atol=1e-5, equal_nan=True
+            )
+        emergencies += int(info_e["emergency"].sum())
+        # every agent accelerates (action 0 where it is safe, else the substitute)
+        actions = _pattern_actions(eager, t) * 0
+        _, re, _, _, _, info_e = eager.step(actions)
+        _, rc, _, _, _, info_c = compiled.step(actions)
+        torch.testing.assert_close(rc, re, rtol=1e-5, atol=1e-4)
+        assert torch.equal(info_c["safe_set_exits"], info_e["safe_set_exits"])
+        assert torch.equal(compiled.state.crashed, eager.state.crashed)
+    assert emergencies > 0  # the fallback ran
+
+
 def test_compile_flag_is_checked():
     with pytest.raises(ValueError, match="compile"):
         safecav.make("highway", compile="yes")

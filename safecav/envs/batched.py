@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from safecav.compiling import compile_static
 from safecav.config import ConfigError
 from safecav.scenarios import Scenario, SpawnKeys
 from safecav.scenarios.base import lane_hash
@@ -171,18 +172,24 @@ class BatchedEnv:
         self._advance_fn = self._advance
         self._settle_fn = self._settle
         self._fused_fn = self._fused
+        self._solve_fn = self.shield.solve if self.shield is not None else None
+        self._exits_fn = self.shield.exits if self.shield is not None else None
         if compile:
             # Static shapes: B, N, A are fixed for the env's life. Without a shield the whole
-            # step is one graph; with one, two graphs around the shield's exit check (see
-            # docs/benchmarks.md for when it pays off). The eager functions are the reference.
-            def compiled(fn):
-                return torch.compile(fn, dynamic=False, fullgraph=True)
-
+            # step is one graph; with one, four: the physics, the shield's exit check, the
+            # settling (resets, next observation) and the shield's verdict on the next state
+            # (see docs/benchmarks.md for when it pays off). The eager functions are the
+            # reference.
             if self.shield is None:
-                self._fused_fn = compiled(self._fused)
+                self._fused_fn = compile_static(self._fused)
             else:
-                self._advance_fn = compiled(self._advance)
-                self._settle_fn = compiled(self._settle)
+                self._advance_fn = compile_static(self._advance)
+                self._settle_fn = compile_static(self._settle)
+                # The sight-line test at a junction runs on the points it decides (`nonzero`)
+                # inside the graph: testing every point made the intersection's shield 5x
+                # slower than eager.
+                self._solve_fn = compile_static(self.shield.solve, data_dependent=True)
+                self._exits_fn = compile_static(self.shield.exits)
 
     # --- spawning -------------------------------------------------------------------------
     def _spawn(self, episode: torch.Tensor, lanes: torch.Tensor | None = None) -> WorldState:
@@ -469,7 +476,7 @@ class BatchedEnv:
         )
         a = self.num_agents
         if self.shield is not None:
-            exits, _ = self.shield.exits(
+            exits, _ = self._exits_fn(
                 self._current_decision(st)["shield"],
                 actions,
                 new.s[:, :a] - st.s[:, :a],
@@ -631,7 +638,7 @@ class BatchedEnv:
         if self.shield is None:
             info = {"available_actions": avail, "safe_actions": avail}
         else:
-            result = self.shield.solve(obs, avail)
+            result = self._solve_fn(obs, avail)
             info = {
                 "available_actions": avail,
                 "safe_actions": result.safe,

@@ -53,7 +53,8 @@ def rows_of_group(rows: Rows, group: torch.Tensor, num_groups: int = 3) -> Rows:
 
 
 def least_violating(
-    c_front: torch.Tensor,  # [E, J] paper-barrier terms of the front rows (RowTerms.c)
+    c_front: torch.Tensor,  # [E, J] paper-barrier terms of the front rows (RowTerms.c); E: any
+    # leading dims (the agents in an emergency, or every agent [B, A])
     c_rear: torch.Tensor,  # [E, J]
     gap_front: torch.Tensor,  # [E, J] gap-barrier terms (RowTerms.h_gap)
     gap_rear: torch.Tensor,  # [E, J]

@@ -273,6 +273,9 @@ class Shield:
         crossing vehicles and junction phantoms follow."""
         self._bands = BandTable.build(env.actions, vp)
         self._clear_accel = self._clearing_accel() if env.road.has_junction else None
+        self._max_lanes = env.road.max_lanes
+        self._settings: dict[tuple[bool, int], Setting] = {}
+        self._setting()  # built outside any compiled region (the setting holds Python values)
 
     def _clear_columns(self) -> slice | None:
         """Row columns of the "clear" rows (crossing vehicles, phantoms), None: none."""
@@ -312,6 +315,15 @@ class Shield:
         return best.clamp(min=0.0)
 
     def _setting(self) -> Setting:
+        """The row builders' setting, built once per (comm, channel) of the env: Python values
+        only, so that a compiled shield reads no tensor to build it."""
+        env = self.env
+        key = (bool(env.comm), id(env.channel))
+        if key not in self._settings:
+            self._settings[key] = self._build_setting()
+        return self._settings[key]
+
+    def _build_setting(self) -> Setting:
         env, c = self.env, self.config
         return Setting(
             road=env.road,
@@ -340,6 +352,7 @@ class Shield:
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,
             geometry=self._geometry,
+            max_lanes=self._max_lanes,
         )
 
     def qp_data(self, obs: dict[str, torch.Tensor]) -> dict[str, Any]:
@@ -484,13 +497,22 @@ class Shield:
         self, data: dict[str, Any], emergency: torch.Tensor, v: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Least-violating keep-lane acceleration of the agents in an emergency, [B, A] each."""
-        u = torch.full_like(v, float("nan"))
-        violation = torch.zeros_like(v)
-        idx = emergency.nonzero(as_tuple=True)
-        if idx[0].numel() == 0:
-            return u, violation
+        if torch.compiler.is_compiling():
+            # Fixed shapes for the compiled step: every agent, kept where in an emergency. An
+            # agent's value depends on its own rows only, so it equals the gathered one.
+            def pick(x: torch.Tensor) -> torch.Tensor:
+                return x
+        else:
+            # Eager: only the agents in an emergency (a few per step).
+            idx = emergency.nonzero(as_tuple=True)
+            if idx[0].numel() == 0:
+                return torch.full_like(v, float("nan")), torch.zeros_like(v)
+
+            def pick(x: torch.Tensor) -> torch.Tensor:
+                return x[idx]
+
         vp, dt = self.env.config.vehicle, self.params.dt
-        ve = v[idx]
+        ve = pick(v)
         lb = torch.maximum(full_brake(vp, ve), -ve / dt)
         # The fallback slows down or holds its speed: measured at the intersection with the
         # paper's rear barrier, accelerating to stay ahead of a crossing car's worst case drove
@@ -508,20 +530,31 @@ class Shield:
             for block in ("front", "rear"):
                 valid = data[block].valid[..., self.same_road_columns :]
                 if valid.shape[-1]:
-                    near[block] = valid.expand(3, *valid.shape[1:])[0].any(-1)[idx]
+                    near[block] = pick(valid.expand(3, *valid.shape[1:])[0].any(-1))
             if near:
                 crossing = near["front"] | near["rear"]
                 ub = torch.where(crossing, lb, ub)
                 clear = self._clear_columns()
                 if clear is not None:
                     going = data["rear"].valid[..., clear]
-                    going = going.expand(3, *going.shape[1:])[0].any(-1)[idx]
+                    going = pick(going.expand(3, *going.shape[1:])[0].any(-1))
                     top = torch.maximum(full_throttle(vp, ve), lb)
                     ub = torch.where(going, top, ub)
         tf, tr = data["terms_front"], data["terms_rear"]
         u_e, viol_e = least_violating(
-            tf.c[0][idx], tr.c[0][idx], tf.h_gap[0][idx], tr.h_gap[0][idx], ve, lb, ub, self.params
+            pick(tf.c[0]),
+            pick(tr.c[0]),
+            pick(tf.h_gap[0]),
+            pick(tr.h_gap[0]),
+            ve,
+            lb,
+            ub,
+            self.params,
         )
+        if torch.compiler.is_compiling():
+            return torch.where(emergency, u_e, float("nan")), torch.where(emergency, viol_e, 0.0)
+        u = torch.full_like(v, float("nan"))
+        violation = torch.zeros_like(v)
         u[idx] = u_e
         violation[idx] = viol_e
         return u, violation
