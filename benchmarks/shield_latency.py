@@ -3,16 +3,17 @@
 - Whole shield: `Shield.solve(obs, available)` for B = 512 episodes of `highway-hard` (5 agents,
   7 actions, 17,920 QPs per step), timed on 20 states a shielded random policy reaches (the
   median of 5 repetitions per state, then the median and best over states), with 1 and 2
-  intra-op threads; optionally (`--compile`) the same under torch.compile.
+  intra-op threads, eager and compiled (`safecav.compiling.compile_static`, as
+  `safecav.make(..., compile=True)` compiles it; `--eager-only` skips it).
 - Per QP: the same step's exported QPs (`export_qps`) solved by the batched closed form alone
   (`solve_interval_qp`), and a random sample of them solved one by one with OSQP through
   qpsolvers (dense matrices, rows with h = +inf dropped, default settings), side by side.
 
 - Added cost per step: `env.step` with the mask shield minus the same step without it, on the
-  same world states and actions, 1 and 2 threads.
+  same world states and actions, 1 and 2 threads, eager and compiled (`compile=True`).
 
-Goals: whole shield under 5 ms per step and added cost per step under 5 ms (2 threads); at
-least 100x faster per QP than OSQP.
+Goals: whole shield under 5 ms per step and added cost per step under 2 ms (best mode and
+thread count); at least 100x faster per QP than OSQP.
 Writes its section into docs/benchmarks.md.
 
     python benchmarks/shield_latency.py            # full run, writes docs/benchmarks.md
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 import safecav
+from safecav.compiling import compile_static
 from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
 
 try:  # run as a script, benchmarks/ is on sys.path
@@ -74,12 +76,15 @@ def time_calls(fn, snaps, repeats: int) -> tuple[float, float]:
     return 1e3 * statistics.median(per_state), 1e3 * min(per_state)
 
 
-def step_cost(batch: int, count: int, repeats: int, seed: int = 0) -> tuple[float, float]:
+def step_cost(
+    batch: int, count: int, repeats: int, compile: bool, seed: int = 0
+) -> tuple[float, float]:
     """Median over states of `env.step` with the mask shield and without it [ms], on the same
     world states and actions (a shielded random policy's); the shield's verdict for the state
     is computed before the clock starts, as a running env has it from the previous step."""
-    shielded = safecav.make(SCENARIO, num_envs=batch, seed=seed, shield="mask")
-    bare = safecav.make(SCENARIO, num_envs=batch, seed=seed, shield="off")
+    kw = {"num_envs": batch, "seed": seed, "compile": compile}
+    shielded = safecav.make(SCENARIO, shield="mask", **kw)
+    bare = safecav.make(SCENARIO, shield="off", **kw)
     _, info = shielded.reset()
     bare.reset()
     gen = torch.Generator().manual_seed(seed)
@@ -140,7 +145,7 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--osqp-sample", type=int, default=2000)
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile(solve)")
+    ap.add_argument("--eager-only", action="store_true", help="skip the compiled variants")
     ap.add_argument("--quick", action="store_true", help="small run, prints only")
     args = ap.parse_args()
     if args.quick:
@@ -157,21 +162,25 @@ def main() -> None:
             torch.set_num_threads(threads)
             med, best = time_calls(shield.solve, snaps, args.repeats)
             rows.append((f"eager, {threads} thread(s)", med, best))
-        if args.compile:
-            torch.set_num_threads(1)
+        if not args.eager_only:
             t0 = time.perf_counter()
-            compiled = torch.compile(shield.solve, dynamic=False)
+            compiled = compile_static(shield.solve, data_dependent=True)
             compiled(*snaps[0])
             compile_s = time.perf_counter() - t0
-            med, best = time_calls(compiled, snaps, args.repeats)
-            rows.append((f"torch.compile, 1 thread (compiling took {compile_s:.0f} s)", med, best))
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                med, best = time_calls(compiled, snaps, args.repeats)
+                note = f" (compiling took {compile_s:.0f} s)" if threads == 1 else ""
+                rows.append((f"compiled, {threads} thread(s){note}", med, best))
     step_rows = []
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        with torch.inference_mode():
-            step_rows.append(
-                (threads, *step_cost(args.batch, max(3, args.states // 4), args.repeats))
-            )
+    for mode in ("eager",) if args.eager_only else ("eager", "compiled"):
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            with torch.inference_mode():
+                cost = step_cost(
+                    args.batch, max(3, args.states // 4), args.repeats, mode == "compiled"
+                )
+            step_rows.append((mode, threads, *cost))
     torch.set_num_threads(1)
     qp = export_qps(shield, snaps[-1][0])
     g, h = qp["G"][..., 0], qp["h"]
@@ -183,11 +192,12 @@ def main() -> None:
         ts.append(time.perf_counter() - t0)
     closed = statistics.median(ts) / n_qp
     per_osqp, agree = osqp_per_qp(qp, args.osqp_sample)
-    whole = min(r[1] for r in rows[:2]) * 1e-3 / n_qp
+    shield_ms = min(r[1] for r in rows)
+    whole = shield_ms * 1e-3 / n_qp
     load1 = os.getloadavg()[0]
-    shield_ms = min(r[1] for r in rows[:2])
     speedup = per_osqp / whole
-    added = step_rows[-1][1] - step_rows[-1][2]
+    best_added = min(step_rows, key=lambda r: r[2] - r[3])
+    added = best_added[2] - best_added[3]
     lines = [
         "## Shield latency",
         "",
@@ -210,9 +220,9 @@ def main() -> None:
         "the same step without it (same world states and actions; the shield's verdict for "
         "the next state is part of the step):",
         "",
-        "| threads | step with shield [ms] | step without [ms] | added [ms] |",
-        "| ---: | ---: | ---: | ---: |",
-        *(f"| {t} | {w:.1f} | {o:.1f} | {w - o:.1f} |" for t, w, o in step_rows),
+        "| mode | threads | step with shield [ms] | step without [ms] | added [ms] |",
+        "| --- | ---: | ---: | ---: | ---: |",
+        *(f"| {m} | {t} | {w:.1f} | {o:.1f} | {w - o:.1f} |" for m, t, w, o in step_rows),
         "",
         "Per QP, the same step's exported QPs:",
         "",
@@ -222,12 +232,13 @@ def main() -> None:
         f"on {agree}) | {per_osqp * 1e6:.1f} | 1 |",
         f"| batched closed form `solve_interval_qp` on the exported rows | {closed * 1e6:.4f} | "
         f"{per_osqp / closed:,.0f} |",
-        f"| whole shield (rows, bands and solve) per QP | {whole * 1e6:.4f} | "
+        f"| whole shield (rows, bands and solve, best variant) per QP | {whole * 1e6:.4f} | "
         f"{per_osqp / whole:,.0f} |",
         "",
         f"Goals: whole shield under 5 ms per step: {shield_ms:.2f} ms, "
-        f"{'met' if shield_ms < 5.0 else 'not met'}; added cost per step under 5 ms (2 "
-        f"threads): {added:.1f} ms, {'met' if added < 5.0 else 'not met'}; at least 100x "
+        f"{'met' if shield_ms < 5.0 else 'not met'}; added cost per step under 2 ms: "
+        f"{added:.1f} ms ({best_added[0]}, {best_added[1]} thread(s)), "
+        f"{'met' if added < 2.0 else 'not met'}; at least 100x "
         "faster per QP than OSQP: "
         f"{speedup:,.0f}x (whole shield), {'met' if speedup >= 100 else 'not met'}.",
         "",

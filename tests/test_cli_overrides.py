@@ -139,3 +139,14 @@ def test_train_keys_with_an_option_of_their_own_are_refused(tmp_path, capsys):
     assert _train(tmp_path / "run", "--set", "seed=3") == 2
     assert "use --seed" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_compile_is_a_set_key_of_the_env_and_is_checked(tmp_path, capsys):
+    from safecav.experiments.overrides import split_overrides
+
+    train, env = split_overrides([("compile", True), ("lr", 0.001)], "highway", train=True)
+    assert env == {"compile": True} and train == {"lr": 0.001}
+    with pytest.raises(ValueError, match="compile must be True or False"):
+        safecav.make("highway", **split_overrides([("compile", "maybe")], "highway")[1])
+    assert _train(tmp_path / "run", "--set", "compile=maybe") == 2
+    assert "compile must be True or False, got 'maybe'" in capsys.readouterr().err

@@ -2,7 +2,8 @@
 
 VALUE is parsed as JSON (`c1=0.7`, `phantoms=false`, `model={"gcn_hidden": 64}`); text that is
 not valid JSON is taken as a string (`encoder=fc`). Env keys are the fields of the scenario's
-config, of `WorldConfig` and of `ShieldConfig` (the overrides `safecav.make` accepts); `train`
+config, of `WorldConfig` and of `ShieldConfig` (the overrides `safecav.make` accepts), and
+`compile` (`safecav.make(..., compile=True)`: the step under torch.compile); `train`
 also takes `TrainConfig` fields, except those with an option of their own.
 """
 
@@ -68,6 +69,8 @@ def valid_keys(scenario: str, train: bool = False) -> dict[str, list[str]]:
         f"scenario {scenario!r}": _names(scene.config),
         "world": _names(WorldConfig),
         "shield": _names(ShieldConfig),
+        # safecav.make's own switch: the step (and shield) under torch.compile
+        "step": ["compile"],
     }
     if train:
         from safecav.algo.cmaa2c import TrainConfig
