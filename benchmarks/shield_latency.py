@@ -43,11 +43,12 @@ except ImportError:  # run as a module from the repository root
 
 SECTION = "shield_latency"
 SCENARIO = "highway-hard"
+"""Default scenario (`--scenario`); the section is written only for it."""
 
 
-def states(batch: int, count: int, seed: int = 0):
+def states(scenario: str, batch: int, count: int, seed: int = 0):
     """`count` (env, obs, available) snapshots of a shielded random policy, 5 steps apart."""
-    env = safecav.make(SCENARIO, num_envs=batch, seed=seed)
+    env = safecav.make(scenario, num_envs=batch, seed=seed)
     shield = Shield(ShieldConfig(), env)
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
@@ -77,14 +78,14 @@ def time_calls(fn, snaps, repeats: int) -> tuple[float, float]:
 
 
 def step_cost(
-    batch: int, count: int, repeats: int, compile: bool, seed: int = 0
+    scenario: str, batch: int, count: int, repeats: int, compile: bool, seed: int = 0
 ) -> tuple[float, float]:
     """Median over states of `env.step` with the mask shield and without it [ms], on the same
     world states and actions (a shielded random policy's); the shield's verdict for the state
     is computed before the clock starts, as a running env has it from the previous step."""
     kw = {"num_envs": batch, "seed": seed, "compile": compile}
-    shielded = safecav.make(SCENARIO, shield="mask", **kw)
-    bare = safecav.make(SCENARIO, shield="off", **kw)
+    shielded = safecav.make(scenario, shield="mask", **kw)
+    bare = safecav.make(scenario, shield="off", **kw)
     _, info = shielded.reset()
     bare.reset()
     gen = torch.Generator().manual_seed(seed)
@@ -146,6 +147,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--osqp-sample", type=int, default=2000)
     ap.add_argument("--eager-only", action="store_true", help="skip the compiled variants")
+    ap.add_argument(
+        "--scenario",
+        default=SCENARIO,
+        choices=safecav.SCENARIO_NAMES,
+        help=f"scenario (default {SCENARIO}; others print only)",
+    )
     ap.add_argument("--quick", action="store_true", help="small run, prints only")
     args = ap.parse_args()
     if args.quick:
@@ -153,7 +160,7 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     torch.set_num_threads(1)
-    env, shield, snaps = states(args.batch, args.states)
+    env, shield, snaps = states(args.scenario, args.batch, args.states)
     b, a, k = snaps[0][1].shape
     n_qp = b * a * k
     rows = []
@@ -178,7 +185,11 @@ def main() -> None:
             torch.set_num_threads(threads)
             with torch.inference_mode():
                 cost = step_cost(
-                    args.batch, max(3, args.states // 4), args.repeats, mode == "compiled"
+                    args.scenario,
+                    args.batch,
+                    max(3, args.states // 4),
+                    args.repeats,
+                    mode == "compiled",
                 )
             step_rows.append((mode, threads, *cost))
     torch.set_num_threads(1)
@@ -206,8 +217,8 @@ def main() -> None:
         f"{platform.python_version()}, torch {torch.__version__}; 1-minute load {load0:.2f} "
         f"before, {load1:.2f} after (other processes share the cores when above zero).",
         "",
-        f"Whole shield (`Shield.solve`), `{SCENARIO}`, B = {b}, A = {a}, K = {k} ({n_qp:,} QPs "
-        f"per step), {len(snaps)} states of a shielded random policy, median of "
+        f"Whole shield (`Shield.solve`), `{args.scenario}`, B = {b}, A = {a}, K = {k} "
+        f"({n_qp:,} QPs per step), {len(snaps)} states of a shielded random policy, median of "
         f"{args.repeats} calls per state:",
         "",
         "| variant | median over states [ms] | best state [ms] |",
@@ -216,8 +227,8 @@ def main() -> None:
     lines += [f"| {name} | {med:.2f} | {best:.2f} |" for name, med, best in rows]
     lines += [
         "",
-        f"Added cost per step: `env.step` of `{SCENARIO}` at B = {b} with the mask shield minus "
-        "the same step without it (same world states and actions; the shield's verdict for "
+        f"Added cost per step: `env.step` of `{args.scenario}` at B = {b} with the mask shield "
+        "minus the same step without it (same world states and actions; the shield's verdict for "
         "the next state is part of the step):",
         "",
         "| mode | threads | step with shield [ms] | step without [ms] | added [ms] |",
@@ -241,13 +252,10 @@ def main() -> None:
         f"{'met' if added < 2.0 else 'not met'}; at least 100x "
         "faster per QP than OSQP: "
         f"{speedup:,.0f}x (whole shield), {'met' if speedup >= 100 else 'not met'}.",
-        "",
-        f"Load average before the run: {os.getloadavg()[0]:.2f} (above 0: other processes "
-        "shared the cores).",
     ]
     body = "\n".join(lines)
     print(body)
-    if not args.quick:
+    if not args.quick and args.scenario == SCENARIO:
         write_section(SECTION, body)
 
 

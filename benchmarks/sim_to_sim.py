@@ -6,7 +6,7 @@ safe-set exits per 1000 agent-steps and wall time, embedded beside SUMO; the SUM
 share of the embedded one. The embedded env runs `--num-envs` lanes at once; SUMO plays the same
 lanes' episodes one at a time (`--jobs` processes), so both see the same spawns.
 
-Run: python benchmarks/sim_to_sim.py [--episodes 300] [--checkpoint RUN]; finished cells are
+Run: python benchmarks/sim_to_sim.py [--episodes 300] [--checkpoint RUN ...]; finished cells are
 appended to --jsonl (default runs/sim_to_sim.jsonl) and reused, and the section "sim_to_sim" of
 docs/benchmarks.md is written from the file.
 """
@@ -36,7 +36,7 @@ def _key(cell: dict) -> str:
 
 
 def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> dict:
-    checkpoint = args.checkpoint if policy == "gt-ca2c" else None
+    checkpoint = args.run_of[scenario] if policy == "gt-ca2c" else None
     start = time.perf_counter()
     if simulator == "embedded":
         env = safecav.make(
@@ -114,7 +114,12 @@ def main(argv: list[str] | None = None) -> int:
         help="NAME or NAME:EPISODES (episodes per cell of that scenario)",
     )
     ap.add_argument("--policies", nargs="+", default=["random", "idm-mobil"])
-    ap.add_argument("--checkpoint", default=None, help="RUN of a trained gt-ca2c (adds it)")
+    ap.add_argument(
+        "--checkpoint",
+        nargs="+",
+        default=[],
+        help="RUNs of trained gt-ca2c (adds it on each run's own scenario; one run per scenario)",
+    )
     ap.add_argument("--comm", nargs="+", default=["on", "off"], choices=["on", "off"])
     ap.add_argument("--shield", default="mask", choices=["mask", "filter"])
     ap.add_argument("--ucv-model", default="idm", choices=["idm", "krauss"])
@@ -124,11 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     default_episodes = args.episodes
     policies = list(args.policies) + (["gt-ca2c"] if args.checkpoint else [])
-    run_scenario = None
+    args.run_of = {}
     if args.checkpoint:
         from safecav.experiments.train import read_config
 
-        run_scenario = read_config(Path(args.checkpoint)).scenario
+        for run in args.checkpoint:
+            scenario = read_config(Path(run)).scenario
+            if scenario in args.run_of:
+                ap.error(f"--checkpoint: {args.run_of[scenario]} and {run} both train {scenario}")
+            args.run_of[scenario] = run
     path = Path(args.jsonl)
     done: dict[str, dict] = {}
     if path.exists():
@@ -141,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario, _, count = item.partition(":")
         args.episodes = int(count) if count else default_episodes
         for policy in policies:
-            if policy == "gt-ca2c" and scenario != run_scenario:
+            if policy == "gt-ca2c" and scenario not in args.run_of:
                 continue  # a trained policy runs on the scenario it was trained on
             for comm in (c == "on" for c in args.comm):
                 for simulator in ("embedded", "sumo"):
@@ -167,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         f"--num-envs {args.num_envs} --jobs {args.jobs} --scenarios {' '.join(args.scenarios)} "
         f"--policies {' '.join(args.policies)} --shield {args.shield} "
         f"--ucv-model {args.ucv_model}"
-        + (f" --checkpoint {args.checkpoint}" if args.checkpoint else "")
+        + (f" --checkpoint {' '.join(args.checkpoint)}" if args.checkpoint else "")
     )
     body = "\n\n".join(
         [
@@ -178,7 +187,8 @@ def main(argv: list[str] | None = None) -> int:
             "commanded through TraCI. Random: uniform over the safe set; idm-mobil: the "
             "classical driver through the same shield"
             + (
-                f"; gt-ca2c: the run {args.checkpoint} (greedy, its own scenario only)"
+                f"; gt-ca2c: the runs {', '.join(args.checkpoint)} (greedy, each on its own "
+                "scenario only)"
                 if args.checkpoint
                 else ""
             )
