@@ -612,8 +612,8 @@ def report(
         'Random actions in highway-env and safecav; safecav samples them from `info["available_'
         'actions"]` with a seeded `torch.Generator` inside the timed loop, and both reset '
         "finished episodes inside the timed loop. `setup s` is building the env, the first "
-        "reset and two steps: in compiled mode mostly torch.compile's compilation (two graphs, "
-        "recompiled for each B; a warm inductor cache shortens it).",
+        "reset and two steps: in compiled mode mostly torch.compile's compilation (one "
+        "graph without a shield, recompiled for each B; a warm inductor cache shortens it).",
         "",
         f"highway-env `highway-v0`: controlled_vehicles 3, vehicles_count 7, MultiAgentAction "
         f"(DiscreteMetaAction), MultiAgentObservation (Kinematics), duration 1000 s, no "
