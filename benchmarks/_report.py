@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
+import sys
 import tempfile
 from pathlib import Path
 
@@ -23,6 +25,26 @@ HEADER = (
 )
 
 _NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+def command_line(argv: list[str] | None = None, elide: tuple[str, ...] = ("--note",)) -> str:
+    """How this benchmark was run, for its section: `OMP_NUM_THREADS` when set, the script
+    and its arguments (the values of `elide` shortened to "...", the section has them)."""
+    argv = list(sys.argv if argv is None else argv)
+    script = Path(argv[0])
+    words = [f"benchmarks/{script.name}" if script.suffix == ".py" else argv[0]]
+    rest = iter(argv[1:])
+    for word in rest:
+        name = word.split("=", 1)[0]
+        if name in elide:
+            words.append(f'{name} "..."')
+            if "=" not in word:
+                next(rest, None)
+        else:
+            words.append(shlex.quote(word))
+    threads = os.environ.get("OMP_NUM_THREADS")
+    prefix = f"OMP_NUM_THREADS={threads} " if threads else ""
+    return prefix + "python " + " ".join(words)
 
 
 def markers(name: str) -> tuple[str, str]:

@@ -37,9 +37,9 @@ from safecav.compiling import compile_static
 from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import write_section
+    from _report import command_line, write_section
 except ImportError:  # run as a module from the repository root
-    from benchmarks._report import write_section
+    from benchmarks._report import command_line, write_section
 
 SECTION = "shield_latency"
 SCENARIO = "highway-hard"
@@ -212,7 +212,7 @@ def main() -> None:
     lines = [
         "## Shield latency",
         "",
-        f"Command: `python benchmarks/shield_latency.py`; run {started}. Machine: "
+        f"Command: `{command_line()}`; run {started}. Machine: "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
         f"{platform.python_version()}, torch {torch.__version__}; 1-minute load {load0:.2f} "
         f"before, {load1:.2f} after (other processes share the cores when above zero).",

@@ -42,12 +42,11 @@ import torch
 import safecav
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import write_section
+    from _report import command_line, write_section
 except ImportError:  # run as a module from the repository root
-    from benchmarks._report import write_section
+    from benchmarks._report import command_line, write_section
 
 SECTION = "sim_throughput"
-COMMAND = "python benchmarks/sim_throughput.py"
 BATCH_SIZES = (1, 64, 512, 4096)
 MODES = ("eager", "compiled")
 MAIN_SCENARIO = "highway-hard"
@@ -592,8 +591,8 @@ def report(
     lines = [
         "## Simulator throughput",
         "",
-        f"Command: `{COMMAND}`"
-        + (" (`--quick`)" if args.quick else "")
+        f"Command: `{command_line()}`"
+        + (" (the note is at the end)" if args.note else "")
         + f"; run {time.strftime('%Y-%m-%d %H:%M %Z')}.",
         "",
         f"Machine: {machine['cpu']}, {machine['cores']} cores; Python {machine['python']}, "
