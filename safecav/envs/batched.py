@@ -186,8 +186,8 @@ class BatchedEnv:
                 self._advance_fn = compile_static(self._advance)
                 self._settle_fn = compile_static(self._settle)
                 # The sight-line test at a junction runs on the points it decides (`nonzero`)
-                # inside the graph: testing every point made the intersection's shield 5x
-                # slower than eager.
+                # inside the graph: testing every point on fixed shapes made the
+                # intersection's compiled shield 5x slower, and slower than eager.
                 self._solve_fn = compile_static(self.shield.solve, data_dependent=True)
                 self._exits_fn = compile_static(self.shield.exits)
 
