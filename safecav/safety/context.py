@@ -141,7 +141,6 @@ class Setting:
     drift_offset: float
     drift_time: float
     geometry: Geometry
-    max_lanes: int  # most lanes of any road (static: a Python int, no sync)
 
 
 def ego(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:

@@ -256,7 +256,7 @@ def range_phantom_rows(
     edge every step and the edge only moves on, so its row asks h(x_{t+1}) >= 0 (gamma dt = 1):
     the ego can always still stop before it."""
     road, vp = st.road, st.vehicle
-    num = st.max_lanes
+    num = road.max_lanes
     lanes = torch.arange(num, device=ds.device)
     edge = coverage_edge(obs, st, lanes)  # [B, A, L]
     s_e = ego(obs, "s")

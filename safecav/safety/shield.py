@@ -267,13 +267,12 @@ class Shield:
 
         self._geometry = Geometry.build(env.road, config.phantom_spacing, speed_at)
         self.same_road_columns = env.num_vehicles + (
-            int(env.road.num_lanes.max()) if config.range_phantoms else 0
+            env.road.max_lanes if config.range_phantoms else 0
         )
         """Row columns J of the ego's road (its vehicles, then the range phantoms per lane);
         crossing vehicles and junction phantoms follow."""
         self._bands = BandTable.build(env.actions, vp)
         self._clear_accel = self._clearing_accel() if env.road.has_junction else None
-        self._max_lanes = env.road.max_lanes
         self._settings: dict[tuple[bool, int], Setting] = {}
         self._setting()  # built outside any compiled region (the setting holds Python values)
 
@@ -352,7 +351,6 @@ class Shield:
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,
             geometry=self._geometry,
-            max_lanes=self._max_lanes,
         )
 
     def qp_data(self, obs: dict[str, torch.Tensor]) -> dict[str, Any]:
@@ -426,8 +424,7 @@ class Shield:
         block = [f"vehicle {i}" for i in range(self.env.num_vehicles)]
         if self.config.range_phantoms:
             block += [
-                f"unseen vehicle beyond sensing on lane {lane}"
-                for lane in range(int(road.num_lanes.max()))
+                f"unseen vehicle beyond sensing on lane {lane}" for lane in range(road.max_lanes)
             ]
         if road.has_junction:
             block += [f"crossing vehicle {i}" for i in range(self.env.num_vehicles)]

@@ -44,6 +44,8 @@ class RoadMap:
         d = self.direction
         object.__setattr__(self, "_left_normal", torch.stack([-d[:, 1], d[:, 0]], dim=-1))
         object.__setattr__(self, "_heading", torch.atan2(d[:, 1], d[:, 0]))
+        # A Python int, so that compiled code reads no tensor for it.
+        object.__setattr__(self, "_max_lanes", int(self.num_lanes.max()))
 
     @property
     def num_roads(self) -> int:
@@ -51,7 +53,7 @@ class RoadMap:
 
     @property
     def max_lanes(self) -> int:
-        return int(self.num_lanes.max())
+        return self._max_lanes  # type: ignore[attr-defined]
 
     @property
     def left_normal(self) -> torch.Tensor:  # [R, 2]
