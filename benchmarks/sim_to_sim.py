@@ -35,8 +35,17 @@ def _key(cell: dict) -> str:
     return "|".join(str(cell[k]) for k in ("scenario", "policy", "comm", "simulator", "episodes"))
 
 
+def trained_on(scenario: str, run_of: dict[str, str]) -> str | None:
+    """The run that tests on `scenario`: its own, else the one of the scenario it varies
+    (highway-hard and highway-normal test the highway run, as the paper's Table II does)."""
+    if scenario in run_of:
+        return run_of[scenario]
+    family = scenario.rsplit("-", 1)[0]
+    return run_of.get(family) if "-" in scenario else None
+
+
 def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> dict:
-    checkpoint = args.run_of[scenario] if policy == "gt-ca2c" else None
+    checkpoint = trained_on(scenario, args.run_of) if policy == "gt-ca2c" else None
     start = time.perf_counter()
     if simulator == "embedded":
         env = safecav.make(
@@ -118,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint",
         nargs="+",
         default=[],
-        help="RUNs of trained gt-ca2c (adds it on each run's own scenario; one run per scenario)",
+        help="RUNs of trained gt-ca2c (adds it on each run's scenario and its variants, e.g. "
+        "highway-hard for a highway run; one run per scenario)",
     )
     ap.add_argument("--comm", nargs="+", default=["on", "off"], choices=["on", "off"])
     ap.add_argument("--shield", default="mask", choices=["mask", "filter"])
@@ -150,8 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         scenario, _, count = item.partition(":")
         args.episodes = int(count) if count else default_episodes
         for policy in policies:
-            if policy == "gt-ca2c" and scenario not in args.run_of:
-                continue  # a trained policy runs on the scenario it was trained on
+            if policy == "gt-ca2c" and trained_on(scenario, args.run_of) is None:
+                continue  # a trained policy runs on its scenario and that one's variants
             for comm in (c == "on" for c in args.comm):
                 for simulator in ("embedded", "sumo"):
                     want = {
@@ -188,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
             "classical driver through the same shield"
             + (
                 f"; gt-ca2c: the runs {', '.join(args.checkpoint)} (greedy, each on its own "
-                "scenario only)"
+                "scenario and that one's variants: highway-hard and highway-normal test the "
+                "highway run with agents beyond its count on the mean of its agents' parameters)"
                 if args.checkpoint
                 else ""
             )

@@ -55,8 +55,6 @@ def test_the_default_is_the_perfect_channel_and_bad_keys_name_the_field():
         safecav.make("highway", v2x_fault="silent-sender", v2x_fault_sender=3)
     with pytest.raises(ConfigError, match="v2x_max_age"):
         safecav.make("highway", v2x_latency=1.5)
-    with pytest.raises(ValueError, match="compile"):
-        safecav.make("highway", v2x_loss=0.1, compile=True)
 
 
 @pytest.mark.parametrize("name", ["intersection", "highway"])

@@ -2,6 +2,7 @@
 that do not depend on the batch, bit-exact resume, final observations, the compiled step against
 the eager one, and the env on a GPU where there is one."""
 
+import dataclasses
 import io
 import shutil
 
@@ -260,6 +261,51 @@ def test_compiled_shield_matches_the_eager_shield():
         assert torch.equal(info_c["safe_set_exits"], info_e["safe_set_exits"])
         assert torch.equal(compiled.state.crashed, eager.state.crashed)
     assert emergencies > 0  # the fallback ran
+
+
+@pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
+def test_compiled_step_with_a_v2x_channel_matches_the_eager_step():
+    """A lossy, late, noisy, bursty channel with the shield and two rounds of episode resets:
+    the compiled step's observations, rewards, safe sets and channel memory equal eager's."""
+    kw = {
+        "num_envs": 3,
+        "seed": 7,
+        "shield": "mask",
+        "invalid_action": "substitute",
+        "horizon": 1.5,  # 15 steps: every lane restarts twice in the run
+        "v2x_loss": 0.3,
+        "v2x_loss_model": "bursty",
+        "v2x_latency": 0.2,
+        "v2x_position_noise": 0.5,
+    }
+    eager = safecav.make("highway", **kw)
+    compiled = safecav.make("highway", compile=True, **kw)
+    _, info_e = eager.reset()
+    _, info_c = compiled.reset()
+    restarts, bad_links = 0, False
+    for t in range(35):
+        assert torch.equal(info_c["safe_actions"], info_e["safe_actions"]), t
+        actions = _pattern_actions(eager, t)
+        oe, re, ce, _, _, info_e = eager.step(actions)
+        oc, rc, cc, _, _, info_c = compiled.step(actions)
+        for key in oe:
+            if oe[key].is_floating_point():
+                torch.testing.assert_close(oc[key], oe[key], rtol=1e-4, atol=1e-3)
+            else:
+                assert torch.equal(oc[key], oe[key]), (t, key)
+        torch.testing.assert_close(rc, re, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(cc, ce, rtol=1e-4, atol=1e-3)
+        pe, pc = eager._chan_pre, compiled._chan_pre
+        for field in dataclasses.fields(pe):
+            want, got = getattr(pe, field.name), getattr(pc, field.name)
+            if want.is_floating_point():
+                torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-3)
+            else:
+                assert torch.equal(got, want), (t, field.name)
+        restarts += len(info_e.get("final_index", []))
+        bad_links |= bool(pe.bad.any())
+    assert restarts >= 6  # the channel memory of restarted lanes went through the graph
+    assert bad_links  # and the channel did lose packets in bursts
 
 
 def test_compile_flag_is_checked():

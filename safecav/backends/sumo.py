@@ -229,8 +229,8 @@ class SumoEnv:
             exits = exits & st.alive[:, :a]
         else:
             exits = torch.zeros_like(substituted)
-        post, obs, _, avail, cost, stats, _ = core._settle_running(
-            st, new, distances, dist_now, reward, exits, core._stats
+        post, obs, _, avail, cost, stats, _, core._chan_next = core._settle_running(
+            st, new, distances, dist_now, reward, exits, core._stats, core._channel_now()
         )
         info: dict[str, Any] = {
             "executed_actions": actions,

@@ -144,11 +144,6 @@ class BatchedEnv:
             self.channel = dataclasses.replace(
                 self.channel, lateral_speed=self.road.lane_width / config.control.lookahead_time
             )
-            if compile:
-                raise ValueError(
-                    "compile=True does not support a V2X channel yet (v2x_* keys); "
-                    "use compile=False"
-                )
             if config.v2x_fault_sender >= self.num_agents:
                 raise ConfigError(
                     f"v2x_fault_sender must be an agent index in [0, {self.num_agents - 1}], "
@@ -418,6 +413,10 @@ class BatchedEnv:
         assert self._chan_post is not None
         return self._chan_post
 
+    def _channel_now(self) -> ChannelState | None:
+        """`_channel_after`, or None without a channel (the settle's `chan` argument)."""
+        return None if self.channel is None else self._channel_after()
+
     def step(
         self, actions: torch.Tensor
     ) -> tuple[Obs, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -438,14 +437,14 @@ class BatchedEnv:
         if self.shield is None and self.compiled:
             # One graph for the whole fixed-shape step.
             new, reward, terminated, truncated, exits, settled = self._fused_fn(
-                st, actions, self._lane_hash, self._stats
+                st, actions, self._lane_hash, self._stats, self._channel_now()
             )
             idx = (terminated | truncated).nonzero().squeeze(1)
         else:
             new, reward, terminated, truncated, exits, settled, idx = self._step_eager_parts(
                 st, actions, substituted
             )
-        post, final_obs, obs, avail, cost, stats, final_stats = settled
+        post, final_obs, obs, avail, cost, stats, final_stats, self._chan_next = settled
         info: dict[str, Any] = {
             "executed_actions": actions,
             "substituted": substituted,
@@ -489,25 +488,28 @@ class BatchedEnv:
         # One sync: which lanes finished (their final state, observation and metrics go to
         # info, and they restart). Compiled, the settle step always runs on fixed shapes.
         idx = done.nonzero().squeeze(1)
-        stats = self._stats
+        stats, chan = self._stats, self._channel_now()
         if self.compiled:
-            settled = self._settle_fn(st, new, done, distances, dist_now, reward, exits, stats)
+            settled = self._settle_fn(
+                st, new, done, distances, dist_now, reward, exits, stats, chan
+            )
         elif idx.numel() > 0:
             settled = self._settle_lanes(
-                st, new, idx, done, distances, dist_now, reward, exits, stats
+                st, new, idx, done, distances, dist_now, reward, exits, stats, chan
             )
         else:
-            settled = self._settle_running(st, new, distances, dist_now, reward, exits, stats)
+            settled = self._settle_running(st, new, distances, dist_now, reward, exits, stats, chan)
         return new, reward, terminated, truncated, exits, settled, idx
 
-    def _fused(self, st: WorldState, actions: torch.Tensor, lane_hash: torch.Tensor, stats):
-        """The whole step without a shield, on fixed shapes (compiled as one graph)."""
+    def _fused(self, st: WorldState, actions: torch.Tensor, lane_hash: torch.Tensor, stats, chan):
+        """The whole step without a shield, on fixed shapes (compiled as one graph); `chan` is
+        the channel memory after the current state's receipt (None without a channel)."""
         new, reward, distances, dist_now, terminated, truncated = self._advance(
             st, actions, lane_hash, None, None
         )
         exits = torch.zeros_like(actions, dtype=torch.bool)
         done = terminated | truncated
-        settled = self._settle(st, new, done, distances, dist_now, reward, exits, stats)
+        settled = self._settle(st, new, done, distances, dist_now, reward, exits, stats, chan)
         return new, reward, terminated, truncated, exits, settled
 
     def _advance(
@@ -545,63 +547,79 @@ class BatchedEnv:
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
         return new, reward, distances, dist_now, terminated, truncated
 
-    def _settle(self, st, new, done, distances, dist_now, reward, exits, stats):
+    def _settle(self, st, new, done, distances, dist_now, reward, exits, stats, chan):
         """Cost, statistics, resets and the next observation (pure, fixed shapes: compilable).
 
         Every lane's next episode is spawned and the finished lanes (`done` [B]) take it; the
-        lanes that go on keep `new`. Returns the next state, the observation of `new` (the
-        final observations of the finished lanes), the next observation, available actions,
-        cost, the statistics to carry on and those of the finished episodes.
+        lanes that go on keep `new`. `chan` is the channel memory after the current state's
+        receipt (None without a channel). Returns the next state, the observation of `new`
+        (the final observations of the finished lanes), the next observation, available
+        actions, cost, the statistics to carry on, those of the finished episodes and the
+        next step's channel memory (before and after the next state's receipt; or None).
         """
         fresh = self._spawn(new.episode + 1)
         post = new.where(done, fresh)
         # Sensing and observations of `new` and of the fresh episodes in one batch of 2B:
         # half the ops of two calls. The lanes that go on observe `new`.
-        know_new, obs_new, obs_fresh = self._sense_both(new, fresh)
+        know_new, obs_new, obs_fresh, chan_next = self._sense_both(new, fresh, chan, done=done)
         obs_post = {
             k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_fresh[k], v)
             for k, v in obs_new.items()
         }
         outcome = (distances, dist_now, reward, exits, stats)
-        return self._settle_tail(st, new, post, done, know_new, obs_new, obs_post, outcome)
+        settled = self._settle_tail(st, new, post, done, know_new, obs_new, obs_post, outcome)
+        return (*settled, chan_next)
 
-    def _settle_lanes(self, st, new, idx, done, distances, dist_now, reward, exits, stats):
+    def _settle_lanes(self, st, new, idx, done, distances, dist_now, reward, exits, stats, chan):
         """`_settle` for eager mode: only the finished lanes `idx` [E] are spawned, sensed and
         observed (B + E episodes of work instead of 2B; the same results)."""
         fresh = self._spawn(new.episode[idx] + 1, idx)
         post = new.index_copy(idx, fresh)
-        know_new, obs_new, obs_fresh = self._sense_both(new, fresh, idx)
+        know_new, obs_new, obs_fresh, chan_next = self._sense_both(new, fresh, chan, lanes=idx)
         obs_post = {k: v.index_copy(0, idx, obs_fresh[k]) for k, v in obs_new.items()}
         outcome = (distances, dist_now, reward, exits, stats)
-        return self._settle_tail(st, new, post, done, know_new, obs_new, obs_post, outcome)
+        settled = self._settle_tail(st, new, post, done, know_new, obs_new, obs_post, outcome)
+        return (*settled, chan_next)
 
-    def _sense_both(self, new: WorldState, fresh: WorldState, lanes: torch.Tensor | None = None):
+    def _sense_both(
+        self,
+        new: WorldState,
+        fresh: WorldState,
+        chan: ChannelState | None,
+        lanes: torch.Tensor | None = None,
+        done: torch.Tensor | None = None,
+    ):
         """Knowledge of `new` and observations of `new` and `fresh` (the next episodes of
-        `lanes`, default all), computed as one batch. With a channel, `new` receives on the
-        memory of the current step and `fresh` on an empty one; the channel of the next step
-        is left in `_chan_next`."""
+        `lanes`, default all, of which the lanes `done` [B] restart), computed as one batch.
+        With a channel, `new` receives on `chan` (the memory after the current state's
+        receipt) and `fresh` on an empty one. Also returns the next step's channel memory
+        (before and after the next state's receipt), or None."""
         b = new.batch_size
         both = WorldState.concat([new, fresh])
         if self.channel is None:
             know, got, _ = self._sense(both)
+            chan_next = None
         else:
-            pre_new = self._channel_after()
+            assert chan is not None
             idx = self._lane_index if lanes is None else lanes
             pre_fresh = self._empty_channel(fresh.episode, idx)
             know, got, post = self._sense(
                 both,
-                ChannelState.concat([pre_new, pre_fresh]),
+                ChannelState.concat([chan, pre_fresh]),
                 torch.cat([self._lane_hash, self._lane_hash[idx]]),
             )
-            self._chan_next = (
-                pre_new.index_copy(idx, pre_fresh),
-                post.select(torch.arange(b, device=self.device)).index_copy(
-                    idx, post.select(torch.arange(b, post.sent.shape[0], device=self.device))
-                ),
-            )
+            post_new = post.select(torch.arange(b, device=self.device))
+            post_fresh = post.select(torch.arange(b, post.sent.shape[0], device=self.device))
+            if lanes is None:
+                # Fixed shapes: every lane has a fresh episode; the finished ones take it.
+                assert done is not None
+                chan_next = (chan.where(done, pre_fresh), post_new.where(done, post_fresh))
+            else:
+                chan_next = (chan.index_copy(idx, pre_fresh), post_new.index_copy(idx, post_fresh))
         obs = self._observe(both, know, got)
         know_new = Knowledge(known=know.known[:b], source=know.source[:b], own=know.own[:b])
-        return know_new, {k: v[:b] for k, v in obs.items()}, {k: v[b:] for k, v in obs.items()}
+        obs_new = {k: v[:b] for k, v in obs.items()}
+        return know_new, obs_new, {k: v[b:] for k, v in obs.items()}, chan_next
 
     def _settle_tail(self, st, new, post, done, know_new, obs_new, obs_post, outcome):
         """Cost, statistics and available actions after a step; `outcome` is the step's
@@ -613,18 +631,18 @@ class BatchedEnv:
         avail = self.available_actions(post)
         return post, obs_new, obs_post, avail, cost, carried, final_stats
 
-    def _settle_running(self, st, new, distances, dist_now, reward, exits, stats):
+    def _settle_running(self, st, new, distances, dist_now, reward, exits, stats, chan):
         """`_settle` when no lane finished (eager only): the same results, without the spawn."""
         if self.channel is None:
             know, got, _ = self._sense(new)
+            chan_next = None
         else:
-            pre_new = self._channel_after()
-            know, got, post = self._sense(new, pre_new)
-            self._chan_next = (pre_new, post)
+            know, got, post = self._sense(new, chan)
+            chan_next = (chan, post)
         obs = self._observe(new, know, got)
         cost = self._cost(distances, new, know.known)
         stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
-        return new, obs, obs, self.available_actions(new), cost, stats, stats
+        return new, obs, obs, self.available_actions(new), cost, stats, stats, chan_next
 
     # --- internals ------------------------------------------------------------------------
     def _action_info(
