@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
+from _report import command_line, write_section  # noqa: E402
 
 import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
@@ -164,21 +164,25 @@ def plot(rows: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
-def overhead(batch: int, steps: int, repeats: int) -> dict:
+def overhead(batch: int, steps: int, repeats: int, compile: bool = False) -> dict:
     """Step time [ms] of `highway-hard` at `batch` without a shield, perfect channel beside an
-    impaired one (loss 0.3, latency 0.3 s, noise), interleaved so that both see the same load."""
+    impaired one (loss 0.3, latency 0.3 s, noise), interleaved so that both see the same load;
+    eager or compiled (`safecav.make(..., compile=True)`, warmed up before timing)."""
     import torch
 
     torch.set_num_threads(1)  # on a loaded 2-core machine one thread is the steadier
     impaired = dict(v2x_loss=0.3, v2x_latency=0.3, v2x_position_noise=1.0, v2x_speed_noise=0.5)
+    common = dict(num_envs=batch, seed=SEED, compile=compile)
     envs = {
-        "perfect": safecav.make("highway-hard", num_envs=batch, seed=SEED),
-        "impaired": safecav.make("highway-hard", num_envs=batch, seed=SEED, **impaired),
+        "perfect": safecav.make("highway-hard", **common),
+        "impaired": safecav.make("highway-hard", **common, **impaired),
     }
     best = {name: float("inf") for name in envs}
+    act = torch.zeros(batch, envs["perfect"].num_agents, dtype=torch.long)
     for env in envs.values():
         env.reset()
-    act = torch.zeros(batch, envs["perfect"].num_agents, dtype=torch.long)
+        for _ in range(3 if compile else 0):  # compilation, then a warm graph
+            env.step(act)
     for _ in range(repeats):
         for name, env in envs.items():
             start = time.perf_counter()
@@ -202,17 +206,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--overhead", action="store_true", help="time the channel's cost per step, run nothing else"
     )
+    ap.add_argument(
+        "--modes",
+        type=lambda text: text.split(","),
+        default=["eager", "compiled"],
+        help="with --overhead: eager, compiled or both (comma-separated)",
+    )
+    ap.add_argument("--note", default="", help="with --overhead: load / machine note")
     args = ap.parse_args(argv)
     if args.overhead:
-        res = overhead(batch=512, steps=10, repeats=7)
-        body = (
-            "Measured by `python benchmarks/v2x_robustness.py --overhead`: `highway-hard`, "
-            "B = 512, no shield, 1 thread, eager step, best of 7 x 10 steps, interleaved: "
-            f"perfect channel {res['perfect']:.1f} ms per step, impaired channel (loss 0.3, "
-            f"latency 0.3 s, noise 1 m / 0.5 m/s) {res['impaired']:.1f} ms per step: the "
-            f"channel adds {100 * res['added']:.0f}% (goal: under 15%)."
+        lines = []
+        for mode in args.modes:
+            res = overhead(batch=512, steps=10, repeats=7, compile=mode == "compiled")
+            lines.append(
+                f"- {mode}: perfect channel {res['perfect']:.1f} ms per step, impaired channel "
+                f"{res['impaired']:.1f} ms per step: the channel adds "
+                f"{100 * res['added']:.0f}% (goal: under 15%)."
+            )
+            print(lines[-1], flush=True)
+        body = "\n".join(
+            [
+                f"Measured by `{command_line()}`: `highway-hard`, B = 512, no shield, 1 thread, "
+                "best of 7 x 10 steps, perfect and impaired channel (loss 0.3, latency 0.3 s, "
+                "noise 1 m / 0.5 m/s) interleaved" + (f"; {args.note}" if args.note else "") + ".",
+                "",
+                *lines,
+            ]
         )
-        print(body)
         if not args.no_write:
             write_section("v2x_overhead", body)
         return 0

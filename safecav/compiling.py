@@ -9,7 +9,9 @@ from typing import Any
 import torch
 
 
-def compile_static(fn: Callable[..., Any], *, data_dependent: bool = False) -> Callable[..., Any]:
+def compile_static(
+    fn: Callable[..., Any], *, data_dependent: bool = False, store_shared: bool = False
+) -> Callable[..., Any]:
     """`fn` compiled as one graph for fixed shapes (`fullgraph`, `dynamic=False`).
 
     Inductor's SIMD code vectorises the innermost dimension, which here is a handful of
@@ -17,8 +19,19 @@ def compile_static(fn: Callable[..., Any], *, data_dependent: bool = False) -> C
     1.6x faster for the step (highway-hard, B = 512: 10.3 against 16.7 ms per step, 1
     thread), so vectorisation is off. `data_dependent`: ops whose output shape depends on
     the data (`nonzero`) stay inside the graph instead of failing it.
+
+    `store_shared`: every intermediate that more than one consumer reads is stored once
+    (inductor's `realize_reads_threshold` = 1) instead of recomputed inside each consumer's
+    loop. The V2X channel needs it: inductor inlined its hashed loss draws and ring-buffer
+    gathers into reductions over vehicles and fields, and the compiled step of
+    `highway-hard` with a lossy channel took 185 ms at B = 512 (eager: 54 ms); stored, 53 ms
+    under the same load, and 9 ms instead of 67 at B = 128. Without a channel it changes
+    nothing measurable (13.4 against 13.5 ms), so it stays opt-in.
     """
-    compiled = torch.compile(fn, dynamic=False, fullgraph=True, options={"cpp.vec_isa_ok": False})
+    options: dict[str, Any] = {"cpp.vec_isa_ok": False}
+    if store_shared:
+        options["realize_reads_threshold"] = 1
+    compiled = torch.compile(fn, dynamic=False, fullgraph=True, options=options)
     if not data_dependent:
         return compiled
 

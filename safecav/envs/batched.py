@@ -175,11 +175,12 @@ class BatchedEnv:
             # settling (resets, next observation) and the shield's verdict on the next state
             # (see docs/benchmarks.md for when it pays off). The eager functions are the
             # reference.
+            with_channel = self.channel is not None
             if self.shield is None:
-                self._fused_fn = compile_static(self._fused)
+                self._fused_fn = compile_static(self._fused, store_shared=with_channel)
             else:
                 self._advance_fn = compile_static(self._advance)
-                self._settle_fn = compile_static(self._settle)
+                self._settle_fn = compile_static(self._settle, store_shared=with_channel)
                 # The sight-line test at a junction runs on the points it decides (`nonzero`)
                 # inside the graph: testing every point on fixed shapes made the
                 # intersection's compiled shield 5x slower, and slower than eager.
