@@ -202,6 +202,19 @@ def _compiler_available() -> bool:
     return shutil.which("g++") is not None or shutil.which("c++") is not None
 
 
+def _assert_step_close(got, want, t: int) -> None:
+    """Observations, rewards and costs of a compiled step against eager's: equal where
+    discrete, the same up to float rounding elsewhere (the compiler fuses and reorders)."""
+    (obs_c, reward_c, cost_c), (obs_e, reward_e, cost_e) = got, want
+    for key in obs_e:
+        if obs_e[key].is_floating_point():
+            torch.testing.assert_close(obs_c[key], obs_e[key], rtol=1e-4, atol=1e-3)
+        else:
+            assert torch.equal(obs_c[key], obs_e[key]), (t, key)
+    torch.testing.assert_close(reward_c, reward_e, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(cost_c, cost_e, rtol=1e-4, atol=1e-3)
+
+
 @pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
 def test_compiled_step_matches_the_eager_step_and_is_deterministic():
     kw = {"num_envs": 4, "seed": 2, "invalid_action": "substitute"}
@@ -214,14 +227,7 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         actions = _pattern_actions(eager, t)
         oe, re, ce, te, tre, _ = eager.step(actions)
         oc, rc, cc, tc, trc, _ = compiled.step(actions)
-        # the same results up to float rounding (the compiler fuses and reorders arithmetic)
-        for key in oe:
-            if oe[key].is_floating_point():
-                torch.testing.assert_close(oc[key], oe[key], rtol=1e-4, atol=1e-3)
-            else:
-                assert torch.equal(oc[key], oe[key]), key
-        torch.testing.assert_close(rc, re, rtol=1e-5, atol=1e-4)
-        torch.testing.assert_close(cc, ce, rtol=1e-4, atol=1e-3)
+        _assert_step_close((oc, rc, cc), (oe, re, ce), t)
         assert torch.equal(tc, te) and torch.equal(trc, tre)
         assert torch.equal(compiled.state.crashed, eager.state.crashed)
         trajectory.append(compiled.state.pos.clone())
@@ -288,13 +294,7 @@ def test_compiled_step_with_a_v2x_channel_matches_the_eager_step():
         actions = _pattern_actions(eager, t)
         oe, re, ce, _, _, info_e = eager.step(actions)
         oc, rc, cc, _, _, info_c = compiled.step(actions)
-        for key in oe:
-            if oe[key].is_floating_point():
-                torch.testing.assert_close(oc[key], oe[key], rtol=1e-4, atol=1e-3)
-            else:
-                assert torch.equal(oc[key], oe[key]), (t, key)
-        torch.testing.assert_close(rc, re, rtol=1e-5, atol=1e-4)
-        torch.testing.assert_close(cc, ce, rtol=1e-4, atol=1e-3)
+        _assert_step_close((oc, rc, cc), (oe, re, ce), t)
         pe, pc = eager._chan_pre, compiled._chan_pre
         for field in dataclasses.fields(pe):
             want, got = getattr(pe, field.name), getattr(pc, field.name)
