@@ -136,6 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jsonl", default="runs/sim_to_sim.jsonl")
     ap.add_argument("--note", default="", help="load / machine note for the section")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument(
+        "--write-only",
+        action="store_true",
+        help="write the section from the cells already in --jsonl, run nothing",
+    )
     args = ap.parse_args(argv)
     default_episodes = args.episodes
     policies = list(args.policies) + (["gt-ca2c"] if args.checkpoint else [])
@@ -155,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
             if line.strip():
                 cell = json.loads(line)
                 done[_key(cell)] = cell
-    cells = []
+    cells: list[dict] = []
+    missing: list[str] = []
     for item in args.scenarios:
         scenario, _, count = item.partition(":")
         args.episodes = int(count) if count else default_episodes
@@ -172,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
                         "episodes": args.episodes,
                     }
                     cell = done.get(_key(want))
+                    if cell is None and args.write_only:
+                        missing.append(_key(want))
+                        continue
                     if cell is None:
                         cell = run_cell(args, scenario, policy, comm, simulator)
                         path.parent.mkdir(parents=True, exist_ok=True)
@@ -208,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
             + ".",
             table(cells),
         ]
+        + (
+            [f"Not run yet ({len(missing)} cells): " + ", ".join(f"`{k}`" for k in missing) + "."]
+            if missing
+            else []
+        )
     )
     if not args.no_write:
         print(f"wrote {write_section('sim_to_sim', body)}")
