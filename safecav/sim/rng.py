@@ -106,6 +106,11 @@ _STREAM_CACHE: dict[tuple[tuple[int, ...], torch.device], torch.Tensor] = {}
 
 def mixed_streams(streams: Sequence[int], device: torch.device) -> torch.Tensor:
     """Mixed stream keys [S] int64 on `device` (cached: they are constants)."""
+    if torch.compiler.is_compiling():
+        # A constant of the graph. Reading the cache while tracing guards on its contents,
+        # and the first trace's own insertion then failed that guard: one recompilation of
+        # every graph that draws from a new stream.
+        return torch.tensor([mix_key(int(s)) for s in streams], dtype=torch.int64, device=device)
     key = (tuple(int(s) for s in streams), torch.device(device))
     cached = _STREAM_CACHE.get(key)
     if cached is None:
