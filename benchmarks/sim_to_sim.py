@@ -94,11 +94,11 @@ def table(cells: list[dict]) -> str:
         "mean return (95% CI) | SUMO / embedded return | exits / 1000 steps | wall s |\n"
         "| --- | --- | --- | --- | ---: | --- | --- | ---: | ---: | ---: |"
     )
-    by = {(c["scenario"], c["policy"], c["comm"], c["simulator"]): c for c in cells}
+    by = {(c["scenario"], c["policy"], c["comm"], c["simulator"], c["episodes"]): c for c in cells}
     rows = [head]
     for c in cells:
         ratio = "-"
-        emb = by.get((c["scenario"], c["policy"], c["comm"], "embedded"))
+        emb = by.get((c["scenario"], c["policy"], c["comm"], "embedded", c["episodes"]))
         if c["simulator"] == "sumo" and emb and emb["return"]:
             ratio = f"{c['return'] / emb['return']:.2f}"
         rows.append(
