@@ -44,9 +44,9 @@ def trained_on(scenario: str, run_of: dict[str, str]) -> str | None:
     return run_of.get(family) if "-" in scenario else None
 
 
-def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> dict:
-    checkpoint = trained_on(scenario, args.run_of) if policy == "gt-ca2c" else None
-    start = time.perf_counter()
+def run_in(simulator: str, scenario: str, policy: str, checkpoint: str | None, comm: bool, args):
+    """The episodes of one cell in one simulator: the embedded env runs `args.num_envs` lanes
+    at once, SUMO plays the same lanes' episodes one at a time (same spawns)."""
     if simulator == "embedded":
         env = safecav.make(
             scenario,
@@ -55,22 +55,26 @@ def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> di
             comm=comm,
             shield=args.shield,
         )
-        result = run_episodes(
-            env, build_policy(policy, checkpoint, env, args.seed), args.episodes, progress=False
-        )
-    else:
-        jobs = jobs_for(
-            args.episodes,
-            args.num_envs,
-            scenario=scenario,
-            seed=args.seed,
-            policy=policy,
-            checkpoint=checkpoint,
-            comm=comm,
-            shield=args.shield,
-            sumo=SumoConfig(ucv_model=args.ucv_model),
-        )
-        result = evaluate_sumo(jobs, args.jobs)
+        policy_fn = build_policy(policy, checkpoint, env, args.seed)
+        return run_episodes(env, policy_fn, args.episodes, progress=False)
+    jobs = jobs_for(
+        args.episodes,
+        args.num_envs,
+        scenario=scenario,
+        seed=args.seed,
+        policy=policy,
+        checkpoint=checkpoint,
+        comm=comm,
+        shield=args.shield,
+        sumo=SumoConfig(ucv_model=args.ucv_model),
+    )
+    return evaluate_sumo(jobs, args.jobs)
+
+
+def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> dict:
+    checkpoint = trained_on(scenario, args.run_of) if policy == "gt-ca2c" else None
+    start = time.perf_counter()
+    result = run_in(simulator, scenario, policy, checkpoint, comm, args)
     wall = time.perf_counter() - start
     s = result.summary()
     return {

@@ -19,12 +19,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import command_line, write_section  # noqa: E402
+from sim_to_sim import run_in  # noqa: E402
 
-import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
-from safecav.backends.runner import build_policy, evaluate_sumo, jobs_for  # noqa: E402
-from safecav.backends.sumo import SumoConfig  # noqa: E402
-from safecav.experiments.evaluate import run_episodes  # noqa: E402
 
 
 def by_episode(metrics: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -75,23 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     checkpoint = args.checkpoint if args.policy == "gt-ca2c" else None
     comm = args.comm == "on"
-    env = safecav.make(
-        args.scenario, num_envs=args.num_envs, seed=args.seed, comm=comm, shield="mask"
+    args.shield, args.ucv_model = "mask", "idm"
+    embedded, sumo = (
+        run_in(simulator, args.scenario, args.policy, checkpoint, comm, args).metrics
+        for simulator in ("embedded", "sumo")
     )
-    policy = build_policy(args.policy, checkpoint, env, args.seed)
-    embedded = run_episodes(env, policy, args.episodes, progress=False).metrics
-    jobs = jobs_for(
-        args.episodes,
-        args.num_envs,
-        scenario=args.scenario,
-        seed=args.seed,
-        policy=args.policy,
-        checkpoint=checkpoint,
-        comm=comm,
-        shield="mask",
-        sumo=SumoConfig(ucv_model="idm"),
-    )
-    sumo = evaluate_sumo(jobs, args.jobs).metrics
     res = split(by_episode(embedded), by_episode(sumo))
     body = (
         f"Measured by `{command_line()}`"

@@ -230,7 +230,7 @@ class SumoEnv:
         else:
             exits = torch.zeros_like(substituted)
         post, obs, _, avail, cost, stats, _, core._chan_next = core._settle_running(
-            st, new, distances, dist_now, reward, exits, core._stats, core._channel_now()
+            st, new, distances, dist_now, reward, exits, core._stats, core._channel_after()
         )
         info: dict[str, Any] = {
             "executed_actions": actions,

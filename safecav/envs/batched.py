@@ -407,16 +407,14 @@ class BatchedEnv:
         from outside, as the SUMO backend does)."""
         self._chan_pre, self._chan_post = self._empty_channel(self.state.episode), None
 
-    def _channel_after(self) -> ChannelState:
-        """The channel after the current step's receipt (the next step's memory)."""
+    def _channel_after(self) -> ChannelState | None:
+        """The channel after the current step's receipt (the next step's memory; the settle's
+        `chan` argument), or None without a channel."""
+        if self.channel is None:
+            return None
         if self._chan_post is None:
             self._sense(self.state)
-        assert self._chan_post is not None
         return self._chan_post
-
-    def _channel_now(self) -> ChannelState | None:
-        """`_channel_after`, or None without a channel (the settle's `chan` argument)."""
-        return None if self.channel is None else self._channel_after()
 
     def step(
         self, actions: torch.Tensor
@@ -438,7 +436,7 @@ class BatchedEnv:
         if self.shield is None and self.compiled:
             # One graph for the whole fixed-shape step.
             new, reward, terminated, truncated, exits, settled = self._fused_fn(
-                st, actions, self._lane_hash, self._stats, self._channel_now()
+                st, actions, self._lane_hash, self._stats, self._channel_after()
             )
             idx = (terminated | truncated).nonzero().squeeze(1)
         else:
@@ -489,7 +487,7 @@ class BatchedEnv:
         # One sync: which lanes finished (their final state, observation and metrics go to
         # info, and they restart). Compiled, the settle step always runs on fixed shapes.
         idx = done.nonzero().squeeze(1)
-        stats, chan = self._stats, self._channel_now()
+        stats, chan = self._stats, self._channel_after()
         if self.compiled:
             settled = self._settle_fn(
                 st, new, done, distances, dist_now, reward, exits, stats, chan
