@@ -203,3 +203,41 @@ def test_paper_preset_follows_the_protocol():
     evals = [j for j in graph if j.kind == "eval"]
     assert all(j.spec["episodes"] >= 500 for j in evals)
     assert build_jobs(cfg) == graph  # deterministic ids, folders and specs
+
+
+class _InlineExecutor:
+    """Runs a job the moment it is submitted (one slot), recording the order."""
+
+    slots = 1
+
+    def __init__(self):
+        self.order: list[str] = []
+
+    def submit(self, job):
+        self.order.append(job.id)
+        return job.id
+
+    def wait(self, handles):
+        return handles
+
+    @staticmethod
+    def result(handle):
+        return {"seconds": 0.0}
+
+    def close(self):
+        pass
+
+
+def test_a_finished_run_is_evaluated_before_the_next_run_trains(tmp_path):
+    from safecav.experiments.jobs import Job, run_graph
+
+    graph = [
+        Job("train-a", "train", "runs/a", {}),
+        Job("train-b", "train", "runs/b", {}),
+        Job("eval-a", "eval", "evals/a", {}, ("train-a",), ("runs/a",)),
+        Job("eval-b", "eval", "evals/b", {}, ("train-b",), ("runs/b",)),
+        Job("eval-baseline", "eval", "evals/c", {}),
+    ]
+    executor = _InlineExecutor()
+    run_graph(graph, tmp_path, executor, echo=lambda _: None)
+    assert executor.order == ["eval-baseline", "train-a", "eval-a", "train-b", "eval-b"]

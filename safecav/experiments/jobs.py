@@ -330,7 +330,11 @@ def _log(root: Path, event: str, job_id: str, extra: str = "") -> None:
 
 def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, dict[str, Any]]:
     """Run every job whose result is missing, each once its dependencies are finished, and
-    return every job's result (reused or new) by id."""
+    return every job's result (reused or new) by id.
+
+    A free slot takes a ready evaluation or snapshot before a new training run, so a finished
+    run is evaluated at once: a harness stopped half-way holds complete cells of the runs it
+    finished rather than many runs and no cells."""
     results: dict[str, dict[str, Any]] = {}
     pending: dict[str, Job] = {}
     _log(root, "call", "-", f"{len(jobs)} jobs, pid {os.getpid()}")
@@ -345,7 +349,10 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
     echo(f"{total - len(pending)} of {total} jobs already finished, {len(pending)} to run")
     try:
         while pending or running:
-            ready = [j for j in pending.values() if all(d in results for d in j.deps)]
+            ready = sorted(
+                (j for j in pending.values() if all(d in results for d in j.deps)),
+                key=lambda j: j.kind == "train",  # stable: graph order within each kind
+            )
             for job in ready[: max(0, executor.slots - len(running))]:
                 del pending[job.id]
                 _log(root, "start", job.id)
