@@ -206,3 +206,68 @@ def test_coverage_without_vehicle_occlusion_misses_hidden_vehicles(monkeypatch):
     monkeypatch.setattr(env.shield, "_setting", no_occlusion)
     misses, total = phantom_misses(env)
     assert misses > 0, total
+
+
+def handover_misses(env, steps: int, seed: int = 7) -> tuple[int, int]:
+    """(rear rows the responsibility protocol dropped for a CAV behind the ego whose own front
+    rows do not check the ego in every group, rear rows it dropped), over the shielded random
+    policy. A dropped row is one the worst-case protocol keeps; the CAV's rows are built from
+    its own observation, as its shield builds them."""
+    import dataclasses
+
+    from safecav.safety.barriers import BIG
+    from safecav.safety.relevant import same_road_rows
+
+    a = env.num_agents
+    obs, info = env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    misses = drops = 0
+    for _ in range(steps):
+        st = env.shield._setting()
+        front, rear = same_road_rows(obs, st)
+        _, rear_all = same_road_rows(obs, dataclasses.replace(st, cav_protocol="worst-case"))
+        shape = torch.broadcast_shapes(rear.pen.shape, rear_all.pen.shape)
+        dropped = (rear.pen.expand(shape) >= 0.5 * BIG) & (rear_all.pen.expand(shape) < 0.5 * BIG)
+        dropped = dropped.any(0)[..., :a]  # [B, ego, k]
+        checks = (front.pen < 0.5 * BIG).expand(shape).all(0)[..., :a]  # [B, k, ego]
+        misses += int((dropped & ~checks.transpose(1, 2)).sum())
+        drops += int(dropped.sum())
+        obs, _, _, _, _, info = env.step(safe_random_actions(info, env, gen))
+    return misses, drops
+
+
+HANDOVER_CASES = {
+    "perfect": {},
+    "bursty-latency": dict(v2x_latency=0.3, v2x_loss=0.5, v2x_loss_model="bursty"),
+    "loss-latency-noise": CHANNEL_FAULTS["loss-latency-noise"],
+}
+"""Channels of the handover property; the first is the one the broken rule fails on."""
+
+
+@pytest.mark.parametrize("name", ["intersection", "highway-hard"])
+@pytest.mark.parametrize("channel", list(HANDOVER_CASES))
+def test_a_dropped_rear_row_is_checked_by_the_follower(name, channel):
+    # Executed = verified for the handover: the ego drops the row of a CAV behind it only
+    # while that CAV's own shield checks the ego as its front vehicle in every action.
+    env = safecav.make(name, num_envs=48, seed=101, shield="mask", **HANDOVER_CASES[channel])
+    misses, drops = handover_misses(env, steps=120)
+    assert drops > 1000, drops  # the handover happened
+    assert misses == 0, (misses, drops)
+
+
+def test_a_handover_trusting_stale_target_lanes_fails_the_property(monkeypatch):
+    # Broken: over the channel, the perfect channel's rule (any linked CAV, both target lanes
+    # as last shared), which trusts the follower to know what only a late packet could tell.
+    from safecav.safety import relevant
+
+    def stale(obs, st):
+        import dataclasses
+
+        return relevant.linked(obs, st) & _perfect_rule(obs, dataclasses.replace(st, channel=None))
+
+    _perfect_rule = relevant.follower_keeps
+    monkeypatch.setattr(relevant, "follower_keeps", stale)
+    kw = HANDOVER_CASES["bursty-latency"]
+    env = safecav.make("highway-hard", num_envs=48, seed=101, shield="mask", **kw)
+    misses, drops = handover_misses(env, steps=120)
+    assert misses > 0, drops

@@ -165,3 +165,27 @@ def test_rear_end_boxes(gap, hit):
     c = torch.tensor([[[0.0, 0.0], [gap, 0.0]]])
     out = box_overlap(c, torch.zeros(1, 2), torch.full((1, 2), 4.8), torch.full((1, 2), 2.0))
     assert bool(out[0, 0, 1]) is hit and bool(out[0, 1, 0]) is hit and not out[0, 0, 0]
+
+
+@pytest.mark.parametrize("name", ["intersection", "highway-hard"])
+def test_own_detection_is_symmetric(name):
+    # The shield's handover over an impaired channel rests on this: a CAV the ego detects
+    # detects the ego (one sight line, one range, the same occluders from either end).
+    from safecav.sim.sensing import own_detection
+
+    env = safecav.make(name, num_envs=1, seed=0)
+    gen = torch.Generator().manual_seed(3)
+    b, n = 256, 12
+    centre = torch.tensor([0.0, 0.0]) if env.road.has_junction else torch.tensor([200.0, 5.0])
+    pos = centre + (torch.rand(b, n, 2, generator=gen) - 0.5) * torch.tensor([120.0, 120.0])
+    if not env.road.has_junction:
+        pos[..., 1] = centre[1] + (torch.rand(b, n, generator=gen) - 0.5) * 14.0
+    width = 1.6 + 0.8 * torch.rand(b, n, generator=gen)
+    alive = torch.rand(b, n, generator=gen) < 0.9
+    own = own_detection(pos, width, alive, n, env.road, SensingParams())
+    both_alive = alive.unsqueeze(1) & alive.unsqueeze(2)
+    own = own & both_alive  # between vehicles in the scene
+    assert torch.equal(own, own.transpose(1, 2))
+    in_range = (pos.unsqueeze(1) - pos.unsqueeze(2)).norm(dim=-1) <= SensingParams().sensor_range
+    hidden = in_range & both_alive & ~own & ~torch.eye(n, dtype=torch.bool)
+    assert int(own.sum()) > 1000 and int(hidden.sum()) > 1000  # both sides of the test occur

@@ -287,6 +287,13 @@ class BatchedEnv:
         if self.channel is not None:
             if "channel" not in state:
                 raise ValueError("state_dict has no channel memory but this env has a channel")
+            names = {f.name for f in dataclasses.fields(ChannelState)}
+            if set(state["channel"]) != names:
+                raise ValueError(
+                    "state_dict's channel memory has the fields "
+                    f"{sorted(state['channel'])}, this version of safecav keeps {sorted(names)}: "
+                    "it was saved by another version (restart the run)"
+                )
             self._chan_pre, self._chan_post = ChannelState(**state["channel"]), None
         self._started = True
         self._decision = None

@@ -296,33 +296,40 @@ def range_phantom_rows(
 
 def follower_keeps(obs, st: Setting) -> torch.Tensor:
     """Connected vehicles whose own shield checks the ego as a front vehicle on their road in
-    every action, [B, A, N] bool: linked, and the lanes the ego occupies as they see it (its
-    lane, its shared target lane, its lateral sweep) meet the lanes they occupy themselves (the
-    same formulas as `same_road_rows` with the roles swapped). Which of the two is behind is
-    left to the caller's rear block.
+    every action, [B, A, N] bool: the lanes the ego occupies as they see it (its lane, its
+    target lane, its lateral sweep) meet the lanes they occupy themselves (the same formulas as
+    `same_road_rows` with the roles swapped). Which of the two is behind is left to the
+    caller's rear block.
+
+    Perfect channel: every linked vehicle knows the ego exactly, target lane included. Over an
+    impaired channel the ego cannot tell what the other received, but it can tell what the
+    other sees: own detection is symmetric (one sight line, one range, the same occluders from
+    either end; tests/test_sensing_collision.py), so a CAV the ego's own sensors detect now
+    detects the ego now, exactly, and one the ego hears from runs the same shield. Target
+    lanes travel by packet, which may be late or lost, so there neither side's lanes include
+    its target lane.
     """
     w, vp = st.road.lane_width, st.vehicle
+    impaired = st.channel is not None
     psi_road = st.road.heading[as_index(ego(obs, "road"))]
     # The other's own lanes: lane, target lane, and every lane its body comes within reach of.
-    lane_o, tgt_o = veh(obs, "lane"), veh(obs, "target_lane")
+    lane_o = veh(obs, "lane")
+    tgt_o = lane_o if impaired else veh(obs, "target_lane")
     rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
     d = veh(obs, "d")
     length, width = veh(obs, "length"), veh(obs, "width")
-    # (narrowed by what a noisy report of the other's offset may be off by)
-    margin = st.drift_offset - trusted(obs, st).lateral
-    own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, margin, w)
-    # The ego as the other sees it: lane to target lane and the narrow lateral sweep.
-    lane_e, tgt_e, d_e = ego(obs, "lane"), ego(obs, "target_lane"), ego(obs, "d")
+    own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, st.drift_offset, w)
+    # The ego as the other sees it: lane (to target lane) and the narrow lateral sweep.
+    lane_e, d_e = ego(obs, "lane"), ego(obs, "d")
+    tgt_e = lane_e if impaired else ego(obs, "target_lane")
     rel_e = torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road
     d_next = _drift(d_e, lane_e, ego(obs, "speed"), rel_e, st)
     occ_lo, occ_hi = _occupied(
         lane_e, tgt_e, d_e, d_next, rel_e, vp.length, vp.width, -st.drift_offset, w
     )
     meet = (occ_lo.unsqueeze(-1) <= own_hi) & (occ_hi.unsqueeze(-1) >= own_lo)
-    if st.channel is not None:
-        # Over an impaired channel only a CAV whose packet of this very step says its own
-        # sensors detect the ego is known to check it now (with a latency, none is).
-        return obs["sees_ego"] & obs["known"] & meet
+    if impaired:
+        return (obs["source"] == SOURCE_OWN) & obs["heard"] & meet
     return linked(obs, st) & meet
 
 

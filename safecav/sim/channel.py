@@ -136,6 +136,8 @@ class ChannelState(BatchOps):
     memory_sender: torch.Tensor  # [B, A, N] long, sender index of `memory` (-1: none)
     radar_step: torch.Tensor  # [B, A] long, send step of the newest radar packet received
     flagged: torch.Tensor  # [B, A, S] bool, senders found faulty by each agent
+    heard_step: torch.Tensor  # [B, A, A] long, send step of the newest packet received from
+    # each CAV (NEVER: none)
     bad: torch.Tensor  # [B, A, S] bool, Gilbert-Elliott state of each link
     latency_steps: torch.Tensor  # [B] long, this episode's latency
     loss: torch.Tensor  # [B] this episode's loss parameter
@@ -153,8 +155,8 @@ class Received:
     shared: torch.Tensor  # bool, the vehicle's own packet of this step arrived (its
     # acceleration, target lane and last action are known)
     shared_age: torch.Tensor  # age of that packet [s] (0 where not `shared`)
-    sees_ego: torch.Tensor  # bool, the CAV's packet of this very step (latency 0) reports that
-    # its own sensors detect the agent: it knows the agent exactly now
+    heard: torch.Tensor  # bool, a CAV whose own packets reach the agent (one arrived within
+    # `max_age` from a sender not flagged): it is known to be connected and to run the shield
     radar_age: torch.Tensor  # [B, A] age of the newest radar packet [s] (UNKNOWN_AGE: none)
 
 
@@ -197,6 +199,7 @@ def empty_state(
         memory_sender=torch.full((b, a, n), -1, dtype=torch.long, device=device),
         radar_step=torch.full((b, a), NEVER, dtype=torch.long, device=device),
         flagged=torch.zeros(b, a, s, dtype=torch.bool, device=device),
+        heard_step=torch.full((b, a, a), NEVER, dtype=torch.long, device=device),
         bad=bad,
         latency_steps=latency,
         loss=loss,
@@ -400,6 +403,8 @@ def receive(
     memory_sender = torch.where(got, chosen, chan.memory_sender)
     radar_got = delivered[:, :, a] & valid.view(b, 1)
     radar_step = torch.where(radar_got, send_step.view(b, 1), chan.radar_step)
+    cav_got = delivered[:, :, :a] & valid.view(b, 1, 1)
+    heard_step = torch.where(cav_got, send_step.view(b, 1, 1), chan.heard_step)
     new_chan = ChannelState(
         sent=sent,
         contains=contains,
@@ -411,6 +416,7 @@ def receive(
         memory_sender=memory_sender,
         radar_step=radar_step,
         flagged=flagged,
+        heard_step=heard_step,
         bad=bad,
         latency_steps=chan.latency_steps,
         loss=chan.loss,
@@ -434,12 +440,9 @@ def receive(
     shared = got & (best == 3) & known & cav & valid.view(b, 1, 1)
     radar_age = (state.step.view(b, 1) - radar_step).to(torch.float32) * params.dt
     radar_age = radar_age.clamp(max=UNKNOWN_AGE)
-    sees_ego = torch.zeros_like(known)
-    sees_ego[:, :, :a] = (
-        shared[:, :, :a]
-        & pkt_contains[:, :a, :a].transpose(1, 2)
-        & (chan.latency_steps == 0).view(b, 1, 1)
-    )
+    heard_age = (state.step.view(b, 1, 1) - heard_step).to(torch.float32) * params.dt
+    heard = torch.zeros_like(known)
+    heard[:, :, :a] = (heard_age <= params.max_age + 1e-6) & ~flagged[:, :, :a] & alive_now[..., :a]
     received = Received(
         values=values,
         known=known,
@@ -448,7 +451,7 @@ def receive(
         age=age,
         shared=shared,
         shared_age=age_pkt.view(b, 1, 1) * shared,
-        sees_ego=sees_ego,
+        heard=heard,
         radar_age=radar_age,
     )
     return received, new_chan

@@ -328,7 +328,7 @@ def observe(
         "intention": intention,
         "age": age * known,
         "shared_age": age * 0.0 if received is None else received.shared_age,
-        "sees_ego": torch.zeros_like(known) if received is None else received.sees_ego,
+        "heard": torch.zeros_like(known) if received is None else received.heard,
         "radar_age": (
             torch.full(
                 (b, a),
