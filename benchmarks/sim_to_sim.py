@@ -7,8 +7,8 @@ share of the embedded one. The embedded env runs `--num-envs` lanes at once; SUM
 lanes' episodes one at a time (`--jobs` processes), so both see the same spawns.
 
 Run: python benchmarks/sim_to_sim.py [--episodes 300] [--checkpoint RUN ...]; finished cells are
-appended to --jsonl (default runs/sim_to_sim.jsonl) and reused, and the section "sim_to_sim" of
-docs/benchmarks.md is written from the file.
+appended to --jsonl (default benchmarks/results/sim_to_sim.jsonl) and reused, and the section
+"sim_to_sim" of docs/benchmarks.md is written from the file.
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ from safecav.backends.runner import build_policy, evaluate_sumo, jobs_for  # noq
 from safecav.backends.sumo import SumoConfig  # noqa: E402
 from safecav.experiments.evaluate import run_episodes  # noqa: E402
 from safecav.experiments.stats import mean_text, rate_text  # noqa: E402
+from safecav.scenarios import SCENARIO_NAMES  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "sim_to_sim.jsonl"
+"""Every cell measured, one JSON per line; the section is written from it."""
 
 
 def _key(cell: dict) -> str:
@@ -103,7 +107,9 @@ def table(cells: list[dict]) -> str:
     for c in cells:
         ratio = "-"
         emb = by.get((c["scenario"], c["policy"], c["comm"], "embedded", c["episodes"]))
-        if c["simulator"] == "sumo" and emb and emb["return"]:
+        if "ratio" in c:  # recovered cells carry their rounded figures and the exact ratio
+            ratio = f"{c['ratio']:.2f}"
+        elif c["simulator"] == "sumo" and emb and emb["return"]:
             ratio = f"{c['return'] / emb['return']:.2f}"
         rows.append(
             f"| {c['scenario']} | {c['policy']} | {'on' if c['comm'] else 'off'} | "
@@ -132,12 +138,17 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=[],
         help="RUNs of trained gt-ca2c (adds it on each run's scenario and its variants, e.g. "
-        "highway-hard for a highway run; one run per scenario)",
+        "highway-hard for a highway run; one run per scenario); SCENARIO=RUN names the "
+        "scenario instead of reading it from RUN/config.json (for cells already measured)",
     )
     ap.add_argument("--comm", nargs="+", default=["on", "off"], choices=["on", "off"])
     ap.add_argument("--shield", default="mask", choices=["mask", "filter"])
     ap.add_argument("--ucv-model", default="idm", choices=["idm", "krauss"])
-    ap.add_argument("--jsonl", default="runs/sim_to_sim.jsonl")
+    ap.add_argument(
+        "--jsonl",
+        default=str(RESULTS),
+        help="cells measured so far (kept in the repository: SUMO cells take hours)",
+    )
     ap.add_argument("--note", default="", help="load / machine note for the section")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument(
@@ -152,8 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint:
         from safecav.experiments.train import read_config
 
-        for run in args.checkpoint:
-            scenario = read_config(Path(run)).scenario
+        for item in args.checkpoint:
+            named, _, run = item.rpartition("=")
+            if named and named not in SCENARIO_NAMES:
+                ap.error(f"--checkpoint {item}: scenario one of {', '.join(SCENARIO_NAMES)}")
+            scenario = named or read_config(Path(run)).scenario
             if scenario in args.run_of:
                 ap.error(f"--checkpoint: {args.run_of[scenario]} and {run} both train {scenario}")
             args.run_of[scenario] = run
@@ -210,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             "commanded through TraCI. Random: uniform over the safe set; idm-mobil: the "
             "classical driver through the same shield"
             + (
-                f"; gt-ca2c: the runs {', '.join(args.checkpoint)} (greedy, each on its own "
+                f"; gt-ca2c: the runs {', '.join(args.run_of.values())} (greedy, each on its own "
                 "scenario and that one's variants: highway-hard and highway-normal test the "
                 "highway run with agents beyond its count on the mean of its agents' parameters)"
                 if args.checkpoint
