@@ -241,7 +241,7 @@ HANDOVER_CASES = {
     "bursty-latency": dict(v2x_latency=0.3, v2x_loss=0.5, v2x_loss_model="bursty"),
     "loss-latency-noise": CHANNEL_FAULTS["loss-latency-noise"],
 }
-"""Channels of the handover property; the first is the one the broken rule fails on."""
+"""Channels of the handover property ("bursty-latency" is the one the broken rule fails on)."""
 
 
 @pytest.mark.parametrize("name", ["intersection", "highway-hard"])
@@ -258,15 +258,16 @@ def test_a_dropped_rear_row_is_checked_by_the_follower(name, channel):
 def test_a_handover_trusting_stale_target_lanes_fails_the_property(monkeypatch):
     # Broken: over the channel, the perfect channel's rule (any linked CAV, both target lanes
     # as last shared), which trusts the follower to know what only a late packet could tell.
+    import dataclasses
+
     from safecav.safety import relevant
 
-    def stale(obs, st):
-        import dataclasses
-
-        return relevant.linked(obs, st) & _perfect_rule(obs, dataclasses.replace(st, channel=None))
-
-    _perfect_rule = relevant.follower_keeps
-    monkeypatch.setattr(relevant, "follower_keeps", stale)
+    perfect_rule = relevant.follower_keeps
+    monkeypatch.setattr(
+        relevant,
+        "follower_keeps",
+        lambda obs, st: perfect_rule(obs, dataclasses.replace(st, channel=None)),
+    )
     kw = HANDOVER_CASES["bursty-latency"]
     env = safecav.make("highway-hard", num_envs=48, seed=101, shield="mask", **kw)
     misses, drops = handover_misses(env, steps=120)
