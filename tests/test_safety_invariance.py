@@ -179,15 +179,17 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
     [
         dict(comm=False),
         dict(v2x_latency=0.5, v2x_loss=0.3),
-        dict(v2x_fault="silent-radar", v2x_fault_onset=1.0),
+        # Lossy too: without loss the CAVs' own packets keep every approaching car known.
+        dict(v2x_fault="silent-radar", v2x_fault_onset=1.0, v2x_loss=0.3, v2x_latency=0.3),
     ],
     ids=["no-comm", "radar-late-and-lossy", "radar-silent"],
 )
 def test_no_hidden_vehicle_is_nearer_the_junction_than_its_phantom(kw):
     # Without communication, or with a radar whose view comes late, lost or not at all (with
     # a perfect one, the radar sees every approach near the junction).
+    # 10 s: what the silent radar last reported (at 1 s) is remembered up to `v2x_max_age`.
     env = safecav.make("intersection", num_envs=64, seed=303, shield="mask", **kw)
-    misses, total = phantom_misses(env)
+    misses, total = phantom_misses(env, steps=100)
     assert total > 200, total
     assert misses == 0, (misses, total)
 
@@ -206,6 +208,75 @@ def test_coverage_without_vehicle_occlusion_misses_hidden_vehicles(monkeypatch):
     monkeypatch.setattr(env.shield, "_setting", no_occlusion)
     misses, total = phantom_misses(env)
     assert misses > 0, total
+
+
+def radar_phantom_jumps(env, steps: int = 60) -> tuple[int, int]:
+    """(phantoms the radar's edge placed that the next step puts nearer the junction than
+    their row's one-step prediction, such phantoms followed), under the shielded random policy.
+    The row predicts the phantom at its speed under full throttle; the next step places it
+    afresh, whether or not the radar's next packet came."""
+    from safecav.safety.context import full_throttle, predict
+    from safecav.safety.junction import phantoms
+
+    shield, geo = env.shield, env.shield._geometry
+    inward = -(geo.points[:, 1] - geo.points[:, 0]) / geo.spacing  # [M, 2]
+    obs, info = env.reset()
+    gen = torch.Generator().manual_seed(11)
+    jumps = followed = 0
+    before = None
+    for _ in range(steps):
+        st = shield._setting()
+        ph = phantoms(obs, st)
+        if before is not None:
+            pos, speed, placed = before
+            accel = full_throttle(st.vehicle, speed).clamp(min=0.0)
+            travel, _ = predict(speed, accel, st.params.dt, st.substeps)
+            progress = ((ph.pos - pos) * inward).sum(-1)
+            both = placed & ph.has
+            jumps += int((both & (progress > travel + 1e-4)).sum())
+            followed += int(both.sum())
+        before = (ph.pos, ph.speed, ph.by_radar)
+        obs, _, _, _, _, info = env.step(safe_random_actions(info, env, gen))
+    return jumps, followed
+
+
+RADAR_CHANNELS = {
+    "radar-silent": dict(v2x_fault="silent-radar", v2x_fault_onset=1.0),
+    "radar-late-and-lossy": dict(v2x_latency=0.3, v2x_loss=0.3, v2x_loss_model="bursty"),
+}
+
+
+@pytest.mark.parametrize("channel", list(RADAR_CHANNELS))
+def test_a_phantom_at_the_radar_edge_moves_no_further_than_predicted(channel):
+    # What the radar saw empty stops being vouched for no faster than the phantom that stands
+    # at its edge drives, so a packet that does not come cannot bring the phantom nearer than
+    # its row assumed (the silent radar's leak: the edge retreated at the engine's top speed
+    # while the phantom drove at its point's speed).
+    env = safecav.make(
+        "intersection", num_envs=32, seed=303, shield="mask", **RADAR_CHANNELS[channel]
+    )
+    jumps, followed = radar_phantom_jumps(env)
+    assert followed > 500, followed
+    assert jumps == 0, (jumps, followed)
+
+
+def test_a_radar_edge_retreating_faster_than_its_phantom_fails_the_property(monkeypatch):
+    # Broken: the earlier rule, the view shrinking at the engine's top speed while the phantom
+    # at its edge drives at the speed of the disc's edge (the silent radar's leak).
+    from safecav.safety import junction
+
+    def top_speed_edge(obs, st):
+        view, age = st.radar_view, obs["radar_age"].unsqueeze(-1)
+        edge = view.edge[0] - st.vehicle.engine_top_speed * age
+        edge = torch.where(age <= st.channel.max_age, edge, -torch.inf)
+        return edge, view.speed[0].expand_as(edge)
+
+    monkeypatch.setattr(junction, "radar_edge_now", top_speed_edge)
+    env = safecav.make(
+        "intersection", num_envs=32, seed=303, shield="mask", **RADAR_CHANNELS["radar-silent"]
+    )
+    jumps, followed = radar_phantom_jumps(env)
+    assert jumps > 0, followed
 
 
 def handover_misses(env, steps: int, seed: int = 7) -> tuple[int, int]:

@@ -16,7 +16,7 @@ from safecav.sim.channel import ChannelParams, lateral_reach, reach
 from safecav.sim.observation import EGO, VEH
 from safecav.sim.road import RoadMap
 from safecav.sim.sensing import SOURCE_OWN
-from safecav.sim.vehicle import VehicleParams, engine_accel, resistance
+from safecav.sim.vehicle import VehicleParams, engine_accel, powertrain_accel, resistance
 
 GROUP_DELTAS = (0, 1, -1)
 """Lane change of each row group: keep, left, right."""
@@ -73,6 +73,11 @@ class Geometry:
     point_ok: torch.Tensor  # [M, P] bool, on the road
     point_speed: torch.Tensor  # [M, P] speed of a hidden vehicle at each point [m/s]
     delta: torch.Tensor  # [G, 1, 1] float lane change of each group
+    spacing: float  # distance between neighbouring points of a lane [m]
+    point_t: torch.Tensor  # [M, P] distance of each point from its lane's junction entry [m]
+    radar_inside: torch.Tensor  # [M, P] bool, in the roadside radar's disc (none: all False)
+    radar_edge: torch.Tensor  # [M] how far from the entry the disc reaches along the lane [m]
+    # (the crossing of its boundary, interpolated between points: never beyond it)
 
     @staticmethod
     def build(road: RoadMap, spacing: float, speed_at) -> Geometry:
@@ -100,15 +105,48 @@ class Geometry:
         d = road.lane_offset(lane_index).unsqueeze(1).expand_as(s)
         pts = road.cartesian(s, d, lane_road.unsqueeze(1).expand_as(s))
         delta = torch.tensor(GROUP_DELTAS, device=dev, dtype=torch.float32).view(-1, 1, 1)
+        point_ok = s >= 0.0
+        point_speed = speed_at(lane_road.unsqueeze(1).expand_as(s), s)
+        inside, edge = _radar_span(road, pts, point_ok, spacing * k)
         return Geometry(
             first_node=torch.tensor(first, device=dev),
             lane_road=lane_road,
             lane_index=lane_index,
             points=pts,
-            point_ok=s >= 0.0,
-            point_speed=speed_at(lane_road.unsqueeze(1).expand_as(s), s),
+            point_ok=point_ok,
+            point_speed=point_speed,
             delta=delta,
+            spacing=float(spacing),
+            point_t=(spacing * k).expand_as(s).contiguous(),
+            radar_inside=inside,
+            radar_edge=edge,
         )
+
+
+def _radar_span(road: RoadMap, pts, point_ok, t):
+    """The radar's disc along each lane's points (see `Geometry`): inside [M, P], edge [M]. The
+    edge lies between the last point inside (from the entry outwards) and the
+    next, where the distance to the radar, interpolated linearly, reaches the range: along a
+    straight lane the distance is convex, so the interpolation reaches it first."""
+    m = pts.shape[0]
+    if road.radar_position is None:
+        inside = torch.zeros_like(point_ok)
+        return inside, torch.full((m,), -math.inf)
+    radar = torch.tensor(road.radar_position, dtype=pts.dtype, device=pts.device)
+    dist = ((pts - radar) ** 2).sum(-1).sqrt()  # [M, P]
+    inside = (dist <= road.radar_range) & point_ok
+    # Only the stretch from the entry outwards that stays inside counts: vehicles come from
+    # upstream, so that is the part the disc's boundary retreats along.
+    inside = inside.to(torch.int8).cummin(-1).values.bool()
+    count = inside.sum(-1)  # [M]
+    last = (count - 1).clamp(min=0)
+    nxt = count.clamp(max=pts.shape[1] - 1)
+    rows = torch.arange(m, device=pts.device)
+    d0, d1 = dist[rows, last], dist[rows, nxt]
+    frac = ((road.radar_range - d0) / (d1 - d0).clamp(min=1e-9)).clamp(0.0, 1.0)
+    frac = torch.where(nxt > last, frac, torch.zeros_like(frac))
+    edge = t[last] + frac * (t[nxt] - t[last])
+    return inside, torch.where(count > 0, edge, torch.full_like(edge, -math.inf))
 
 
 @dataclass(frozen=True)
@@ -141,6 +179,49 @@ class Setting:
     drift_offset: float
     drift_time: float
     geometry: Geometry
+    radar_view: RadarView | None = None  # with a channel and a radar: how its last view ages
+
+
+@dataclass(frozen=True)
+class RadarView:
+    """How far the roadside radar's last packet still vouches for each lane being empty, by
+    its age in steps: `edge` [K + 1, M] [m from the junction entry] and the speed `speed`
+    [K + 1, M] [m/s] of the vehicle that may have come that far since (K = max_age / dt).
+
+    What the radar saw empty fills from upstream: no vehicle outside the disc was faster than
+    the fastest speed at the disc's edge (`Geometry.point_speed`), and none can get ahead of
+    one that starts at the edge at that speed at full throttle. The table follows that vehicle
+    with the rows' own one-step prediction (`predict`), so a phantom standing at the edge,
+    predicted a step ahead, is where the next step puts it if the next packet does not come.
+    Past `max_age` the vehicles the packet reported are forgotten and the view is dropped; the
+    env refuses a `max_age` short of the time the edge takes to reach the junction (dropping
+    a view that still reaches out would move the phantom in at one step)."""
+
+    edge: torch.Tensor
+    speed: torch.Tensor
+
+    @staticmethod
+    def build(geo: Geometry, vp: VehicleParams, dt: float, substeps: int, max_age: float):
+        steps = int(round(max_age / dt))
+        edge = geo.radar_edge.clone()
+        # The point at or before the edge (towards the junction) is at least as fast.
+        index = (edge.clamp(min=0.0) / geo.spacing).floor().long()
+        index = index.clamp(max=geo.points.shape[1] - 1)
+        speed = geo.point_speed[torch.arange(edge.shape[0]), index]
+        edges, speeds = [edge], [speed]
+        for _ in range(steps):  # a fixed table, once per scenario
+            accel = powertrain_accel(vp, speed, torch.ones_like(speed), torch.zeros_like(speed))
+            travel, speed = predict(speed, accel.clamp(min=0.0), dt, substeps)
+            edge = edge - travel
+            edges.append(edge)
+            speeds.append(speed)
+        return RadarView(edge=torch.stack(edges), speed=torch.stack(speeds))
+
+    def vanish_time(self, dt: float) -> float:
+        """When the last lane's edge has reached the junction entry [s] (inf: not within the
+        table)."""
+        gone = (self.edge <= 0.0).all(-1)
+        return float(gone.to(torch.int8).argmax()) * dt if bool(gone.any()) else math.inf
 
 
 def ego(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
@@ -158,13 +239,42 @@ def veh(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
     return obs["vehicles"][..., VEH[name]]
 
 
+def worst_brake(st: Setting, v: torch.Tensor, received: torch.Tensor | bool) -> torch.Tensor:
+    """The hardest braking the rows assume of another vehicle at speed `v` [m/s^2].
+
+    The powertrain's full brake, except for a vehicle known from a packet (`received`; own
+    sensing is never remembered, so a vehicle seen now is seen exactly next step or not
+    known): if the next packet does not come, the channel propagates it with the constant
+    bound of `safecav.sim.channel.reach`, so its rows predict the next step with that bound
+    too. With the powertrain's weaker value at its speed, a stale vehicle's worst case would
+    move further each step than its rows predicted, and a commitment to go first made on
+    fresh knowledge would be lost as the knowledge aged."""
+    vp = st.vehicle
+    brake = full_brake(vp, v)
+    if st.channel is None or received is False:
+        return brake
+    decel = vp.max_decel + vp.air_drag * vp.engine_top_speed**2
+    return torch.where(received, -decel * (v > 1e-6).to(v.dtype), brake)
+
+
+def worst_throttle(st: Setting, v: torch.Tensor, received: torch.Tensor | bool) -> torch.Tensor:
+    """The strongest acceleration the rows assume of another vehicle at speed `v` [m/s^2]:
+    full throttle, for a vehicle known from a packet `reach`'s `max_accel` (see
+    `worst_brake`)."""
+    throttle = full_throttle(st.vehicle, v)
+    if st.channel is None or received is False:
+        return throttle
+    return torch.where(received, torch.full_like(v, st.vehicle.max_accel), throttle)
+
+
 def worst_accels(obs, st: Setting, v_front, v_rear) -> tuple[torch.Tensor, torch.Tensor]:
     """Acceleration of each known vehicle as a front and as a rear vehicle at speeds
     `v_front`, `v_rear` [m/s], [B, A, N] each."""
     known_a = (veh(obs, "accel_known") > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel")
-    a_front = torch.where(known_a, shared, full_brake(st.vehicle, v_front))
-    a_rear = torch.where(known_a, shared, full_throttle(st.vehicle, v_rear))
+    received = from_packet(obs, st)
+    a_front = torch.where(known_a, shared, worst_brake(st, v_front, received))
+    a_rear = torch.where(known_a, shared, worst_throttle(st, v_rear, received))
     return a_front, a_rear
 
 
@@ -182,6 +292,12 @@ class Trusted:
     v_rear: torch.Tensor
     lateral: torch.Tensor | float
     own: torch.Tensor | bool  # known through own sensing now (exact)
+
+
+def from_packet(obs, st: Setting) -> torch.Tensor | bool:
+    """Vehicles the ego knows from a packet, not from its own sensing now, [B, A, N] bool
+    (False without a channel: everything known is exact, now)."""
+    return False if st.channel is None else obs["source"] != SOURCE_OWN
 
 
 def trusted(obs, st: Setting) -> Trusted:

@@ -34,6 +34,8 @@ rows like any other.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from safecav.safety.barriers import BIG, BarrierParams, Rows, barrier
@@ -42,12 +44,13 @@ from safecav.safety.context import (
     as_index,
     cross2,
     ego,
-    full_throttle,
+    from_packet,
     linked,
     predict,
     trusted,
     veh,
     worst_accels,
+    worst_throttle,
 )
 from safecav.sim.observation import MAP
 from safecav.sim.sensing import _segment_hits_boxes
@@ -98,6 +101,7 @@ def clearing_rows(
     obs,
     st: Setting,
     phantom: float = 0.0,
+    received: torch.Tensor | bool = False,
 ) -> tuple[Rows, torch.Tensor]:
     """Rear rows of "the ego goes first": the ego, from its state after this step and keeping
     at least its backup acceleration a_e (`Setting.clear_accel`), leaves the other's path
@@ -108,14 +112,16 @@ def clearing_rows(
 
     `remaining` [m]: ego path left until its rear has left the other's path; `reach_now`,
     `reach_next` [m]: how far the other's front is from the ego's path now and after its worst
-    step; `v_other`, `v_other_next` [m/s]: its speed then. Broadcast to [G, B, A, J].
+    step; `v_other`, `v_other_next` [m/s]: its speed then; `received`: known from a packet
+    (its acceleration bound is then `reach`'s, see `worst_throttle`). Broadcast to
+    [G, B, A, J].
 
     The ego travels v dt + kappa u dt^2 in a step of the simulator (Euler sub-steps), so over
     a time t at a constant a_e it covers v t + a_e (t^2 / 2 - (1/2 - kappa) dt t). Holding
     the backup keeps the row: the other's earliest arrival comes at most one step nearer per
     step, and the ego's lead under a_e only grows with a stronger control.
     """
-    p, vp = st.params, st.vehicle
+    p = st.params
     assert st.clear_accel is not None
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)  # [1, B, A, 1]
     a_e = st.clear_accel[as_index(ego(obs, "road"))].unsqueeze(-1).unsqueeze(0)
@@ -125,9 +131,11 @@ def clearing_rows(
         return a_e * (0.5 * t * t - euler * t).clamp(min=0.0)
 
     # Full throttle only weakens as a car speeds up, so its value at a speed bounds the
-    # acceleration from then on.
-    t_now = _arrival(reach_now, v_other, full_throttle(vp, v_other).clamp(min=0.0))
-    t_next = _arrival(reach_next, v_other_next, full_throttle(vp, v_other_next).clamp(min=0.0))
+    # acceleration from then on (as does `reach`'s constant bound).
+    a_now = worst_throttle(st, v_other, received).clamp(min=0.0)
+    a_next = worst_throttle(st, v_other_next, received).clamp(min=0.0)
+    t_now = _arrival(reach_now, v_other, a_now)
+    t_next = _arrival(reach_next, v_other_next, a_next)
     h = v * t_now + lead(t_now) - remaining
     # Least progress this step: with u from progress = v dt + kappa u dt^2, the next speed is
     # v + (progress - v dt) / (kappa dt); solving progress + v_next t_next + lead(t_next) =
@@ -240,8 +248,17 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     yield_row = _choose(follow_better, front, stand)
     remaining = exp(dist_e + 0.5 * wid_o + m_o) + 0.5 * vp.length
     reach = exp(dist_or - 0.5 * len_o) - (0.5 * vp.width + p.buffer) - m_e
+    received = exp(from_packet(obs, st)) if st.channel is not None else False
     clear, h_clear = clearing_rows(
-        remaining, reach, reach - exp(tr_r), exp(tr.v_rear), exp(vn_r), pen, obs, st
+        remaining,
+        reach,
+        reach - exp(tr_r),
+        exp(tr.v_rear),
+        exp(vn_r),
+        pen,
+        obs,
+        st,
+        received=received,
     )
     yield_row, clear = _split_roles(yield_row, clear, v, p, h_clear)
     if not respond:
@@ -274,6 +291,19 @@ def _choose(mask: torch.Tensor, a: Rows, b: Rows) -> Rows:
     return Rows(**out)
 
 
+def radar_edge_now(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
+    """How far from its junction entry the radar's newest packet still vouches for each lane
+    being empty, [B, A, M] [m] (below 0: not at all; see `RadarView`), and how fast the
+    vehicle that may have come that far since drives, [B, A, M] [m/s]."""
+    view = st.radar_view
+    assert view is not None and st.channel is not None
+    steps = torch.round(obs["radar_age"] / st.channel.dt).long()  # [B, A]
+    known = steps < view.edge.shape[0]
+    k = steps.clamp(max=view.edge.shape[0] - 1)
+    edge = torch.where(known.unsqueeze(-1), view.edge.to(obs["radar_age"].dtype)[k], -torch.inf)
+    return edge, view.speed.to(edge.dtype)[k]
+
+
 def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     """Which phantom sample points the ego can see, [B, A, M, P] bool (only `lanes` [B, A, M]).
 
@@ -296,16 +326,9 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
         served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
         radar_seen = in_disc & served.unsqueeze(-1).unsqueeze(-1)
-    elif road.radar_position is not None and st.channel is not None:
-        # The radar's view is its newest packet's, tau old: a vehicle outside its disc then
-        # may have driven up to tau * v_top into it since.
-        radar = torch.tensor(road.radar_position, dtype=pos_e.dtype, device=pos_e.device)
-        age = obs["radar_age"]  # [B, A]
-        reach_in = road.radar_range - st.vehicle.engine_top_speed * age
-        fresh = (age <= st.channel.max_age) & (reach_in > 0)
-        dist2 = ((pts - radar) ** 2).sum(-1)  # [M, P]
-        radius2 = (reach_in.clamp(min=0.0) ** 2).unsqueeze(-1).unsqueeze(-1)
-        radar_seen = (dist2 <= radius2) & fresh.unsqueeze(-1).unsqueeze(-1)
+    elif st.radar_view is not None:
+        edge, _ = radar_edge_now(obs, st)
+        radar_seen = geo.radar_inside & (geo.point_t <= edge.unsqueeze(-1))
     has_buildings = road.buildings is not None and road.buildings.numel() > 0
     if not (has_buildings or st.vehicle_occlusion):
         return seen | radar_seen
@@ -336,9 +359,19 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     return seen | radar_seen
 
 
-def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
-    """One row per crossing approach lane for the nearest vehicle the ego might not see."""
-    road, vp, p, geo = st.road, st.vehicle, st.params, st.geometry
+class Phantoms(NamedTuple):
+    """The nearest vehicle the ego might not see on every lane, [B, A, M] (see `phantoms`)."""
+
+    pos: torch.Tensor  # [B, A, M, 2] where it stands [m]
+    speed: torch.Tensor  # [B, A, M] how fast it may drive [m/s]
+    has: torch.Tensor  # bool, a crossing approach lane with a part the ego cannot see
+    by_radar: torch.Tensor  # bool, it stands at the retreating edge of the radar's last view
+    crossing: torch.Tensor  # bool, the lane crosses the ego's road (and the ego is alive)
+
+
+def phantoms(obs, st: Setting) -> Phantoms:
+    """Where each crossing approach lane's phantom stands, and how fast it may drive."""
+    road, geo = st.road, st.geometry
     road_e = as_index(ego(obs, "road"))
     alive = ego(obs, "alive") > 0.5
     dir_e = road.direction[road_e].unsqueeze(2)  # [B, A, 1, 2]
@@ -350,6 +383,31 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     lane_ids = torch.arange(geo.points.shape[0], device=first.device)
     pos_ph = geo.points.to(dir_e.dtype)[lane_ids, first]  # [B, A, M, 2]
     speed_ph = geo.point_speed.to(dir_e.dtype)[lane_ids, first]  # [B, A, M]
+    by_radar = torch.zeros_like(has)
+    if st.radar_view is not None:
+        # Where the point before the first hidden one is the radar's, the hidden part begins
+        # at the radar's retreating edge: the phantom stands there, as fast as the vehicle
+        # that may have come that far, so that a packet that does not come moves it exactly
+        # as its row predicts (a grid point, or a point's own speed, would let it jump nearer).
+        edge, speed = radar_edge_now(obs, st)  # [B, A, M]
+        t_first = geo.point_t.to(edge.dtype)[lane_ids, first]
+        prev = (first - 1).clamp(min=0)
+        by_radar = (first > 0) & geo.radar_inside[lane_ids, prev] & (edge >= t_first - geo.spacing)
+        back = (t_first - edge).clamp(0.0, geo.spacing).unsqueeze(-1)
+        outward = geo.points[:, 1] - geo.points[:, 0]  # [M, 2], spacing long
+        outward = (outward / geo.spacing).to(pos_ph.dtype)
+        pos_ph = torch.where(by_radar.unsqueeze(-1), pos_ph - back * outward, pos_ph)
+        speed_ph = torch.where(by_radar, speed, speed_ph)
+    return Phantoms(pos_ph, speed_ph, has, by_radar & has, crossing)
+
+
+def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
+    """One row per crossing approach lane for the nearest vehicle the ego might not see."""
+    road, vp, p, geo = st.road, st.vehicle, st.params, st.geometry
+    ph = phantoms(obs, st)
+    pos_ph, speed_ph, has, crossing = ph.pos, ph.speed, ph.has, ph.crossing
+    dir_e = road.direction[as_index(ego(obs, "road"))].unsqueeze(2)  # [B, A, 1, 2]
+    dir_m = road.direction[geo.lane_road].to(dir_e.dtype)  # [M, 2]
     pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1).unsqueeze(2)
     dist_e, dist_o = _conflict(pos_ph - pos_e, dir_e, dir_m, crossing)
     m_e = _ego_lateral_margin(obs, st)  # [G, B, A, 1]
@@ -375,7 +433,8 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         phantom=zero + 1.0,
     )
     v_ph = zero + exp(speed_ph)
-    a_ph = powertrain_accel(vp, v_ph, torch.ones_like(v_ph), torch.zeros_like(v_ph))
+    # As `RadarView` follows it (never below 0: a phantom is never slower next step).
+    a_ph = powertrain_accel(vp, v_ph, torch.ones_like(v_ph), torch.zeros_like(v_ph)).clamp(min=0.0)
     travel, v_next = predict(v_ph, a_ph, p.dt, st.substeps)
     ahead = Rows(
         pen=pen,

@@ -44,12 +44,15 @@ from safecav.safety.context import (
     as_index,
     ego,
     flag,
+    from_packet,
     full_brake,
     full_throttle,
     linked,
     predict,
     trusted,
     veh,
+    worst_brake,
+    worst_throttle,
 )
 from safecav.safety.junction import crossing_rows, phantom_rows
 from safecav.sim.sensing import SOURCE_OWN
@@ -160,10 +163,12 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel").unsqueeze(0)
 
+    received = from_packet(obs, st).unsqueeze(0) if st.channel is not None else False
+
     def block(pen, is_front: bool) -> Rows:
         v_o = (tr.v_front if is_front else tr.v_rear).unsqueeze(0)
         gap = (ds_f if is_front else -ds_r).unsqueeze(0)
-        worst = full_brake(vp, v_o) if is_front else full_throttle(vp, v_o)
+        worst = worst_brake(st, v_o, received) if is_front else worst_throttle(st, v_o, received)
         accel = torch.where(known_a, shared, worst)
         travel, v_next = predict(v_o, accel, st.params.dt, st.substeps)
         return Rows(
@@ -305,7 +310,10 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     impaired channel the ego cannot tell what the other received, but it can tell what the
     other sees: own detection is symmetric (one sight line, one range, the same occluders from
     either end; tests/test_sensing_collision.py), so a CAV the ego's own sensors detect now
-    detects the ego now, exactly, and one the ego hears from runs the same shield. Target
+    detects the ego now, exactly, and one the ego hears from runs the same shield (a sender
+    flagged for a wrong position too: the fault is in what it shares, and the handover uses
+    nothing it shares; refusing it would put a leader spawned in its follower's handover
+    outside its own safe set, which the fallback cannot always leave safely). Target
     lanes travel by packet, which may be late or lost, so there neither side's lanes include
     its target lane.
     """

@@ -23,7 +23,7 @@ from safecav.safety.barriers import (
     block_slopes,
     row_terms,
 )
-from safecav.safety.context import fastest_speed, full_brake, full_throttle
+from safecav.safety.context import RadarView, fastest_speed, full_brake, full_throttle
 from safecav.safety.fallback import least_violating, safe_set_exits
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
@@ -322,6 +322,25 @@ class Shield:
             self._settings[key] = self._build_setting()
         return self._settings[key]
 
+    def _radar_view(self) -> RadarView | None:
+        """How the radar's last view ages over the env's channel (None: no channel or no
+        radar); a `v2x_max_age` too short for it is refused (see `RadarView`)."""
+        env = self.env
+        if env.channel is None or env.road.radar_position is None:
+            return None
+        ch, cfg = env.channel, env.config
+        view = RadarView.build(self._geometry, cfg.vehicle, cfg.dt, cfg.substeps, ch.max_age)
+        if ch.max_age + 1e-6 < view.vanish_time(cfg.dt):
+            steps = RadarView.build(self._geometry, cfg.vehicle, cfg.dt, cfg.substeps, 60.0)
+            need = steps.vanish_time(cfg.dt)
+            raise ConfigError(
+                f"v2x_max_age must be at least {need:.1f} s in {env.scenario.name} with the "
+                f"shield (got {ch.max_age}): what the roadside radar saw empty may fill from "
+                f"upstream, and its last view must have shrunk to nothing by the time the "
+                "vehicles it reported are forgotten"
+            )
+        return view
+
     def _build_setting(self) -> Setting:
         env, c = self.env, self.config
         return Setting(
@@ -351,6 +370,7 @@ class Shield:
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,
             geometry=self._geometry,
+            radar_view=self._radar_view(),
         )
 
     def qp_data(self, obs: dict[str, torch.Tensor]) -> dict[str, Any]:

@@ -156,7 +156,9 @@ class Received:
     # acceleration, target lane and last action are known)
     shared_age: torch.Tensor  # age of that packet [s] (0 where not `shared`)
     heard: torch.Tensor  # bool, a CAV whose own packets reach the agent (one arrived within
-    # `max_age` from a sender not flagged): it is known to be connected and to run the shield
+    # `max_age`): it is known to be connected and to run the shield. A flagged sender counts:
+    # the flag marks what it shares as wrong, and the shield never uses its packets' content
+    # for what it is heard for (`safety.relevant.follower_keeps`)
     radar_age: torch.Tensor  # [B, A] age of the newest radar packet [s] (UNKNOWN_AGE: none)
 
 
@@ -383,6 +385,7 @@ def receive(
     )  # [B, S, N]
     wrong = (pkt_contains & off).unsqueeze(1) & own.unsqueeze(2)  # [B, A, S, N]
     flagged = chan.flagged | (delivered & wrong.any(-1))
+    arrived = delivered  # a flagged CAV's packets still show it is connected (`heard`)
     delivered = delivered & ~flagged
     # 7. The best packet about each vehicle: its own, else a CAV's relay, else the radar's.
     rank = torch.ones(s_count, n, dtype=torch.uint8, device=dev)  # radar row: infra
@@ -403,7 +406,7 @@ def receive(
     memory_sender = torch.where(got, chosen, chan.memory_sender)
     radar_got = delivered[:, :, a] & valid.view(b, 1)
     radar_step = torch.where(radar_got, send_step.view(b, 1), chan.radar_step)
-    cav_got = delivered[:, :, :a] & valid.view(b, 1, 1)
+    cav_got = arrived[:, :, :a] & valid.view(b, 1, 1)
     heard_step = torch.where(cav_got, send_step.view(b, 1, 1), chan.heard_step)
     new_chan = ChannelState(
         sent=sent,
@@ -442,7 +445,7 @@ def receive(
     radar_age = radar_age.clamp(max=UNKNOWN_AGE)
     heard_age = (state.step.view(b, 1, 1) - heard_step).to(torch.float32) * params.dt
     heard = torch.zeros_like(known)
-    heard[:, :, :a] = (heard_age <= params.max_age + 1e-6) & ~flagged[:, :, :a] & alive_now[..., :a]
+    heard[:, :, :a] = (heard_age <= params.max_age + 1e-6) & alive_now[..., :a]
     received = Received(
         values=values,
         known=known,

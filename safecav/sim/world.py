@@ -57,8 +57,10 @@ class WorldConfig:
     """Standard deviation of shared positions along and across the road [m]."""
     v2x_speed_noise: float = 0.0
     """Standard deviation of shared speeds [m/s]."""
-    v2x_max_age: float = 1.0
-    """Received knowledge older than this is forgotten [s]."""
+    v2x_max_age: float = 3.5
+    """Received knowledge older than this is forgotten [s]. With the shield and a roadside
+    radar it must outlast the radar's last view (3.3 s at `intersection`, see
+    `safecav.safety.context.RadarView`)."""
     v2x_randomize: bool = False
     """Draw each episode's latency in [0, v2x_latency] and loss in [0, v2x_loss] (training)."""
     v2x_fault: str = "none"
