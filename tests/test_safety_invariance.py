@@ -311,6 +311,8 @@ HANDOVER_CASES = {
     "perfect": {},
     "bursty-latency": dict(v2x_latency=0.3, v2x_loss=0.5, v2x_loss_model="bursty"),
     "loss-latency-noise": CHANNEL_FAULTS["loss-latency-noise"],
+    # A sender flagged for its shifted position still hands its follower row over.
+    "shifted-sender": dict(v2x_fault="shifted-position", v2x_latency=0.1),
 }
 """Channels of the handover property ("bursty-latency" is the one the broken rule fails on)."""
 
