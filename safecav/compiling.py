@@ -26,11 +26,16 @@ def compile_static(
     gathers into reductions over vehicles and fields, and the compiled step of
     `highway-hard` with a lossy channel took 185 ms at B = 512 (eager: 54 ms); stored, 53 ms
     under the same load, and 9 ms instead of 67 at B = 128. Without a channel it changes
-    nothing measurable (13.4 against 13.5 ms), so it stays opt-in.
+    nothing measurable (13.4 against 13.5 ms), so it stays opt-in. With it, an intermediate
+    of more than 30 ops is stored too (`realize_opcount_threshold`, which was inductor's
+    default before torch 2.13 made it unbounded): with torch 2.13 the same step took 201 ms
+    again, the hash and noise draws inlined into one giant loop nest, and 32 ms with it
+    (eager: 44 ms; measured beside two benchmark processes on the 2 cores).
     """
     options: dict[str, Any] = {"cpp.vec_isa_ok": False}
     if store_shared:
         options["realize_reads_threshold"] = 1
+        options["realize_opcount_threshold"] = 30
     compiled = torch.compile(fn, dynamic=False, fullgraph=True, options=options)
     if not data_dependent:
         return compiled
