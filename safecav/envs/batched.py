@@ -142,7 +142,9 @@ class BatchedEnv:
             # How fast a vehicle can move sideways, from this road and the path tracker (see
             # `ChannelParams.lateral_speed`).
             self.channel = dataclasses.replace(
-                self.channel, lateral_speed=self.road.lane_width / config.control.lookahead_time
+                self.channel,
+                lateral_speed=self.road.lane_width / config.control.lookahead_time,
+                max_age=config.max_age(has_radar=self.road.radar_position is not None),
             )
             if config.v2x_fault_sender >= self.num_agents:
                 raise ConfigError(

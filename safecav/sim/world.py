@@ -16,6 +16,12 @@ from safecav.sim.sensing import SensingParams
 from safecav.sim.state import ROLE_CAV, WorldState
 from safecav.sim.vehicle import VehicleParams, bicycle_step, powertrain_accel
 
+V2X_MAX_AGE = 1.0
+"""Default memory horizon of the V2X channel [s]."""
+V2X_MAX_AGE_RADAR = 3.5
+"""Default memory horizon on a road with a roadside radar [s]: long enough for the shield's
+use of the radar's last view (which must be gone before what it reported is forgotten)."""
+
 
 @dataclass(frozen=True)
 class WorldConfig:
@@ -57,10 +63,11 @@ class WorldConfig:
     """Standard deviation of shared positions along and across the road [m]."""
     v2x_speed_noise: float = 0.0
     """Standard deviation of shared speeds [m/s]."""
-    v2x_max_age: float = 3.5
-    """Received knowledge older than this is forgotten [s]. With the shield and a roadside
-    radar it must outlast the radar's last view (3.3 s at `intersection`, see
-    `safecav.safety.context.RadarView`)."""
+    v2x_max_age: float | None = None
+    """Received knowledge older than this is forgotten [s]. None: `V2X_MAX_AGE` s, or
+    `V2X_MAX_AGE_RADAR` s on a road with a roadside radar, whose last view the shield needs
+    to outlast (3.3 s at `intersection`, see `safecav.safety.context.RadarView`); never less
+    than `v2x_latency`."""
     v2x_randomize: bool = False
     """Draw each episode's latency in [0, v2x_latency] and loss in [0, v2x_loss] (training)."""
     v2x_fault: str = "none"
@@ -101,7 +108,7 @@ class WorldConfig:
         require(self.v2x_position_noise >= 0, "v2x_position_noise", "non-negative [m]")
         require(self.v2x_speed_noise >= 0, "v2x_speed_noise", "non-negative [m/s]")
         require(
-            self.v2x_max_age >= self.v2x_latency,
+            self.v2x_max_age is None or self.v2x_max_age >= self.v2x_latency,
             "v2x_max_age",
             f"at least v2x_latency ({self.v2x_latency} s), or nothing received is ever used",
         )
@@ -112,6 +119,12 @@ class WorldConfig:
         )
         require(self.v2x_fault_sender >= 0, "v2x_fault_sender", "an agent index (>= 0)")
         self.vehicle.validate()
+
+    def max_age(self, has_radar: bool) -> float:
+        """The channel's memory horizon [s] (`v2x_max_age`, or its default for the road)."""
+        if self.v2x_max_age is not None:
+            return self.v2x_max_age
+        return max(V2X_MAX_AGE_RADAR if has_radar else V2X_MAX_AGE, self.v2x_latency)
 
     @property
     def horizon_steps(self) -> int:
@@ -132,7 +145,7 @@ class WorldConfig:
             pdr_width=self.v2x_pdr_width,
             position_noise=self.v2x_position_noise,
             speed_noise=self.v2x_speed_noise,
-            max_age=self.v2x_max_age,
+            max_age=self.max_age(has_radar=False),
             randomize=self.v2x_randomize,
             fault=self.v2x_fault,
             fault_sender=self.v2x_fault_sender,
