@@ -54,7 +54,11 @@ def test_the_default_is_the_perfect_channel_and_bad_keys_name_the_field():
     with pytest.raises(ConfigError, match="v2x_fault_sender"):
         safecav.make("highway", v2x_fault="silent-sender", v2x_fault_sender=3)
     with pytest.raises(ConfigError, match="v2x_max_age"):
-        safecav.make("highway", v2x_latency=5.0)
+        safecav.make("highway", v2x_latency=1.5, v2x_max_age=1.0)
+    # The memory horizon's default: 1 s, 3.5 s with a roadside radar, never below the latency.
+    assert safecav.make("highway", v2x_loss=0.1).channel.max_age == 1.0
+    assert safecav.make("highway", v2x_latency=1.5).channel.max_age == 1.5
+    assert safecav.make("intersection", v2x_loss=0.1).channel.max_age == 3.5
     # The shield needs the radar's last view gone before what it reported is forgotten.
     with pytest.raises(ConfigError, match="v2x_max_age must be at least 3.3 s in intersection"):
         safecav.make("intersection", shield="mask", v2x_loss=0.1, v2x_max_age=1.0)
