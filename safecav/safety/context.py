@@ -194,7 +194,7 @@ class RadarView:
     with the rows' own one-step prediction (`predict`), so a phantom standing at the edge,
     predicted a step ahead, is where the next step puts it if the next packet does not come.
     Past `max_age` the vehicles the packet reported are forgotten and the view is dropped; the
-    env refuses a `max_age` short of the time the edge takes to reach the junction (dropping
+    shield refuses a `max_age` short of the time the edge takes to reach the junction (dropping
     a view that still reaches out would move the phantom in at one step)."""
 
     edge: torch.Tensor
