@@ -248,7 +248,7 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     yield_row = _choose(follow_better, front, stand)
     remaining = exp(dist_e + 0.5 * wid_o + m_o) + 0.5 * vp.length
     reach = exp(dist_or - 0.5 * len_o) - (0.5 * vp.width + p.buffer) - m_e
-    received = exp(from_packet(obs, st)) if st.channel is not None else False
+    received = from_packet(obs, st)  # [B, A, N] or False, broadcasts over the groups
     clear, h_clear = clearing_rows(
         remaining,
         reach,

@@ -163,7 +163,7 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel").unsqueeze(0)
 
-    received = from_packet(obs, st).unsqueeze(0) if st.channel is not None else False
+    received = from_packet(obs, st)  # [B, A, N] or False, broadcasts over the groups
 
     def block(pen, is_front: bool) -> Rows:
         v_o = (tr.v_front if is_front else tr.v_rear).unsqueeze(0)
