@@ -13,6 +13,7 @@ import pytest
 from safecav.algo.cmaa2c import TEST_SEED_BASE, TrainConfig
 from safecav.config import ConfigError
 from safecav.experiments.jobs import LOG_FILE, RESULT_FILE
+from safecav.experiments.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
 from safecav.experiments.reproduce import (
     TEST_ROWS,
     build_jobs,
@@ -105,6 +106,49 @@ def test_harness_tables_figures_and_protocol(local_run):
         if j.kind == "eval":
             assert j.spec["seed"] >= TEST_SEED_BASE and j.spec["seed"] not in seeds
     assert report["jobs"][RESUMED]["spec"]["config"]["total_steps"] == cfg.train_steps
+
+
+def test_the_side_by_side_pairs_each_paper_cell_with_this_runs_cell(local_run):
+    cfg, out, report = local_run
+    side = report["paper_comparison"]
+    t1 = {(c["scenario"], c["method"]): c for c in report["table1"]}
+    t2 = {(c["row"], c["policy"]): c for c in report["table2"]}
+    # Table I: one line per (scenario, method) that this run trained; none for the others.
+    lines1 = [(c["row"], c["policy"]) for c in side if c["table"] == "I"]
+    assert sorted(lines1) == sorted(k for k in PAPER_TABLE1 if k[1] in cfg.methods)
+    # Table II: the paper's no-comm rows with the paper's shield first, then this project's;
+    # the method without a shield only with this project's (it has no paper-preset row).
+    lines2 = [(c["paper_row"], c["row"], c["policy"]) for c in side if c["table"] == "II"]
+    expected = [
+        (paper_row, row, m)
+        for (paper_row, m) in PAPER_TABLE2
+        if m in cfg.methods
+        for row in PAPER_ROW_MATCHES[paper_row]
+        if not (m == "gt-ca2c-noss" and row.endswith("-paper"))
+    ]
+    assert lines2 == expected
+    assert ("intersection-nocomm", "intersection-nocomm-paper", "gt-ca2c") in lines2
+    for c in side:
+        here = t1[(c["row"], c["policy"])] if c["table"] == "I" else t2[(c["row"], c["policy"])]
+        assert c["collision_free_rate"] == here["collision_free_rate"]
+        assert c["mean_return"] == here["mean_return"]
+        table = PAPER_TABLE1 if c["table"] == "I" else PAPER_TABLE2
+        key = (c["row"], c["policy"]) if c["table"] == "I" else (c["paper_row"], c["policy"])
+        assert c["paper"] == table[key]._asdict()
+    text = (out / "paper_comparison.md").read_text()
+    assert len(text.splitlines()) == 2 + len(side)
+    assert "| II | highway-hard | gt-ca2c | 78%; 724.3 | highway-hard (safecav shield) |" in text
+
+
+def test_every_paper_row_pairs_with_test_rows_of_its_scenario_and_channel():
+    rows = {r.name: r for r in TEST_ROWS}
+    for paper_row, matches in PAPER_ROW_MATCHES.items():
+        comm = not paper_row.endswith("-nocomm")
+        scenario = paper_row.removesuffix("-nocomm")
+        assert [rows[m].shield_preset for m in matches][0] == "paper" or comm
+        for m in matches:
+            assert (rows[m].scenario, rows[m].comm) == (scenario, comm)
+    assert {k[0] for k in PAPER_TABLE2} == set(PAPER_ROW_MATCHES)
 
 
 def test_half_finished_run_resumed_not_retrained(local_run):

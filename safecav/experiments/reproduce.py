@@ -19,6 +19,7 @@ Output folder (--out):
   evals/ROW/POLICY-sS/   evaluation cells (result.json with the summary and every episode)
   snapshots/SCEN/        scenario snapshots (PNG)
   table1.md/.csv, table2.md/.csv, figures/*.png, results.json (every figure, every config)
+  paper_comparison.md    the paper's published Tables I and II next to this run's cells
 """
 
 from __future__ import annotations

@@ -247,16 +247,20 @@ def paper_budget(rates: dict[str, Any]) -> dict[str, Any] | None:
 
 # --- the report -------------------------------------------------------------------------------
 def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[str, Any]:
-    """Tables (Markdown, CSV), figures and results.json into `root`; returns results.json."""
+    """Tables (Markdown, CSV), the side-by-side with the paper's tables, figures and
+    results.json into `root`; returns results.json."""
     from safecav.experiments.figures import make_figures
+    from safecav.experiments.paper import comparison, comparison_markdown
     from safecav.experiments.reproduce import TEST_ROWS, _harness_dict
 
     t1, t2 = table1(cfg, graph, root), table2(cfg, graph, results)
+    side_by_side = comparison(t1, t2)
     files = {
         "table1.md": table1_markdown(t1),
         "table1.csv": to_csv(t1, TABLE1_COLUMNS),
         "table2.md": table2_markdown(t2),
         "table2.csv": to_csv(t2, TABLE2_COLUMNS),
+        "paper_comparison.md": comparison_markdown(side_by_side),
     }
     for name, text in files.items():
         atomic_write_bytes(root / name, text.encode())
@@ -267,6 +271,7 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
         "test_rows": [r.__dict__ for r in TEST_ROWS],
         "table1": t1,
         "table2": t2,
+        "paper_comparison": side_by_side,
         "figures": figures,
         "snapshots": {j.id: results[j.id].get("files", {}) for j in graph if j.kind == "snapshot"},
         "wall_seconds_this_call": wall_seconds,
