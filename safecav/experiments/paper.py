@@ -1,4 +1,4 @@
-"""The paper's published Tables I and II, and the side-by-side of a harness run with them.
+"""The paper's published Tables I and II, and the pairing of a harness run's cells with them.
 
 The numbers are transcribed from Tables I and II of the paper this project implements,
 "Spatial-Temporal-Aware Safe Multi-Agent Reinforcement Learning of Connected Autonomous
@@ -11,8 +11,6 @@ this simulator's numbers (docs/results.md).
 from __future__ import annotations
 
 from typing import Any, NamedTuple
-
-from safecav.experiments.stats import mean_text, rate_text
 
 
 class PaperCell(NamedTuple):
@@ -116,24 +114,3 @@ def comparison(table1: list[dict[str, Any]], table2: list[dict[str, Any]]) -> li
                     }
                 )
     return out
-
-
-def comparison_markdown(rows: list[dict[str, Any]]) -> str:
-    lines = [
-        "| table | paper's row | method | paper: collision-free; return | here: row "
-        "| here: collision-free (95% CI) | here: mean return (95% CI) |",
-        "| --- | --- | --- | ---: | --- | ---: | ---: |",
-    ]
-    for c in rows:
-        paper = c["paper"]
-        here_rate = rate_text(
-            c["collision_free_rate"], (c["collision_free_lo"], c["collision_free_hi"])
-        )
-        here_ret = mean_text(c["mean_return"], (c["return_lo"], c["return_hi"]))
-        row = c["row"] if c["table"] == "I" else f"{c['row']} ({c['shield_preset']} shield)"
-        lines.append(
-            f"| {c['table']} | {c['paper_row']} | {c['policy']} "
-            f"| {paper['collision_free']:.0%}; {paper['mean_return']:.1f} | {row} "
-            f"| {here_rate} | {here_ret} |"
-        )
-    return "\n".join(lines) + "\n"

@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from safecav.experiments.paper import comparison
 from safecav.experiments.stats import mean_interval, mean_text, rate_text, wilson_interval
 from safecav.experiments.train import METRICS_FILE, atomic_write_bytes
 
@@ -182,6 +183,24 @@ def table2_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def comparison_markdown(rows: list[dict[str, Any]]) -> str:
+    """The side-by-side of `paper.comparison` as a Markdown table."""
+    lines = [
+        "| table | paper's row | method | paper: collision-free; return | here: row "
+        "| here: collision-free (95% CI) | here: mean return (95% CI) |",
+        "| --- | --- | --- | ---: | --- | ---: | ---: |",
+    ]
+    for c in rows:
+        paper = c["paper"]
+        row = c["row"] if c["table"] == "I" else f"{c['row']} ({c['shield_preset']} shield)"
+        lines.append(
+            f"| {c['table']} | {c['paper_row']} | {c['policy']} "
+            f"| {paper['collision_free']:.0%}; {paper['mean_return']:.1f} | {row} "
+            f"| {_rate(c)} | {_ret(c)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def to_csv(rows: list[dict[str, Any]], columns: tuple[str, ...]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -250,7 +269,6 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
     """Tables (Markdown, CSV), the side-by-side with the paper's tables, figures and
     results.json into `root`; returns results.json."""
     from safecav.experiments.figures import make_figures
-    from safecav.experiments.paper import comparison, comparison_markdown
     from safecav.experiments.reproduce import TEST_ROWS, _harness_dict
 
     t1, t2 = table1(cfg, graph, root), table2(cfg, graph, results)
