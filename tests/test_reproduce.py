@@ -138,6 +138,7 @@ def test_the_side_by_side_pairs_each_paper_cell_with_this_runs_cell(local_run):
     text = (out / "paper_comparison.md").read_text()
     assert len(text.splitlines()) == 2 + len(side)
     assert "| II | highway-hard | gt-ca2c | 78%; 724.3 | highway-hard (safecav shield) |" in text
+    assert "| II | highway-hard | gt-ca2c-noss | 0%; 108.6 | highway-hard (no shield) |" in text
 
 
 def test_every_paper_row_pairs_with_test_rows_of_its_scenario_and_channel():

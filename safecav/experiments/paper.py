@@ -109,6 +109,7 @@ def comparison(table1: list[dict[str, Any]], table2: list[dict[str, Any]]) -> li
                         "row": row,
                         "policy": method,
                         "shield_preset": cell["shield_preset"],
+                        "shield": cell["shield"],
                         "paper": paper._asdict(),
                         **_here(cell),
                     }

@@ -192,7 +192,12 @@ def comparison_markdown(rows: list[dict[str, Any]]) -> str:
     ]
     for c in rows:
         paper = c["paper"]
-        row = c["row"] if c["table"] == "I" else f"{c['row']} ({c['shield_preset']} shield)"
+        if c["table"] == "I":
+            row = c["row"]
+        elif c["shield"] == "off":
+            row = f"{c['row']} (no shield)"
+        else:
+            row = f"{c['row']} ({c['shield_preset']} shield)"
         lines.append(
             f"| {c['table']} | {c['paper_row']} | {c['policy']} "
             f"| {paper['collision_free']:.0%}; {paper['mean_return']:.1f} | {row} "
