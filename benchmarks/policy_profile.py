@@ -13,7 +13,6 @@ reads it for the highway gap between gt-ca2c and IDM-MOBIL:
 from __future__ import annotations
 
 import argparse
-import collections
 from pathlib import Path
 
 import torch
@@ -38,14 +37,13 @@ def profile(env, policy, steps: int) -> dict[str, object]:
         speed += float(env.state.speed[:, :a].mean())
         reward += float(r.mean())
         cost += float(c.mean())
-    shares = collections.Counter(
-        {n: round(int(k) / int(counts.sum()), 3) for n, k in zip(names, counts, strict=True) if k}
-    )
+    order = counts.argsort(descending=True, stable=True).tolist()
+    shares = {names[i]: round(int(counts[i]) / int(counts.sum()), 3) for i in order if counts[i]}
     return {
         "speed": speed / steps,
         "reward": reward / steps,
         "cost": cost / steps,
-        "actions": dict(shares.most_common()),
+        "actions": shares,
     }
 
 

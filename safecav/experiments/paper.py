@@ -1,4 +1,4 @@
-"""The paper's published Tables I and II, and the pairing of a harness run's cells with them.
+"""The paper's published Tables I and II, and which of the harness's rows each one compares with.
 
 The numbers are transcribed from Tables I and II of the paper this project implements,
 "Spatial-Temporal-Aware Safe Multi-Agent Reinforcement Learning of Connected Autonomous
@@ -10,7 +10,7 @@ this simulator's numbers (docs/results.md).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 
 class PaperCell(NamedTuple):
@@ -62,56 +62,3 @@ PAPER_ROW_MATCHES: dict[str, tuple[str, ...]] = {
 }
 """The harness's test rows (`reproduce.TEST_ROWS`) that each paper row compares with: the
 same shield as the paper's first, this project's after it."""
-
-
-def _here(cell: dict[str, Any]) -> dict[str, Any]:
-    return {
-        "collision_free_rate": cell["collision_free_rate"],
-        "collision_free_lo": cell["collision_free_lo"],
-        "collision_free_hi": cell["collision_free_hi"],
-        "mean_return": cell["mean_return"],
-        "return_lo": cell["return_lo"],
-        "return_hi": cell["return_hi"],
-        "episodes": cell["episodes"],
-        "seeds": cell["seeds"],
-    }
-
-
-def comparison(table1: list[dict[str, Any]], table2: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Every published cell whose method this run trained, next to this run's cell(s).
-
-    Table I pairs by (scenario, method); Table II by the rows of `PAPER_ROW_MATCHES`, one
-    line per matching row this run has (a method without a shield has no paper-preset row).
-    """
-    out: list[dict[str, Any]] = []
-    t1 = {(c["scenario"], c["method"]): c for c in table1}
-    for (scenario, method), paper in PAPER_TABLE1.items():
-        if (scenario, method) in t1:
-            out.append(
-                {
-                    "table": "I",
-                    "paper_row": scenario,
-                    "row": scenario,
-                    "policy": method,
-                    "paper": paper._asdict(),
-                    **_here(t1[(scenario, method)]),
-                }
-            )
-    t2 = {(c["row"], c["policy"]): c for c in table2}
-    for (paper_row, method), paper in PAPER_TABLE2.items():
-        for row in PAPER_ROW_MATCHES[paper_row]:
-            if (row, method) in t2:
-                cell = t2[(row, method)]
-                out.append(
-                    {
-                        "table": "II",
-                        "paper_row": paper_row,
-                        "row": row,
-                        "policy": method,
-                        "shield_preset": cell["shield_preset"],
-                        "shield": cell["shield"],
-                        "paper": paper._asdict(),
-                        **_here(cell),
-                    }
-                )
-    return out

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from safecav.experiments.paper import comparison
+from safecav.experiments.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
 from safecav.experiments.stats import mean_interval, mean_text, rate_text, wilson_interval
 from safecav.experiments.train import METRICS_FILE, atomic_write_bytes
 
@@ -183,8 +183,49 @@ def table2_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def comparison(rows1: list[dict[str, Any]], rows2: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every cell of `paper.PAPER_TABLE1`/`PAPER_TABLE2` whose method this run trained, next to
+    this run's cell(s) of Table I (`rows1`) and Table II (`rows2`).
+
+    Table I pairs by (scenario, method); Table II by the rows of `PAPER_ROW_MATCHES`, one
+    line per matching row this run has (a method without a shield has no paper-preset row).
+    """
+    out: list[dict[str, Any]] = []
+    t1 = {(c["scenario"], c["method"]): c for c in rows1}
+    for (scenario, method), paper in PAPER_TABLE1.items():
+        if (scenario, method) in t1:
+            out.append(
+                {
+                    "table": "I",
+                    "paper_row": scenario,
+                    "row": scenario,
+                    "policy": method,
+                    "paper": paper._asdict(),
+                    **{k: t1[(scenario, method)][k] for k in CELL_COLUMNS},
+                }
+            )
+    t2 = {(c["row"], c["policy"]): c for c in rows2}
+    for (paper_row, method), paper in PAPER_TABLE2.items():
+        for row in PAPER_ROW_MATCHES[paper_row]:
+            if (row, method) in t2:
+                cell = t2[(row, method)]
+                out.append(
+                    {
+                        "table": "II",
+                        "paper_row": paper_row,
+                        "row": row,
+                        "policy": method,
+                        "shield_preset": cell["shield_preset"],
+                        "shield": cell["shield"],
+                        "paper": paper._asdict(),
+                        **{k: cell[k] for k in CELL_COLUMNS},
+                    }
+                )
+    return out
+
+
 def comparison_markdown(rows: list[dict[str, Any]]) -> str:
-    """The side-by-side of `paper.comparison` as a Markdown table."""
+    """The side-by-side of `comparison` as a Markdown table."""
     lines = [
         "| table | paper's row | method | paper: collision-free; return | here: row "
         "| here: collision-free (95% CI) | here: mean return (95% CI) |",
