@@ -77,6 +77,15 @@ def test_evaluate_without_scenario_or_checkpoint_is_an_error(capsys):
     assert code == 2 and "--scenario" in cap.err
 
 
+@pytest.mark.parametrize("content", [None, "{not json", "[1, 2]"])
+def test_a_checkpoint_that_is_not_a_run_folder_is_named(tmp_path, capsys, content):
+    if content is not None:
+        (tmp_path / "config.json").write_text(content, encoding="utf-8")
+    code, cap = _evaluate(capsys, "--checkpoint", str(tmp_path))
+    assert code == 2 and "Traceback" not in cap.err
+    assert str(tmp_path) in cap.err and "config.json" in cap.err
+
+
 def test_reference_policies_share_the_test_episodes(capsys):
     code, cap = _evaluate(capsys, "--scenario", "highway", "--policy", "idm-mobil")
     s = json.loads(cap.out.strip().splitlines()[-1])

@@ -137,7 +137,16 @@ def load_policy(run_dir: Path | str, device: str = "cpu"):
 
 
 def read_config(run: Path) -> TrainConfig:
-    data = json.loads((run / CONFIG_FILE).read_text(encoding="utf-8"))
+    """The TrainConfig saved in the run folder `run` (a ConfigError if there is none)."""
+    path = run / CONFIG_FILE
+    if not path.is_file():
+        raise ConfigError(f"{run} is not a run folder: it has no {CONFIG_FILE}")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{path} is not valid JSON: {err}") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} must hold a JSON object of TrainConfig fields")
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(data) - fields)
     if unknown:
