@@ -12,6 +12,8 @@ from safecav.models import (
     PerAgent,
     build_graph,
     build_model,
+    drop_padding,
+    encoder_input,
 )
 from safecav.models.encoders import transformer_block
 
@@ -92,6 +94,36 @@ def test_padding_to_larger_maxima_changes_nothing(kind):
     out_loose = model(window(obs, loose))
     for t, lo in zip(out_tight, out_loose, strict=True):
         assert torch.allclose(t, lo, atol=1e-5)
+
+
+@pytest.mark.parametrize(("name", "fewer"), [("highway", True), ("intersection", True)])
+def test_dropping_padding_slots_changes_no_gt_output(name, fewer):
+    torch.manual_seed(0)
+    obs, _ = rollout(name, 5)
+    cfg = small_cfg("gt")
+    w = window(obs, cfg)
+    trimmed = drop_padding(w)
+    kept = w.mask.flatten(0, -2).any(0)
+    kept[0] = True
+    assert trimmed.x.shape[-2] == int(kept.sum()) and trimmed.adj.shape[-1] == int(kept.sum())
+    assert (trimmed.x.shape[-2] < w.x.shape[-2]) == fewer
+    assert torch.equal(trimmed.x, w.x[..., kept, :]) and torch.equal(
+        trimmed.mask, w.mask[..., kept]
+    )
+    assert torch.equal(trimmed.adj, w.adj[..., kept, :][..., kept])
+    model = build_model(cfg)
+    for full, short in zip(model(w), model(encoder_input(cfg, w)), strict=True):
+        assert torch.allclose(full, short, atol=1e-6, rtol=1e-6)
+    fc = small_cfg("fc")
+    assert encoder_input(fc, w) is w  # FC reads fixed slots: it always gets all of them
+
+
+def test_a_graph_without_padding_is_returned_as_is():
+    obs, _ = rollout("highway", 2)
+    cfg = small_cfg("gt", max_vehicles=5, max_map_nodes=3)
+    w = window(obs, cfg)
+    w = type(w)(w.x, w.adj, torch.ones_like(w.mask))
+    assert drop_padding(w) is w
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -187,6 +219,25 @@ def test_per_agent_parameters():
     assert agents.spread() < 1e-4 * max(before, 1e-12)
     for m, p in zip(means, agents.stacked, strict=True):
         assert torch.allclose(p[0], m, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_per_agent_calls_agree_for_any_agent_dim(kind):
+    """The trainer encodes rollouts [L, B, A, ...] with agent_dim=2; the result must be the
+    per-agent encoding of the same frames laid out [B, A, ...] (agent_dim=1)."""
+    torch.manual_seed(0)
+    obs, _ = rollout("highway", 3, steps=3)
+    cfg = small_cfg(kind, max_map_nodes=3)
+    agents = PerAgent(build_model(cfg), 3)
+    with torch.no_grad():
+        for p in agents.stacked:
+            p.add_(0.1 * torch.randn_like(p))  # the agents differ
+    frames = [build_graph(o, cfg) for o in obs]
+    stacked = type(frames[0])(*(torch.stack(parts) for parts in zip(*frames, strict=True)))
+    together = agents.call("encoder.encode_frames", stacked, agent_dim=2)
+    for i, frame in enumerate(frames):
+        alone = agents.call("encoder.encode_frames", frame, agent_dim=1)
+        assert torch.allclose(together[i], alone, atol=1e-6)
 
 
 def test_config_validation_names_fields():

@@ -69,6 +69,7 @@ from safecav.models import (
     ModelConfig,
     PerAgent,
     build_model,
+    encoder_input,
     gather_windows,
     masked_distribution,
     window_index,
@@ -377,9 +378,12 @@ class Trainer:
         frame = self.graphs.push(obs, every_lane)
         self.tokens.push({"tok": self._encode(frame)}, every_lane)
 
+    def _input(self, graph: Graph) -> Graph:
+        return encoder_input(self.model_cfg, graph)
+
     def _encode(self, frame: Graph) -> torch.Tensor:
         with torch.no_grad():
-            return self.agents.call("encoder.encode_frames", frame, agent_dim=1)
+            return self.agents.call("encoder.encode_frames", self._input(frame), agent_dim=1)
 
     def epsilon(self) -> float:
         c = self.cfg
@@ -469,7 +473,9 @@ class Trainer:
         step_resets[1:] = dones[:-1]
         index = window_index(step_resets, t)  # [S, B, T]
         stacked = Graph(*(torch.stack(parts) for parts in zip(*frames, strict=True)))  # [L, B, A..]
-        tokens = self.agents.call("encoder.encode_frames", stacked, agent_dim=2)  # [L, B, A, D]
+        tokens = self.agents.call(
+            "encoder.encode_frames", self._input(stacked), agent_dim=2
+        )  # [L, B, A, D]
         windows = gather_windows(tokens, index)  # [S, B, A, T, D]
         flat = windows.reshape(s_len * b, a, t, -1)
         logits, values, cost_values = self.agents.call("from_tokens", flat)
@@ -569,7 +575,7 @@ class Trainer:
         with torch.no_grad():
             window = self.graphs.window()
             self.tokens.load(
-                {"tok": self.agents.call("encoder.encode_frames", window, agent_dim=1)}
+                {"tok": self.agents.call("encoder.encode_frames", self._input(window), agent_dim=1)}
             )
 
     @staticmethod

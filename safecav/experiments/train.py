@@ -276,7 +276,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
     Agents beyond the trained count use the mean of the trained agents' parameters. The
     policy keeps its own frame history and restarts it on lanes whose episode just ended.
     """
-    from safecav.models import GraphHistory, masked_distribution
+    from safecav.models import GraphHistory, encoder_input, masked_distribution
 
     _, agents, mcfg = load_policy(run_dir, device=str(env.device))
     if env.num_actions != mcfg.num_actions:
@@ -296,7 +296,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
             reset[info["final_index"]] = True
         history.push(obs, reset)
         with torch.no_grad():
-            logits, _, _ = agents(history.window())
+            logits, _, _ = agents(encoder_input(mcfg, history.window()))
         safe = info.get("safe_actions", info["available_actions"])
         emergency = ~safe.any(-1)
         if greedy:

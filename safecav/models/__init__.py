@@ -10,8 +10,14 @@ dist = masked_distribution(logits, safe_mask, epsilon)
 
 from safecav.models.agents import PerAgent
 from safecav.models.config import ENCODER_KINDS, ModelConfig
-from safecav.models.encoders import FCEncoder, GCNTransformerEncoder, make_encoder
-from safecav.models.graph import Graph, build_graph, node_feature_names, num_node_features
+from safecav.models.encoders import FCEncoder, GCNTransformerEncoder, encoder_input, make_encoder
+from safecav.models.graph import (
+    Graph,
+    build_graph,
+    drop_padding,
+    node_feature_names,
+    num_node_features,
+)
 from safecav.models.heads import ActorCriticCost, build_model, masked_distribution
 from safecav.models.history import (
     FrameStack,
@@ -34,6 +40,8 @@ __all__ = [
     "PerAgent",
     "build_graph",
     "build_model",
+    "drop_padding",
+    "encoder_input",
     "gather_windows",
     "make_encoder",
     "masked_distribution",

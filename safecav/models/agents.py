@@ -32,6 +32,17 @@ def _first_tensor(x: Any) -> torch.Tensor | None:
     return None
 
 
+def _agents_first(x: Any, agent_dim: int) -> Any:
+    """Every tensor in nested tuples / lists with its agent dim moved first, contiguous."""
+    if isinstance(x, torch.Tensor):
+        return x.movedim(agent_dim, 0).contiguous()
+    if isinstance(x, tuple) and hasattr(x, "_fields"):  # a NamedTuple such as Graph
+        return type(x)(*(_agents_first(item, agent_dim) for item in x))
+    if isinstance(x, (tuple, list)):
+        return type(x)(_agents_first(item, agent_dim) for item in x)
+    return x
+
+
 class _Dispatch(nn.Module):
     """forward(method, *args) = model.method(*args), so functional_call reaches any method."""
 
@@ -92,7 +103,12 @@ class PerAgent(nn.Module):
         def one(p: dict[str, torch.Tensor], *xs: Any) -> Any:
             return functional_call(self._template, p, (method, *xs))
 
-        return vmap(one, in_dims=(0, *([agent_dim] * len(args))), out_dims=agent_dim)(params, *args)
+        # vmap over a dim other than the first makes its batching rules copy and, for a matmul
+        # of the batch with a weight, expand the weight to every graph and reduce the per-graph
+        # gradients; one contiguous agents-first copy up front made the update's GCN forward and
+        # backward 1.6x faster.
+        inputs = _agents_first(args, agent_dim)
+        return vmap(one, in_dims=(0, *([0] * len(args))), out_dims=agent_dim)(params, *inputs)
 
     def train(self, mode: bool = True) -> PerAgent:
         """Set train / eval mode, on the unregistered template too."""

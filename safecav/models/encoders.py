@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from safecav.models.config import ModelConfig
-from safecav.models.graph import NODE, Graph, num_node_features
+from safecav.models.graph import NODE, Graph, drop_padding, num_node_features
 
 
 class GCNLayer(nn.Module):
@@ -198,3 +198,9 @@ def make_encoder(cfg: ModelConfig) -> GCNTransformerEncoder | FCEncoder:
     """The encoder `cfg.kind` names: "gt" GCNTransformerEncoder, "fc" FCEncoder."""
     cfg.validate()
     return GCNTransformerEncoder(cfg) if cfg.kind == "gt" else FCEncoder(cfg)
+
+
+def encoder_input(cfg: ModelConfig, graph: Graph) -> Graph:
+    """What the encoder of `cfg` is fed of `graph`: the GCN-Transformer's output does not depend
+    on padding slots, so it gets the graph without them (`drop_padding`); FC gets all slots."""
+    return drop_padding(graph) if cfg.kind == "gt" else graph

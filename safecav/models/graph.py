@@ -160,6 +160,28 @@ class Graph(NamedTuple):
     mask: torch.Tensor  # [*, Nn] bool, real nodes
 
 
+def drop_padding(graph: Graph) -> Graph:
+    """`graph` without the node slots that are masked in every graph of the batch.
+
+    A masked node has zero features, no edge and no weight in the readout, so an encoder whose
+    parameters do not depend on the node count (the GCN-Transformer) gives the same output
+    without it, and its dense [Nn, Nn] products cost much less: on `highway` 8 of the 19 slots
+    are ever real (5 vehicles, 3 lanes). The ego slot 0 is always kept. The FC encoder reads
+    fixed slots, so it must get the full graph.
+    """
+    x, adj, mask = graph
+    keep = mask.reshape(-1, mask.shape[-1]).any(0)
+    keep[0] = True
+    if bool(keep.all()):
+        return graph
+    index = keep.nonzero().flatten()
+    return Graph(
+        x.index_select(-2, index),
+        adj.index_select(-2, index).index_select(-1, index),
+        mask.index_select(-1, index),
+    )
+
+
 def normalized_adjacency(edges: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """D^-1/2 (A + I) D^-1/2 of symmetric bool `edges` [*, Nn, Nn] over real nodes `mask` [*, Nn].
 
