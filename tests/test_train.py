@@ -137,3 +137,43 @@ def test_short_training_improves_return_on_highway(tmp_path):
     train(cfg, trained, progress=False)
     after = run_episodes(env, trained_policy(trained, env), 80, progress=False).summary()
     assert after["mean_return"] > before["mean_return"] * 1.05, (before, after)
+
+
+@pytest.mark.parametrize("method", ["gt-ca2c", "fc-ca2c"])
+def test_the_trained_policy_acts_as_the_model_on_whole_windows(tmp_path, method):
+    """trained_policy encodes each frame once and reuses its token; its greedy actions must be
+    those of the saved model run on each step's whole window of graphs, across resets."""
+    from safecav.experiments.train import load_policy
+    from safecav.models import GraphHistory
+
+    run = tmp_path / "run"
+    cfg = method_config(method, scenario="highway", num_envs=8, total_steps=8 * 16 * 2)
+    train(cfg, run, progress=False)
+    _, agents, mcfg = load_policy(run)
+    env = safecav.make("highway", num_envs=6, seed=1_000_000)
+    policy = trained_policy(run, env)
+    history = GraphHistory(mcfg)
+    obs, info = env.reset()
+    reset = torch.ones(6, dtype=torch.bool)
+    gen = torch.Generator().manual_seed(0)
+    ended = 0
+    for step in range(60):
+        history.push(obs, reset)
+        with torch.no_grad():
+            logits, _, _ = agents(history.window())
+        safe = info["safe_actions"]
+        expected = torch.where(safe, logits, torch.full_like(logits, -torch.inf)).argmax(-1)
+        expected = torch.where(~safe.any(-1), env.emergency_stop, expected)
+        action = policy(obs, info)
+        assert torch.equal(action, expected), f"step {step}"
+        if step % 7 == 3:  # other actions than the policy's, so that lanes end and restart
+            action = torch.randint(0, env.num_actions, action.shape, generator=gen)
+            action = torch.where(
+                safe.gather(-1, action.unsqueeze(-1)).squeeze(-1), action, expected
+            )
+        obs, _, _, _, _, info = env.step(action)
+        reset = torch.zeros(6, dtype=torch.bool)
+        if "final_index" in info:
+            reset[info["final_index"]] = True
+            ended += len(info["final_index"])
+    assert ended > 0

@@ -276,14 +276,16 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
     Agents beyond the trained count use the mean of the trained agents' parameters. The
     policy keeps its own frame history and restarts it on lanes whose episode just ended.
     """
-    from safecav.models import GraphHistory, encoder_input, masked_distribution
+    from safecav.models import FrameStack, build_graph, encoder_input, masked_distribution
 
     _, agents, mcfg = load_policy(run_dir, device=str(env.device))
     if env.num_actions != mcfg.num_actions:
         raise ConfigError(
             f"the run was trained with {mcfg.num_actions} actions, env has {env.num_actions}"
         )
-    history = GraphHistory(mcfg)
+    # Each frame is encoded once, when it arrives, and its token reused over the T windows it
+    # is in (as the trainer does), instead of encoding the whole window at every step.
+    tokens = FrameStack(mcfg.num_frames, frame_dim=2)
     gen = torch.Generator(device=env.device).manual_seed(seed)
     first = [True]
 
@@ -294,9 +296,10 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
             first[0] = False
         if "final_index" in info:
             reset[info["final_index"]] = True
-        history.push(obs, reset)
         with torch.no_grad():
-            logits, _, _ = agents(encoder_input(mcfg, history.window()))
+            frame = encoder_input(mcfg, build_graph(obs, mcfg))
+            tokens.push({"tok": agents.call("encoder.encode_frames", frame)}, reset)
+            logits, _, _ = agents.call("from_tokens", tokens.window()["tok"])
         safe = info.get("safe_actions", info["available_actions"])
         emergency = ~safe.any(-1)
         if greedy:
