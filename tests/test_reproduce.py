@@ -239,6 +239,41 @@ def test_bad_input_names_the_field(local_run, tmp_path, capsys):
     assert "preset" in capsys.readouterr().err
 
 
+def test_train_overrides_reach_only_their_scenarios_runs():
+    cfg = preset_config("quick", train_overrides={"highway": {"num_envs": 16, "lr": 1e-3}})
+    configs = {j.id: j.spec["config"] for j in build_jobs(cfg) if j.kind == "train"}
+    assert configs and all(
+        (c["num_envs"], c["lr"]) == ((16, 1e-3) if c["scenario"] == "highway" else (64, 3e-4))
+        for c in configs.values()
+    )
+    for bad, field in [
+        ({"hw": {"lr": 1e-3}}, "train_overrides"),
+        ({"highway": {"seed": 3}}, r"train_overrides\.highway.*seed"),
+        ({"highway": {"num_env": 3}}, r"train_overrides\.highway.*num_env"),
+        ({"highway": 5}, r"train_overrides\.highway"),
+    ]:
+        with pytest.raises(ConfigError, match=field):
+            preset_config("quick", train_overrides=bad)
+
+
+def test_a_folder_from_before_a_new_harness_key_is_continued(local_run, tmp_path):
+    """A folder whose reproduce.json lacks a key added to the harness since was made with that
+    key's default: it is continued, and refused once the key is set to something else."""
+    import shutil
+
+    cfg, out, report = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    saved = json.loads((copy / "reproduce.json").read_text())
+    del saved["train_overrides"]
+    (copy / "reproduce.json").write_text(json.dumps(saved))
+    again = reproduce(cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    assert again["table2"] == report["table2"]
+    other = preset_config("quick", **{**TINY, "train_overrides": {"highway": {"lr": 1e-3}}})
+    with pytest.raises(ConfigError, match="train_overrides"):
+        reproduce(other, copy, jobs=1, threads=1, echo=lambda *_: None)
+
+
 def test_paper_preset_follows_the_protocol():
     cfg = preset_config("paper")
     graph = build_jobs(cfg)

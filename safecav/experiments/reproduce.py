@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE, method_config
+from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE, TrainConfig, method_config
 from safecav.config import ConfigError, replace_checked, require
 from safecav.experiments.jobs import (
     Job,
@@ -97,6 +97,9 @@ class ReproduceConfig:
     """Environment transitions per training run [-]."""
     train_num_envs: int = 64
     """Parallel episodes B of training."""
+    train_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """TrainConfig settings of the runs of one training scenario, over the method's preset,
+    e.g. {"highway": {"num_envs": 256}}."""
     train_tail: float = 0.25
     """Share of the last training cycles that Table I reports."""
     test_episodes: int = 100
@@ -125,6 +128,31 @@ class ReproduceConfig:
         require(self.snapshot_episodes >= 0, "snapshot_episodes", "at least 0")
         require(0.0 < self.train_tail <= 1.0, "train_tail", "in (0, 1]")
         require(isinstance(self.env, dict), "env", "a dict of safecav.make overrides")
+        _check_train_overrides(self.train_overrides)
+
+
+HARNESS_SET_KEYS = ("scenario", "method", "seed", "total_steps", "env")
+"""TrainConfig fields the harness sets itself (train_overrides may not)."""
+
+
+def _check_train_overrides(overrides: Any) -> None:
+    require(
+        isinstance(overrides, dict) and set(overrides) <= set(TRAIN_SCENARIOS),
+        "train_overrides",
+        f"a dict keyed by training scenario ({', '.join(TRAIN_SCENARIOS)}), got {overrides!r}",
+    )
+    allowed = sorted({f.name for f in dataclasses.fields(TrainConfig)} - set(HARNESS_SET_KEYS))
+    for scenario, settings in overrides.items():
+        field_name = f"train_overrides.{scenario}"
+        require(
+            isinstance(settings, dict),
+            field_name,
+            f"a dict of TrainConfig fields, got {settings!r}",
+        )
+        bad = sorted(set(settings) - set(allowed))
+        require(
+            not bad, field_name, f"unknown or harness-set keys {bad}; allowed: {', '.join(allowed)}"
+        )
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -153,9 +181,12 @@ def train_job(cfg: ReproduceConfig, method: str, scenario: str, seed: int) -> Jo
         method,
         scenario=scenario,
         seed=seed,
-        total_steps=cfg.train_steps,
-        num_envs=cfg.train_num_envs,
-        env=dict(cfg.env),
+        **{
+            "total_steps": cfg.train_steps,
+            "num_envs": cfg.train_num_envs,
+            "env": dict(cfg.env),
+            **cfg.train_overrides.get(scenario, {}),
+        },
     )
     name = f"{scenario}-{method}-s{seed}"
     return Job(f"train-{name}", "train", f"runs/{name}", {"config": dataclasses.asdict(train_cfg)})
@@ -249,6 +280,9 @@ def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
     path = out / HARNESS_FILE
     if path.exists():
         saved = json.loads(path.read_text(encoding="utf-8"))
+        # a key the folder lacks was added to the harness since: it was made with its default
+        default = _harness_dict(ReproduceConfig())
+        saved = {**{k: default[k] for k in set(mine) - set(saved) if k in default}, **saved}
         differ = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
         if differ:
             detail = "; ".join(f"{k}: {saved.get(k)!r} there, {mine.get(k)!r} now" for k in differ)
