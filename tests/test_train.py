@@ -177,3 +177,37 @@ def test_the_trained_policy_acts_as_the_model_on_whole_windows(tmp_path, method)
             reset[info["final_index"]] = True
             ended += len(info["final_index"])
     assert ended > 0
+
+
+def test_a_checkpoint_with_graphs_at_the_models_slot_counts_resumes_exactly(tmp_path):
+    """Checkpoints of earlier versions hold the frame history at the model's slot counts (19
+    nodes; the scene's own are 8 on highway): resuming one ends where an uninterrupted run
+    does."""
+    from safecav.algo.cmaa2c import model_config
+
+    whole = train(_cfg(), tmp_path / "whole", progress=False)
+    train(_cfg(), tmp_path / "split", progress=False, stop_after_cycles=2)
+    path = tmp_path / "split" / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    full = model_config(_cfg(), int(state["num_actions"]))
+    n = int(state["graphs"]["ring"]["x"].shape[-2])
+    assert n < full.num_nodes
+    slots = torch.tensor([*range(5), *(full.max_vehicles + i for i in range(n - 5))])
+
+    def pad(g):  # the same graphs with the padding slots written out
+        shape = (*g["x"].shape[:-2], full.num_nodes)
+        x = g["x"].new_zeros(*shape, g["x"].shape[-1])
+        adj = g["adj"].new_zeros(*shape, full.num_nodes)
+        mask = g["mask"].new_zeros(shape)
+        x[..., slots, :] = g["x"]
+        adj[..., slots.unsqueeze(-1), slots] = g["adj"]
+        mask[..., slots] = g["mask"]
+        return {"x": x, "adj": adj, "mask": mask}
+
+    state["graphs"]["ring"] = pad(state["graphs"]["ring"])
+    state["graphs"]["latest"] = pad(state["graphs"]["latest"])
+    torch.save(state, path)
+    resumed = train(_cfg(), tmp_path / "split", resume=True, progress=False)
+    for a, b in zip(whole.agents.stacked, resumed.agents.stacked, strict=True):
+        assert torch.equal(a, b)
+    assert _rows(tmp_path / "whole") == _rows(tmp_path / "split")

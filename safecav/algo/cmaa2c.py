@@ -71,6 +71,7 @@ from safecav.models import (
     build_model,
     encoder_input,
     gather_windows,
+    graph_config,
     masked_distribution,
     window_index,
 )
@@ -364,11 +365,11 @@ class Trainer:
         )
         self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.upper_bound)
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
-        self.graphs = GraphHistory(self.model_cfg)
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
         self.steps = 0  # environment transitions so far
         self.cycles = 0
         obs, info = self.env.reset()
+        self.graphs = GraphHistory(graph_config(self.model_cfg, obs))
         self._start(obs, info)
 
     # --- acting ----------------------------------------------------------------------------

@@ -113,7 +113,11 @@ def load_checkpoint(trainer: Trainer, path: Path) -> None:
     trainer.gen.set_state(state["gen"])
     torch.set_rng_state(state["torch_rng"])
     trainer.env.load_state_dict(state["env"])
-    trainer.graphs.load_state_dict(state["graphs"])
+    saved_nodes = int(state["graphs"]["ring"]["x"].shape[-2])
+    built_at_model_size = saved_nodes == trainer.model_cfg.num_nodes
+    trainer.graphs.load_state_dict(
+        state["graphs"], saved_cfg=trainer.model_cfg if built_at_model_size else None
+    )
     trainer.steps, trainer.cycles = int(state["steps"]), int(state["cycles"])
     trainer.obs, trainer.info = trainer.env.current()
     trainer.refresh_tokens()
@@ -276,7 +280,13 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
     Agents beyond the trained count use the mean of the trained agents' parameters. The
     policy keeps its own frame history and restarts it on lanes whose episode just ended.
     """
-    from safecav.models import FrameStack, build_graph, encoder_input, masked_distribution
+    from safecav.models import (
+        FrameStack,
+        build_graph,
+        encoder_input,
+        graph_config,
+        masked_distribution,
+    )
 
     _, agents, mcfg = load_policy(run_dir, device=str(env.device))
     if env.num_actions != mcfg.num_actions:
@@ -297,7 +307,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
         if "final_index" in info:
             reset[info["final_index"]] = True
         with torch.no_grad():
-            frame = encoder_input(mcfg, build_graph(obs, mcfg))
+            frame = encoder_input(mcfg, build_graph(obs, graph_config(mcfg, obs)))
             tokens.push({"tok": agents.call("encoder.encode_frames", frame)}, reset)
             logits, _, _ = agents.call("from_tokens", tokens.window()["tok"])
         safe = info.get("safe_actions", info["available_actions"])

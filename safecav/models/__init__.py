@@ -10,7 +10,13 @@ dist = masked_distribution(logits, safe_mask, epsilon)
 
 from safecav.models.agents import PerAgent
 from safecav.models.config import ENCODER_KINDS, ModelConfig
-from safecav.models.encoders import FCEncoder, GCNTransformerEncoder, encoder_input, make_encoder
+from safecav.models.encoders import (
+    FCEncoder,
+    GCNTransformerEncoder,
+    encoder_input,
+    graph_config,
+    make_encoder,
+)
 from safecav.models.graph import (
     Graph,
     build_graph,
@@ -43,6 +49,7 @@ __all__ = [
     "drop_padding",
     "encoder_input",
     "gather_windows",
+    "graph_config",
     "make_encoder",
     "masked_distribution",
     "node_feature_names",

@@ -163,7 +163,21 @@ class GraphHistory:
     def state_dict(self) -> dict:
         return self._stack.state_dict()
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, saved_cfg: ModelConfig | None = None) -> None:
+        """Restore a `state_dict`; `saved_cfg`, the config its graphs were built with, may have
+        more slots than this history's (a checkpoint from when graphs were built at the model's
+        slot counts): the slots beyond this config's, padding in every frame, are left out."""
+        if saved_cfg is not None and saved_cfg.num_nodes != self.cfg.num_nodes:
+            index = torch.tensor(
+                [*range(self.cfg.max_vehicles)]
+                + [saved_cfg.max_vehicles + i for i in range(self.cfg.max_map_nodes)],
+                device=state["ring"]["x"].device,
+            )
+            state = {
+                **state,
+                "ring": _keep_slots(state["ring"], index),
+                "latest": _keep_slots(state["latest"], index),
+            }
         self._stack.load_state_dict(state)
 
     def reset_lanes(self, mask: torch.Tensor) -> None:
@@ -183,6 +197,15 @@ class GraphHistory:
     def clear(self) -> None:
         """Forget all frames."""
         self._stack.clear()
+
+
+def _keep_slots(graph: dict[str, torch.Tensor], index: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The node slots `index` of a graph dict (x [.., Nn, F], adj [.., Nn, Nn], mask [.., Nn])."""
+    return {
+        "x": graph["x"].index_select(-2, index),
+        "adj": graph["adj"].index_select(-2, index).index_select(-1, index),
+        "mask": graph["mask"].index_select(-1, index),
+    }
 
 
 def window_index(resets: torch.Tensor, num_frames: int) -> torch.Tensor:
