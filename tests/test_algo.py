@@ -100,3 +100,20 @@ def test_policy_never_leaves_the_safe_set():
         trainer.info = info
         frame = trainer.graphs.push(obs, None)
         trainer.tokens.push({"tok": trainer._encode(frame)}, None)
+
+
+def test_compiled_acting_forwards_match_the_eager_ones():
+    """With the compiled env the trainer compiles its per-step forwards; they must give the
+    eager tokens and logits (to float rounding) on the same frames and parameters."""
+    cfg = method_config("gt-ca2c", scenario="highway", num_envs=6, total_steps=6 * 16 * 2)
+    trainer = Trainer(cfg)
+    trainer.cycle()  # parameters moved off their initial values, frames from a rollout
+    frame = trainer.graphs.newest()
+    tokens = trainer.tokens.window()["tok"]
+    eager_tokens = trainer._encode(frame)
+    eager_logits = trainer._policy(tokens)
+    trainer.compile_acting()
+    assert torch.allclose(trainer._encode(frame), eager_tokens, atol=1e-5)
+    for a, b in zip(trainer._policy(tokens), eager_logits, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)
+    trainer.cycle()  # and it trains on them
