@@ -74,18 +74,32 @@ def main(argv: list[str] | None = None) -> int:
             f"{load0:.2f} before and {load1:.2f} after on {os.cpu_count()} cores: above 0, "
             "other processes shared the cores): `highway` (3 agents), B = "
             f"{args.num_envs}, one training cycle every 16 steps, rollout, graph building, "
-            "shield and updates all included; compiled: `--set compile=true` (the env step "
-            "and the shield under torch.compile; compilation not timed). Goal: at least "
-            "25,000 agent-steps/s for gt-ca2c.",
+            "shield and updates all included; compiled: `--set compile=true` (the env step, "
+            "the shield and the trainer's per-step forwards under torch.compile; compilation "
+            "not timed). Goal: at least 25,000 agent-steps/s for gt-ca2c.",
             "",
             "| method | mode | torch threads | agent-steps / s |",
             "| --- | --- | ---: | ---: |",
             *(f"| {m} | {mode} | {t} | {s:,.0f} |" for m, mode, t, s in rows),
+            "",
+            _verdict(rows),
         ]
     )
     if not args.no_write:
         write_section("train_throughput", body)
     return 0
+
+
+def _verdict(rows: list[tuple[str, str, int, float]]) -> str:
+    gt = [(s, mode, t) for m, mode, t, s in rows if m == "gt-ca2c"]
+    if not gt:
+        return "Goal: gt-ca2c not measured."
+    best, mode, threads = max(gt)
+    met = "met" if best >= 25_000 else "not met"
+    return (
+        f"Goal: gt-ca2c at least 25,000 agent-steps/s: best {best:,.0f} ({mode}, "
+        f"{threads} thread(s)), {met}."
+    )
 
 
 if __name__ == "__main__":

@@ -32,14 +32,16 @@ def _first_tensor(x: Any) -> torch.Tensor | None:
     return None
 
 
-def _agents_first(x: Any, agent_dim: int) -> Any:
-    """Every tensor in nested tuples / lists with its agent dim moved first, contiguous."""
+def _agents_first(x: Any, agent_dim: int, contiguous: bool) -> Any:
+    """Every tensor in nested tuples / lists with its agent dim moved first (a view, or a
+    contiguous copy)."""
     if isinstance(x, torch.Tensor):
-        return x.movedim(agent_dim, 0).contiguous()
+        moved = x.movedim(agent_dim, 0)
+        return moved.contiguous() if contiguous else moved
     if isinstance(x, tuple) and hasattr(x, "_fields"):  # a NamedTuple such as Graph
-        return type(x)(*(_agents_first(item, agent_dim) for item in x))
+        return type(x)(*(_agents_first(item, agent_dim, contiguous) for item in x))
     if isinstance(x, (tuple, list)):
-        return type(x)(_agents_first(item, agent_dim) for item in x)
+        return type(x)(_agents_first(item, agent_dim, contiguous) for item in x)
     return x
 
 
@@ -67,6 +69,7 @@ class PerAgent(nn.Module):
         if any(True for _ in model.buffers()):
             raise ValueError("PerAgent supports models without buffers (no batch norm)")
         self.num_agents = num_agents
+        self.contiguous_agents = bool(getattr(model, "contiguous_agents", True))
         template = _Dispatch(copy.deepcopy(model)).to("meta")
         # Kept out of the module tree: the template's parameters are placeholders on "meta".
         object.__setattr__(self, "_template", template)
@@ -104,10 +107,11 @@ class PerAgent(nn.Module):
             return functional_call(self._template, p, (method, *xs))
 
         # vmap over a dim other than the first makes its batching rules copy and, for a matmul
-        # of the batch with a weight, expand the weight to every graph and reduce the per-graph
-        # gradients; one contiguous agents-first copy up front made the update's GCN forward and
-        # backward 1.6x faster.
-        inputs = _agents_first(args, agent_dim)
+        # of a batch of graphs with a weight, expand the weight to every graph and reduce the
+        # per-graph gradients. One contiguous agents-first copy up front made the update's GCN
+        # forward and backward 1.6x faster; a model that flattens its inputs first (FC) is
+        # faster without the copy, so the model says (`contiguous_agents`, default True).
+        inputs = _agents_first(args, agent_dim, self.contiguous_agents)
         return vmap(one, in_dims=(0, *([0] * len(args))), out_dims=agent_dim)(params, *inputs)
 
     def train(self, mode: bool = True) -> PerAgent:

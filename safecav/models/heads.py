@@ -36,6 +36,8 @@ class ActorCriticCost(nn.Module):
             raise ValueError(f"num_actions must be a positive integer, got {num_actions!r}")
         self.encoder = encoder
         self.num_actions = num_actions
+        # PerAgent's input layout: the GCN's per-graph matmuls want agents-first copies
+        self.contiguous_agents = isinstance(encoder, GCNTransformerEncoder)
         d = encoder.embed_dim
         self.actor = mlp(d, hidden, num_actions)
         self.critic = mlp(d, hidden, 1)
