@@ -104,16 +104,21 @@ def test_policy_never_leaves_the_safe_set():
 
 def test_compiled_acting_forwards_match_the_eager_ones():
     """With the compiled env the trainer compiles its per-step forwards; they must give the
-    eager tokens and logits (to float rounding) on the same frames and parameters."""
+    eager tokens (to float rounding) and draw the eager actions from the same uniforms."""
     cfg = method_config("gt-ca2c", scenario="highway", num_envs=6, total_steps=6 * 16 * 2)
     trainer = Trainer(cfg)
     trainer.cycle()  # parameters moved off their initial values, frames from a rollout
     frame = trainer.graphs.newest()
     tokens = trainer.tokens.window()["tok"]
+    safe = trainer.info["safe_actions"]
+    u = torch.rand(tokens.shape[:2], generator=torch.Generator().manual_seed(0))
     eager_tokens = trainer._encode(frame)
-    eager_logits = trainer._policy(tokens)
+    with torch.no_grad():
+        eager_action, _ = trainer._draw(tokens, safe, 0.1, u)
     trainer.compile_acting()
     assert torch.allclose(trainer._encode(frame), eager_tokens, atol=1e-5)
-    for a, b in zip(trainer._policy(tokens), eager_logits, strict=True):
-        assert torch.allclose(a, b, atol=1e-5)
+    action, finite = trainer._compiled_draw(tokens, safe, torch.tensor(0.1), u)
+    assert bool(finite) and torch.equal(action, eager_action)
+    drawn_safe = safe.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    assert bool((drawn_safe | ~safe.any(-1)).all())
     trainer.cycle()  # and it trains on them

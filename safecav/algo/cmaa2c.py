@@ -74,6 +74,7 @@ from safecav.models import (
     gather_windows,
     graph_config,
     masked_distribution,
+    masked_log_probs,
     window_index,
 )
 from safecav.models.graph import Graph
@@ -367,7 +368,7 @@ class Trainer:
         self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.upper_bound)
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
-        self._policy, self._frame_tokens = self._logits_values, self._tokens_of
+        self._frame_tokens = self._tokens_of
         self.acting_compiled = False
         if self.env.compiled:
             self.compile_acting()
@@ -392,7 +393,7 @@ class Trainer:
         done with the compiled env. On highway at B = 256 the logits take 3.1 ms per step
         instead of 12.5 (1 thread); the update stays eager (compiled it was 344 against 368 ms,
         its time is in matmuls)."""
-        self._policy = compile_static(self._logits_values)
+        self._compiled_draw = compile_static(self._draw)
         self._frame_tokens = compile_static(self._tokens_of)
         self.acting_compiled = True
 
@@ -413,19 +414,33 @@ class Trainer:
     def _logits_values(self, tokens: torch.Tensor):
         return self.agents.call("from_tokens", tokens)
 
+    def _draw(self, tokens: torch.Tensor, safe: torch.Tensor, epsilon, u: torch.Tensor):
+        """(actions [B, A] drawn by `u` from the policy over the safe set, whether every logit
+        is finite); one graph when compiled (no Categorical: its checks are data-dependent)."""
+        logits, _, _ = self.agents.call("from_tokens", tokens)
+        probs = torch.softmax(masked_log_probs(logits, safe, epsilon), dim=-1)
+        return sample_in_support(probs, safe, u), logits.isfinite().all()
+
     def act(self, safe: torch.Tensor, emergency: torch.Tensor, epsilon: float) -> torch.Tensor:
         """Sample actions [B, A] from the policy over the safe set; emergency stop where empty."""
+        tokens = self.tokens.window()["tok"]
+        u = torch.rand(tokens.shape[:2], generator=self.gen, device=tokens.device)
         with torch.no_grad():
-            logits, _, _ = self._policy(self.tokens.window()["tok"])
-        if not bool(logits.isfinite().all()):
+            if self.acting_compiled:
+                eps = torch.tensor(epsilon, device=tokens.device)  # a tensor: no recompiling
+                action, finite = self._compiled_draw(tokens, safe, eps, u)
+            else:
+                logits, _, _ = self._logits_values(tokens)
+                finite = logits.isfinite().all()
+                action = sample_in_support(
+                    masked_distribution(logits, safe, epsilon).probs, safe, u
+                )
+        if not bool(finite):
             c = self.cfg
             raise FloatingPointError(
                 f"the policy's logits are not finite after cycle {self.cycles} "
                 f"(optimizer={c.optimizer!r}, lr={c.lr}): the step size is too large"
             )
-        dist = masked_distribution(logits, safe, epsilon)
-        u = torch.rand(logits.shape[:-1], generator=self.gen, device=logits.device)
-        action = sample_in_support(dist.probs, safe, u)
         return torch.where(emergency, self.env.emergency_stop, action)
 
     # --- one training cycle ----------------------------------------------------------------

@@ -24,7 +24,12 @@ from safecav.models.graph import (
     node_feature_names,
     num_node_features,
 )
-from safecav.models.heads import ActorCriticCost, build_model, masked_distribution
+from safecav.models.heads import (
+    ActorCriticCost,
+    build_model,
+    masked_distribution,
+    masked_log_probs,
+)
 from safecav.models.history import (
     FrameStack,
     GraphHistory,
@@ -52,6 +57,7 @@ __all__ = [
     "graph_config",
     "make_encoder",
     "masked_distribution",
+    "masked_log_probs",
     "node_feature_names",
     "num_node_features",
     "window_index",

@@ -67,7 +67,15 @@ def build_model(cfg: ModelConfig) -> ActorCriticCost:
 def masked_distribution(
     logits: torch.Tensor, safe_mask: torch.Tensor, epsilon: float | torch.Tensor = 0.0
 ) -> Categorical:
-    """Policy over the safe set with epsilon-greedy exploration inside it.
+    """`Categorical` over `masked_log_probs(logits, safe_mask, epsilon)` (see there)."""
+    return Categorical(logits=masked_log_probs(logits, safe_mask, epsilon))
+
+
+def masked_log_probs(
+    logits: torch.Tensor, safe_mask: torch.Tensor, epsilon: float | torch.Tensor = 0.0
+) -> torch.Tensor:
+    """Log-probabilities [*, K] of the policy over the safe set with epsilon-greedy
+    exploration inside it (normalised up to rounding; -inf on unsafe actions).
 
     logits [*, K], safe_mask [*, K] bool, epsilon in [0, 1] (a float or a tensor broadcastable
     to [*]). Where a row has safe actions: p = (1 - eps) softmax(logits | safe) + eps / |safe|
@@ -99,4 +107,4 @@ def masked_distribution(
     log_keep = torch.where(eps < 1.0, log_keep, torch.full_like(log_keep, floor))
     log_explore = torch.where(eps > 0.0, eps.clamp(min=1e-30).log(), torch.full_like(eps, floor))
     log_p = torch.logaddexp(log_keep, log_explore - n_safe.log())
-    return Categorical(logits=torch.where(safe, log_p, torch.full_like(log_p, -torch.inf)))
+    return torch.where(safe, log_p, torch.full_like(log_p, -torch.inf))
