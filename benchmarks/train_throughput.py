@@ -1,6 +1,7 @@
 """Training throughput of CMAA2C: agent-steps per second, rollout and updates included.
 
 Run: python benchmarks/train_throughput.py [--cycles 12] [--num-envs 256] [--modes eager,compiled]
+     [--methods gt-ca2c,fc-ca2c,gt-ca2c-noss]
 
 "compiled" trains with `--set compile=true` (the env step and the shield under torch.compile);
 its compilation is not timed (it happens in the warm-up cycle).
@@ -48,15 +49,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cycles", type=int, default=12)
     ap.add_argument("--num-envs", type=int, default=256)
     ap.add_argument("--modes", default="eager,compiled", help="comma-separated: eager,compiled")
+    ap.add_argument(
+        "--methods", default="gt-ca2c,fc-ca2c,gt-ca2c-noss", help="comma-separated methods"
+    )
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     modes = args.modes.split(",")
     bad = sorted(set(modes) - {"eager", "compiled"})
     if bad:
         ap.error(f"--modes: {bad} not allowed; use eager and/or compiled")
+    methods = args.methods.split(",")
+    bad = sorted(set(methods) - {"gt-ca2c", "fc-ca2c", "gt-ca2c-noss"})
+    if bad:
+        ap.error(f"--methods: {bad} not allowed; use gt-ca2c, fc-ca2c and/or gt-ca2c-noss")
     load0 = os.getloadavg()[0]
     rows = []
-    for method in ("gt-ca2c", "fc-ca2c", "gt-ca2c-noss"):
+    for method in methods:
         for mode in modes:
             for threads in (1, 2):
                 sps = measure(
@@ -69,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     body = "\n".join(
         [
             f"Measured by `python benchmarks/train_throughput.py --cycles {args.cycles} "
-            f"--num-envs {args.num_envs} --modes {args.modes}` "
+            f"--num-envs {args.num_envs} --modes {args.modes} --methods {args.methods}` "
             f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; 1-minute load average "
             f"{load0:.2f} before and {load1:.2f} after on {os.cpu_count()} cores: above 0, "
             "other processes shared the cores): `highway` (3 agents), B = "

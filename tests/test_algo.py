@@ -115,7 +115,10 @@ def test_compiled_acting_forwards_match_the_eager_ones():
     eager_tokens = trainer._encode(frame)
     with torch.no_grad():
         eager_action, _ = trainer._draw(tokens, safe, 0.1, u)
+    eager_graph = trainer._graph_of(trainer.obs)
     trainer.compile_acting()
+    for a, b in zip(trainer._graph_of(trainer.obs), eager_graph, strict=True):
+        assert a.shape == b.shape and torch.allclose(a.float(), b.float(), atol=1e-6)
     assert torch.allclose(trainer._encode(frame), eager_tokens, atol=1e-5)
     action, finite = trainer._compiled_draw(tokens, safe, torch.tensor(0.1), u)
     assert bool(finite) and torch.equal(action, eager_action)

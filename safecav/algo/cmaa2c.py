@@ -69,6 +69,7 @@ from safecav.models import (
     GraphHistory,
     ModelConfig,
     PerAgent,
+    build_graph,
     build_model,
     encoder_input,
     gather_windows,
@@ -369,6 +370,7 @@ class Trainer:
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
         self._frame_tokens = self._tokens_of
+        self._graph_of = self._build_graph
         self.acting_compiled = False
         if self.env.compiled:
             self.compile_acting()
@@ -389,11 +391,12 @@ class Trainer:
         return encoder_input(self.model_cfg, graph)
 
     def compile_acting(self) -> None:
-        """Compile the per-step forwards (frame tokens, then logits) for their fixed shapes;
-        done with the compiled env. On highway at B = 256 the logits take 3.1 ms per step
-        instead of 12.5 (1 thread); the update stays eager (compiled it was 344 against 368 ms,
-        its time is in matmuls)."""
+        """Compile the per-step work (the graph of the new frame, its tokens, the logits and
+        the draw) for its fixed shapes; done with the compiled env. On highway at B = 256 the
+        logits take 3.1 ms per step instead of 12.5 (1 thread); the update stays eager
+        (compiled it was 344 against 368 ms, its time is in matmuls)."""
         self._compiled_draw = compile_static(self._draw)
+        self._graph_of = compile_static(self._build_graph)
         self._frame_tokens = compile_static(self._tokens_of)
         self.acting_compiled = True
 
@@ -402,6 +405,9 @@ class Trainer:
             if self.acting_compiled:  # one fixed shape: the frame as built, padding slots kept
                 return self._frame_tokens(frame)
             return self.agents.call("encoder.encode_frames", self._input(frame), agent_dim=1)
+
+    def _build_graph(self, obs: dict[str, torch.Tensor]) -> Graph:
+        return build_graph(obs, self.graphs.cfg)
 
     def _tokens_of(self, frame: Graph) -> torch.Tensor:
         return self.agents.call("encoder.encode_frames", frame, agent_dim=1)
@@ -475,7 +481,7 @@ class Trainer:
             if "episode" in info:
                 episodes.append(info["episode"])
             self.obs, self.info = obs, info
-            frame = self.graphs.push(obs, done)
+            frame = self.graphs.push_graph(self._graph_of(obs), done)
             self.tokens.push({"tok": self._encode(frame)}, done)
             if s < s_len - 1:
                 frames.append(frame)
