@@ -417,9 +417,6 @@ class Trainer:
         frac = min(1.0, self.steps / max(1.0, c.epsilon_decay * c.total_steps))
         return c.epsilon_start + frac * (c.epsilon_end - c.epsilon_start)
 
-    def _logits_values(self, tokens: torch.Tensor):
-        return self.agents.call("from_tokens", tokens)
-
     def _draw(self, tokens: torch.Tensor, safe: torch.Tensor, epsilon, u: torch.Tensor):
         """(actions [B, A] drawn by `u` from the policy over the safe set, whether every logit
         is finite); one graph when compiled (no Categorical: its checks are data-dependent)."""
@@ -436,7 +433,8 @@ class Trainer:
                 eps = torch.tensor(epsilon, device=tokens.device)  # a tensor: no recompiling
                 action, finite = self._compiled_draw(tokens, safe, eps, u)
             else:
-                logits, _, _ = self._logits_values(tokens)
+                # Categorical's probabilities, as before the compiled draw (bit for bit)
+                logits, _, _ = self.agents.call("from_tokens", tokens)
                 finite = logits.isfinite().all()
                 action = sample_in_support(
                     masked_distribution(logits, safe, epsilon).probs, safe, u

@@ -169,12 +169,17 @@ def drop_padding(graph: Graph) -> Graph:
     are ever real (5 vehicles, 3 lanes). The ego slot 0 is always kept. The FC encoder reads
     fixed slots, so it must get the full graph.
     """
-    x, adj, mask = graph
+    mask = graph.mask
     keep = mask.reshape(-1, mask.shape[-1]).any(0)
     keep[0] = True
     if bool(keep.all()):
         return graph
-    index = keep.nonzero().flatten()
+    return select_nodes(graph, keep.nonzero().flatten())
+
+
+def select_nodes(graph: Graph, index: torch.Tensor) -> Graph:
+    """The node slots `index` [n] long of `graph`, in that order."""
+    x, adj, mask = graph
     return Graph(
         x.index_select(-2, index),
         adj.index_select(-2, index).index_select(-1, index),

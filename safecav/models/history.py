@@ -27,7 +27,7 @@ from __future__ import annotations
 import torch
 
 from safecav.models.config import ModelConfig
-from safecav.models.graph import Graph, build_graph
+from safecav.models.graph import Graph, build_graph, select_nodes
 
 
 class FrameStack:
@@ -175,8 +175,8 @@ class GraphHistory:
             )
             state = {
                 **state,
-                "ring": _keep_slots(state["ring"], index),
-                "latest": _keep_slots(state["latest"], index),
+                "ring": select_nodes(Graph(**state["ring"]), index)._asdict(),
+                "latest": select_nodes(Graph(**state["latest"]), index)._asdict(),
             }
         self._stack.load_state_dict(state)
 
@@ -197,15 +197,6 @@ class GraphHistory:
     def clear(self) -> None:
         """Forget all frames."""
         self._stack.clear()
-
-
-def _keep_slots(graph: dict[str, torch.Tensor], index: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The node slots `index` of a graph dict (x [.., Nn, F], adj [.., Nn, Nn], mask [.., Nn])."""
-    return {
-        "x": graph["x"].index_select(-2, index),
-        "adj": graph["adj"].index_select(-2, index).index_select(-1, index),
-        "mask": graph["mask"].index_select(-1, index),
-    }
 
 
 def window_index(resets: torch.Tensor, num_frames: int) -> torch.Tensor:
