@@ -120,7 +120,7 @@ def test_compiled_acting_forwards_match_the_eager_ones():
     for a, b in zip(trainer._graph_of(trainer.obs), eager_graph, strict=True):
         assert a.shape == b.shape and torch.allclose(a.float(), b.float(), atol=1e-6)
     assert torch.allclose(trainer._encode(frame), eager_tokens, atol=1e-5)
-    action, finite = trainer._compiled_draw(tokens, safe, torch.tensor(0.1), u)
+    action, finite = trainer._draw_fn(tokens, safe, torch.tensor(0.1), u)
     assert bool(finite) and torch.equal(action, eager_action)
     drawn_safe = safe.gather(-1, action.unsqueeze(-1)).squeeze(-1)
     assert bool((drawn_safe | ~safe.any(-1)).all())

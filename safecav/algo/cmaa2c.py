@@ -371,6 +371,7 @@ class Trainer:
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
         self._frame_tokens = self._tokens_of
         self._graph_of = self._build_graph
+        self._draw_fn = self._draw
         self.acting_compiled = False
         if self.env.compiled:
             self.compile_acting()
@@ -384,7 +385,7 @@ class Trainer:
     def _start(self, obs: dict[str, torch.Tensor], info: dict[str, Any]) -> None:
         self.obs, self.info = obs, info
         every_lane = torch.ones(self.cfg.num_envs, dtype=torch.bool, device=self.cfg.device)
-        frame = self.graphs.push(obs, every_lane)
+        frame = self.graphs.push_graph(self._graph_of(obs), every_lane)
         self.tokens.push({"tok": self._encode(frame)}, every_lane)
 
     def _input(self, graph: Graph) -> Graph:
@@ -395,7 +396,7 @@ class Trainer:
         the draw) for its fixed shapes; done with the compiled env. On highway at B = 256 the
         logits take 3.1 ms per step instead of 12.5 (1 thread); the update stays eager
         (compiled it was 344 against 368 ms, its time is in matmuls)."""
-        self._compiled_draw = compile_static(self._draw)
+        self._draw_fn = compile_static(self._draw)
         self._graph_of = compile_static(self._build_graph)
         self._frame_tokens = compile_static(self._tokens_of)
         self.acting_compiled = True
@@ -429,16 +430,8 @@ class Trainer:
         tokens = self.tokens.window()["tok"]
         u = torch.rand(tokens.shape[:2], generator=self.gen, device=tokens.device)
         with torch.no_grad():
-            if self.acting_compiled:
-                eps = torch.tensor(epsilon, device=tokens.device)  # a tensor: no recompiling
-                action, finite = self._compiled_draw(tokens, safe, eps, u)
-            else:
-                # Categorical's probabilities, as before the compiled draw (bit for bit)
-                logits, _, _ = self.agents.call("from_tokens", tokens)
-                finite = logits.isfinite().all()
-                action = sample_in_support(
-                    masked_distribution(logits, safe, epsilon).probs, safe, u
-                )
+            eps = torch.tensor(epsilon, device=tokens.device)  # a tensor: no recompiling
+            action, finite = self._draw_fn(tokens, safe, eps, u)
         if not bool(finite):
             c = self.cfg
             raise FloatingPointError(

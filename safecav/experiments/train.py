@@ -113,11 +113,7 @@ def load_checkpoint(trainer: Trainer, path: Path) -> None:
     trainer.gen.set_state(state["gen"])
     torch.set_rng_state(state["torch_rng"])
     trainer.env.load_state_dict(state["env"])
-    saved_nodes = int(state["graphs"]["ring"]["x"].shape[-2])
-    built_at_model_size = saved_nodes == trainer.model_cfg.num_nodes
-    trainer.graphs.load_state_dict(
-        state["graphs"], saved_cfg=trainer.model_cfg if built_at_model_size else None
-    )
+    trainer.graphs.load_state_dict(state["graphs"], model_cfg=trainer.model_cfg)
     trainer.steps, trainer.cycles = int(state["steps"]), int(state["cycles"])
     trainer.obs, trainer.info = trainer.env.current()
     trainer.refresh_tokens()
@@ -298,6 +294,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
     tokens = FrameStack(mcfg.num_frames, frame_dim=2)
     gen = torch.Generator(device=env.device).manual_seed(seed)
     first = [True]
+    graph_cfg: list[Any] = [None]  # the env's slot counts are fixed: set on the first call
 
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:
         reset = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
@@ -307,7 +304,9 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
         if "final_index" in info:
             reset[info["final_index"]] = True
         with torch.no_grad():
-            frame = encoder_input(mcfg, build_graph(obs, graph_config(mcfg, obs)))
+            if graph_cfg[0] is None:
+                graph_cfg[0] = graph_config(mcfg, obs)
+            frame = encoder_input(mcfg, build_graph(obs, graph_cfg[0]))
             tokens.push({"tok": agents.call("encoder.encode_frames", frame)}, reset)
             logits, _, _ = agents.call("from_tokens", tokens.window()["tok"])
         safe = info.get("safe_actions", info["available_actions"])

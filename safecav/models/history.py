@@ -163,14 +163,15 @@ class GraphHistory:
     def state_dict(self) -> dict:
         return self._stack.state_dict()
 
-    def load_state_dict(self, state: dict, saved_cfg: ModelConfig | None = None) -> None:
-        """Restore a `state_dict`; `saved_cfg`, the config its graphs were built with, may have
-        more slots than this history's (a checkpoint from when graphs were built at the model's
-        slot counts): the slots beyond this config's, padding in every frame, are left out."""
-        if saved_cfg is not None and saved_cfg.num_nodes != self.cfg.num_nodes:
+    def load_state_dict(self, state: dict, model_cfg: ModelConfig | None = None) -> None:
+        """Restore a `state_dict`. Checkpoints from when graphs were built at the model's slot
+        counts (`model_cfg`'s, more than this history's) hold padding in every frame in the
+        slots beyond this config's: those are left out."""
+        saved_nodes = state["ring"]["x"].shape[-2]
+        if model_cfg is not None and saved_nodes == model_cfg.num_nodes != self.cfg.num_nodes:
             index = torch.tensor(
                 [*range(self.cfg.max_vehicles)]
-                + [saved_cfg.max_vehicles + i for i in range(self.cfg.max_map_nodes)],
+                + [model_cfg.max_vehicles + i for i in range(self.cfg.max_map_nodes)],
                 device=state["ring"]["x"].device,
             )
             state = {
