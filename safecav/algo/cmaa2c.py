@@ -393,9 +393,8 @@ class Trainer:
 
     def compile_acting(self) -> None:
         """Compile the per-step work (the graph of the new frame, its tokens, the logits and
-        the draw) for its fixed shapes; done with the compiled env. On highway at B = 256 the
-        logits take 3.1 ms per step instead of 12.5 (1 thread); the update stays eager
-        (compiled it was 344 against 368 ms, its time is in matmuls)."""
+        the draw) for its fixed shapes; done with the compiled env. The update stays eager: its
+        time is in matmuls (docs/benchmarks.md, "Where a training cycle spends its time")."""
         self._draw_fn = compile_static(self._draw)
         self._graph_of = compile_static(self._build_graph)
         self._frame_tokens = compile_static(self._tokens_of)

@@ -108,9 +108,9 @@ class PerAgent(nn.Module):
 
         # vmap over a dim other than the first makes its batching rules copy and, for a matmul
         # of a batch of graphs with a weight, expand the weight to every graph and reduce the
-        # per-graph gradients. One contiguous agents-first copy up front made the update's GCN
-        # forward and backward 1.6x faster; a model that flattens its inputs first (FC) is
-        # faster without the copy, so the model says (`contiguous_agents`, default True).
+        # per-graph gradients. One contiguous agents-first copy up front is faster for the
+        # GCN-Transformer's update; a model that flattens its inputs first (FC) is faster
+        # without the copy, so the model says (`contiguous_agents`, default True).
         inputs = _agents_first(args, agent_dim, self.contiguous_agents)
         return vmap(one, in_dims=(0, *([0] * len(args))), out_dims=agent_dim)(params, *inputs)
 

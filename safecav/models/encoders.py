@@ -210,8 +210,9 @@ def encoder_input(cfg: ModelConfig, graph: Graph) -> Graph:
 
 def graph_config(cfg: ModelConfig, obs: dict[str, torch.Tensor]) -> ModelConfig:
     """The config to build the graphs of `obs` with: the GCN-Transformer's at the scene's own
-    slot counts (building padding slots costs most of `build_graph`: 18.7 against 2.4 ms on
-    `highway` at B = 256), FC's at the model's fixed slots."""
+    slot counts (building padding slots costs about half of `build_graph` on `highway`,
+    docs/benchmarks.md "Where a training cycle spends its time"), FC's at the model's fixed
+    slots."""
     n, m = obs["vehicles"].shape[2], obs["map"].shape[2]
     if cfg.kind != "gt" or n > cfg.max_vehicles or m > cfg.max_map_nodes:
         return cfg  # (build_graph names a scene larger than the model's slots)
