@@ -198,6 +198,54 @@ def test_state_where_selects_per_episode():
     assert torch.equal(both.pos[:4], a.pos) and torch.equal(both.pos[4:], b.pos)
 
 
+def _assert_same(got, want, where: str) -> None:
+    """Nested outputs (tensors, dicts, dataclasses, tuples) equal bit for bit (nan = nan)."""
+    if want is None:
+        assert got is None, where
+    elif isinstance(want, torch.Tensor):
+        torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True, msg=where)
+    elif isinstance(want, dict):
+        assert got.keys() == want.keys(), where
+        for key in want:
+            _assert_same(got[key], want[key], f"{where}.{key}")
+    elif dataclasses.is_dataclass(want):
+        for field in dataclasses.fields(want):
+            name = field.name
+            _assert_same(getattr(got, name), getattr(want, name), f"{where}.{name}")
+    else:
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            _assert_same(g, w, f"{where}[{i}]")
+
+
+@pytest.mark.parametrize("channel", [{}, {"v2x_loss": 0.3, "v2x_latency": 0.2}])
+def test_settling_only_the_finished_lanes_equals_settling_every_lane(channel):
+    """`_settle` with room for C < B fresh episodes (the compiled step's) gives what the
+    full-width settle gives wherever at most C lanes finished: the same next states,
+    observations, safe sets, statistics and channel memory, bit for bit."""
+    kw = {"num_envs": 6, "seed": 3, "shield": "mask", "invalid_action": "substitute"}
+    env = safecav.make("highway", **kw, **channel)
+    env.reset()
+    for t in range(4):
+        env.step(_pattern_actions(env, t))
+    st = env.state
+    actions = torch.full((6, env.num_agents), env.emergency_stop)
+    new, reward, distances, dist_now, _, _ = env._advance(st, actions, env._lane_hash, None, None)
+    exits = torch.zeros_like(actions, dtype=torch.bool)
+    chan = env._channel_after()
+    for finished in ([], [4], [1, 4]):
+        done = torch.zeros(6, dtype=torch.bool)
+        done[finished] = True
+        args = (st, new, done, distances, dist_now, reward, exits, env._stats, chan)
+        want = env._settle(*args)
+        _assert_same(env._settle(*args, capacity=2), want, f"finished {finished}")
+        if finished:
+            # the settled lanes did restart: their next state is a fresh episode's
+            post = want[0]
+            assert torch.equal(post.episode[done], new.episode[done] + 1)
+            assert torch.equal(post.step[done], torch.zeros(len(finished), dtype=torch.long))
+            assert torch.equal(post.pos[~done], new.pos[~done])
+
+
 def _compiler_available() -> bool:
     return shutil.which("g++") is not None or shutil.which("c++") is not None
 
@@ -217,9 +265,23 @@ def _assert_step_close(got, want, t: int) -> None:
 
 @pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
 def test_compiled_step_matches_the_eager_step_and_is_deterministic():
-    kw = {"num_envs": 4, "seed": 2, "invalid_action": "substitute"}
+    """Through steps where no lane finishes and one where every lane does (more than the
+    compiled step's room for fresh episodes: it runs again at full width)."""
+    kw = {"num_envs": 4, "seed": 2, "invalid_action": "substitute", "horizon": 0.8}
     eager = safecav.make("highway", **kw)
     compiled = safecav.make("highway", compile=True, **kw)
+    assert compiled.fresh_capacity == 1
+    calls = {"capped": 0, "full": 0}
+
+    def counted(fn, key):
+        def run(*args):
+            calls[key] += 1
+            return fn(*args)
+
+        return run
+
+    compiled._fused_fn = counted(compiled._fused_fn, "capped")
+    compiled._fused_full_fn = counted(compiled._fused_full_fn, "full")
     eager.reset()
     compiled.reset()
     trajectory = []
@@ -230,7 +292,9 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         _assert_step_close((oc, rc, cc), (oe, re, ce), t)
         assert torch.equal(tc, te) and torch.equal(trc, tre)
         assert torch.equal(compiled.state.crashed, eager.state.crashed)
+        assert torch.equal(compiled.state.episode, eager.state.episode)
         trajectory.append(compiled.state.pos.clone())
+    assert calls["capped"] == 12 and calls["full"] >= 1  # both graphs ran
     # the compiled path on its own: the same seed gives the same episode, bit for bit
     compiled.reset(seed=2)
     for t in range(12):

@@ -7,6 +7,7 @@ finished episodes reset themselves in place, and `info` carries the finished epi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -166,9 +167,16 @@ class BatchedEnv:
             self.shield = Shield(shield_config or ShieldConfig(), self)
         self._decision: dict[str, Any] | None = None
         self.compiled = compile
+        # Compiled, a step spawns, senses and observes the next episodes of at most this many
+        # finished lanes (fixed shapes), and a step where more lanes finish runs again at full
+        # width. Sensing and observing every lane's next episode took half of the compiled
+        # step of `highway-hard` at B = 512 (docs/benchmarks.md, "Simulator throughput").
+        self.fresh_capacity = max(1, math.ceil(num_envs / 4))
         self._advance_fn = self._advance
         self._settle_fn = self._settle
+        self._settle_full_fn = self._settle
         self._fused_fn = self._fused
+        self._fused_full_fn = self._fused
         self._solve_fn = self.shield.solve if self.shield is not None else None
         self._exits_fn = self.shield.exits if self.shield is not None else None
         if compile:
@@ -178,11 +186,15 @@ class BatchedEnv:
             # (see docs/benchmarks.md for when it pays off). The eager functions are the
             # reference.
             with_channel = self.channel is not None
+            capped = functools.partial(self._fused, capacity=self.fresh_capacity)
             if self.shield is None:
-                self._fused_fn = compile_static(self._fused, store_shared=with_channel)
+                self._fused_fn = compile_static(capped, store_shared=with_channel)
+                self._fused_full_fn = compile_static(self._fused, store_shared=with_channel)
             else:
                 self._advance_fn = compile_static(self._advance)
-                self._settle_fn = compile_static(self._settle, store_shared=with_channel)
+                capped = functools.partial(self._settle, capacity=self.fresh_capacity)
+                self._settle_fn = compile_static(capped, store_shared=with_channel)
+                self._settle_full_fn = compile_static(self._settle, store_shared=with_channel)
                 # The sight-line test at a junction runs on the points it decides (`nonzero`)
                 # inside the graph: testing every point on fixed shapes made the
                 # intersection's compiled shield 5x slower, and slower than eager.
@@ -443,11 +455,13 @@ class BatchedEnv:
         self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
         if self.shield is None and self.compiled:
-            # One graph for the whole fixed-shape step.
-            new, reward, terminated, truncated, exits, settled = self._fused_fn(
-                st, actions, self._lane_hash, self._stats, self._channel_after()
-            )
+            # One graph for the whole fixed-shape step (pure: run again at full width where
+            # more lanes finished than it has room for).
+            args = (st, actions, self._lane_hash, self._stats, self._channel_after())
+            new, reward, terminated, truncated, exits, settled = self._fused_fn(*args)
             idx = (terminated | truncated).nonzero().squeeze(1)
+            if idx.numel() > self.fresh_capacity:
+                new, reward, terminated, truncated, exits, settled = self._fused_full_fn(*args)
         else:
             new, reward, terminated, truncated, exits, settled, idx = self._step_eager_parts(
                 st, actions, substituted
@@ -498,9 +512,8 @@ class BatchedEnv:
         idx = done.nonzero().squeeze(1)
         stats, chan = self._stats, self._channel_after()
         if self.compiled:
-            settled = self._settle_fn(
-                st, new, done, distances, dist_now, reward, exits, stats, chan
-            )
+            settle = self._settle_fn if idx.numel() <= self.fresh_capacity else self._settle_full_fn
+            settled = settle(st, new, done, distances, dist_now, reward, exits, stats, chan)
         elif idx.numel() > 0:
             settled = self._settle_lanes(
                 st, new, idx, done, distances, dist_now, reward, exits, stats, chan
@@ -509,15 +522,26 @@ class BatchedEnv:
             settled = self._settle_running(st, new, distances, dist_now, reward, exits, stats, chan)
         return new, reward, terminated, truncated, exits, settled, idx
 
-    def _fused(self, st: WorldState, actions: torch.Tensor, lane_hash: torch.Tensor, stats, chan):
+    def _fused(
+        self,
+        st: WorldState,
+        actions: torch.Tensor,
+        lane_hash: torch.Tensor,
+        stats,
+        chan,
+        capacity: int | None = None,
+    ):
         """The whole step without a shield, on fixed shapes (compiled as one graph); `chan` is
-        the channel memory after the current state's receipt (None without a channel)."""
+        the channel memory after the current state's receipt (None without a channel), and
+        `capacity` that of `_settle`."""
         new, reward, distances, dist_now, terminated, truncated = self._advance(
             st, actions, lane_hash, None, None
         )
         exits = torch.zeros_like(actions, dtype=torch.bool)
         done = terminated | truncated
-        settled = self._settle(st, new, done, distances, dist_now, reward, exits, stats, chan)
+        settled = self._settle(
+            st, new, done, distances, dist_now, reward, exits, stats, chan, capacity
+        )
         return new, reward, terminated, truncated, exits, settled
 
     def _advance(
@@ -555,23 +579,43 @@ class BatchedEnv:
         truncated = (new.step >= self.config.horizon_steps) & ~terminated
         return new, reward, distances, dist_now, terminated, truncated
 
-    def _settle(self, st, new, done, distances, dist_now, reward, exits, stats, chan):
+    def _settle(
+        self, st, new, done, distances, dist_now, reward, exits, stats, chan, capacity=None
+    ):
         """Cost, statistics, resets and the next observation (pure, fixed shapes: compilable).
 
-        Every lane's next episode is spawned and the finished lanes (`done` [B]) take it; the
-        lanes that go on keep `new`. `chan` is the channel memory after the current state's
-        receipt (None without a channel). Returns the next state, the observation of `new`
-        (the final observations of the finished lanes), the next observation, available
-        actions, cost, the statistics to carry on, those of the finished episodes and the
-        next step's channel memory (before and after the next state's receipt; or None).
+        The finished lanes (`done` [B]) take their next episode; the lanes that go on keep
+        `new`. With `capacity` C < B, only C lanes' next episodes are spawned, sensed and
+        observed: the finished ones first, in lane order, then lanes that go on as padding
+        (fixed shapes; B + C episodes of sensing instead of 2B). The result is then valid only
+        where at most C lanes finished, which the caller checks. `chan` is the channel memory
+        after the current state's receipt (None without a channel). Returns the next state, the
+        observation of `new` (the final observations of the finished lanes), the next
+        observation, available actions, cost, the statistics to carry on, those of the
+        finished episodes and the next step's channel memory (before and after the next
+        state's receipt; or None).
         """
-        fresh = self._spawn(new.episode + 1)
-        post = new.where(done, fresh)
-        # Sensing and observations of `new` and of the fresh episodes in one batch of 2B:
-        # half the ops of two calls. The lanes that go on observe `new`.
-        know_new, obs_new, obs_fresh, chan_next = self._sense_both(new, fresh, chan, done=done)
+        b = new.batch_size
+        if capacity is None or capacity >= b:
+            lanes, slot = None, None
+            fresh = self._spawn(new.episode + 1)
+        else:
+            # A stable sort puts the finished lanes first, each once; `slot` maps a finished
+            # lane to its row of `fresh` (the padding rows' entries are never read).
+            lanes = torch.sort((~done).to(torch.uint8), stable=True).indices[:capacity]
+            slot = torch.zeros_like(done, dtype=torch.long).scatter(
+                0, lanes, torch.arange(capacity, device=self.device)
+            )
+            fresh = self._spawn(new.episode[lanes] + 1, lanes)
+        spread = (lambda x: x) if slot is None else (lambda x: x[slot])
+        post = new.where(done, fresh if slot is None else fresh.select(slot))
+        # Sensing and observations of `new` and of the fresh episodes in one batch: half the
+        # ops of two calls. The lanes that go on observe `new`.
+        know_new, obs_new, obs_fresh, chan_next = self._sense_both(
+            new, fresh, chan, lanes=lanes, done=done, slot=slot
+        )
         obs_post = {
-            k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), obs_fresh[k], v)
+            k: torch.where(done.view(-1, *([1] * (v.dim() - 1))), spread(obs_fresh[k]), v)
             for k, v in obs_new.items()
         }
         outcome = (distances, dist_now, reward, exits, stats)
@@ -596,12 +640,15 @@ class BatchedEnv:
         chan: ChannelState | None,
         lanes: torch.Tensor | None = None,
         done: torch.Tensor | None = None,
+        slot: torch.Tensor | None = None,
     ):
         """Knowledge of `new` and observations of `new` and `fresh` (the next episodes of
-        `lanes`, default all, of which the lanes `done` [B] restart), computed as one batch.
-        With a channel, `new` receives on `chan` (the memory after the current state's
-        receipt) and `fresh` on an empty one. Also returns the next step's channel memory
-        (before and after the next state's receipt), or None."""
+        `lanes`, default all), computed as one batch. With a channel, `new` receives on `chan`
+        (the memory after the current state's receipt) and `fresh` on an empty one. Also
+        returns the next step's channel memory (before and after the next state's receipt), or
+        None. Where `done` [B] is given, the lanes it marks take their fresh channel memory by
+        a fixed-shape select (`fresh` row `slot[b]` for lane b, or row b where `lanes` is
+        None); otherwise `lanes` are exactly the finished lanes and take it by index."""
         b = new.batch_size
         both = WorldState.concat([new, fresh])
         if self.channel is None:
@@ -618,9 +665,9 @@ class BatchedEnv:
             )
             post_new = post.select(torch.arange(b, device=self.device))
             post_fresh = post.select(torch.arange(b, post.sent.shape[0], device=self.device))
-            if lanes is None:
-                # Fixed shapes: every lane has a fresh episode; the finished ones take it.
-                assert done is not None
+            if done is not None:
+                if slot is not None:
+                    pre_fresh, post_fresh = pre_fresh.select(slot), post_fresh.select(slot)
                 chan_next = (chan.where(done, pre_fresh), post_new.where(done, post_fresh))
             else:
                 chan_next = (chan.index_copy(idx, pre_fresh), post_new.index_copy(idx, post_fresh))

@@ -10,6 +10,7 @@ from pathlib import Path
 from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE
 from safecav.config import ConfigError
 from safecav.experiments.overrides import add_set_option, split_overrides
+from safecav.runtime import keep_freed_memory
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 
@@ -351,6 +352,7 @@ def _render(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    keep_freed_memory()  # about a quarter faster training (safecav/runtime.py)
     try:
         if args.command == "evaluate":
             return _evaluate(args)

@@ -29,6 +29,7 @@ from typing import Any
 
 from safecav.config import ConfigError
 from safecav.experiments.train import atomic_write_bytes
+from safecav.runtime import keep_freed_memory
 
 RESULT_FILE = "result.json"
 """Written last into a job's folder: its presence means the job is finished."""
@@ -101,6 +102,7 @@ def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(max(1, threads))
+    keep_freed_memory()  # the job may run in a fresh worker process (safecav/runtime.py)
     root = Path(root)
     started = time.perf_counter()
     if job.kind == "train":

@@ -1,0 +1,60 @@
+"""Process-wide settings under which the batched CPU code runs fast.
+
+A training cycle and a compiled env step allocate and free tensors of 0.1-30 MB every call.
+glibc's malloc serves such sizes from fresh `mmap` pages and gives them back on `free`, so
+every call first-touches (page-faults and zeroes) its buffers again: measured by
+`benchmarks/train_throughput.py` (docs/benchmarks.md, "Training throughput"), gt-ca2c trains
+about a quarter faster when freed memory is kept for reuse. PyTorch's CPU tuning guides get
+the same with jemalloc or tcmalloc through `LD_PRELOAD`, which needs a system library and must
+be set before the interpreter starts; glibc's own `mallopt` does it from inside the process.
+No maintained Python package wraps `mallopt`, hence the few lines of ctypes here.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import platform
+
+# mallopt parameters (glibc's malloc.h).
+_M_TRIM_THRESHOLD = -1
+_M_TOP_PAD = -2
+_M_MMAP_THRESHOLD = -3
+
+MMAP_THRESHOLD = 32 * 1024 * 1024
+"""Allocations below this size [bytes] come from the heap, not from fresh pages (glibc's
+largest allowed value on 64-bit systems; its default starts at 128 KiB)."""
+TRIM_THRESHOLD = 1024 * 1024 * 1024
+"""Free memory [bytes] at the top of the heap that is kept rather than given back."""
+TOP_PAD = 256 * 1024 * 1024
+"""Extra memory [bytes] the heap grows by at a time, so that growth is rare."""
+
+_kept = False
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory for reuse instead of returning it to the system.
+
+    Process-wide and not undone: the process's resident memory then stays near its peak
+    (plus at most `TOP_PAD`). The `safecav` commands and the experiment jobs call it when they
+    start; a program that uses safecav as a library may call it too. Returns True where it
+    took effect (glibc) and False elsewhere (macOS, Windows, musl), where nothing changes.
+    """
+    global _kept
+    if _kept:
+        return True
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    mallopt = ctypes.CDLL(name).mallopt
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    settings = (
+        (_M_MMAP_THRESHOLD, MMAP_THRESHOLD),
+        (_M_TRIM_THRESHOLD, TRIM_THRESHOLD),
+        (_M_TOP_PAD, TOP_PAD),
+    )
+    _kept = all(mallopt(param, value) == 1 for param, value in settings)
+    return _kept

@@ -1,0 +1,42 @@
+"""keep_freed_memory: an env step reuses freed buffers instead of page-faulting new ones."""
+
+import platform
+import subprocess
+import sys
+
+import pytest
+
+# Minor page faults per eager step of highway-hard at B = 256 (after a warm-up), printed.
+_FAULTS = """
+import resource, sys, torch
+from safecav.runtime import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory() and keep_freed_memory()  # a second call is a no-op
+import safecav
+torch.set_num_threads(1)
+env = safecav.make("highway-hard", num_envs=256, seed=0, invalid_action="substitute")
+env.reset()
+actions = torch.zeros(256, env.num_agents, dtype=torch.long)
+for _ in range(5):
+    env.step(actions)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    env.step(actions)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 20)
+"""
+
+
+def _faults_per_step(mode: str) -> float:
+    out = subprocess.run(
+        [sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True
+    )
+    return float(out.stdout.split()[-1])
+
+
+@pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="needs glibc"
+)
+def test_kept_memory_is_reused_without_page_faults():
+    default, kept = _faults_per_step("default"), _faults_per_step("keep")
+    assert kept < 50, (default, kept)
+    assert default > 5 * kept, (default, kept)  # glibc's default returns and re-faults pages
