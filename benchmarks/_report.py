@@ -92,3 +92,27 @@ def write_section(name: str, body: str, path: Path | str = DOC_PATH) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def add_malloc_option(ap) -> None:
+    """`--glibc-default-malloc`: measure with glibc's malloc at its defaults."""
+    ap.add_argument(
+        "--glibc-default-malloc",
+        action="store_true",
+        help="leave glibc's malloc at its defaults instead of keeping freed memory "
+        "(safecav.runtime.keep_freed_memory, which the safecav commands call)",
+    )
+
+
+def apply_malloc(args) -> str:
+    """Set the allocator as `args` says; returns the sentence for the section."""
+    from safecav.runtime import keep_freed_memory
+
+    if args.glibc_default_malloc:
+        return "Memory: glibc's malloc at its defaults (`--glibc-default-malloc`)."
+    if keep_freed_memory():
+        return (
+            "Memory: freed memory kept for reuse (`safecav.runtime.keep_freed_memory`, as the "
+            "safecav commands run)."
+        )
+    return "Memory: the system's malloc (keep_freed_memory needs glibc)."

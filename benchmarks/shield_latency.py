@@ -37,9 +37,14 @@ from safecav.compiling import compile_static
 from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import command_line, write_section
+    from _report import add_malloc_option, apply_malloc, command_line, write_section
 except ImportError:  # run as a module from the repository root
-    from benchmarks._report import command_line, write_section
+    from benchmarks._report import (
+        add_malloc_option,
+        apply_malloc,
+        command_line,
+        write_section,
+    )
 
 SECTION = "shield_latency"
 SCENARIO = "highway-hard"
@@ -154,7 +159,9 @@ def main() -> None:
         help=f"scenario (default {SCENARIO}; others print only)",
     )
     ap.add_argument("--quick", action="store_true", help="small run, prints only")
+    add_malloc_option(ap)
     args = ap.parse_args()
+    memory_note = apply_malloc(args)
     if args.quick:
         args.batch, args.states, args.repeats, args.osqp_sample = 64, 3, 2, 100
     load0 = os.getloadavg()[0]
@@ -215,7 +222,8 @@ def main() -> None:
         f"Command: `{command_line()}`; run {started}. Machine: "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
         f"{platform.python_version()}, torch {torch.__version__}; 1-minute load {load0:.2f} "
-        f"before, {load1:.2f} after (other processes share the cores when above zero).",
+        f"before, {load1:.2f} after (other processes share the cores when above zero). "
+        + memory_note,
         "",
         f"Whole shield (`Shield.solve`), `{args.scenario}`, B = {b}, A = {a}, K = {k} "
         f"({n_qp:,} QPs per step), {len(snaps)} states of a shielded random policy, median of "

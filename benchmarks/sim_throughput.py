@@ -42,9 +42,14 @@ import torch
 import safecav
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import command_line, write_section
+    from _report import add_malloc_option, apply_malloc, command_line, write_section
 except ImportError:  # run as a module from the repository root
-    from benchmarks._report import command_line, write_section
+    from benchmarks._report import (
+        add_malloc_option,
+        apply_malloc,
+        command_line,
+        write_section,
+    )
 
 SECTION = "sim_throughput"
 BATCH_SIZES = (1, 64, 512, 4096)
@@ -601,7 +606,7 @@ def report(
         f"{machine['sumo']}, libsumo {machine['libsumo']}. 1-minute load average "
         f"{load[0]:.2f} before and {load[1]:.2f} after the run on {os.cpu_count()} cores "
         "(other processes share the cores when it is above zero, so the times are then lower "
-        "bounds and noisy; the op counts do not depend on the load).",
+        "bounds and noisy; the op counts do not depend on the load). " + args.memory_note,
         "",
         "Vehicle-seconds per second = steps x B x vehicles per episode x simulated seconds per "
         "step / wall seconds. safecav counts every vehicle slot of an episode, including "
@@ -676,6 +681,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--no-scaling", action="store_true", help="skip the vehicles scaling table")
     ap.add_argument("--no-write", action="store_true", help="do not write docs/benchmarks.md")
     ap.add_argument("--note", default="", help="free text appended to the docs section")
+    add_malloc_option(ap)
     args = ap.parse_args(argv)
     quick = args.quick
     defaults = {
@@ -708,6 +714,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    args.memory_note = apply_malloc(args)
     load_before = os.getloadavg()[0]
     threads = torch.get_num_threads()
     # first, while the process's peak RSS is still small, so that its growth is meaningful

@@ -1,16 +1,19 @@
 """Training throughput of CMAA2C: agent-steps per second, rollout and updates included.
 
 Run: python benchmarks/train_throughput.py [--cycles 12] [--num-envs 256] [--modes eager,compiled]
-     [--methods gt-ca2c,fc-ca2c,gt-ca2c-noss]
+     [--methods gt-ca2c,fc-ca2c,gt-ca2c-noss] [--malloc kept,default]
 
 "compiled" trains with `--set compile=true` (the env step and the shield under torch.compile);
-its compilation is not timed (it happens in the warm-up cycle).
+its compilation is not timed (it happens in the warm-up cycle). Each measurement runs in a
+fresh process. "kept" (the default) keeps freed memory for reuse, as the safecav commands do
+(`safecav.runtime.keep_freed_memory`); "default" leaves glibc's malloc at its defaults.
 Writes its section into docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sys
 import time
@@ -22,6 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_section  # noqa: E402
 
 from safecav.algo.cmaa2c import Trainer, method_config  # noqa: E402
+from safecav.runtime import keep_freed_memory  # noqa: E402
+
+MALLOC = ("kept", "default")
 
 
 def measure(
@@ -44,6 +50,18 @@ def measure(
     return cycles * cfg.rollout_steps * num_envs * trainer.env.num_agents / dt
 
 
+def _start_worker(malloc: str) -> None:
+    if malloc == "kept":
+        keep_freed_memory()
+
+
+def measure_fresh(malloc: str, *args) -> float:
+    """`measure(*args)` in a fresh process with the allocator setting `malloc`."""
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(1, initializer=_start_worker, initargs=(malloc,)) as pool:
+        return pool.apply(measure, args)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=12)
@@ -52,8 +70,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--methods", default="gt-ca2c,fc-ca2c,gt-ca2c-noss", help="comma-separated methods"
     )
+    ap.add_argument(
+        "--malloc", default="kept", help="comma-separated allocator settings: kept,default"
+    )
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
+    mallocs = args.malloc.split(",")
+    bad = sorted(set(mallocs) - set(MALLOC))
+    if bad:
+        ap.error(f"--malloc: {bad} not allowed; use kept and/or default")
     modes = args.modes.split(",")
     bad = sorted(set(modes) - {"eager", "compiled"})
     if bad:
@@ -67,28 +92,46 @@ def main(argv: list[str] | None = None) -> int:
     for method in methods:
         for mode in modes:
             for threads in (1, 2):
-                sps = measure(
-                    method, "highway", args.num_envs, args.cycles, threads, mode == "compiled"
-                )
-                rows.append((method, mode, threads, sps))
-                print(f"{method:14s} {mode:8s} threads {threads}: {sps:8.0f} agent-steps/s")
+                for malloc in mallocs:
+                    sps = measure_fresh(
+                        malloc,
+                        method,
+                        "highway",
+                        args.num_envs,
+                        args.cycles,
+                        threads,
+                        mode == "compiled",
+                    )
+                    rows.append((method, mode, threads, malloc, sps))
+                    print(
+                        f"{method:14s} {mode:8s} threads {threads} memory {malloc:7s}: "
+                        f"{sps:8.0f} agent-steps/s",
+                        flush=True,
+                    )
     load1 = os.getloadavg()[0]
     torch.set_num_threads(1)
     body = "\n".join(
         [
             f"Measured by `python benchmarks/train_throughput.py --cycles {args.cycles} "
-            f"--num-envs {args.num_envs} --modes {args.modes} --methods {args.methods}` "
+            f"--num-envs {args.num_envs} --modes {args.modes} --methods {args.methods} "
+            f"--malloc {args.malloc}` "
             f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; 1-minute load average "
             f"{load0:.2f} before and {load1:.2f} after on {os.cpu_count()} cores: above 0, "
             "other processes shared the cores): `highway` (3 agents), B = "
             f"{args.num_envs}, one training cycle every 16 steps, rollout, graph building, "
             "shield and updates all included; compiled: `--set compile=true` (the env step, "
             "the shield and the trainer's per-step forwards under torch.compile; compilation "
-            "not timed). Goal: at least 25,000 agent-steps/s for gt-ca2c.",
+            "not timed); each measurement in a fresh process. Freed memory: kept for reuse "
+            "(`safecav.runtime.keep_freed_memory`, as the safecav commands run) or returned "
+            "to the system (glibc's malloc defaults). Goal: at least 25,000 agent-steps/s "
+            "for gt-ca2c.",
             "",
-            "| method | mode | torch threads | agent-steps / s |",
-            "| --- | --- | ---: | ---: |",
-            *(f"| {m} | {mode} | {t} | {s:,.0f} |" for m, mode, t, s in rows),
+            "| method | mode | torch threads | freed memory | agent-steps / s |",
+            "| --- | --- | ---: | --- | ---: |",
+            *(
+                f"| {m} | {mode} | {t} | {'kept' if mem == 'kept' else 'returned'} | {s:,.0f} |"
+                for m, mode, t, mem, s in rows
+            ),
             "",
             _verdict(rows),
         ]
@@ -98,15 +141,16 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _verdict(rows: list[tuple[str, str, int, float]]) -> str:
-    gt = [(s, mode, t) for m, mode, t, s in rows if m == "gt-ca2c"]
+def _verdict(rows: list[tuple[str, str, int, str, float]]) -> str:
+    gt = [(s, mode, t, mem) for m, mode, t, mem, s in rows if m == "gt-ca2c"]
     if not gt:
         return "Goal: gt-ca2c not measured."
-    best, mode, threads = max(gt)
+    best, mode, threads, mem = max(gt)
     met = "met" if best >= 25_000 else "not met"
+    freed = "kept" if mem == "kept" else "returned"
     return (
         f"Goal: gt-ca2c at least 25,000 agent-steps/s: best {best:,.0f} ({mode}, "
-        f"{threads} thread(s)), {met}."
+        f"{threads} thread(s), freed memory {freed}), {met}."
     )
 
 
