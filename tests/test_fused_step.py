@@ -266,12 +266,12 @@ def _assert_step_close(got, want, t: int) -> None:
 @pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
 def test_compiled_step_matches_the_eager_step_and_is_deterministic():
     """Through steps where no lane finishes and one where every lane does (more than the
-    compiled step's room for fresh episodes: it runs again at full width)."""
+    compiled step's room for fresh episodes: they are settled eagerly)."""
     kw = {"num_envs": 4, "seed": 2, "invalid_action": "substitute", "horizon": 0.8}
     eager = safecav.make("highway", **kw)
     compiled = safecav.make("highway", compile=True, **kw)
     assert compiled.fresh_capacity == 1
-    calls = {"capped": 0, "full": 0}
+    calls = {"capped": 0, "eager": 0}
 
     def counted(fn, key):
         def run(*args):
@@ -281,7 +281,7 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         return run
 
     compiled._fused_fn = counted(compiled._fused_fn, "capped")
-    compiled._fused_full_fn = counted(compiled._fused_full_fn, "full")
+    compiled._settle_lanes = counted(compiled._settle_lanes, "eager")
     eager.reset()
     compiled.reset()
     trajectory = []
@@ -294,7 +294,7 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         assert torch.equal(compiled.state.crashed, eager.state.crashed)
         assert torch.equal(compiled.state.episode, eager.state.episode)
         trajectory.append(compiled.state.pos.clone())
-    assert calls["capped"] == 12 and calls["full"] >= 1  # both graphs ran
+    assert calls["capped"] == 12 and calls["eager"] >= 1  # both settles ran
     # the compiled path on its own: the same seed gives the same episode, bit for bit
     compiled.reset(seed=2)
     for t in range(12):

@@ -168,15 +168,15 @@ class BatchedEnv:
         self._decision: dict[str, Any] | None = None
         self.compiled = compile
         # Compiled, a step spawns, senses and observes the next episodes of at most this many
-        # finished lanes (fixed shapes), and a step where more lanes finish runs again at full
-        # width. Sensing and observing every lane's next episode took half of the compiled
-        # step of `highway-hard` at B = 512 (docs/benchmarks.md, "Simulator throughput").
+        # finished lanes (fixed shapes); a step where more lanes finish settles them eagerly
+        # (`_settle_lanes`: rare, e.g. when every lane's horizon ends at once; a second graph
+        # at full width would compile, 30-40 s, in the middle of a run). Sensing and observing
+        # every lane's next episode took half of the compiled step of `highway-hard` at
+        # B = 512 (docs/benchmarks.md, "Simulator throughput").
         self.fresh_capacity = max(1, math.ceil(num_envs / 4))
         self._advance_fn = self._advance
         self._settle_fn = self._settle
-        self._settle_full_fn = self._settle
         self._fused_fn = self._fused
-        self._fused_full_fn = self._fused
         self._solve_fn = self.shield.solve if self.shield is not None else None
         self._exits_fn = self.shield.exits if self.shield is not None else None
         if compile:
@@ -186,15 +186,13 @@ class BatchedEnv:
             # (see docs/benchmarks.md for when it pays off). The eager functions are the
             # reference.
             with_channel = self.channel is not None
-            capped = functools.partial(self._fused, capacity=self.fresh_capacity)
             if self.shield is None:
+                capped = functools.partial(self._fused, capacity=self.fresh_capacity)
                 self._fused_fn = compile_static(capped, store_shared=with_channel)
-                self._fused_full_fn = compile_static(self._fused, store_shared=with_channel)
             else:
                 self._advance_fn = compile_static(self._advance)
                 capped = functools.partial(self._settle, capacity=self.fresh_capacity)
                 self._settle_fn = compile_static(capped, store_shared=with_channel)
-                self._settle_full_fn = compile_static(self._settle, store_shared=with_channel)
                 # The sight-line test at a junction runs on the points it decides (`nonzero`)
                 # inside the graph: testing every point on fixed shapes made the
                 # intersection's compiled shield 5x slower, and slower than eager.
@@ -455,13 +453,17 @@ class BatchedEnv:
         self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
         if self.shield is None and self.compiled:
-            # One graph for the whole fixed-shape step (pure: run again at full width where
-            # more lanes finished than it has room for).
-            args = (st, actions, self._lane_hash, self._stats, self._channel_after())
-            new, reward, terminated, truncated, exits, settled = self._fused_fn(*args)
+            # One graph for the whole fixed-shape step.
+            chan = self._channel_after()
+            new, reward, terminated, truncated, exits, settled, dist = self._fused_fn(
+                st, actions, self._lane_hash, self._stats, chan
+            )
             idx = (terminated | truncated).nonzero().squeeze(1)
-            if idx.numel() > self.fresh_capacity:
-                new, reward, terminated, truncated, exits, settled = self._fused_full_fn(*args)
+            if idx.numel() > self.fresh_capacity:  # more than it had room for (see __init__)
+                done = terminated | truncated
+                settled = self._settle_lanes(
+                    st, new, idx, done, *dist, reward, exits, self._stats, chan
+                )
         else:
             new, reward, terminated, truncated, exits, settled, idx = self._step_eager_parts(
                 st, actions, substituted
@@ -508,12 +510,14 @@ class BatchedEnv:
             exits = torch.zeros_like(substituted)
         done = terminated | truncated
         # One sync: which lanes finished (their final state, observation and metrics go to
-        # info, and they restart). Compiled, the settle step always runs on fixed shapes.
+        # info, and they restart). Compiled, the settle step runs on fixed shapes where it has
+        # room for them (see __init__).
         idx = done.nonzero().squeeze(1)
         stats, chan = self._stats, self._channel_after()
-        if self.compiled:
-            settle = self._settle_fn if idx.numel() <= self.fresh_capacity else self._settle_full_fn
-            settled = settle(st, new, done, distances, dist_now, reward, exits, stats, chan)
+        if self.compiled and idx.numel() <= self.fresh_capacity:
+            settled = self._settle_fn(
+                st, new, done, distances, dist_now, reward, exits, stats, chan
+            )
         elif idx.numel() > 0:
             settled = self._settle_lanes(
                 st, new, idx, done, distances, dist_now, reward, exits, stats, chan
@@ -533,7 +537,8 @@ class BatchedEnv:
     ):
         """The whole step without a shield, on fixed shapes (compiled as one graph); `chan` is
         the channel memory after the current state's receipt (None without a channel), and
-        `capacity` that of `_settle`."""
+        `capacity` that of `_settle`. Also returns the distances for the cost and now, for a
+        caller that settles again."""
         new, reward, distances, dist_now, terminated, truncated = self._advance(
             st, actions, lane_hash, None, None
         )
@@ -542,7 +547,7 @@ class BatchedEnv:
         settled = self._settle(
             st, new, done, distances, dist_now, reward, exits, stats, chan, capacity
         )
-        return new, reward, terminated, truncated, exits, settled
+        return new, reward, terminated, truncated, exits, settled, (distances, dist_now)
 
     def _advance(
         self,
