@@ -24,12 +24,12 @@ import time
 from pathlib import Path
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import write_section
+    from _report import command_line, write_section
 except ImportError:  # run as a module from the repository root
-    from benchmarks._report import write_section
+    from benchmarks._report import command_line, write_section
 
 SECTION = "sim_step_ab"
-COMMAND = "python benchmarks/sim_step_ab.py --before TREE"
+TITLE = "Simulator step before and after the fused step (issue 10)"
 SCENARIO = "highway-hard"
 HERE = Path(__file__).resolve().parent.parent
 
@@ -114,6 +114,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="rounds over all arms")
     ap.add_argument("--window", type=float, default=5.0, help="timed window per arm [s]")
     ap.add_argument("--warmup", type=float, default=1.0, help="warm-up per arm [s]")
+    ap.add_argument(
+        "--before-modes", default="eager", help="comma-separated modes of the before tree"
+    )
+    ap.add_argument(
+        "--section",
+        default=SECTION,
+        help=f"docs/benchmarks.md section to write (default {SECTION}, the A/B of the fused "
+        "step against main before issue 10)",
+    )
+    ap.add_argument("--title", default=TITLE, help="heading of the section")
     ap.add_argument("--no-write", action="store_true", help="do not write docs/benchmarks.md")
     args = ap.parse_args(argv)
     if not (args.before / "safecav" / "__init__.py").is_file():
@@ -121,7 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.batch < 1 or args.rounds < 1 or args.window <= 0 or args.warmup < 0:
         raise SystemExit("--batch and --rounds must be positive, --window > 0, --warmup >= 0")
     threads = [int(t) for t in args.threads.split(",")]
-    arms = [("before", args.before, "eager"), ("after", HERE, "eager"), ("after", HERE, "compiled")]
+    before_modes = args.before_modes.split(",")
+    if not set(before_modes) <= {"eager", "compiled"}:
+        raise SystemExit(f"--before-modes: {before_modes}; allowed: eager, compiled")
+    arms = [("before", args.before, mode) for mode in before_modes]
+    arms += [("after", HERE, "eager"), ("after", HERE, "compiled")]
     load_before = os.getloadavg()[0]
     results: dict[tuple[str, str, int], list[dict]] = {}
     for r in range(args.rounds):
@@ -137,11 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     load_after = os.getloadavg()[0]
     rows = [
         "| tree | mode | threads | aten ops / step | ms / step, median | ms / step, best | "
-        "speed-up over before (median) | setup s, median |",
+        f"speed-up over before {before_modes[0]} (median) | setup s, median |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for n in threads:
-        base = statistics.median(m["ms"] for m in results[("before", "eager", n)])
+        base = statistics.median(m["ms"] for m in results[("before", before_modes[0], n)])
         for name, _, mode in arms:
             ms = [m["ms"] for m in results[(name, mode, n)]]
             ops = results[(name, mode, n)][0]["ops"]
@@ -152,9 +166,10 @@ def main(argv: list[str] | None = None) -> int:
             )
     text = "\n".join(
         [
-            "## Simulator step before and after the fused step (issue 10)",
+            f"## {args.title}",
             "",
-            f"Command: `{COMMAND}`; run {time.strftime('%Y-%m-%d %H:%M %Z')}; before = commit "
+            f"Command: `{command_line(elide=('--before-label', '--title'))}`; run "
+            f"{time.strftime('%Y-%m-%d %H:%M %Z')}; before = commit "
             f"{args.before_label or git_commit(args.before)}, after = commit {git_commit(HERE)}.",
             "",
             f"`{SCENARIO}`, B = {args.batch}, random available actions (sampling timed too), "
@@ -165,8 +180,9 @@ def main(argv: list[str] | None = None) -> int:
             "is make + reset + two steps; for the compiled arm that is torch.compile's "
             "compilation, here mostly from a warm inductor cache. 1-minute load average "
             f"{load_before:.2f} before and {load_after:.2f} after the run on {os.cpu_count()} "
-            "cores: other engineers' jobs shared the machine, so the times are noisy; the "
-            "ratios between arms of one run are the figure to read.",
+            "cores (other processes share the cores when it is above zero, and the times are "
+            "then noisy; the ratios between arms of one run are the figure to read). glibc's "
+            "malloc at its defaults in every arm.",
             "",
             *rows,
         ]
@@ -174,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(text)
     if not args.no_write:
-        print(f"\nwrote {write_section(SECTION, text)}")
+        print(f"\nwrote {write_section(args.section, text)}")
     return 0
 
 

@@ -13,6 +13,7 @@ Writes its section into docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import multiprocessing
 import os
 import sys
@@ -58,8 +59,8 @@ def _start_worker(malloc: str) -> None:
 def measure_fresh(malloc: str, *args) -> float:
     """`measure(*args)` in a fresh process with the allocator setting `malloc`."""
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(1, initializer=_start_worker, initargs=(malloc,)) as pool:
-        return pool.apply(measure, args)
+    with cf.ProcessPoolExecutor(1, ctx, initializer=_start_worker, initargs=(malloc,)) as pool:
+        return pool.submit(measure, *args).result()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     body = "\n".join(
         [
+            "## Training throughput",
+            "",
             f"Measured by `python benchmarks/train_throughput.py --cycles {args.cycles} "
             f"--num-envs {args.num_envs} --modes {args.modes} --methods {args.methods} "
             f"--malloc {args.malloc}` "

@@ -170,9 +170,9 @@ class BatchedEnv:
         # Compiled, a step spawns, senses and observes the next episodes of at most this many
         # finished lanes (fixed shapes); a step where more lanes finish settles them eagerly
         # (`_settle_lanes`: rare, e.g. when every lane's horizon ends at once; a second graph
-        # at full width would compile, 30-40 s, in the middle of a run). Sensing and observing
-        # every lane's next episode took half of the compiled step of `highway-hard` at
-        # B = 512 (docs/benchmarks.md, "Simulator throughput").
+        # at full width would compile, 30-40 s, in the middle of a run). Spawning, sensing and
+        # observing every lane's next episode doubled the sensing and observation work of a
+        # step (docs/benchmarks.md, "Compiled step before and after the capped settle").
         self.fresh_capacity = max(1, math.ceil(num_envs / 4))
         self._advance_fn = self._advance
         self._settle_fn = self._settle
