@@ -1,10 +1,11 @@
 """Process-wide settings under which the batched CPU code runs fast.
 
-A training cycle and a compiled env step allocate and free tensors of 0.1-30 MB every call.
-glibc's malloc serves such sizes from fresh `mmap` pages and gives them back on `free`, so
-every call first-touches (page-faults and zeroes) its buffers again: measured by
+A training cycle and a compiled env step allocate and free many large tensors every call.
+glibc's malloc serves large sizes from fresh `mmap` pages and gives them back on `free`, so
+every call first-touches (page-faults and zeroes) its buffers again (tests/test_runtime.py
+counts the faults of an env step both ways). Measured by
 `benchmarks/train_throughput.py` (docs/benchmarks.md, "Training throughput"), gt-ca2c trains
-about a quarter faster when freed memory is kept for reuse. PyTorch's CPU tuning guides get
+1.1-1.2x faster when freed memory is kept for reuse. PyTorch's CPU tuning guides get
 the same with jemalloc or tcmalloc through `LD_PRELOAD`, which needs a system library and must
 be set before the interpreter starts; glibc's own `mallopt` does it from inside the process.
 No maintained Python package wraps `mallopt`, hence the few lines of ctypes here.

@@ -352,7 +352,7 @@ def _render(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    keep_freed_memory()  # about a quarter faster training (safecav/runtime.py)
+    keep_freed_memory()  # 1.1-1.2x faster training (safecav/runtime.py)
     try:
         if args.command == "evaluate":
             return _evaluate(args)
