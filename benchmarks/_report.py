@@ -94,22 +94,32 @@ def write_section(name: str, body: str, path: Path | str = DOC_PATH) -> Path:
     return path
 
 
+MALLOC = ("kept", "default")
+"""Allocator settings a benchmark measures under: freed memory kept for reuse
+(`safecav.runtime.keep_freed_memory`, as the safecav commands run) or glibc's defaults."""
+FREED_MEMORY = {"kept": "kept", "default": "returned"}
+"""What each setting does with freed memory, as the sections' tables say it."""
+
+
 def add_malloc_option(ap) -> None:
-    """`--glibc-default-malloc`: measure with glibc's malloc at its defaults."""
+    """`--malloc kept|default`: the allocator setting to measure under (`MALLOC`)."""
     ap.add_argument(
-        "--glibc-default-malloc",
-        action="store_true",
-        help="leave glibc's malloc at its defaults instead of keeping freed memory "
-        "(safecav.runtime.keep_freed_memory, which the safecav commands call)",
+        "--malloc",
+        choices=MALLOC,
+        default="kept",
+        help="kept: freed memory kept for reuse, as the safecav commands run "
+        "(safecav.runtime.keep_freed_memory); default: glibc's malloc at its defaults",
     )
 
 
-def apply_malloc(args) -> str:
-    """Set the allocator as `args` says; returns the sentence for the section."""
+def set_malloc(setting: str) -> str:
+    """Set the allocator to `setting` (one of `MALLOC`); returns the sentence for the section."""
     from safecav.runtime import keep_freed_memory
 
-    if args.glibc_default_malloc:
-        return "Memory: glibc's malloc at its defaults (`--glibc-default-malloc`)."
+    if setting not in MALLOC:
+        raise ValueError(f"malloc setting must be one of {MALLOC}, got {setting!r}")
+    if setting == "default":
+        return "Memory: glibc's malloc at its defaults (`--malloc default`)."
     if keep_freed_memory():
         return (
             "Memory: freed memory kept for reuse (`safecav.runtime.keep_freed_memory`, as the "

@@ -37,12 +37,12 @@ from safecav.compiling import compile_static
 from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import add_malloc_option, apply_malloc, command_line, write_section
+    from _report import add_malloc_option, command_line, set_malloc, write_section
 except ImportError:  # run as a module from the repository root
     from benchmarks._report import (
         add_malloc_option,
-        apply_malloc,
         command_line,
+        set_malloc,
         write_section,
     )
 
@@ -161,7 +161,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="small run, prints only")
     add_malloc_option(ap)
     args = ap.parse_args()
-    memory_note = apply_malloc(args)
+    memory_note = set_malloc(args.malloc)
     if args.quick:
         args.batch, args.states, args.repeats, args.osqp_sample = 64, 3, 2, 100
     load0 = os.getloadavg()[0]

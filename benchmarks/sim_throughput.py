@@ -42,12 +42,12 @@ import torch
 import safecav
 
 try:  # run as a script, benchmarks/ is on sys.path
-    from _report import add_malloc_option, apply_malloc, command_line, write_section
+    from _report import add_malloc_option, command_line, set_malloc, write_section
 except ImportError:  # run as a module from the repository root
     from benchmarks._report import (
         add_malloc_option,
-        apply_malloc,
         command_line,
+        set_malloc,
         write_section,
     )
 
@@ -714,7 +714,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    args.memory_note = apply_malloc(args)
+    args.memory_note = set_malloc(args.malloc)
     load_before = os.getloadavg()[0]
     threads = torch.get_num_threads()
     # first, while the process's peak RSS is still small, so that its growth is meaningful

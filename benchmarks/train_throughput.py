@@ -23,12 +23,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
+from _report import FREED_MEMORY, MALLOC, set_malloc, write_section  # noqa: E402
 
 from safecav.algo.cmaa2c import Trainer, method_config  # noqa: E402
-from safecav.runtime import keep_freed_memory  # noqa: E402
-
-MALLOC = ("kept", "default")
 
 
 def measure(
@@ -51,15 +48,10 @@ def measure(
     return cycles * cfg.rollout_steps * num_envs * trainer.env.num_agents / dt
 
 
-def _start_worker(malloc: str) -> None:
-    if malloc == "kept":
-        keep_freed_memory()
-
-
 def measure_fresh(malloc: str, *args) -> float:
     """`measure(*args)` in a fresh process with the allocator setting `malloc`."""
     ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(1, ctx, initializer=_start_worker, initargs=(malloc,)) as pool:
+    with cf.ProcessPoolExecutor(1, ctx, initializer=set_malloc, initargs=(malloc,)) as pool:
         return pool.submit(measure, *args).result()
 
 
@@ -132,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             "| method | mode | torch threads | freed memory | agent-steps / s |",
             "| --- | --- | ---: | --- | ---: |",
             *(
-                f"| {m} | {mode} | {t} | {'kept' if mem == 'kept' else 'returned'} | {s:,.0f} |"
+                f"| {m} | {mode} | {t} | {FREED_MEMORY[mem]} | {s:,.0f} |"
                 for m, mode, t, mem, s in rows
             ),
             "",
@@ -150,10 +142,9 @@ def _verdict(rows: list[tuple[str, str, int, str, float]]) -> str:
         return "Goal: gt-ca2c not measured."
     best, mode, threads, mem = max(gt)
     met = "met" if best >= 25_000 else "not met"
-    freed = "kept" if mem == "kept" else "returned"
     return (
         f"Goal: gt-ca2c at least 25,000 agent-steps/s: best {best:,.0f} ({mode}, "
-        f"{threads} thread(s), freed memory {freed}), {met}."
+        f"{threads} thread(s), freed memory {FREED_MEMORY[mem]}), {met}."
     )
 
 
