@@ -230,7 +230,7 @@ def test_settling_only_the_finished_lanes_equals_settling_every_lane(channel):
     st = env.state
     actions = torch.full((6, env.num_agents), env.emergency_stop)
     new, reward, distances, dist_now, _, _ = env._advance(st, actions, env._lane_hash, None, None)
-    exits = torch.zeros_like(actions, dtype=torch.bool)
+    exits = env.no_exits(actions)
     chan = env._channel_after()
     for finished in ([], [4], [1, 4]):
         done = torch.zeros(6, dtype=torch.bool)

@@ -39,7 +39,7 @@ def _snapshots(env, steps: int, every: int, seed: int):
         act = safe_random_actions(info, env, gen)
         if t % every == every - 1:
             chan = None if env._chan_pre is None else env._chan_pre.clone()
-            snaps.append((env.state.clone(), chan))
+            snaps.append((env.state.clone(), chan, env._sight))
         _, _, _, _, _, info = env.step(act)
     return snaps
 
@@ -55,11 +55,12 @@ def exits_of_safe_actions(env, snaps) -> tuple[int, int]:
     """(safe agent-actions whose next state leaves the safe set, safe agent-actions checked)."""
     bad = checked = 0
     k_all = env.num_actions
-    for snap, chan in snaps:
+    for snap, chan, sight in snaps:
         for k in range(k_all):
             env.state = snap.clone()
             if chan is not None:
                 env._chan_pre, env._chan_post = chan.clone(), None
+            env._sight = sight  # what the shield remembered at that state (never modified)
             env._decision = None  # recompute the shield's verdict for this state
             safe = env._current_decision(env.state)["shield"].safe[..., k]
             alive = env.state.alive[:, : env.num_agents]
@@ -118,8 +119,8 @@ def test_a_broken_shield_fails_the_property(monkeypatch):
     # carries out the nominal control (checked one control, applied another).
     real_solve = shield_module.Shield.solve
 
-    def lax_solve(self, obs, available):
-        res = real_solve(self, obs, available)
+    def lax_solve(self, obs, available, sight=None):
+        res = real_solve(self, obs, available, sight)
         res.safe = res.feasible & available.to(torch.bool)
         res.emergency = res.emergency & ~res.safe.any(-1)
         return res
@@ -134,10 +135,12 @@ def test_a_broken_shield_fails_the_property(monkeypatch):
 
 
 def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
-    """(unknown vehicles on a crossing approach more than one phantom spacing nearer the
-    junction than their lane's phantom, unknown approaching vehicles seen), from the agents'
-    observations under the shielded random policy; the truth comes from the world state."""
-    from safecav.safety.junction import _coverage
+    """(unknown vehicles on a crossing approach nearer the junction than their lane's phantom
+    (by more than one phantom spacing, the sampling of sight), unknown approaching vehicles
+    seen), from the agents' observations and the shield's sight memory under the shielded
+    random policy; the truth comes from the world state. Vehicles behind a car the shield
+    trusts to wait at its red light (a blocked lane) are the trust's, not the phantom's."""
+    from safecav.safety.junction import phantoms
 
     shield = env.shield
     geo = shield._geometry
@@ -147,15 +150,8 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
     misses = total = 0
     a = env.num_agents
     for _ in range(steps):
-        st = shield._setting()
-        road_e = env.state.road[:, :a]
-        dir_e = env.road.direction[road_e].unsqueeze(2)
-        dir_m = env.road.direction[geo.lane_road]
-        crossing = (dir_e * dir_m).sum(-1).abs() < 0.5  # [B, A, M]
-        hidden = ~_coverage(obs, st, crossing) & geo.point_ok
-        first = hidden.to(torch.uint8).argmax(-1)  # [B, A, M]
-        phantom_s = env.road.junction_entry_s[geo.lane_road] - spacing * first  # [B, A, M]
-        has = hidden.any(-1) & crossing
+        ph = phantoms(obs, shield._setting(), env._sight)
+        phantom_s = env.road.junction_entry_s[geo.lane_road] - ph.t  # [B, A, M]
         # Every vehicle before its junction entry that the agent does not know.
         s = env.state.s.unsqueeze(1)  # [B, 1, N]
         lane_id = geo.first_node[env.state.road] + env.state.lane  # [B, N] lane node
@@ -164,12 +160,14 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
         ]
         unknown = before & ~obs["known"]
         unknown[:, :, :a] = False  # the agents themselves
-        ph = phantom_s.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))  # [B, A, N]
-        has_n = has.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))
-        on_crossing = crossing.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))
-        check = unknown & on_crossing
+
+        def per_vehicle(x):
+            return x.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))  # [B, A, M] -> [B, A, N]
+
+        check = unknown & per_vehicle(ph.crossing) & ~per_vehicle(ph.blocked)
         total += int(check.sum())
-        misses += int((check & (~has_n | (s > ph + spacing))).sum())
+        missed = ~per_vehicle(ph.has) | (s > per_vehicle(phantom_s) + spacing)
+        misses += int((check & missed).sum())
         obs, _, _, _, _, info = env.step(safe_random_actions(info, env, gen))
     return misses, total
 
@@ -194,6 +192,75 @@ def test_no_hidden_vehicle_is_nearer_the_junction_than_its_phantom(kw):
     assert misses == 0, (misses, total)
 
 
+def test_a_remembered_lane_hides_no_vehicle():
+    # The sight memory (a lane seen empty stays so but for its worst-case refill) on the
+    # intersection's normal traffic, where the cross-street car waits at its red light.
+    # (With communication the radar sees every approach near the junction.)
+    env = safecav.make("intersection-normal", num_envs=64, seed=404, shield="mask", comm=False)
+    misses, total = phantom_misses(env, steps=100)
+    assert total > 200, total
+    assert misses == 0, (misses, total)
+
+
+def test_a_memory_that_forgets_known_vehicles_misses_hidden_ones(monkeypatch):
+    # Broken: the memory hands on the phantom as far out as sight and memory put it, past the
+    # known vehicles of its lane, so a known car that is hidden next step is covered by nothing.
+    from safecav.safety import junction
+
+    real_phantoms = junction.phantoms
+
+    def phantoms(obs, st, memory=None):
+        ph = real_phantoms(obs, st, memory)
+        return ph._replace(memory=junction.SightMemory(edge=ph.t, speed=ph.speed))
+
+    monkeypatch.setattr(junction, "phantoms", phantoms)
+    env = safecav.make("intersection", num_envs=64, seed=303, comm=False, shield="mask")
+    misses, total = phantom_misses(env, steps=100)
+    assert misses > 0, total
+
+
+def phantom_memory_jumps(env, steps: int = 60) -> tuple[int, int]:
+    """(phantoms that came nearer the junction than their lane's memory of the step before,
+    driven one step, allowed, lanes with a memory followed), under the shielded random
+    policy: the memory must reach the next step's shield (the env carries it)."""
+    from safecav.safety.junction import NO_MEMORY, phantom_motion, phantoms
+
+    shield = env.shield
+    obs, info = env.reset()
+    gen = torch.Generator().manual_seed(13)
+    jumps = followed = 0
+    before = None
+    for _ in range(steps):
+        st = shield._setting()
+        ph = phantoms(obs, st, env._sight)
+        if before is not None:
+            travel, _ = phantom_motion(st.vehicle, before.speed, st.params.dt, st.substeps)
+            live = (before.edge > 0.5 * NO_MEMORY) & ph.has
+            jumps += int((live & (ph.t < before.edge - travel - 1e-4)).sum())
+            followed += int(live.sum())
+        before = ph.memory
+        obs, _, _, _, _, info = env.step(safe_random_actions(info, env, gen))
+        done = info.get("final_index")
+        if done is not None:
+            before = before._replace(edge=before.edge.index_fill(0, done, NO_MEMORY))
+    return jumps, followed
+
+
+def test_a_hidden_lane_brings_its_phantom_no_nearer_than_remembered():
+    env = safecav.make("intersection", num_envs=32, seed=303, comm=False, shield="mask")
+    jumps, followed = phantom_memory_jumps(env)
+    assert followed > 1000, followed
+    assert jumps == 0, (jumps, followed)
+
+
+def test_an_env_that_drops_the_sight_memory_lets_phantoms_jump(monkeypatch):
+    env = safecav.make("intersection", num_envs=32, seed=303, comm=False, shield="mask")
+    monkeypatch.setattr(env, "carry_sight", lambda decision, done: None)
+    monkeypatch.setattr(env, "_sight", None)
+    jumps, followed = phantom_memory_jumps(env)
+    assert jumps > 0, followed
+
+
 def test_coverage_without_vehicle_occlusion_misses_hidden_vehicles(monkeypatch):
     # Broken: the coverage takes every point in range and outside buildings as seen, although
     # vehicles hide what lies behind them from the sensors.
@@ -216,26 +283,24 @@ def radar_phantom_jumps(env, steps: int = 60) -> tuple[int, int]:
     The row predicts the phantom at its speed under full throttle; the next step places it
     afresh, whether or not the radar's next packet came."""
     from safecav.safety.context import full_throttle, predict
-    from safecav.safety.junction import phantoms
+    from safecav.safety.junction import sight_phantoms
 
-    shield, geo = env.shield, env.shield._geometry
-    inward = -(geo.points[:, 1] - geo.points[:, 0]) / geo.spacing  # [M, 2]
+    shield = env.shield
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(11)
     jumps = followed = 0
     before = None
     for _ in range(steps):
         st = shield._setting()
-        ph = phantoms(obs, st)
+        ph = sight_phantoms(obs, st)  # the radar's view alone, without the sight memory
         if before is not None:
-            pos, speed, placed = before
+            t, speed, placed = before
             accel = full_throttle(st.vehicle, speed).clamp(min=0.0)
             travel, _ = predict(speed, accel, st.params.dt, st.substeps)
-            progress = ((ph.pos - pos) * inward).sum(-1)
             both = placed & ph.has
-            jumps += int((both & (progress > travel + 1e-4)).sum())
+            jumps += int((both & (t - ph.t > travel + 1e-4)).sum())
             followed += int(both.sum())
-        before = (ph.pos, ph.speed, ph.by_radar)
+        before = (ph.t, ph.speed, ph.by_radar)
         obs, _, _, _, _, info = env.step(safe_random_actions(info, env, gen))
     return jumps, followed
 

@@ -15,13 +15,16 @@ from conftest import safe_random_actions
 import safecav
 import safecav.safety.relevant as relevant
 from safecav.safety import Shield, ShieldConfig
+from safecav.sim.observation import VEH
 
 SCENARIOS = ["intersection", "highway", "highway-hard"]
 
 
-def _snapshots(name: str, steps: int = 120, b: int = 24, seed: int = 11, every: int = 6):
+def _snapshots(
+    name: str, steps: int = 120, b: int = 24, seed: int = 11, every: int = 6, comm: bool = True
+):
     """Observations of real states under the shielded random policy."""
-    env = safecav.make(name, num_envs=b, seed=seed, comm=True, shield="mask")
+    env = safecav.make(name, num_envs=b, seed=seed, comm=comm, shield="mask")
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
     snaps = []
@@ -41,8 +44,10 @@ def _valid(rows, a: int) -> torch.Tensor:
 def unkept_drops(env, obs) -> tuple[int, int]:
     """(dropped rows that the other CAV does not keep in all its groups, dropped rows)."""
     a = env.num_agents
-    resp = Shield(ShieldConfig(), env).qp_data(obs)
-    worst = Shield(ShieldConfig(cav_protocol="worst-case"), env).qp_data(obs)
+    # The protocol alone: unconnected vehicles behind keep their rows in both shields.
+    resp = Shield(ShieldConfig(rear_vehicles="worst-case"), env).qp_data(obs)
+    worst = Shield(ShieldConfig(cav_protocol="worst-case", rear_vehicles="worst-case"), env)
+    worst = worst.qp_data(obs)
     front = _valid(resp["front"], a)  # [G, B, A, J]
     dropped = _valid(worst["rear"], a) & ~_valid(resp["rear"], a)
     # Crossing rows may switch block between the two shields only through the role split, which
@@ -59,9 +64,12 @@ def unkept_drops(env, obs) -> tuple[int, int]:
     return bad, total
 
 
+@pytest.mark.parametrize("comm", [True, False], ids=["comm", "no-comm"])
 @pytest.mark.parametrize("name", SCENARIOS)
-def test_every_dropped_row_is_kept_by_the_other_cav(name):
-    env, snaps = _snapshots(name)
+def test_every_dropped_row_is_kept_by_the_other_cav(name, comm):
+    # Without communication the CAV behind is known as one by sight and keeps the pair's
+    # barrier by its own sensors (symmetric detection).
+    env, snaps = _snapshots(name, comm=comm)
     bad = total = 0
     for obs in snaps:
         b_, t_ = unkept_drops(env, obs)
@@ -79,11 +87,14 @@ def test_a_broken_handover_is_caught(monkeypatch):
     assert bad > 0
 
 
-def test_without_comm_nothing_is_dropped():
-    env = safecav.make("highway", num_envs=16, seed=3, comm=False)
-    obs, _ = env.reset()
-    for _ in range(30):
-        obs, *_ = env.step(torch.zeros(16, env.num_agents, dtype=torch.long))
-    resp = Shield(ShieldConfig(), env).qp_data(obs)["rear"]
-    worst = Shield(ShieldConfig(cav_protocol="worst-case"), env).qp_data(obs)["rear"]
-    assert torch.equal(resp.valid.expand_as(worst.pen), worst.valid.expand_as(worst.pen))
+def test_a_broken_handover_without_communication_is_caught(monkeypatch):
+    # Without communication: dropping the row of every CAV the ego knows, seen in its lanes
+    # or not, leaves pairs that nobody checks.
+    env, snaps = _snapshots("highway", comm=False)
+    monkeypatch.setattr(
+        relevant,
+        "follower_keeps",
+        lambda obs, st: obs["known"] & (obs["vehicles"][..., VEH["connected"]] > 0.5),
+    )
+    bad = sum(unkept_drops(env, obs)[0] for obs in snaps)
+    assert bad > 0

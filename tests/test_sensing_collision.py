@@ -28,7 +28,7 @@ def test_vehicle_behind_building_needs_communication():
         [5.25, -45.0],
         [5.25, -60.0],
         [1.75, -52.0],
-        [-5.25, 80.0],
+        [-5.25, 100.0],
         [-45.0, 5.25],
         [-35.0, -5.25],
     ]
@@ -52,13 +52,13 @@ def test_clear_line_of_sight_within_range_is_detected_without_comm():
         [5.25, -10.0],
         [5.25, -60.0],
         [1.75, -80.0],
-        [-5.25, 80.0],
+        [-5.25, 100.0],
         [-45.0, 5.25],
         [-20.0, -5.25],
     ]
     know = _place(env, positions, [0, 0, 0, 3, 2, 1])
     assert bool(know.own[0, 0, 5])  # near the junction the cross street is in view
-    assert not bool(know.known[0, 0, 3])  # 90 m away: out of sensor range
+    assert not bool(know.known[0, 0, 3])  # 110 m away: out of sensor range
     assert not bool(know.known[0, 0, 0])  # never itself
 
 
@@ -66,14 +66,14 @@ def test_vehicle_hides_the_one_behind_it():
     env = safecav.make("highway-normal", num_envs=1, seed=0, comm=False)
     env.reset()
     # CAV 0, a car 15 m ahead in the same lane, the HAZV 30 m ahead in the same lane.
-    pos = [[0.0, 0.0], [-30.0, 3.5], [-60.0, 7.0], [15.0, 0.0], [30.0, 0.0]]
+    pos = [[0.0, 0.0], [-30.0, 3.5], [-80.0, 7.0], [15.0, 0.0], [30.0, 0.0]]
     know = _place(env, pos, [0] * 5)
     assert bool(know.own[0, 0, 3]) and not bool(know.own[0, 0, 4])
     env_c = safecav.make("highway-normal", num_envs=1, seed=0, comm=True)
     env_c.reset()
     know_c = _place(env_c, pos, [0] * 5)
     assert not bool(know_c.known[0, 0, 4]), "no CAV sees it either, so comm cannot help"
-    pos2 = [[0.0, 0.0], [25.0, 3.5], [-60.0, 7.0], [15.0, 0.0], [30.0, 0.0]]
+    pos2 = [[0.0, 0.0], [25.0, 3.5], [-80.0, 7.0], [15.0, 0.0], [30.0, 0.0]]
     know_c = _place(env_c, pos2, [0] * 5)
     assert bool(know_c.known[0, 0, 4]), "CAV 1 in the next lane sees it and shares it"
 

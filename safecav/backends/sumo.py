@@ -223,22 +223,21 @@ class SumoEnv:
         terminated, truncated = self._episode_end(new, terminated, truncated)
         a = self.num_agents
         if result is not None:
-            exits, _ = core.shield.exits(
-                result, actions, new.s[:, :a] - st.s[:, :a], new.speed[:, :a]
-            )
-            exits = exits & st.alive[:, :a]
+            exits = core.shield.exits(result, actions, new.s[:, :a] - st.s[:, :a], new.speed[:, :a])
         else:
-            exits = torch.zeros_like(substituted)
+            exits = core.no_exits(substituted)
         post, obs, _, avail, cost, stats, _, core._chan_next = core._settle_running(
             st, new, distances, dist_now, reward, exits, core._stats, core._channel_after()
         )
         info: dict[str, Any] = {
             "executed_actions": actions,
             "substituted": substituted,
-            "safe_set_exits": exits,
+            **core.exit_info(exits, st),
         }
         core._stats, core.state = stats, post
         core.commit_channel()
+        if result is not None:
+            core.carry_sight(core._current_decision(st), terminated | truncated)
         if bool((terminated | truncated)[0]):
             idx = torch.zeros(1, dtype=torch.long, device=self.device)
             info["final_index"] = idx

@@ -15,6 +15,9 @@ import torch
 
 from safecav.compiling import compile_static
 from safecav.config import ConfigError
+from safecav.safety.fallback import ExitCheck
+from safecav.safety.junction import SightMemory
+from safecav.safety.shield import ROW_KINDS
 from safecav.scenarios import Scenario, SpawnKeys
 from safecav.scenarios.base import lane_hash
 from safecav.sim.actions import (
@@ -68,10 +71,21 @@ _FRESH_STATS: dict[str, float | bool] = {
     "emergency_stops": 0.0,
     "substitutions": 0.0,
     "safe_set_exits": 0.0,
+    "exit_onsets": 0.0,
+    "avoidable_exits": 0.0,
+    "avoidable_onsets": 0.0,
+    "standing_steps": 0.0,
     "agent_steps": 0.0,
     "min_barrier": math.inf,
 }
 """Per-episode statistics at the start of an episode (their dtype follows the value)."""
+
+_AGENT_STATS: dict[str, bool] = {"exiting": False, "avoiding": False}
+"""Per-agent statistics [B, A] carried from step to step: whether the agent's last step was a
+safe-set exit (an avoidable one), so that an exit's onset is told from its continuation."""
+
+STANDING_SPEED = 0.5
+"""A CAV slower than this stands, for the episode metric `standing_steps` [m/s]."""
 
 
 class BatchedEnv:
@@ -165,6 +179,9 @@ class BatchedEnv:
             from safecav.safety import Shield, ShieldConfig
 
             self.shield = Shield(shield_config or ShieldConfig(), self)
+        # The shield's sight memory for the current state's decision (None: nothing to
+        # remember, no shield or no junction phantoms).
+        self._sight = self._empty_sight(num_envs)
         self._decision: dict[str, Any] | None = None
         self.compiled = compile
         # Compiled, a step spawns, senses and observes the next episodes of at most this many
@@ -242,16 +259,23 @@ class BatchedEnv:
 
     def _fresh_stats(self, e: int) -> dict[str, torch.Tensor]:
         """Statistics of `e` episodes that have not started."""
-        return {
+        stats = {
             key: torch.full((e,), value, device=self.device) for key, value in _FRESH_STATS.items()
         }
+        for key, value in _AGENT_STATS.items():
+            stats[key] = torch.full((e, self.num_agents), value, device=self.device)
+        return stats
 
     @staticmethod
     def _restart_stats(
         stats: dict[str, torch.Tensor], mask: torch.Tensor
     ) -> dict[str, torch.Tensor]:
         """`stats` with the episodes where `mask` [B] is True back at their start values."""
-        return {key: torch.where(mask, _FRESH_STATS[key], v) for key, v in stats.items()}
+        fresh = {**_FRESH_STATS, **_AGENT_STATS}
+        return {
+            key: torch.where(mask.view(-1, *([1] * (v.dim() - 1))), fresh[key], v)
+            for key, v in stats.items()
+        }
 
     # --- public API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> tuple[Obs, dict[str, Any]]:
@@ -273,6 +297,7 @@ class BatchedEnv:
         self.state = self._spawn(episode)
         self._chan_pre, self._chan_post = self._empty_channel(episode), None
         self._stats = self._fresh_stats(self.num_envs)
+        self._sight = self._empty_sight(self.num_envs)
         obs = self._observe(self.state)
         return obs, self._action_info(obs, self.state)
 
@@ -290,6 +315,8 @@ class BatchedEnv:
         if self._chan_pre is not None:
             pre = self._chan_pre
             out["channel"] = {f.name: getattr(pre, f.name) for f in dataclasses.fields(pre)}
+        if self._sight is not None:
+            out["sight"] = self._sight._asdict()
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -307,6 +334,10 @@ class BatchedEnv:
                     "it was saved by another version (restart the run)"
                 )
             self._chan_pre, self._chan_post = ChannelState(**state["channel"]), None
+        self._sight = self._empty_sight(self.num_envs)
+        if self._sight is not None and "sight" in state:
+            # (A state saved before the memory existed restarts it: nothing remembered.)
+            self._sight = SightMemory(**state["sight"])
         self._started = True
         self._decision = None
 
@@ -324,6 +355,7 @@ class BatchedEnv:
         if self._chan_pre is not None:
             self._chan_pre = self._chan_pre.where(mask, self._empty_channel(self.state.episode))
             self._chan_post = None
+        self._sight = self._restart_sight(self._sight, mask)
         self._decision = None
         self._stats = self._restart_stats(self._stats, mask)
 
@@ -422,9 +454,31 @@ class BatchedEnv:
             (self._chan_pre, self._chan_post), self._chan_next = self._chan_next, None
 
     def restart_channel(self) -> None:
-        """The channel at the start of every lane's current episode (after `state` was set
-        from outside, as the SUMO backend does)."""
+        """The channel, and the shield's sight memory, at the start of every lane's current
+        episode (after `state` was set from outside, as the SUMO backend does)."""
         self._chan_pre, self._chan_post = self._empty_channel(self.state.episode), None
+        self._sight = self._empty_sight(self.state.batch_size)
+        self._decision = None
+
+    def _empty_sight(self, batch: int) -> SightMemory | None:
+        """The shield's sight memory at the start of `batch` episodes (None: none kept)."""
+        return None if self.shield is None else self.shield.empty_sight(batch)
+
+    def _restart_sight(self, sight: SightMemory | None, mask: torch.Tensor):
+        """`sight` [B, ...] with the lanes where `mask` [B] is True back at nothing remembered
+        (their episode restarts)."""
+        if sight is None:
+            return None
+        empty = self._empty_sight(mask.shape[0])
+        assert empty is not None
+        m = mask.view(-1, 1, 1)
+        return SightMemory(*(torch.where(m, e, x) for e, x in zip(empty, sight, strict=True)))
+
+    def carry_sight(self, decision: dict[str, Any], done: torch.Tensor) -> None:
+        """After a step from the state `decision` was made for: its sight memory becomes the
+        next decision's, restarted in the lanes that finished (`done` [B])."""
+        if self.shield is not None:
+            self._sight = self._restart_sight(decision["shield"].sight, done)
 
     def _channel_after(self) -> ChannelState | None:
         """The channel after the current step's receipt (the next step's memory; the settle's
@@ -452,6 +506,7 @@ class BatchedEnv:
         actions, substituted = self._allowed_actions(requested, st)
         self._stats["substitutions"] += substituted.sum(1)
         self._shield_stats(st, actions)
+        decision = self._current_decision(st)
         if self.shield is None and self.compiled:
             # One graph for the whole fixed-shape step.
             chan = self._channel_after()
@@ -472,7 +527,7 @@ class BatchedEnv:
         info: dict[str, Any] = {
             "executed_actions": actions,
             "substituted": substituted,
-            "safe_set_exits": exits,
+            **self.exit_info(exits, st),
         }
         any_done = idx.numel() > 0
         if any_done:
@@ -483,6 +538,7 @@ class BatchedEnv:
         self._stats = stats
         self.state = post
         self.commit_channel()
+        self.carry_sight(decision, terminated | truncated)
         info.update(self._action_info(obs, post, avail))
         return obs, reward, cost, terminated, truncated, info
 
@@ -499,15 +555,14 @@ class BatchedEnv:
         )
         a = self.num_agents
         if self.shield is not None:
-            exits, _ = self._exits_fn(
+            exits = self._exits_fn(
                 self._current_decision(st)["shield"],
                 actions,
                 new.s[:, :a] - st.s[:, :a],
                 new.speed[:, :a],
             )
-            exits = exits & st.alive[:, :a]
         else:
-            exits = torch.zeros_like(substituted)
+            exits = self.no_exits(substituted)
         done = terminated | truncated
         # One sync: which lanes finished (their final state, observation and metrics go to
         # info, and they restart). Compiled, the settle step runs on fixed shapes where it has
@@ -542,7 +597,7 @@ class BatchedEnv:
         new, reward, distances, dist_now, terminated, truncated = self._advance(
             st, actions, lane_hash, None, None
         )
-        exits = torch.zeros_like(actions, dtype=torch.bool)
+        exits = self.no_exits(actions)
         done = terminated | truncated
         settled = self._settle(
             st, new, done, distances, dist_now, reward, exits, stats, chan, capacity
@@ -704,6 +759,21 @@ class BatchedEnv:
         stats = self._update_stats(st, new, reward, cost, dist_now, exits, stats)
         return new, obs, obs, self.available_actions(new), cost, stats, stats, chan_next
 
+    def no_exits(self, like: torch.Tensor) -> ExitCheck:
+        """The exit check of a step without a shield (nothing to exit), [B, A] like `like`."""
+        none = torch.zeros(like.shape, dtype=torch.bool, device=self.device)
+        kinds = torch.zeros(*like.shape, 2 * len(ROW_KINDS), dtype=torch.bool, device=self.device)
+        return ExitCheck(exit=none, shortfall=none.to(torch.float32), avoidable=none, kinds=kinds)
+
+    def exit_info(self, exits: ExitCheck, st: WorldState) -> dict[str, torch.Tensor]:
+        """The step's info entries of the exit check (agents alive at the decision only)."""
+        alive = st.alive[:, : self.num_agents]
+        return {
+            "safe_set_exits": exits.exit & alive,
+            "avoidable_exits": exits.avoidable & exits.exit & alive,
+            "exit_kinds": exits.kinds & alive.unsqueeze(-1),
+        }
+
     # --- internals ------------------------------------------------------------------------
     def _action_info(
         self, obs: Obs, state: WorldState, avail: torch.Tensor | None = None
@@ -716,7 +786,7 @@ class BatchedEnv:
         if self.shield is None:
             info = {"available_actions": avail, "safe_actions": avail}
         else:
-            result = self._solve_fn(obs, avail)
+            result = self._solve_fn(obs, avail, self._sight)
             info = {
                 "available_actions": avail,
                 "safe_actions": result.safe,
@@ -923,8 +993,17 @@ class BatchedEnv:
         """The running episode statistics `stats` after this step (a new dict)."""
         a = self.num_agents
         st = dict(stats)
-        st["safe_set_exits"] = st["safe_set_exits"] + exits.sum(1)
-        st["agent_steps"] = st["agent_steps"] + old.alive[:, :a].sum(1)
+        alive = old.alive[:, :a]
+        exit_now = exits.exit & alive
+        avoid_now = exits.avoidable & exit_now
+        st["safe_set_exits"] = st["safe_set_exits"] + exit_now.sum(1)
+        st["exit_onsets"] = st["exit_onsets"] + (exit_now & ~st["exiting"]).sum(1)
+        st["avoidable_exits"] = st["avoidable_exits"] + avoid_now.sum(1)
+        st["avoidable_onsets"] = st["avoidable_onsets"] + (avoid_now & ~st["avoiding"]).sum(1)
+        st["exiting"], st["avoiding"] = exit_now, avoid_now
+        standing = (old.speed[:, :a] < STANDING_SPEED) & alive
+        st["standing_steps"] = st["standing_steps"] + standing.sum(1)
+        st["agent_steps"] = st["agent_steps"] + alive.sum(1)
         st["return"] = st["return"] + reward.mean(1)
         st["cost"] = st["cost"] + cost.mean(1)
         others = new.alive.unsqueeze(1) & ~torch.eye(
@@ -978,6 +1057,10 @@ class BatchedEnv:
             "emergency_stops": st["emergency_stops"][idx],
             "substitutions": st["substitutions"][idx],
             "safe_set_exits": st["safe_set_exits"][idx],
+            "exit_onsets": st["exit_onsets"][idx],
+            "avoidable_exits": st["avoidable_exits"][idx],
+            "avoidable_onsets": st["avoidable_onsets"][idx],
+            "standing_steps": st["standing_steps"][idx],
             "agent_steps": st["agent_steps"][idx],
             "min_barrier": st["min_barrier"][idx],
         }

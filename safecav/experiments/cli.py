@@ -325,10 +325,14 @@ def _evaluate(args: argparse.Namespace) -> int:
             f"(95% Wilson interval {lo:.3f}-{hi:.3f})"
         )
         print(f"mean return {summary['mean_return']:.1f} (95% interval {rlo:.1f}-{rhi:.1f})")
+        print(f"CAVs standing (< 0.5 m/s) in {100 * summary['standing_share']:.1f}% of agent-steps")
         if args.shield != "off":
             print(
                 f"safe-set exits {summary['safe_set_exits_per_1000_steps']:.2f} per 1000 "
-                f"agent-steps, emergency stops in {100 * summary['emergency_share']:.2f}% of them"
+                f"agent-steps ({summary['exit_onsets_per_1000_steps']:.2f} onsets; avoidable "
+                f"{summary['avoidable_exits_per_1000_steps']:.2f}, "
+                f"{summary['avoidable_onsets_per_1000_steps']:.2f} onsets), emergency stops in "
+                f"{100 * summary['emergency_share']:.2f}% of them"
             )
     return 0
 

@@ -65,7 +65,22 @@ class EvalResult:
             "safe_set_exits_per_1000_steps": (
                 per_1000("safe_set_exits") if self.shielded else float("nan")
             ),
+            # The same counted per event (an exit that does not continue one of the step
+            # before), and the avoidable ones: some control of the ego would have kept the
+            # broken row, so the guarantee was lost there (the others are rows no control
+            # could keep, e.g. against an unconnected car behind at full throttle).
+            "exit_onsets_per_1000_steps": (
+                per_1000("exit_onsets") if self.shielded else float("nan")
+            ),
+            "avoidable_exits_per_1000_steps": (
+                per_1000("avoidable_exits") if self.shielded else float("nan")
+            ),
+            "avoidable_onsets_per_1000_steps": (
+                per_1000("avoidable_onsets") if self.shielded else float("nan")
+            ),
             "emergency_share": per_1000("emergency_stops") / 1000.0,
+            # Share of agent-steps a CAV stood (slower than 0.5 m/s).
+            "standing_share": per_1000("standing_steps") / 1000.0,
         }
 
 

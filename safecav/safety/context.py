@@ -169,6 +169,7 @@ class Setting:
     range_phantoms: bool
     trust_red_stop: bool
     cav_protocol: str
+    rear_vehicles: str  # ShieldConfig.rear_vehicles
     crossing_rear: str  # ShieldConfig.crossing_rear
     phantom_rear: str  # ShieldConfig.phantom_rear
     clear_accel: torch.Tensor | None  # [R] the ego's backup acceleration of "clear" rows [m/s^2]

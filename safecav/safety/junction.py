@@ -171,7 +171,6 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1).unsqueeze(2)
     pos_o = torch.stack([veh(obs, "x"), veh(obs, "y")], -1)
     dist_e, dist_o = _conflict(pos_o - pos_e, dir_e, dir_o, crossing)
-    v_o = veh(obs, "speed")
     # As the vehicle the ego follows through the conflict, the other is at its rearmost and
     # slowest; as the one that must not reach the ego, at its foremost and fastest (the same
     # without a V2X channel).
@@ -182,12 +181,7 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     # The other's remaining sideways motion shifts the conflict point along the ego's path.
     m_o = (road.lane_offset(as_index(veh(obs, "target_lane"))) - veh(obs, "d")).abs() + tr.lateral
     if st.trust_red_stop:
-        node = st.geometry.first_node[road_o]
-        green = obs["map"][..., MAP["signal_green"]].gather(2, node) > 0.5
-        before = veh(obs, "s") + 0.5 * len_o <= road.stop_line_s[road_o] + 0.5
-        unconnected = veh(obs, "accel_known") < 0.5
-        waiting = unconnected & (v_o <= st.stopped_speed) & before & ~green & tr.own
-        crossing = crossing & ~waiting
+        crossing = crossing & ~waiting_at_red(obs, st, tr.own)
     m_e = _ego_lateral_margin(obs, st)  # [G, B, A, 1]
 
     def exp(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [1, B, A, N]
@@ -272,6 +266,19 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     rear.pen = rear.pen + BIG * _keeping(st)
     link = exp(linked(obs, st))
     return _choose(link, front, yield_row), _choose(link, rear, clear)
+
+
+def waiting_at_red(obs, st: Setting, own: torch.Tensor | bool) -> torch.Tensor:
+    """Unconnected vehicles the ego's own sensors see (`own`) standing before their stop line
+    at a red signal, which `trust_red_stop` trusts to stay, [B, A, N] bool."""
+    road = st.road
+    road_o = torch.where(obs["known"], as_index(veh(obs, "road")), 0).clamp(0, road.num_roads - 1)
+    node = st.geometry.first_node[road_o]
+    green = obs["map"][..., MAP["signal_green"]].gather(2, node) > 0.5
+    before = veh(obs, "s") + 0.5 * veh(obs, "length") <= road.stop_line_s[road_o] + 0.5
+    unconnected = veh(obs, "accel_known") < 0.5
+    standing = veh(obs, "speed") <= st.stopped_speed
+    return obs["known"] & unconnected & standing & before & ~green & own
 
 
 def _keeping(st: Setting) -> torch.Tensor:
@@ -359,6 +366,35 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     return seen | radar_seen
 
 
+NO_MEMORY = -1.0e6
+"""`SightMemory.edge` of a lane about which nothing is remembered [m]."""
+
+
+class SightMemory(NamedTuple):
+    """What each agent remembers of every junction lane from its last step, [B, A, M] each:
+    no vehicle it does not know now can be nearer the junction than `edge` (the distance of a
+    vehicle's centre from the lane's junction entry, outwards [m]; `NO_MEMORY`: nothing
+    remembered), and none beyond it drives faster than `speed` [m/s]."""
+
+    edge: torch.Tensor
+    speed: torch.Tensor
+
+
+def empty_sight(batch: int, agents: int, lanes: int, device) -> SightMemory:
+    """The memory at the start of an episode: nothing remembered."""
+    edge = torch.full((batch, agents, lanes), NO_MEMORY, device=device)
+    return SightMemory(edge=edge, speed=torch.zeros_like(edge))
+
+
+def phantom_motion(vp, v: torch.Tensor, dt: float, substeps: int):
+    """One step of an assumed hidden vehicle at speed `v` [m/s]: full throttle, never slower
+    (as `RadarView` follows the radar's edge); its travel [m] and next speed [m/s]. The rows
+    predict the phantom with it and the sight memory moves it with it, so that a lane that
+    stays hidden brings its phantom exactly where its row assumed."""
+    accel = powertrain_accel(vp, v, torch.ones_like(v), torch.zeros_like(v)).clamp(min=0.0)
+    return predict(v, accel, dt, substeps)
+
+
 class Phantoms(NamedTuple):
     """The nearest vehicle the ego might not see on every lane, [B, A, M] (see `phantoms`)."""
 
@@ -367,10 +403,28 @@ class Phantoms(NamedTuple):
     has: torch.Tensor  # bool, a crossing approach lane with a part the ego cannot see
     by_radar: torch.Tensor  # bool, it stands at the retreating edge of the radar's last view
     crossing: torch.Tensor  # bool, the lane crosses the ego's road (and the ego is alive)
+    t: torch.Tensor  # [B, A, M] its distance from the lane's junction entry, outwards [m]
+    blocked: torch.Tensor  # bool, a car trusted to wait at its red light stands between it and
+    # the junction (`trust_red_stop`): the lane has no phantom
+    memory: SightMemory  # what to remember for the next step
 
 
-def phantoms(obs, st: Setting) -> Phantoms:
-    """Where each crossing approach lane's phantom stands, and how fast it may drive."""
+class SightPhantoms(NamedTuple):
+    """The phantoms of sight alone, [B, A, M] (see `sight_phantoms`)."""
+
+    t: torch.Tensor  # distance from the lane's junction entry, outwards [m]
+    speed: torch.Tensor  # how fast it may drive [m/s]
+    has: torch.Tensor  # bool, a crossing approach lane with a part the ego cannot see
+    by_radar: torch.Tensor  # bool, it stands at the retreating edge of the radar's last view
+    crossing: torch.Tensor  # bool, the lane crosses the ego's road (and the ego is alive)
+
+
+def sight_phantoms(obs, st: Setting) -> SightPhantoms:
+    """Where sight alone puts each lane's phantom: at the nearest point the ego cannot see
+    (`_coverage`, points every `phantom_spacing` from the junction entry outwards), at the
+    fastest speed a vehicle can have there, or at the retreating edge of the radar's last view
+    (with a channel). A lane seen whole has none (`has`), and stands for nothing unknown up to
+    the lane's start."""
     road, geo = st.road, st.geometry
     road_e = as_index(ego(obs, "road"))
     alive = ego(obs, "alive") > 0.5
@@ -381,8 +435,15 @@ def phantoms(obs, st: Setting) -> Phantoms:
     has = hidden.any(-1) & crossing
     first = hidden.to(torch.uint8).argmax(-1)  # nearest hidden point towards the junction
     lane_ids = torch.arange(geo.points.shape[0], device=first.device)
-    pos_ph = geo.points.to(dir_e.dtype)[lane_ids, first]  # [B, A, M, 2]
+    point_t = geo.point_t.to(dir_e.dtype)
+    t_ph = point_t[lane_ids, first]  # [B, A, M]
     speed_ph = geo.point_speed.to(dir_e.dtype)[lane_ids, first]  # [B, A, M]
+    # A lane seen whole: nothing unknown up to its start (the memory remembers that much).
+    count = geo.point_ok.sum(-1)  # [M]
+    last = (count - 1).clamp(min=0)
+    t_end = (count.to(t_ph.dtype) * geo.spacing).expand_as(t_ph)
+    t_ph = torch.where(has, t_ph, t_end)
+    speed_ph = torch.where(has, speed_ph, geo.point_speed.to(t_ph.dtype)[lane_ids, last])
     by_radar = torch.zeros_like(has)
     if st.radar_view is not None:
         # Where the point before the first hidden one is the radar's, the hidden part begins
@@ -390,21 +451,94 @@ def phantoms(obs, st: Setting) -> Phantoms:
         # that may have come that far, so that a packet that does not come moves it exactly
         # as its row predicts (a grid point, or a point's own speed, would let it jump nearer).
         edge, speed = radar_edge_now(obs, st)  # [B, A, M]
-        t_first = geo.point_t.to(edge.dtype)[lane_ids, first]
         prev = (first - 1).clamp(min=0)
-        by_radar = (first > 0) & geo.radar_inside[lane_ids, prev] & (edge >= t_first - geo.spacing)
-        back = (t_first - edge).clamp(0.0, geo.spacing).unsqueeze(-1)
-        outward = geo.points[:, 1] - geo.points[:, 0]  # [M, 2], spacing long
-        outward = (outward / geo.spacing).to(pos_ph.dtype)
-        pos_ph = torch.where(by_radar.unsqueeze(-1), pos_ph - back * outward, pos_ph)
+        by_radar = (first > 0) & geo.radar_inside[lane_ids, prev] & (edge >= t_ph - geo.spacing)
+        by_radar = by_radar & has
+        back = (t_ph - edge).clamp(0.0, geo.spacing)
+        t_ph = torch.where(by_radar, t_ph - back, t_ph)
         speed_ph = torch.where(by_radar, speed, speed_ph)
-    return Phantoms(pos_ph, speed_ph, has, by_radar & has, crossing)
+    return SightPhantoms(t_ph, speed_ph, has, by_radar, crossing)
 
 
-def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
-    """One row per crossing approach lane for the nearest vehicle the ego might not see."""
+def phantoms(obs, st: Setting, memory: SightMemory | None = None) -> Phantoms:
+    """Where each crossing approach lane's phantom stands, and how fast it may drive.
+
+    From sight: the nearest point the ego cannot see (`_coverage`, points every
+    `phantom_spacing` from the junction entry outwards), at the fastest speed a vehicle can
+    have there. With `memory` (the last step's): what was seen empty stays empty but for its
+    worst-case refill, the last phantom driven on one step (`phantom_motion`), so the phantom
+    stands at the further of the two, a continuous frontier that never comes nearer than its
+    row predicted; its speed is the lower of the two bounds where sight places it (both bound
+    every vehicle beyond it). Known vehicles: no hidden vehicle overlaps one (the phantom stands
+    behind a known car's body, never in it), and none passes a car trusted to wait at its red
+    light (`trust_red_stop`), so a lane with such a car at or before the phantom has none: the
+    assumptions that vehicles do not drive through each other, and that a car behind a waiting
+    car stays behind it. The memory handed on is the phantom, but no further out than any
+    known vehicle of the lane (at the fastest speed a vehicle can have there), so that a known
+    vehicle that is hidden next step stays covered.
+    """
+    road, geo, vp, p = st.road, st.geometry, st.vehicle, st.params
+    t_ph, speed_ph, has, by_radar, crossing = sight_phantoms(obs, st)
+    lane_ids = torch.arange(geo.points.shape[0], device=t_ph.device)
+    last = (geo.point_ok.sum(-1) - 1).clamp(min=0)  # [M]
+    if memory is not None:
+        remembered = memory.edge > 0.5 * NO_MEMORY
+        travel, v_next = phantom_motion(vp, memory.speed, p.dt, st.substeps)
+        t_kept = torch.where(remembered, memory.edge - travel, NO_MEMORY)
+        kept = t_kept > t_ph
+        bound = torch.where(remembered, torch.minimum(speed_ph, v_next), speed_ph)
+        speed_ph = torch.where(kept, v_next, bound)
+        t_ph = torch.where(kept, t_kept, t_ph)
+    # Known vehicles of each lane [B, A, N, M]: centre distance from the entry, at the
+    # vehicle's foremost (a stale one may have come nearer), and half length.
+    tr = trusted(obs, st)
+    road_o = torch.where(obs["known"], as_index(veh(obs, "road")), 0).clamp(0, road.num_roads - 1)
+    t_o = (road.junction_entry_s[road_o] - tr.s_rear).unsqueeze(-1)
+    d_o = veh(obs, "d").unsqueeze(-1)
+    offset = road.lane_offset(geo.lane_index).to(d_o.dtype)  # [M]
+    reach = 0.5 * (road.lane_width + veh(obs, "width")).unsqueeze(-1) + tr_lateral(tr)
+    in_lane = obs["known"].unsqueeze(-1) & (road_o.unsqueeze(-1) == geo.lane_road)
+    in_lane = in_lane & ((d_o - offset).abs() < reach)
+    half = 0.5 * (veh(obs, "length").unsqueeze(-1) + vp.length)  # bodies touch within this
+    # No hidden vehicle inside a known one: twice, for a queue of two.
+    for _ in range(2):  # a fixed count, not a loop over vehicles
+        inside = in_lane & ((t_o - t_ph.unsqueeze(2)).abs() < half)
+        t_ph = torch.maximum(t_ph, torch.where(inside, t_o + half, -torch.inf).amax(2))
+    blocked = torch.zeros_like(has)
+    if st.trust_red_stop:
+        waiting = waiting_at_red(obs, st, tr.own).unsqueeze(-1) & in_lane
+        blocked = (waiting & (t_o - half <= t_ph.unsqueeze(2))).any(2) & has
+    # The memory: no further out than a known vehicle of the lane, at the fastest speed a
+    # vehicle can have there (it may be hidden next step).
+    # (Vehicles already past the entry are in the junction box, which no phantom covers.)
+    t_known = torch.where(in_lane & (t_o >= 0.0), t_o, torch.inf).amin(2)  # [B, A, M]
+    capped = t_known < t_ph
+    index = (torch.where(capped, t_known, 0.0) / geo.spacing).floor().long()
+    index = torch.minimum(index, last)
+    v_known = geo.point_speed.to(t_ph.dtype)[lane_ids, index]
+    memory_next = SightMemory(
+        edge=torch.where(capped, t_known, t_ph), speed=torch.where(capped, v_known, speed_ph)
+    )
+    outward = ((geo.points[:, 1] - geo.points[:, 0]) / geo.spacing).to(t_ph.dtype)  # [M, 2]
+    pos_ph = geo.points[:, 0].to(t_ph.dtype) + t_ph.unsqueeze(-1) * outward
+    has = has & ~blocked
+    return Phantoms(pos_ph, speed_ph, has, by_radar, crossing, t_ph, blocked, memory_next)
+
+
+def tr_lateral(tr) -> torch.Tensor | float:
+    """How far a known vehicle's lateral offset may be from the one reported [m], [B, A, N, 1]
+    (or a number)."""
+    lateral = tr.lateral
+    return lateral.unsqueeze(-1) if isinstance(lateral, torch.Tensor) else lateral
+
+
+def phantom_rows(
+    obs, st: Setting, memory: SightMemory | None = None
+) -> tuple[Rows, Rows, SightMemory]:
+    """One row per crossing approach lane for the nearest vehicle the ego might not see, and
+    the sight memory for the next step (`phantoms`)."""
     road, vp, p, geo = st.road, st.vehicle, st.params, st.geometry
-    ph = phantoms(obs, st)
+    ph = phantoms(obs, st, memory)
     pos_ph, speed_ph, has, crossing = ph.pos, ph.speed, ph.has, ph.crossing
     dir_e = road.direction[as_index(ego(obs, "road"))].unsqueeze(2)  # [B, A, 1, 2]
     dir_m = road.direction[geo.lane_road].to(dir_e.dtype)  # [M, 2]
@@ -433,9 +567,7 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         phantom=zero + 1.0,
     )
     v_ph = zero + exp(speed_ph)
-    # As `RadarView` follows it (never below 0: a phantom is never slower next step).
-    a_ph = powertrain_accel(vp, v_ph, torch.ones_like(v_ph), torch.zeros_like(v_ph)).clamp(min=0.0)
-    travel, v_next = predict(v_ph, a_ph, p.dt, st.substeps)
+    travel, v_next = phantom_motion(vp, v_ph, p.dt, st.substeps)
     ahead = Rows(
         pen=pen,
         front=~ones,
@@ -449,9 +581,9 @@ def phantom_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     )
     v = ego(obs, "speed").unsqueeze(-1).unsqueeze(0)
     if st.phantom_rear != "clear":
-        return _split_roles(stand, ahead, v, p)
+        return (*_split_roles(stand, ahead, v, p), ph.memory)
     # A hidden vehicle is as long and wide as the ego's model of a vehicle.
     remaining = exp(dist_e) + 0.5 * (vp.length + vp.width)
     reach = exp(dist_o) - (0.5 * (vp.length + vp.width) + p.buffer) - m_e
     ahead, h_rear = clearing_rows(remaining, reach, reach - travel, v_ph, v_next, pen, obs, st, 1.0)
-    return _split_roles(stand, ahead, v, p, h_rear)
+    return (*_split_roles(stand, ahead, v, p, h_rear), ph.memory)

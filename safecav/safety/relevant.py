@@ -54,7 +54,7 @@ from safecav.safety.context import (
     worst_brake,
     worst_throttle,
 )
-from safecav.safety.junction import crossing_rows, phantom_rows
+from safecav.safety.junction import SightMemory, crossing_rows, phantom_rows
 from safecav.sim.sensing import SOURCE_OWN
 
 __all__ = ["GROUP_DELTAS", "Geometry", "Setting", "all_rows", "follower_keeps", "same_road_rows"]
@@ -155,11 +155,18 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     # A lane change brings in every vehicle it checks except those already in the ego's lanes.
     mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds_r.dtype)
     fresh = (delta != 0).to(ds_r.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
+    half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
     if st.cav_protocol == "responsibility":
         # Strictly behind: at ds = 0 both would see the other in the rear block.
         keeps = follower_keeps(obs, st) & (ds_f < 0)
         pen_r = pen_r + BIG * (keeps.unsqueeze(0) & (mine > 0.5))
-    half = 0.5 * (veh(obs, "length") + vp.length).unsqueeze(0)
+    if st.rear_vehicles == "responsible":
+        # RSS: an unconnected vehicle wholly behind the ego in its lanes keeps the gap itself
+        # (CAVs behind: `cav_protocol`). Rows a lane change brings in (not `mine`) stay: there
+        # the ego cuts in.
+        unconnected = veh(obs, "connected") < 0.5
+        wholly_behind = (unconnected & (ds_f < 0)).unsqueeze(0) & (ds_f.unsqueeze(0) < -half)
+        pen_r = pen_r + BIG * (wholly_behind & (mine > 0.5))
     known_a = (veh(obs, "accel_known").unsqueeze(0) > 0.5) & (st.cav_protocol == "last-shared")
     shared = veh(obs, "accel").unsqueeze(0)
 
@@ -307,18 +314,22 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     caller's rear block.
 
     Perfect channel: every linked vehicle knows the ego exactly, target lane included. Over an
-    impaired channel the ego cannot tell what the other received, but it can tell what the
-    other sees: own detection is symmetric (one sight line, one range, the same occluders from
-    either end; tests/test_sensing_collision.py), so a CAV the ego's own sensors detect now
-    detects the ego now, exactly, and one the ego hears from runs the same shield (a sender
-    flagged for a wrong position too: the fault is in what it shares, and the handover uses
-    nothing it shares; refusing it would put a leader spawned in its follower's handover
-    outside its own safe set, which the fallback cannot always leave safely). Target
-    lanes travel by packet, which may be late or lost, so there neither side's lanes include
-    its target lane.
+    impaired channel, or without communication, the ego cannot tell what the other received,
+    but it can tell what the other sees: own detection is symmetric (one sight line, one range,
+    the same occluders from either end; tests/test_sensing_collision.py), so a CAV the ego's
+    own sensors detect now detects the ego now, exactly, and a CAV (known as one by sight, the
+    `connected` feature) runs the same shield, which checks the ego as its front vehicle at
+    full brake, the worst case of an unconnected one (a sender flagged for a wrong position
+    too: the fault is in what it shares, and the handover uses nothing it shares; refusing it
+    would put a leader spawned in its follower's handover outside its own safe set, which the
+    fallback cannot always leave safely). Target lanes travel by packet, which may be late,
+    lost or not sent, so there neither side's lanes include its target lane; and a channel
+    that loses every packet is no communication, exactly (tests/test_channel.py).
     """
     w, vp = st.road.lane_width, st.vehicle
-    impaired = st.channel is not None
+    # Without communication nothing travels by packet: as over an impaired channel, neither
+    # side's lanes include a target lane.
+    impaired = st.channel is not None or not st.comm
     psi_road = st.road.heading[as_index(ego(obs, "road"))]
     # The other's own lanes: lane, target lane, and every lane its body comes within reach of.
     lane_o = veh(obs, "lane")
@@ -337,7 +348,9 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     )
     meet = (occ_lo.unsqueeze(-1) <= own_hi) & (occ_hi.unsqueeze(-1) >= own_lo)
     if impaired:
-        return (obs["source"] == SOURCE_OWN) & obs["heard"] & meet
+        # A CAV is known as one by sight (`connected`) and runs the same shield.
+        own = obs["source"] == SOURCE_OWN
+        return own & (veh(obs, "connected") > 0.5) & meet
     return linked(obs, st) & meet
 
 
@@ -361,20 +374,25 @@ def _cat(parts: list[Rows]) -> Rows:
     return Rows(**{k: field(k) for k in parts[0].__dict__})
 
 
-def all_rows(obs, st: Setting) -> tuple[Rows, Rows]:
+def all_rows(
+    obs, st: Setting, sight: SightMemory | None = None
+) -> tuple[Rows, Rows, SightMemory | None]:
     """The front and the rear block, each broadcastable to [G, B, A, J] (J = L, plus N + M at
-    a junction, in that order)."""
+    a junction, in that order), and with phantoms at a junction the sight memory to hand on
+    (`junction.phantoms`; `sight` is the last step's, None: nothing remembered)."""
     blocks = [same_road_rows(obs, st)]
+    memory = None
     if st.road.has_junction:
         blocks.append(crossing_rows(obs, st))
         if st.phantoms:
-            blocks.append(phantom_rows(obs, st))
+            f_ph, r_ph, memory = phantom_rows(obs, st, sight)
+            blocks.append((f_ph, r_ph))
     if len(blocks) == 1:
         front, rear = blocks[0]
     else:
         front, rear = _cat([f for f, _ in blocks]), _cat([r for _, r in blocks])
     rear.shortfall = progress_deficit(obs, st)
-    return front, rear
+    return front, rear, memory
 
 
 def progress_deficit(obs, st: Setting) -> torch.Tensor:

@@ -24,7 +24,8 @@ from safecav.safety.barriers import (
     row_terms,
 )
 from safecav.safety.context import RadarView, fastest_speed, full_brake, full_throttle
-from safecav.safety.fallback import least_violating, safe_set_exits
+from safecav.safety.fallback import ExitCheck, exit_check, least_violating
+from safecav.safety.junction import SightMemory, empty_sight
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
 from safecav.sim.observation import EGO
@@ -37,6 +38,14 @@ CAV_PROTOCOLS = ("responsibility", "worst-case", "last-shared")
 
 CROSSING_REARS = ("clear", "brake")
 """Values of ShieldConfig.crossing_rear and phantom_rear."""
+
+REAR_VEHICLES = ("responsible", "worst-case")
+"""Values of ShieldConfig.rear_vehicles."""
+
+ROW_KINDS = ("vehicle", "range phantom", "crossing vehicle", "junction phantom")
+"""Kinds of barrier row, by their columns (see `Shield.row_labels`): a vehicle on the ego's
+road, the assumed standing vehicle beyond what the ego knows of a lane, a crossing vehicle and
+the assumed hidden vehicle of a crossing lane."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,18 @@ class ShieldConfig:
     a front vehicle at full brake, for every action), so the ego drops that row unless its own
     lane change brings the vehicle in; "worst-case": full brake in front, full throttle behind;
     "last-shared": the acceleration it shared in the previous step (the paper)."""
+    rear_vehicles: str = "responsible"
+    """Who keeps the gap to a vehicle behind the ego in its lanes (`REAR_VEHICLES`):
+    "responsible": that vehicle does, as the rule of Responsibility-Sensitive Safety (RSS) has
+    it (a car must not hit the car in front; the front car may brake up to its full brake): the
+    ego drops the rear row while it keeps its lane, and keeps rear rows only against vehicles
+    its own lane change brings in (it cuts in, so it must leave them a safe gap) and at
+    crossings. An assumption about the other drivers, not a worst case: the scenarios'
+    unconnected cars follow an IDM gap rule that keeps it (docs/price_of_safety.md measures
+    the collisions). A CAV behind keeps it provably (`cav_protocol`). "worst-case": the ego
+    keeps a rear row against every unconnected vehicle behind at its full throttle, which no
+    control of the ego can always meet (a car standing behind a standing car is then in a
+    permanent emergency)."""
     crossing_rear: str = "clear"
     """What lets the ego go first at a crossing (`CROSSING_REARS`): "clear": the ego must
     clear the other's path before the other could reach it at full throttle, never braking
@@ -158,6 +179,11 @@ class ShieldConfig:
             f"must be one of {', '.join(CROSSING_REARS)}, got {self.phantom_rear!r}",
         )
         require(
+            self.rear_vehicles in REAR_VEHICLES,
+            "rear_vehicles",
+            f"must be one of {', '.join(REAR_VEHICLES)}, got {self.rear_vehicles!r}",
+        )
+        require(
             self.cav_protocol in CAV_PROTOCOLS,
             "cav_protocol",
             f"must be one of {', '.join(CAV_PROTOCOLS)}, got {self.cav_protocol!r}",
@@ -189,12 +215,13 @@ def shield_preset(name: str) -> ShieldConfig:
 
 SHIELD_PRESETS: dict[str, ShieldConfig] = {
     "safecav": ShieldConfig(),
-    "strict": ShieldConfig(phantom_rear="clear", trust_red_stop=False),
+    "strict": ShieldConfig(phantom_rear="clear", trust_red_stop=False, rear_vehicles="worst-case"),
     "paper": ShieldConfig(
         phantoms=False,
         range_phantoms=False,
         drift_time=0.0,
         cav_protocol="last-shared",
+        rear_vehicles="worst-case",
         crossing_rear="brake",
         phantom_rear="brake",
         fallback="full-brake",
@@ -225,6 +252,8 @@ class ShieldResult:
     fallback_violation: torch.Tensor  # [B, A] its violation of the rows, summed [m] (0: none)
     rows: tuple[Rows, Rows]  # the front and rear rows (for `Shield.exits`)
     speed: torch.Tensor  # [B, A] ego speed the rows were built at [m/s]
+    sight: SightMemory | None = None  # what each agent remembers of the junction's lanes for
+    # its next step (`junction.phantoms`; None without junction phantoms)
 
 
 class Shield:
@@ -271,6 +300,13 @@ class Shield:
         )
         """Row columns J of the ego's road (its vehicles, then the range phantoms per lane);
         crossing vehicles and junction phantoms follow."""
+        kinds = [0] * env.num_vehicles + [1] * (self.same_road_columns - env.num_vehicles)
+        if env.road.has_junction:
+            kinds += [2] * env.num_vehicles
+            if config.phantoms:
+                kinds += [3] * int(self._geometry.points.shape[0])
+        self._column_kind = torch.tensor(kinds, dtype=torch.long, device=env.device)
+        """The `ROW_KINDS` index of every row column, [J]."""
         self._bands = BandTable.build(env.actions, vp)
         self._clear_accel = self._clearing_accel() if env.road.has_junction else None
         self._settings: dict[tuple[bool, int], Setting] = {}
@@ -360,6 +396,7 @@ class Shield:
             range_phantoms=c.range_phantoms,
             trust_red_stop=c.trust_red_stop,
             cav_protocol=c.cav_protocol,
+            rear_vehicles=c.rear_vehicles,
             crossing_rear=c.crossing_rear,
             phantom_rear=c.phantom_rear,
             clear_accel=self._clear_accel,
@@ -373,7 +410,9 @@ class Shield:
             radar_view=self._radar_view(),
         )
 
-    def qp_data(self, obs: dict[str, torch.Tensor]) -> dict[str, Any]:
+    def qp_data(
+        self, obs: dict[str, torch.Tensor], sight: SightMemory | None = None
+    ) -> dict[str, Any]:
         """The QPs of every agent and action incl. the emergency stop (index K).
 
         Tensors are laid out with the lane-change group G or the action K+1 first (broadcasts
@@ -382,9 +421,11 @@ class Shield:
         right-hand side per group before the actions are looked at: the rows of every action
         are never built (`export_qps` builds them). Keys: front, rear (`Rows` blocks,
         broadcastable to [G, B, A, J]), terms_front, terms_rear (`RowTerms` [G, B, A, J]),
-        lb, ub, u_nom, slope, t0, delta ([K+1, B, A]) and `sol` (`IntervalSolution` [K+1, B, A]).
+        lb, ub, u_nom, slope, t0, delta ([K+1, B, A]), `sol` (`IntervalSolution` [K+1, B, A])
+        and `sight`, the sight memory to hand on (None without junction phantoms). `sight` is
+        the last step's memory (`ShieldResult.sight`; None: nothing remembered).
         """
-        front, rear = all_rows(obs, self._setting())
+        front, rear, sight_next = all_rows(obs, self._setting(), sight)
         v = obs["ego"][..., EGO["speed"]]  # [B, A]
         p = self.params
         vb = v.unsqueeze(0).unsqueeze(-1)  # [1, B, A, 1]
@@ -436,7 +477,16 @@ class Shield:
             "t0": t0,
             "delta": delta,
             "sol": sol,
+            "sight": sight_next,
         }
+
+    def empty_sight(self, batch: int) -> SightMemory | None:
+        """The sight memory at the start of `batch` episodes (None without junction
+        phantoms)."""
+        if not (self.env.road.has_junction and self.config.phantoms):
+            return None
+        lanes = int(self._geometry.points.shape[0])
+        return empty_sight(batch, self.env.num_agents, lanes, self.env.device)
 
     def row_labels(self) -> list[str]:
         """What each of the 4J exported rows (and `binding` index) stands for."""
@@ -461,9 +511,16 @@ class Shield:
             for what in block
         ]
 
-    def solve(self, obs: dict[str, torch.Tensor], available: torch.Tensor) -> ShieldResult:
-        """Safety checking (Algorithm 2) for `obs` and `available` [B, A, K] bool."""
-        data = self.qp_data(obs)
+    def solve(
+        self,
+        obs: dict[str, torch.Tensor],
+        available: torch.Tensor,
+        sight: SightMemory | None = None,
+    ) -> ShieldResult:
+        """Safety checking (Algorithm 2) for `obs` and `available` [B, A, K] bool; `sight` is
+        the sight memory of the last step of the same episodes (`ShieldResult.sight`; None:
+        nothing remembered, as at an episode's start)."""
+        data = self.qp_data(obs, sight)
         sol = data["sol"]
         k = self.num_actions
 
@@ -508,6 +565,7 @@ class Shield:
             fallback_violation=fallback_violation,
             rows=(data["front"], data["rear"]),
             speed=v,
+            sight=data["sight"],
         )
 
     def _fallback(
@@ -582,12 +640,31 @@ class Shield:
         actions: torch.Tensor,  # [B, A] executed actions (K: emergency stop)
         travel: torch.Tensor,  # [B, A] ego travel along its route over the step [m]
         v_next: torch.Tensor,  # [B, A] ego speed after the step [m/s]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Safe-set exits of a step: [B, A] bool where the new state breaks a row of the
-        executed action (others at the rows' worst case), and the largest shortfall [m]."""
+    ) -> ExitCheck:
+        """Safe-set exits of a step (`fallback.exit_check`): where the new state breaks a row
+        of the executed action (others at the rows' worst case), by how much at most [m],
+        whether some control would have kept it, and the kinds of row broken (in the order
+        of `exit_kind_labels`)."""
         front, rear = result.rows
         group = self._group[actions]
-        return safe_set_exits(front, rear, group, result.speed, travel, v_next, self.params)
+        vp, n = self.env.config.vehicle, self.env.config.substeps
+        return exit_check(
+            front,
+            rear,
+            group,
+            result.speed,
+            travel,
+            v_next,
+            self.params,
+            vp,
+            n,
+            self._column_kind,
+            len(ROW_KINDS),
+        )
+
+    def exit_kind_labels(self) -> list[str]:
+        """What each entry of `ExitCheck.kinds` stands for."""
+        return [f"{block} {kind}" for block in ("front", "rear") for kind in ROW_KINDS]
 
 
 def export_qps(

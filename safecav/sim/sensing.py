@@ -20,7 +20,7 @@ SOURCE_NONE, SOURCE_OWN, SOURCE_V2V, SOURCE_RELAY, SOURCE_INFRA = 0, 1, 2, 3, 4
 class SensingParams:
     """Ranges of sensors and radios."""
 
-    sensor_range: float = 50.0
+    sensor_range: float = 100.0
     """Range of on-board detection (camera / LiDAR) [m]."""
     comm_range: float = 100.0
     """Range of V2V and vehicle-to-infrastructure radio [m]."""
@@ -28,6 +28,9 @@ class SensingParams:
     """Whether vehicles hide what is behind them from on-board sensors."""
     occluder_radius_factor: float = 0.5
     """A vehicle blocks sight lines passing within this fraction of its width of its centre [-]."""
+    perfect: bool = False
+    """Every vehicle is detected, whatever the range and the sight lines (a privileged
+    reference, `WorldConfig.perfect_sensing`)."""
 
 
 @dataclass
@@ -63,6 +66,9 @@ def own_detection(
 ) -> torch.Tensor:
     """Vehicles each agent's own sensors detect: in range, in line of sight; [B, A, N] bool."""
     a, n = num_agents, pos.shape[1]
+    self_mask = torch.eye(a, n, dtype=torch.bool, device=pos.device)
+    if params.perfect:
+        return alive.unsqueeze(1).expand(-1, a, -1) & ~self_mask
     px, py = pos[..., 0], pos[..., 1]
     rx = px.unsqueeze(1) - px[:, :a].unsqueeze(2)  # [B, A, N] target minus observer
     ry = py.unsqueeze(1) - py[:, :a].unsqueeze(2)
@@ -87,7 +93,6 @@ def own_detection(
         blocks = blocks & alive.unsqueeze(1).unsqueeze(2)
         blocks = blocks & ~torch.eye(n, dtype=torch.bool, device=pos.device)  # j never hides j
         visible = visible & ~blocks.any(-1)
-    self_mask = torch.eye(a, n, dtype=torch.bool, device=pos.device)
     return visible & ~self_mask
 
 

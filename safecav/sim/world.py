@@ -16,6 +16,9 @@ from safecav.sim.sensing import SensingParams
 from safecav.sim.state import ROLE_CAV, WorldState
 from safecav.sim.vehicle import VehicleParams, bicycle_step, powertrain_accel
 
+SHORT_SENSOR_RANGE = 50.0
+"""The on-board detection range of earlier versions [m] (`sensor_range=50`): a named option
+whose cost docs/price_of_safety.md shows next to the default's."""
 V2X_MAX_AGE = 1.0
 """Default memory horizon of the V2X channel [s]."""
 V2X_MAX_AGE_RADAR = 3.5
@@ -41,12 +44,18 @@ class WorldConfig:
     """Brake pedal band of the BRAKE action [-]."""
     lane_settled: float = 0.5
     """A lane change is over once the lateral error is below this [m]."""
-    sensor_range: float = 50.0
-    """On-board detection range [m]."""
+    sensor_range: float = 100.0
+    """On-board detection range [m]: the paper's 100 m (its own observation is every vehicle
+    within 100 m). `SHORT_SENSOR_RANGE` (50 m) was the default of earlier versions; what each
+    costs is in docs/price_of_safety.md."""
     comm_range: float = 100.0
     """V2V and infrastructure radio range [m]."""
     vehicle_occlusion: bool = True
     """Whether vehicles hide what lies behind them from on-board sensors."""
+    perfect_sensing: bool = False
+    """Every agent knows every vehicle exactly, whatever the range and the sight lines: a
+    privileged reference (benchmarks/price_of_safety.py runs unshielded drivers with it), not
+    a sensor model."""
     v2x_latency: float = 0.0
     """V2X delay from send to receipt, rounded to whole steps [s] (0: the perfect channel)."""
     v2x_loss: float = 0.0
@@ -162,6 +171,7 @@ class WorldConfig:
             sensor_range=self.sensor_range,
             comm_range=self.comm_range,
             vehicle_occlusion=self.vehicle_occlusion,
+            perfect=self.perfect_sensing,
         )
 
 
