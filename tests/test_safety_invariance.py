@@ -161,7 +161,7 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
         unknown = before & ~obs["known"]
         unknown[:, :, :a] = False  # the agents themselves
 
-        def per_vehicle(x):
+        def per_vehicle(x, lane_id=lane_id):
             return x.gather(2, lane_id.unsqueeze(1).expand(-1, a, -1))  # [B, A, M] -> [B, A, N]
 
         check = unknown & per_vehicle(ph.crossing) & ~per_vehicle(ph.blocked)

@@ -10,7 +10,7 @@ import safecav
 from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
 from safecav.safety.bands import BandTable, action_bands
 from safecav.safety.context import full_brake, full_throttle
-from safecav.sim.actions import accel_band
+from safecav.sim.actions import CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, KEEP_LANE_SPEED, accel_band
 from safecav.sim.vehicle import powertrain_accel
 
 qpsolvers = pytest.importorskip("qpsolvers")
@@ -108,12 +108,38 @@ def test_interval_solver_closed_form_cases():
 def test_fast_bands_and_limits_equal_the_simulator():
     env = safecav.make("highway", num_envs=1)
     vp = env.config.vehicle
-    speed = torch.cat([torch.zeros(3), torch.rand(500) * 45, torch.tensor([1e-7, 2e-6, 60.0])])
-    fast = action_bands(BandTable.build(env.actions, vp), vp, speed)
+    gen = torch.Generator().manual_seed(0)
+    crawl = torch.rand(100, generator=gen) * 3.0  # around the lane change's speed floor
+    speed = torch.cat(
+        [
+            torch.zeros(3),
+            torch.rand(500, generator=gen) * 45,
+            crawl,
+            torch.tensor([1e-7, 2e-6, 1.999, 2.0, 60.0]),
+        ]
+    )
+    changing = torch.rand(len(speed), generator=gen) < 0.5
     k1 = env.num_actions + 1
-    ref = accel_band(env.actions, vp, torch.arange(k1).expand(len(speed), -1), speed.unsqueeze(-1))
-    for x, y in zip(fast, ref, strict=True):
-        assert torch.equal(x.T, y)
+    ids = torch.arange(k1).expand(len(speed), -1)
+    for under_way in (None, changing):
+        fast = action_bands(BandTable.build(env.actions, vp), vp, speed, under_way)
+        arg = None if under_way is None else under_way.unsqueeze(-1)
+        ref = accel_band(env.actions, vp, ids, speed.unsqueeze(-1), arg)
+        for x, y in zip(fast, ref, strict=True):
+            assert torch.equal(x.T, y)
+    # Below the floor a lane change accelerates; keeping the lane only while a change is
+    # under way.
+    low, high, nominal = accel_band(env.actions, vp, ids, speed.unsqueeze(-1), changing[:, None])
+    slow = speed < env.config.lane_change_speed
+    floor = env.config.lane_change_accel
+    for lateral in (CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT):
+        assert torch.allclose(nominal[slow, lateral], torch.full_like(speed[slow], floor))
+    assert torch.allclose(nominal[slow & changing, KEEP_LANE_SPEED], torch.tensor(floor))
+    assert torch.all(nominal[slow & ~changing, KEEP_LANE_SPEED] == 0.0)
+    cruising = ~slow & (speed < 30.0)  # (beyond the engine can hold no speed)
+    assert torch.all(nominal[cruising, KEEP_LANE_SPEED].abs() < 1e-6)
+    held = speed < 40.0
+    assert torch.all(high[held] >= nominal[held]) and torch.all(low[held] <= nominal[held])
     # The worst cases of other vehicles are the powertrain's limits at their speed.
     zero, one = torch.zeros_like(speed), torch.ones_like(speed)
     assert torch.equal(full_brake(vp, speed), powertrain_accel(vp, speed, zero, one))

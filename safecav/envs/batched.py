@@ -26,6 +26,7 @@ from safecav.sim.actions import (
     KEEP_LANE_SPEED,
     accel_band,
     action_names,
+    lane_change_under_way,
     make_action_table,
     pedals_for_action,
 )
@@ -132,7 +133,14 @@ class BatchedEnv:
         self.signal_plan = scenario.signal_plan()
         self.num_agents = scenario.num_agents
         self.num_vehicles = scenario.num_vehicles
-        self.actions = make_action_table(config.k, config.hold_band, config.brake_band, self.device)
+        self.actions = make_action_table(
+            config.k,
+            config.hold_band,
+            config.brake_band,
+            self.device,
+            floor_speed=config.lane_change_speed,
+            floor_accel=config.lane_change_accel,
+        )
         self.action_names = action_names(config.k)
         self.num_actions = len(self.action_names)
         self.emergency_stop = self.actions.emergency_stop
@@ -159,6 +167,8 @@ class BatchedEnv:
             self.channel = dataclasses.replace(
                 self.channel,
                 lateral_speed=self.road.lane_width / config.control.lookahead_time,
+                progress_ratio=config.control.lookahead_min
+                / math.hypot(config.control.lookahead_min, self.road.lane_width),
                 max_age=config.max_age(has_radar=self.road.radar_position is not None),
             )
             if config.v2x_fault_sender >= self.num_agents:
@@ -383,15 +393,25 @@ class BatchedEnv:
         """
         st = self.state if state is None else state
         a = self.num_agents
-        lane, tgt, road_id = st.lane[:, :a], st.target_lane[:, :a], st.road[:, :a]
-        settled = (lane == tgt) & (
-            (st.d[:, :a] - self.road.lane_offset(tgt)).abs() < self.config.lane_settled
-        )
+        lane, road_id = st.lane[:, :a], st.road[:, :a]
+        settled = ~self.changing_lanes(st)
         free = settled & ~self.road.in_junction(st.pos[:, :a]) & st.alive[:, :a]
         avail = torch.ones(st.batch_size, a, self.num_actions, dtype=torch.bool, device=self.device)
         avail[..., CHANGE_LANE_LEFT] = free & (lane + 1 < self.road.num_lanes[road_id])
         avail[..., CHANGE_LANE_RIGHT] = free & (lane > 0)
         return avail
+
+    def changing_lanes(self, st: WorldState) -> torch.Tensor:
+        """Which agents are still changing lanes in `st`, [B, A] bool
+        (`safecav.sim.actions.lane_change_under_way`)."""
+        a = self.num_agents
+        return lane_change_under_way(
+            st.lane[:, :a],
+            st.target_lane[:, :a],
+            st.d[:, :a],
+            self.road.lane_width,
+            self.config.lane_settled,
+        )
 
     def knowledge(self, state: WorldState | None = None) -> Knowledge:
         """What each agent knows of each vehicle in `state` (default: the current state; with a
@@ -880,7 +900,8 @@ class BatchedEnv:
         allowed = allowed_all[..., : self.num_actions]
         table, a = self.actions, self.num_agents
         ids = torch.arange(self.num_actions + 1, device=self.device).expand(*actions.shape, -1)
-        _, _, nominal = accel_band(table, self.config.vehicle, ids, st.speed[:, :a, None])
+        changing = self.changing_lanes(st).unsqueeze(-1)
+        _, _, nominal = accel_band(table, self.config.vehicle, ids, st.speed[:, :a, None], changing)
         req_nominal = nominal.gather(2, actions.unsqueeze(-1))  # [B, A, 1]
         req_delta = table.lane_delta[actions].unsqueeze(-1)
         distance = (table.lane_delta[: self.num_actions] - req_delta).abs() * _LANE_MISMATCH + (
@@ -919,6 +940,7 @@ class BatchedEnv:
             st.d,
             st.width,
             self.road.lane_width,
+            st.heading - self.road.heading[st.road],
         )
         role = st.role
         hazard_now = st.time >= st.hazard_onset  # [B]
@@ -949,7 +971,10 @@ class BatchedEnv:
         throttle = torch.where(is_haz, h_thr.unsqueeze(1), throttle)
         brake = torch.where(is_haz, h_brk.unsqueeze(1), brake)
         # CAVs: the chosen actions.
-        cav_thr, cav_brk = pedals_for_action(self.actions, vp, actions, st.speed[:, :a])
+        changing = self.changing_lanes(st)
+        cav_thr, cav_brk = pedals_for_action(
+            self.actions, vp, actions, st.speed[:, :a], changing=changing
+        )
         # Controls the shield planned are held as the mean over the physics sub-steps.
         sub = (self.config.dt / self.config.substeps, self.config.substeps)
         if shield_u is not None:

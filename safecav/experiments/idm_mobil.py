@@ -33,6 +33,7 @@ from safecav.sim.actions import (
     FIRST_THROTTLE,
     KEEP_LANE_SPEED,
     accel_band,
+    lane_change_under_way,
 )
 from safecav.sim.observation import EGO, FAR, VEH
 from safecav.sim.road import SIGNAL_GREEN, SIGNAL_YELLOW
@@ -115,7 +116,9 @@ def idm_mobil_policy(env, params: IDMMobilParams | None = None):
         known = obs["known"] & ~self_row  # [B, A, N]
         v = ego[..., EGO["speed"]]
         s = ego[..., EGO["s"]]
-        lane = ego[..., EGO["lane"]].round()
+        # A car changing lanes follows the traffic of its target lane (the lane it leaves is
+        # the shield's, which keeps its rows until the change is over).
+        lane = ego[..., EGO["target_lane"]].round()
         same_road = known & (veh[..., VEH["road"]] == ego[..., EGO["road"]].unsqueeze(-1))
         ds = veh[..., VEH["s"]] - s.unsqueeze(-1)  # [B, A, N] centre to centre along the road
         gap_all = ds.abs()
@@ -161,7 +164,7 @@ def idm_mobil_policy(env, params: IDMMobilParams | None = None):
         gain = acc - acc[..., :1] + p.politeness * (foll_after - foll_now + old_term)
         safe = info["safe_actions"] if "safe_actions" in info else info["available_actions"]
         safe = safe & info["available_actions"]
-        side_ok = (foll_after >= -p.max_braking_imposed) & (gain >= p.min_gain) & (v3 >= 1.0)
+        side_ok = (foll_after >= -p.max_braking_imposed) & (gain >= p.min_gain)
         side_ok = side_ok & torch.stack(
             [
                 torch.zeros_like(safe[..., 0]),
@@ -176,7 +179,16 @@ def idm_mobil_policy(env, params: IDMMobilParams | None = None):
         change_action = torch.where(best_side == 1, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT)
         # Map onto the safe set.
         every = action_ids.expand(*v.shape, k)
-        _, _, nominal = accel_band(env.actions, env.config.vehicle, every, v.unsqueeze(-1))
+        changing = lane_change_under_way(
+            ego[..., EGO["lane"]],
+            ego[..., EGO["target_lane"]],
+            ego[..., EGO["d"]],
+            env.road.lane_width,
+            env.config.lane_settled,
+        ).unsqueeze(-1)
+        _, _, nominal = accel_band(
+            env.actions, env.config.vehicle, every, v.unsqueeze(-1), changing
+        )
         target = acc[..., 0].unsqueeze(-1)
         score = (nominal - target).abs()  # [B, A, K]
         score = torch.where(is_lateral, score + 100.0, score)  # a lane change only as last resort

@@ -25,6 +25,9 @@ class BandTable:
     c: torch.Tensor  # [3, K+1] constant [m/s^2]
     r: torch.Tensor  # [3, K+1] resistance coefficient (1 for pedal kinds, 0 for hold)
     hold: torch.Tensor  # [K+1] bool
+    lateral: torch.Tensor  # [K+1] bool, a lane change
+    floor_speed: float  # the lane change's speed floor [m/s] (`ActionTable`)
+    floor_accel: float  # its acceleration below the floor [m/s^2]
 
     @staticmethod
     def build(table: ActionTable, p: VehicleParams) -> BandTable:
@@ -42,14 +45,23 @@ class BandTable:
             ]
         )
         r = (~hold).to(torch.float32).expand(3, -1).clone()
-        return BandTable(e=e, c=c, r=r, hold=hold)
+        return BandTable(
+            e=e,
+            c=c,
+            r=r,
+            hold=hold,
+            lateral=table.lane_delta != 0,
+            floor_speed=table.floor_speed,
+            floor_accel=table.floor_accel,
+        )
 
 
 def action_bands(
-    bt: BandTable, p: VehicleParams, speed: torch.Tensor
+    bt: BandTable, p: VehicleParams, speed: torch.Tensor, changing: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(low, high, nominal) accelerations [m/s^2] of every action at `speed` [...], each
-    [K+1, ...] (the action first, like the shield's other per-action tensors)."""
+    [K+1, ...] (the action first, like the shield's other per-action tensors); `changing`
+    [...] bool: a lane change under way (None: none)."""
     v = speed.unsqueeze(0)
     col = (-1,) + (1,) * speed.dim()
     eng = engine_accel(p, v)
@@ -70,4 +82,12 @@ def action_bands(
     low = torch.where(hold, torch.maximum(low, a_min), low)
     high = torch.where(hold, torch.minimum(high, a_max), high)
     nom = torch.where(hold, torch.minimum(torch.maximum(nom, low), high), nom)
+    # A lane change's speed floor (`safecav.sim.actions`).
+    lateral = bt.lateral.view(col)
+    if changing is not None:
+        lateral = lateral | changing.unsqueeze(0)
+    floor = hold & lateral & (v < bt.floor_speed)
+    floor_nom = torch.minimum(torch.full_like(a_max, bt.floor_accel), a_max)
+    high = torch.where(floor, torch.maximum(high, floor_nom), high)
+    nom = torch.where(floor, floor_nom, nom)
     return low, high, nom

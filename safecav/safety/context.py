@@ -13,6 +13,7 @@ import torch
 
 from safecav.safety.barriers import BarrierParams
 from safecav.sim.channel import ChannelParams, lateral_reach, reach
+from safecav.sim.control import ControlParams
 from safecav.sim.observation import EGO, VEH
 from safecav.sim.road import RoadMap
 from safecav.sim.sensing import SOURCE_OWN
@@ -176,6 +177,8 @@ class Setting:
     fresh_rows: bool
     lookahead_time: float  # the path tracker's look-ahead time [s]
     lookahead_min: float  # and its shortest look-ahead distance [m]
+    control: ControlParams  # the path tracker's gains (for the pull-out's path)
+    pull_out: bool  # ShieldConfig.pull_out
     stopped_speed: float
     drift_offset: float
     drift_time: float

@@ -36,6 +36,7 @@ import dataclasses
 
 import torch
 
+from safecav.safety import pullout
 from safecav.safety.barriers import BIG, Rows
 from safecav.safety.context import (
     GROUP_DELTAS,
@@ -191,6 +192,8 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         )
 
     front, rear = block(pen_f, True), block(pen_r, False)
+    if st.pull_out:
+        front = _pull_out_rows(obs, st, front, tr, same, ds_f, ds_r, half, lo_occ, hi_occ, mine)
     if st.range_phantoms:
         extra = range_phantom_rows(
             obs, st, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds_f, tr.s_rear
@@ -199,6 +202,78 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         # The rear block has the same columns, switched off (a phantom ahead has no rear role).
         rear = _cat([rear, dataclasses.replace(extra, pen=extra.pen + BIG, front=~extra.front)])
     return front, rear
+
+
+def _pull_out_rows(obs, st: Setting, front, tr, same, ds_f, ds_r, half, lo_occ, hi_occ, mine):
+    """The front row of the standing vehicle nearest ahead of the ego in its lanes, for the
+    groups whose target lane that vehicle does not occupy, as the free progress of their
+    pull-out path (`pullout.pull_out_progress`): the row's gap is that progress (plus the half
+    lengths the row subtracts), the vehicle stands. Only a vehicle the ego knows exactly (its
+    own sensing, or the perfect channel) and that stands at its fastest estimate."""
+    road, geo = st.road, st.geometry
+    road_e = as_index(ego(obs, "road"))
+    v = ego(obs, "speed")
+    alive = ego(obs, "alive") > 0.5
+    bumper = ds_f - half.squeeze(0)  # [B, A, N]
+    cand = same & (ds_r > 0) & (mine.squeeze(0) > 0.5) & (tr.v_rear <= st.stopped_speed)
+    cand = cand & tr.own & (bumper < pullout.LENGTH)
+    best, lead = torch.where(cand, bumper, torch.inf).min(-1)  # [B, A]
+    has_lead = (best < torch.inf) & alive
+    target = ego(obs, "target_lane").unsqueeze(0) + geo.delta  # [G, B, A]
+    lanes = road.num_lanes[road_e].unsqueeze(0)
+
+    def of_lead(x: torch.Tensor) -> torch.Tensor:  # [1, B, A, N] -> [1, B, A]
+        return x.squeeze(0).gather(-1, lead.unsqueeze(-1)).squeeze(-1).unsqueeze(0)
+
+    away = (target < of_lead(lo_occ)) | (target > of_lead(hi_occ))
+    need = has_lead.unsqueeze(0) & away & (target >= 0) & (target < lanes)  # [G, B, A]
+
+    def lead_of(name: str) -> torch.Tensor:  # [B, A]
+        return veh(obs, name).gather(-1, lead.unsqueeze(-1)).squeeze(-1)
+
+    poses = [
+        ego(obs, "x"),
+        ego(obs, "y"),
+        torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")),
+        ego(obs, "d"),
+        ego(obs, "s"),
+        road_e,
+    ]
+    other = [lead_of(k) for k in ("x", "y", "heading", "length", "width", "s", "d")]
+    # The fastest speed within the step sets the look-ahead of the path (`pullout.py`).
+    v_top = v + full_throttle(st.vehicle, v).clamp(min=0.0) * st.params.dt
+    args = (road, st.vehicle, st.control)
+    if torch.compiler.is_compiling():
+        # Fixed shapes: every agent (the others' results are not used).
+        free = pullout.pull_out_progress(*poses, target.long(), tuple(other), v_top, *args)
+    else:
+        idx = need.any(0).nonzero(as_tuple=True)
+        free = torch.full(target.shape, pullout.CLEAR, dtype=v.dtype, device=v.device)
+        if idx[0].numel() == 0:
+            return front
+        sub = pullout.pull_out_progress(
+            *(x[idx] for x in poses),
+            target.long()[:, idx[0], idx[1]],
+            tuple(x[idx] for x in other),
+            v_top[idx],
+            *args,
+        )
+        free[:, idx[0], idx[1]] = sub
+    n = ds_f.shape[-1]
+    mask = need.unsqueeze(-1) & (torch.arange(n, device=v.device) == lead.unsqueeze(-1))
+    shape = torch.broadcast_shapes(mask.shape, front.gap.shape)
+
+    def put(x, value):
+        return torch.where(mask, value, x.expand(shape) if isinstance(x, torch.Tensor) else x)
+
+    zero = torch.zeros((), dtype=v.dtype, device=v.device)
+    return dataclasses.replace(
+        front,
+        gap=put(front.gap, free.unsqueeze(-1) + half),
+        v_other=put(front.v_other, zero),
+        v_next=put(front.v_next, zero),
+        travel=put(front.travel, zero),
+    )
 
 
 def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:

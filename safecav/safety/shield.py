@@ -24,10 +24,12 @@ from safecav.safety.barriers import (
     row_terms,
 )
 from safecav.safety.context import RadarView, fastest_speed, full_brake, full_throttle
+from safecav.safety.context import ego as ego_feature
 from safecav.safety.fallback import ExitCheck, exit_check, least_violating
 from safecav.safety.junction import SightMemory, empty_sight
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
+from safecav.sim.actions import lane_change_under_way
 from safecav.sim.observation import EGO
 
 FALLBACKS = ("full-brake", "least-violating")
@@ -120,6 +122,10 @@ class ShieldConfig:
     than full braking would and the rear rows least; `fallback.py`). Near crossing traffic it
     brakes fully, unless the ego is going first at a crossing ("clear" rows): then it may
     accelerate up to full throttle to clear, as far as the rows in front allow."""
+    pull_out: bool = True
+    """A slow car behind a standing one may pull out into the next lane: that car's front row
+    is a 2-D swept-box check of the path the tracker steers (`pullout.py`) for the actions
+    heading for a lane it does not occupy."""
     fresh_rows: bool = True
     """Vehicles a lane change newly brings in must be safe after the step (h(x_{t+1}) >= 0),
     not only approached at the CBF's rate."""
@@ -188,7 +194,14 @@ class ShieldConfig:
             "cav_protocol",
             f"must be one of {', '.join(CAV_PROTOCOLS)}, got {self.cav_protocol!r}",
         )
-        for name in ("far_lane", "phantoms", "range_phantoms", "trust_red_stop", "fresh_rows"):
+        for name in (
+            "far_lane",
+            "phantoms",
+            "range_phantoms",
+            "trust_red_stop",
+            "fresh_rows",
+            "pull_out",
+        ):
             require(isinstance(getattr(self, name), bool), name, "must be True or False")
 
 
@@ -226,6 +239,7 @@ SHIELD_PRESETS: dict[str, ShieldConfig] = {
         phantom_rear="brake",
         fallback="full-brake",
         fresh_rows=False,
+        pull_out=False,
         trust_red_stop=True,
     ),
 }
@@ -268,6 +282,7 @@ class Shield:
         config.validate()
         dt = env.config.dt
         require(config.gamma * dt <= 1.0, "gamma", f"gamma * dt must be <= 1, i.e. <= {1 / dt:g}")
+
         self.config = config
         self.env = env
         vp = env.config.vehicle
@@ -403,6 +418,8 @@ class Shield:
             fresh_rows=c.fresh_rows,
             lookahead_time=env.config.control.lookahead_time,
             lookahead_min=env.config.control.lookahead_min,
+            control=env.config.control,
+            pull_out=c.pull_out,
             stopped_speed=c.stopped_speed,
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,
@@ -432,7 +449,14 @@ class Shield:
         t_front = row_terms(front, vb, p, front=True)
         t_rear = row_terms(rear, vb, p, front=False)
         vp, dt = self.env.config.vehicle, p.dt
-        low, high, nominal = action_bands(self._bands, vp, v)  # [K+1, B, A]
+        changing = lane_change_under_way(
+            ego_feature(obs, "lane"),
+            ego_feature(obs, "target_lane"),
+            ego_feature(obs, "d"),
+            self.env.road.lane_width,
+            self.env.config.lane_settled,
+        )
+        low, high, nominal = action_bands(self._bands, vp, v, changing)  # [K+1, B, A]
         # Speed cannot go negative: anything below -v/dt stops the car within the step, which
         # the QP's variable (the step's mean acceleration) expresses as -v/dt.
         lb = torch.maximum(low, -v / dt)

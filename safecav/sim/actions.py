@@ -7,6 +7,9 @@ of an agent is safe (full brake, keep lane).
 
 Each action has a longitudinal kind and band:
   HOLD: the speed-holding controller, acceleration in [-hold_band, +hold_band], nominal 0;
+    below the lane-change speed floor, a lane change's HOLD actions (CHANGE_LANE_*, and
+    KEEP_LANE_SPEED while a change is under way) accelerate at the floor's acceleration
+    instead (nominal, and the band's top at least that);
   THROTTLE: throttle in [(j-1)/k, j/k], no brake, nominal the band's middle;
   BRAKE: brake in [brake_lo, brake_hi], no throttle, nominal brake_hi;
 and a lane change of +1 (left), -1 (right) or 0.
@@ -41,6 +44,8 @@ class ActionTable:
     high: torch.Tensor  # [K+1] band end
     nominal: torch.Tensor  # [K+1] nominal value inside the band
     lane_delta: torch.Tensor  # [K+1] long, +1 left, -1 right, 0 keep
+    floor_speed: float = 0.0  # speed floor of a lane change [m/s]
+    floor_accel: float = 0.0  # acceleration below it [m/s^2]
 
     @property
     def num_actions(self) -> int:
@@ -52,9 +57,16 @@ class ActionTable:
 
 
 def make_action_table(
-    k: int, hold_band: float, brake_band: tuple[float, float], device: torch.device | str = "cpu"
+    k: int,
+    hold_band: float,
+    brake_band: tuple[float, float],
+    device: torch.device | str = "cpu",
+    floor_speed: float = 0.0,
+    floor_accel: float = 0.0,
 ) -> ActionTable:
-    """Build the table for k throttle bands; `hold_band` [m/s^2], `brake_band` pedal in [0, 1]."""
+    """Build the table for k throttle bands; `hold_band` [m/s^2], `brake_band` pedal in [0, 1],
+    the lane change's speed floor `floor_speed` [m/s] and acceleration below it `floor_accel`
+    [m/s^2]."""
     kinds = [KIND_HOLD, KIND_HOLD, KIND_HOLD, KIND_BRAKE] + [KIND_THROTTLE] * k + [KIND_BRAKE]
     low = [-hold_band] * 3 + [brake_band[0]] + [(j - 1) / k for j in range(1, k + 1)] + [1.0]
     high = [hold_band] * 3 + [brake_band[1]] + [j / k for j in range(1, k + 1)] + [1.0]
@@ -66,16 +78,48 @@ def make_action_table(
         high=torch.tensor(high, dtype=torch.float32, device=device),
         nominal=torch.tensor(nominal, dtype=torch.float32, device=device),
         lane_delta=torch.tensor(delta, dtype=torch.long, device=device),
+        floor_speed=float(floor_speed),
+        floor_accel=float(floor_accel),
     )
 
 
+def lane_change_under_way(
+    lane: torch.Tensor,
+    target_lane: torch.Tensor,
+    d: torch.Tensor,
+    lane_width: float,
+    settled: float,
+) -> torch.Tensor:
+    """Whether a car is still changing lanes (same shapes, bool): it has a target lane other
+    than its lane, or is further than `settled` [m] from its target lane's centre (lanes are
+    `lane_width` [m] wide, lane 0 at offset 0). Indices may be exact floats (observations)."""
+    offset = target_lane * lane_width
+    return (lane != target_lane) | ((d - offset).abs() >= settled)
+
+
+def _floored(table: ActionTable, action: torch.Tensor, speed: torch.Tensor, changing):
+    """Where a lane change's speed floor applies to `action` at `speed` (see the module doc):
+    its kind is HOLD, it changes lanes or a change is under way (`changing`, None: none), and
+    the car is below the floor."""
+    kind = table.kind[action]
+    lateral = table.lane_delta[action] != 0
+    if changing is not None:
+        lateral = lateral | changing
+    return (kind == KIND_HOLD) & lateral & (speed < table.floor_speed)
+
+
 def accel_band(
-    table: ActionTable, p: VehicleParams, action: torch.Tensor, speed: torch.Tensor
+    table: ActionTable,
+    p: VehicleParams,
+    action: torch.Tensor,
+    speed: torch.Tensor,
+    changing: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Admissible acceleration interval and nominal acceleration of `action` at `speed`.
 
-    `action` and `speed` broadcast (e.g. [B, A, K] and [B, A, 1]); returns (low, high, nominal)
-    in [m/s^2], the accelerations the action's throttle or brake band produces through the
+    `action`, `speed` and `changing` (a lane change under way, see `lane_change_under_way`;
+    None: none) broadcast (e.g. [B, A, K] and [B, A, 1]); returns (low, high, nominal) in
+    [m/s^2], the accelerations the action's throttle or brake band produces through the
     powertrain model.
     """
     kind = table.kind[action]
@@ -94,6 +138,10 @@ def accel_band(
     hold_lo = torch.maximum(lo, a_min)
     hold_hi = torch.minimum(hi, a_max)
     hold_nom = torch.minimum(torch.maximum(nom, hold_lo), hold_hi)
+    floor = _floored(table, action, speed, changing)
+    floor_nom = torch.minimum(torch.full_like(lo, table.floor_accel), a_max)
+    hold_hi = torch.where(floor, torch.maximum(hold_hi, floor_nom), hold_hi)
+    hold_nom = torch.where(floor, floor_nom, hold_nom)
     low = torch.where(
         kind == KIND_HOLD, hold_lo, torch.where(kind == KIND_THROTTLE, thr_lo, brk_lo)
     )
@@ -114,8 +162,10 @@ def pedals_for_action(
     accel_override: torch.Tensor | None = None,
     substep: float = 0.0,
     substeps: int = 1,
+    changing: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Throttle and brake in [0, 1] that carry out `action` at `speed` (same shapes).
+    """Throttle and brake in [0, 1] that carry out `action` at `speed` (same shapes; `changing`
+    as in `accel_band`).
 
     With `accel_override` (the shield's filter mode) the given acceleration is realised through
     the inverse powertrain instead of the action's nominal pedal, as the mean over `substeps`
@@ -124,7 +174,10 @@ def pedals_for_action(
     kind = table.kind[action]
     nom = table.nominal[action]
     zero = torch.zeros_like(nom)
-    hold_throttle, hold_brake = throttle_brake_for(p, speed, zero + nom * (kind == KIND_HOLD))
+    hold_accel = zero + nom * (kind == KIND_HOLD)
+    floor = _floored(table, action, speed, changing)
+    hold_accel = torch.where(floor, torch.full_like(hold_accel, table.floor_accel), hold_accel)
+    hold_throttle, hold_brake = throttle_brake_for(p, speed, hold_accel)
     throttle = torch.where(
         kind == KIND_THROTTLE, nom, torch.where(kind == KIND_HOLD, hold_throttle, zero)
     )

@@ -106,6 +106,12 @@ class ChannelParams:
     tracker steers at most towards its look-ahead point, at least `lookahead_time` ahead, one
     lane away, so v |sin psi| <= lane_width / lookahead_time (the env sets it from its road;
     `tests/test_channel.py` measures the simulator's peak)."""
+    progress_ratio: float = 1.0
+    """Least share of its travel a vehicle progresses along its road [-]: turned by psi it
+    progresses travel * cos(psi), and the path tracker turns it at most towards its look-ahead
+    point, one lane away and at least `lookahead_min` ahead (the env sets it to
+    lookahead_min / hypot(lookahead_min, lane_width); a pull-out at a crawl turns a car by up to
+    that bearing)."""
 
     @property
     def latency_steps(self) -> int:
@@ -239,13 +245,14 @@ def reach(
     """Where a vehicle shared at progress `s` [m] and speed `v` [m/s], `age` [s] ago, can be now:
     s_lo, s_hi [m] and v_lo, v_hi [m/s], with the noise bounds where `noisy` (1: a received
     value, 0: own sensing). Braking at most `max_decel` plus air drag at top speed (stopping
-    at zero, no reverse), accelerating at most `max_accel`. With zero age and noise it returns
-    s and v unchanged."""
+    at zero, no reverse), accelerating at most `max_accel`, progressing along its road at
+    least `progress_ratio` of its travel. With zero age and noise it returns s and v
+    unchanged."""
     pb, sb = params.position_bound * noisy, params.speed_bound * noisy
     decel = p.max_decel + p.air_drag * p.engine_top_speed**2
     v0 = (v - sb).clamp(min=0.0)
     t_stop = (v0 / decel).clamp(max=age)
-    travel_lo = v0 * t_stop - 0.5 * decel * t_stop * t_stop
+    travel_lo = (v0 * t_stop - 0.5 * decel * t_stop * t_stop) * params.progress_ratio
     v1 = v + sb
     travel_hi = v1 * age + 0.5 * p.max_accel * age * age
     s_lo = s - pb + travel_lo

@@ -17,8 +17,9 @@ class ControlParams:
 
     lookahead_time: float = 1.0
     """Pure-pursuit look-ahead distance per unit speed [s]."""
-    lookahead_min: float = 8.0
-    """Shortest pure-pursuit look-ahead distance [m]."""
+    lookahead_min: float = 3.0
+    """Shortest pure-pursuit look-ahead distance [m]: short enough that a car pulls out from
+    3 m behind a standing car (benchmarks/pull_out.py; 8 m needed more than 8 m)."""
     idm_accel: float = 1.5
     """IDM maximum acceleration a [m/s^2]."""
     idm_comfort_decel: float = 3.0
@@ -66,16 +67,21 @@ def lane_leaders(
     d: torch.Tensor,  # [B, N] lateral offset [m]
     width: torch.Tensor,  # [B, N] [m]
     lane_width: float,
+    rel_heading: torch.Tensor | None = None,  # [B, N] heading against the road's [rad]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bumper gap [m] and speed [m/s] of each vehicle's leader in its own lane, [B, N] each.
 
     A vehicle occupies its target lane and every lane its body reaches into (a car stopped
-    half-way through a lane change blocks both lanes). No leader: gap inf.
+    half-way through a lane change blocks both lanes; a turned body reaches out by
+    (L |sin psi| + W |cos psi|) / 2). No leader: gap inf.
     """
     same_road = road_id.unsqueeze(2) == road_id.unsqueeze(1)  # [B, i, j]
     li = lane.unsqueeze(2)
     centre = li.to(d.dtype) * lane_width  # [B, i, 1] centre of i's lane
-    reach = (d.unsqueeze(1) - centre).abs() < 0.5 * (lane_width + width.unsqueeze(1)) - 0.1
+    extent = width
+    if rel_heading is not None:
+        extent = length * rel_heading.sin().abs() + width * rel_heading.cos().abs()
+    reach = (d.unsqueeze(1) - centre).abs() < 0.5 * (lane_width + extent.unsqueeze(1)) - 0.1
     occupies = reach | (lane.unsqueeze(1) == li) | (target_lane.unsqueeze(1) == li)
     ahead = s.unsqueeze(1) > s.unsqueeze(2)
     cand = same_road & occupies & ahead & alive.unsqueeze(1)

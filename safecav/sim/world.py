@@ -42,6 +42,13 @@ class WorldConfig:
     """Acceleration band of the speed-holding controller (keep lane, lane changes) [m/s^2]."""
     brake_band: tuple[float, float] = (0.0, 0.5)
     """Brake pedal band of the BRAKE action [-]."""
+    lane_change_speed: float = 2.0
+    """Speed floor of a lane change [m/s]: below it the speed-holding actions of a lane change
+    (CHANGE_LANE_*, and KEEP_LANE_SPEED while a change is under way) accelerate at
+    `lane_change_accel`, so that a car pulls out from standstill or a crawl (the path tracker
+    steers only a moving car)."""
+    lane_change_accel: float = 1.0
+    """Acceleration of a lane change below its speed floor [m/s^2]."""
     lane_settled: float = 0.5
     """A lane change is over once the lateral error is below this [m]."""
     sensor_range: float = 100.0
@@ -104,6 +111,8 @@ class WorldConfig:
         lo, hi = self.brake_band
         require(0 <= lo <= hi <= 1, "brake_band", "0 <= low <= high <= 1")
         require(self.hold_band >= 0, "hold_band", "non-negative [m/s^2]")
+        require(self.lane_change_speed >= 0, "lane_change_speed", "non-negative [m/s]")
+        require(self.lane_change_accel >= 0, "lane_change_accel", "non-negative [m/s^2]")
         require(self.sensor_range > 0 and self.comm_range > 0, "sensor_range", "ranges positive")
         require(self.v2x_latency >= 0, "v2x_latency", "non-negative [s]")
         require(0 <= self.v2x_loss <= 1, "v2x_loss", "in [0, 1]")

@@ -1,0 +1,102 @@
+"""The pull-out of a slow car from behind a standing one: a 2-D swept-box check.
+
+A car stopped behind a standing vehicle leaves by turning into the next lane, and its path
+tracker needs forward travel to turn it. Along its lane the paper's 1-D front row forbids that
+travel: it wants the full following distance to the car ahead, however far the ego has turned
+away from it. This module measures instead how far the ego can progress along its road, on the
+path its tracker steers towards the target lane, before its box (widened by `MARGIN`) touches
+the standing car's: the free progress of the pull-out. The standing car's front row takes it
+as its gap (`relevant.same_road_rows`), so the QP, the exit check and the fallback treat it as
+any other row, and the row asks the ego to be able to stop on its path before the contact.
+
+The path: by the kinematic bicycle model its shape depends only on the distance driven and
+the tracker's look-ahead, which grows with speed (`ControlParams`); a longer look-ahead turns
+the car away more gently, so its corners come nearer the standing car. The path is followed
+from the ego's pose in steps of `STEP` metres with the simulator's own pure pursuit and bicycle
+step, at the look-ahead of the fastest speed the ego can reach within the step (braking
+afterwards only shortens it); `MARGIN` covers the difference from the simulator's sub-steps
+(a crawl drives about 0.1 m per sub-step, and a fast car's look-ahead is long, its path straight:
+steering held for a sub-step moves it little). A standing car comes no nearer (there is no
+reverse), so its box now bounds where it is for the rest of the step and the stop that may
+follow. A path that has neither touched it nor left its side within `LENGTH` counts as
+touching it at its end.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from safecav.sim.collision import box_overlap
+from safecav.sim.control import ControlParams, pure_pursuit_steering
+from safecav.sim.road import RoadMap
+from safecav.sim.vehicle import VehicleParams, bicycle_step
+
+STEP = 0.25
+"""Path length between the poses the check tests [m]."""
+LENGTH = 12.0
+"""Path length the check follows [m]: a pull-out passes a standing car within it."""
+MARGIN = 0.25
+"""How much the ego's box is widened on each side for the check [m]."""
+CLEAR = 1.0e3
+"""Free progress of a path that never touches the standing car [m] (finite: the rows' terms
+take differences of gaps)."""
+
+
+def pull_out_progress(
+    x: torch.Tensor,  # [E] ego centre [m]
+    y: torch.Tensor,  # [E]
+    heading: torch.Tensor,  # [E] [rad]
+    d: torch.Tensor,  # [E] lateral offset on its road [m]
+    s: torch.Tensor,  # [E] progress on its road [m]
+    road_id: torch.Tensor,  # [E] long
+    target_lane: torch.Tensor,  # [G, E] the lane each group steers to (long)
+    other: tuple[torch.Tensor, ...],  # (x, y, heading, length, width, s, d) of the standing
+    # car, [E]
+    speed: torch.Tensor,  # [E] the fastest speed the ego reaches within the step [m/s]
+    road: RoadMap,
+    vp: VehicleParams,
+    cp: ControlParams,
+) -> torch.Tensor:
+    """Free progress along the road of each group's pull-out path, [G, E] [m] (`CLEAR` where
+    the path passes the standing car within `LENGTH`)."""
+    g = target_lane.shape[0]
+
+    def rep(t: torch.Tensor) -> torch.Tensor:  # [E] -> [G, E]
+        return t.unsqueeze(0).expand(g, -1)
+
+    px, py, psi, dd, rid = rep(x), rep(y), rep(heading), rep(d), rep(road_id)
+    ox, oy, oh, ol, ow, os, od = (rep(t) for t in other)
+    v_ref = rep(speed)
+    one = torch.ones_like(px)
+    length = one * (vp.length + 2 * MARGIN)
+    width = one * (vp.width + 2 * MARGIN)
+    s0 = rep(s)
+    free = torch.full_like(px, CLEAR)
+    reached = s0.clone()  # route progress of the last pose that did not touch
+    touched = torch.zeros_like(px, dtype=torch.bool)
+    # Steps of STEP seconds at unit speed are STEP metres; the look-ahead is v_ref's.
+    steps = int(round(LENGTH / STEP))
+    for _ in range(steps + 1):  # a fixed count of path steps, not a loop over vehicles
+        pos = torch.stack([torch.stack([px, ox], -1), torch.stack([py, oy], -1)], -1)
+        hit = box_overlap(
+            pos.reshape(-1, 2, 2),
+            torch.stack([psi, oh], -1).reshape(-1, 2),
+            torch.stack([length, ol], -1).reshape(-1, 2),
+            torch.stack([width, ow], -1).reshape(-1, 2),
+        )[:, 0, 1].view_as(px)
+        first = hit & ~touched
+        free = torch.where(first, reached - s0, free)
+        touched = touched | hit
+        s_now, _ = road.frenet(torch.stack([px, py], -1), rid)
+        reached = torch.where(touched, reached, s_now)
+        steer = pure_pursuit_steering(road, vp, cp, rid, dd, psi, v_ref, target_lane)
+        px, py, psi, _ = bicycle_step(vp, px, py, psi, one, torch.zeros_like(px), steer, STEP)
+        _, dd = road.frenet(torch.stack([px, py], -1), rid)
+    # Not touched, but still beside or behind it at the path's end: touching it there.
+    s_end, _ = road.frenet(torch.stack([px, py], -1), rid)
+    rel = psi - road.heading[rid]
+    reach = 0.5 * (vp.length * rel.sin().abs() + vp.width * rel.cos().abs())
+    beside = (dd - od).abs() < reach + 0.5 * ow + MARGIN
+    behind = s_end - 0.5 * vp.length < os + 0.5 * ol + MARGIN
+    free = torch.where(~touched & beside & behind, s_end - s0, free)
+    return free.clamp(min=0.0)

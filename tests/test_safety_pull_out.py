@@ -1,0 +1,124 @@
+"""The pull-out: a car stopped behind a standing one leaves it by the next lane, safely.
+
+The standing car's front row of a group that heads for another lane is the free progress of the
+path the tracker steers (`safecav.safety.pullout`). Checked: a CAV stopped 3.5 m behind a standing
+car passes it (and one without the pull-out does not), the free progress the shield predicts is
+never more than the simulator's car really has before it touches the standing car, and a
+check whose box is narrower than the car is caught.
+"""
+
+from __future__ import annotations
+
+import torch
+
+import safecav
+from safecav.safety import pullout
+from safecav.safety.fallback import rows_of_group
+from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, FIRST_THROTTLE, KEEP_LANE_SPEED
+
+
+def _stopped_behind_a_standing_car(**kw):
+    """Lane 0 of a highway: CAV 0 standing 3.5 m (bumper to bumper) behind the standing HAZV,
+    the other vehicles far ahead in the other lanes."""
+    env = safecav.make("highway", num_envs=1, seed=5, shield="mask", **kw)
+    env.reset()
+    st = env.state
+    n, vp = env.num_vehicles, env.config.vehicle
+    s = torch.tensor([100.0, 600.0, 700.0, 800.0, 100.0 + vp.length + 3.5])
+    lane = torch.tensor([0, 1, 2, 1, 0])
+    speed = torch.tensor([0.0, 25.0, 25.0, 25.0, 0.0])
+    st.s[0], st.lane[0], st.target_lane[0], st.speed[0] = s, lane, lane, speed
+    st.d[0] = env.road.lane_offset(lane)
+    st.pos[0] = env.road.cartesian(st.s[0], st.d[0], st.road[0])
+    st.heading[0] = env.road.heading[st.road[0]]
+    st.hazard_onset[0] = 0.0  # the HAZV brakes, and so stands
+    assert n == 5
+    return env
+
+
+def _pass_the_standing_car(env, steps: int = 120) -> tuple[bool, int]:
+    """(CAV 0 passed the standing car, its safe-set exits), driving: a left lane change when
+    safe, else the firmest safe throttle, keep lane, brake."""
+    _, info = env.current()
+    order = [CHANGE_LANE_LEFT, *reversed(range(FIRST_THROTTLE, env.num_actions))]
+    order += [KEEP_LANE_SPEED, BRAKE]
+    exits = 0
+    for _ in range(steps):
+        safe = info["safe_actions"][0]
+        act = torch.full((1, env.num_agents), KEEP_LANE_SPEED)
+        act[0, 1:] = torch.where(safe[1:].any(-1), safe[1:].long().argmax(-1), env.emergency_stop)
+        picks = [k for k in order if bool(safe[0, k])]
+        act[0, 0] = picks[0] if picks else env.emergency_stop
+        _, _, _, term, trunc, info = env.step(act)
+        assert not bool(term[0] | trunc[0]), "the episode ended"
+        exits += int(info["safe_set_exits"][0, 0])
+        if float(env.state.s[0, 0]) > float(env.state.s[0, -1]) + env.config.vehicle.length:
+            return True, exits
+    return False, exits
+
+
+def test_a_car_stopped_behind_a_standing_one_pulls_out():
+    passed, exits = _pass_the_standing_car(_stopped_behind_a_standing_car())
+    assert passed
+    assert exits == 0
+
+
+def test_without_the_pull_out_it_stays_behind():
+    passed, _ = _pass_the_standing_car(_stopped_behind_a_standing_car(pull_out=False))
+    assert not passed
+
+
+def contact_errors(gaps: torch.Tensor) -> tuple[int, int, int]:
+    """(cars whose predicted free progress exceeds their real progress at contact, cars that
+    touched, cars whose path was clear): CAV 0 stands `gaps` [E] (bumper to bumper) behind the
+    standing HAZV, one lane each; the shield predicts the free progress of its pull-out to the
+    left; then the car drives it without a shield (a left lane change, then keeping its lane
+    at the lane change's speed floor, the look-ahead of the prediction) until it touches the
+    standing car or has passed it."""
+    e = gaps.shape[0]
+    env = safecav.make("highway", num_envs=e, seed=5)
+    env.reset()
+    st, vp = env.state, env.config.vehicle
+    s0 = torch.tensor([100.0, 600.0, 700.0, 800.0, 0.0]).expand(e, -1).clone()
+    s0[:, -1] = 100.0 + vp.length + gaps
+    lane = torch.tensor([0, 1, 2, 1, 0]).expand(e, -1).clone()
+    st.s, st.lane, st.target_lane = s0, lane, lane.clone()
+    st.speed = torch.tensor([0.0, 25.0, 25.0, 25.0, 0.0]).expand(e, -1).clone()
+    st.d = env.road.lane_offset(lane)
+    st.pos = env.road.cartesian(st.s, st.d, st.road)
+    st.heading = env.road.heading[st.road].clone()
+    st.hazard_onset = torch.zeros(e)
+    obs, _ = env.current()  # (the state was set by hand)
+    front = safecav.safety.Shield(safecav.safety.ShieldConfig(), env).qp_data(obs)["front"]
+    left = rows_of_group(front, torch.full((e, env.num_agents), 1))
+    free = (left.gap - left.half)[:, 0, env.num_vehicles - 1]  # CAV 0's row of the HAZV
+    act = torch.full((e, env.num_agents), KEEP_LANE_SPEED)
+    act[:, 0] = CHANGE_LANE_LEFT
+    touched = torch.zeros(e, dtype=torch.bool)
+    contact = torch.full((e,), float("inf"))
+    for _ in range(80):
+        _, _, _, term, _, info = env.step(act)
+        act[:, 0] = KEEP_LANE_SPEED
+        crashed = term & ~touched
+        if "final_state" in info:
+            fs, idx = info["final_state"], info["final_index"]
+            hit = crashed[idx] & fs.crashed[:, 0]
+            contact[idx[hit]] = fs.s[hit, 0] - 100.0
+            touched[idx[hit]] = True
+    clear = free >= pullout.CLEAR / 2
+    wrong = touched & (free > contact)
+    return int(wrong.sum()), int(touched.sum()), int(clear.sum())
+
+
+def test_the_predicted_pull_out_never_goes_further_than_the_car_can():
+    wrong, touched, clear = contact_errors(torch.linspace(0.5, 5.0, 19))
+    assert touched > 3 and clear > 3, (touched, clear)
+    assert wrong == 0, (wrong, touched)
+
+
+def test_a_check_with_a_box_narrower_than_the_car_is_caught(monkeypatch):
+    # Broken: the swept box 0.3 m narrower than the car on each side, so the corner that
+    # touches the standing car is left out.
+    monkeypatch.setattr(pullout, "MARGIN", -0.3)
+    wrong, touched, _ = contact_errors(torch.linspace(0.5, 5.0, 19))
+    assert wrong > 0, touched
