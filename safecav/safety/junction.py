@@ -54,7 +54,7 @@ from safecav.safety.context import (
 )
 from safecav.sim.observation import MAP
 from safecav.sim.sensing import _segment_hits_boxes
-from safecav.sim.vehicle import powertrain_accel
+from safecav.sim.vehicle import powertrain_accel, resistance
 
 
 def _ego_lateral_margin(obs, st: Setting) -> torch.Tensor:
@@ -254,6 +254,9 @@ def crossing_rows(obs, st: Setting) -> tuple[Rows, Rows]:
         st,
         received=received,
     )
+    # Do not block the box: go first only with room to clear beyond the crossing, even if the
+    # vehicle ahead stops.
+    h_clear = torch.where(remaining > exp(exit_room(obs, st)).unsqueeze(-1), -BIG, h_clear)
     yield_row, clear = _split_roles(yield_row, clear, v, p, h_clear)
     if not respond:
         return yield_row, clear
@@ -279,6 +282,31 @@ def waiting_at_red(obs, st: Setting, own: torch.Tensor | bool) -> torch.Tensor:
     unconnected = veh(obs, "accel_known") < 0.5
     standing = veh(obs, "speed") <= st.stopped_speed
     return obs["known"] & unconnected & standing & before & ~green & own
+
+
+def exit_room(obs, st: Setting) -> torch.Tensor:
+    """How far along its road each ego can still drive whatever the vehicle ahead of it does,
+    [B, A] [m] (inf: none known): to the bumper gap `buffer` behind the nearest known vehicle
+    ahead in the ego's lane (or its target lane) where it would stand after its firmest
+    brake. That stop is its worst case, so the room only grows as the vehicle drives on: a
+    commitment to go first at a crossing that fits in it stays kept (the rule "do not block
+    the box"; without it a car in front that brakes leaves a car that went first in the
+    other's path)."""
+    vp = st.vehicle
+    tr = trusted(obs, st)
+    lane_e, tgt_e = ego(obs, "lane"), ego(obs, "target_lane")
+    lane_o, tgt_o = veh(obs, "lane"), veh(obs, "target_lane")
+
+    def meets(x: torch.Tensor) -> torch.Tensor:
+        return (x == lane_e.unsqueeze(-1)) | (x == tgt_e.unsqueeze(-1))
+
+    same = obs["known"] & (veh(obs, "road") == ego(obs, "road").unsqueeze(-1))
+    ahead = same & (tr.s_front > ego(obs, "s").unsqueeze(-1)) & (meets(lane_o) | meets(tgt_o))
+    v = tr.v_front
+    brake = vp.max_brake_decel + resistance(vp, v)  # firmest, so the shortest stop
+    stop = tr.s_front + v * v / (2.0 * brake) - 0.5 * (veh(obs, "length") + vp.length)
+    room = stop - st.params.buffer - ego(obs, "s").unsqueeze(-1)
+    return torch.where(ahead, room, torch.inf).amin(-1).clamp(min=0.0)
 
 
 def _keeping(st: Setting) -> torch.Tensor:
@@ -586,4 +614,5 @@ def phantom_rows(
     remaining = exp(dist_e) + 0.5 * (vp.length + vp.width)
     reach = exp(dist_o) - (0.5 * (vp.length + vp.width) + p.buffer) - m_e
     ahead, h_rear = clearing_rows(remaining, reach, reach - travel, v_ph, v_next, pen, obs, st, 1.0)
+    h_rear = torch.where(remaining > exp(exit_room(obs, st)).unsqueeze(-1), -BIG, h_rear)
     return (*_split_roles(stand, ahead, v, p, h_rear), ph.memory)

@@ -118,13 +118,14 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     same = known & (veh(obs, "road") == road_e.unsqueeze(-1)) & alive.unsqueeze(-1)
     psi_road = road.heading[as_index(road_e)]
     # Lanes the other vehicles occupy: from the lane to the known target lane, and every lane
-    # the body reaches at least `drift_offset` into over its lateral sweep in the next
-    # `drift_time` (so a lane change shows without V2V too, while a car settling back to its
-    # lane centre does not).
+    # the body reaches into over its lateral sweep in the next `drift_time` (so a lane change
+    # shows without V2V too, while a car settling back to its lane centre does not). Any reach
+    # counts: a corner 0.2 m over the line is hit by a car passing in that lane, and a CAV
+    # behind checks the ego so exactly where the ego's rear rows expect it to (`follower_keeps`).
     d = veh(obs, "d")
     rel = veh(obs, "heading") - psi_road.unsqueeze(-1)
     d_next = _drift(d, lane_o, veh(obs, "speed"), rel, st)
-    margin = -st.drift_offset + tr.lateral  # a stale or noisy d may be off by `lateral`
+    margin = tr.lateral  # a stale or noisy d may be off by `lateral`
     lo_occ, hi_occ = _occupied(
         lane_o, tgt_o, d, d_next, rel, veh(obs, "length"), veh(obs, "width"), margin, w
     )
@@ -144,6 +145,13 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     far_end = target + delta * float(st.far_lane)
     g_lo = torch.minimum(e_lo, torch.minimum(target, far_end)).unsqueeze(-1)
     g_hi = torch.maximum(e_hi, torch.maximum(target, far_end)).unsqueeze(-1)
+    # Behind the ego only the lanes its body reaches into count (no `drift_offset` margin): a
+    # vehicle there can reach it only by driving into its lane, and the ego moves no nearer
+    # to a lane it does not steer for.
+    r_lo, r_hi = _occupied(lane_e, tgt_e, d_e, d_e, rel_e, vp.length, vp.width, 0.0, w)
+    r_lo, r_hi = r_lo.unsqueeze(0), r_hi.unsqueeze(0)  # [1, B, A]
+    gr_lo = torch.minimum(r_lo, torch.minimum(target, far_end)).unsqueeze(-1)
+    gr_hi = torch.maximum(r_hi, torch.maximum(target, far_end)).unsqueeze(-1)
     # Penalties: off the road or on the wrong side of the ego, and lanes that do not meet.
     # A vehicle that may be ahead is in the front block, one that may be behind in the rear
     # block (both while its position is uncertain across the ego's).
@@ -151,8 +159,9 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     behind = (ds_f <= 0).to(ds_r.dtype)
     off = BIG * (1.0 - same.to(ds_r.dtype))
     apart = BIG * ((lo_occ - g_hi).clamp(min=0.0) + (g_lo - hi_occ).clamp(min=0.0))
+    apart_r = BIG * ((lo_occ - gr_hi).clamp(min=0.0) + (gr_lo - hi_occ).clamp(min=0.0))
     pen_f = (off + BIG * (1.0 - ahead)).unsqueeze(0) + apart
-    pen_r = (off + BIG * (1.0 - behind)).unsqueeze(0) + apart
+    pen_r = (off + BIG * (1.0 - behind)).unsqueeze(0) + apart_r
     # A lane change brings in every vehicle it checks except those already in the ego's lanes.
     mine = ((lo_occ <= e_hi.unsqueeze(-1)) & (hi_occ >= e_lo.unsqueeze(-1))).to(ds_r.dtype)
     fresh = (delta != 0).to(ds_r.dtype).unsqueeze(-1) * (1.0 - mine) * float(st.fresh_rows)
@@ -413,14 +422,13 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     d = veh(obs, "d")
     length, width = veh(obs, "length"), veh(obs, "width")
     own_lo, own_hi = _occupied(lane_o, tgt_o, d, d, rel, length, width, st.drift_offset, w)
-    # The ego as the other sees it: lane (to target lane) and the narrow lateral sweep.
+    # The ego as the other sees it: lane (to target lane) and every lane its body reaches into
+    # over its lateral sweep.
     lane_e, d_e = ego(obs, "lane"), ego(obs, "d")
     tgt_e = lane_e if impaired else ego(obs, "target_lane")
     rel_e = torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road
     d_next = _drift(d_e, lane_e, ego(obs, "speed"), rel_e, st)
-    occ_lo, occ_hi = _occupied(
-        lane_e, tgt_e, d_e, d_next, rel_e, vp.length, vp.width, -st.drift_offset, w
-    )
+    occ_lo, occ_hi = _occupied(lane_e, tgt_e, d_e, d_next, rel_e, vp.length, vp.width, 0.0, w)
     meet = (occ_lo.unsqueeze(-1) <= own_hi) & (occ_hi.unsqueeze(-1) >= own_lo)
     if impaired:
         # A CAV is known as one by sight (`connected`) and runs the same shield.

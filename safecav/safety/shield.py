@@ -132,7 +132,8 @@ class ShieldConfig:
     stopped_speed: float = 0.5
     """Speed below which a vehicle counts as standing [m/s]."""
     drift_offset: float = 0.3
-    """How far a body must reach into a lane to occupy it (the ego: come within) [m]."""
+    """How near the ego's body must come to a lane for the ego to check the vehicles ahead in
+    it [m] (other bodies occupy every lane they reach into)."""
     drift_time: float = 2.0
     """Horizon of the lateral sweep that shows a vehicle moving into the next lane [s]."""
     tol: float = 1e-6

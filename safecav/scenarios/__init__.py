@@ -56,9 +56,7 @@ def build_scenario(
     scenario_cfg = replace_checked(
         scenario_cfg, **{k: v for k, v in overrides.items() if k in scenario_keys}
     )
-    if factory is Intersection:
-        return Intersection(name, scenario_cfg, world.vehicle), world
-    return factory(name, scenario_cfg), world
+    return factory(name, scenario_cfg, world.vehicle), world
 
 
 __all__ = [

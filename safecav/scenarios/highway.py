@@ -23,6 +23,7 @@ from safecav.scenarios.base import (
 )
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
+from safecav.sim.vehicle import VehicleParams
 
 # Random streams (any distinct integers).
 _S_FRONT, _S_LANE, _S_SLOTS, _S_JITTER, _S_SPEED, _S_VJIT, _S_BEHAV, _S_ONSET = range(10, 18)
@@ -67,6 +68,12 @@ class HighwayConfig:
     """Brake pedal of the braking HAZV, drawn each step [-]."""
     pass_s: float = 450.0
     """Progress at which a CAV has passed the scene [m]."""
+    spawn_reaction: float = 0.5
+    """A CAV starts no faster than lets it stop behind the vehicle ahead in its lane (braking
+    as hard as it) after this reaction time, `spawn_buffer` short of it [s]: inside the
+    shield's safe set (its c1) from the first step."""
+    spawn_buffer: float = 1.0
+    """Bumper gap left at that stop [m] (the shield's buffer D)."""
 
     def validate(self) -> None:
         require(self.num_cavs >= 1, "num_cavs", "at least 1")
@@ -80,6 +87,8 @@ class HighwayConfig:
             f"need {self.num_cavs - 1 + self.num_ucvs}",
         )
         require(self.row_spacing - 2 * self.spawn_jitter > 8.0, "row_spacing", "leave > 8 m")
+        require(self.spawn_reaction >= 0, "spawn_reaction", "non-negative [s]")
+        require(self.spawn_buffer >= 0, "spawn_buffer", "non-negative [m]")
         for name in ("front_s", "platoon_speed", "ucv_throttle", "hazard_onset", "hazard_brake"):
             lo, hi = getattr(self, name)
             require(lo <= hi, name, "low must not exceed high")
@@ -88,10 +97,11 @@ class HighwayConfig:
 class Highway:
     """The highway scenario family (`highway`, `highway-hard`, `highway-normal`)."""
 
-    def __init__(self, name: str, config: HighwayConfig):
+    def __init__(self, name: str, config: HighwayConfig, vehicle: VehicleParams | None = None):
         config.validate()
         self.name = name
         self.config = config
+        self.vehicle = vehicle or VehicleParams()
         self.num_agents = config.num_cavs
         self.num_vehicles = config.num_cavs + config.num_ucvs + 1
         self.hazard = config.hazard
@@ -156,6 +166,7 @@ class Highway:
         s_all = s_all + front.unsqueeze(1) + jitter
         v0 = draws.range(*c.platoon_speed, _S_SPEED)
         speed = v0.unsqueeze(1) + draws.range_index(-c.speed_jitter, c.speed_jitter, _S_VJIT, n)
+        speed = self._cap_cav_speeds(s_all, lane_all, speed)
         behavior = draws.range_index(*c.ucv_throttle, _S_BEHAV, n)
         onset = draws.range(*c.hazard_onset, _S_ONSET)
         if not c.hazard:
@@ -169,6 +180,29 @@ class Highway:
             hazard_onset=onset,
             signal_offset=torch.zeros(e, device=dev),
         )
+
+    def _cap_cav_speeds(self, s: torch.Tensor, lane: torch.Tensor, speed: torch.Tensor):
+        """`speed` [E, N] with each CAV no faster than lets it stop `spawn_buffer` behind the
+        vehicle ahead in its lane after `spawn_reaction`, both braking at `max_decel`:
+        v^2 / 2b + t v <= gap - D + v_f^2 / 2b. A capped CAV slows the one behind it, so the
+        cap is applied from the front back (one pass per CAV, a fixed count)."""
+        c, a, b = self.config, self.num_agents, self.vehicle.max_decel
+        length = self.vehicle.length
+        same = lane.unsqueeze(2) == lane.unsqueeze(1)  # [E, i, j]
+        ahead = s.unsqueeze(1) > s.unsqueeze(2)  # j ahead of i
+        gap = s.unsqueeze(1) - s.unsqueeze(2) - length  # bumper to bumper
+        gap = torch.where(same & ahead, gap, torch.inf)
+        nearest, lead = gap.min(-1)  # [E, N]
+        has = torch.isfinite(nearest)
+        cav = torch.arange(speed.shape[1], device=speed.device) < a
+        for _ in range(a):  # a fixed count of passes, not a loop over vehicles
+            v_f = speed.gather(1, lead)
+            room = (torch.where(has, nearest, 0.0) - c.spawn_buffer).clamp(min=0.0)
+            room = room + v_f * v_f / (2.0 * b)
+            t = c.spawn_reaction
+            v_max = b * (torch.sqrt(t * t + 2.0 * room / b) - t)
+            speed = torch.where(cav & has, torch.minimum(speed, v_max), speed)
+        return speed
 
     def hazard_pedals(
         self, state: WorldState, step_keys: SpawnKeys
