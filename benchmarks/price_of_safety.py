@@ -15,6 +15,9 @@ per 1000 agent-steps: steps, onsets (an exit that did not continue one of the st
 the avoidable ones (some control of the ego would have kept the broken row) and the exits by
 row kind.
 
+With --red-light: what the shield's trust in a car waiting at its red light risks, against a
+runner that starts from standstill (section "red_light_risk").
+
 Run: python benchmarks/price_of_safety.py [--episodes 300] [--label after]; every finished
 cell goes to --jsonl (default benchmarks/results/price_of_safety.jsonl, keyed by label), so a
 run can be split over processes (disjoint --scenarios) and resumed; then the table and plot of
@@ -392,6 +395,75 @@ def _plot(cells: dict, groups: list, labels: list) -> None:
     os.replace(tmp, FIGURE)
 
 
+RED_LIGHT_JSONL = ROOT / "benchmarks" / "results" / "red_light_risk.jsonl"
+
+
+def red_light(args) -> int:
+    """What trusting a car that waits at its red light risks: the intersection with the
+    red-light runner starting as the scenario spawns it (approaching, never stopping) or from
+    standstill at its stop line (`hazard_start`), under this project's shield (which trusts a
+    car standing at red to stay, `trust_red_stop`) and the strict preset (which does not), per
+    communication and driver; section "red_light_risk"."""
+    path = Path(args.jsonl if args.jsonl != str(JSONL) else RED_LIGHT_JSONL)
+    records = _load(path)
+    have = {(r["preset"], r["hazard_start"], r["comm"], r["driver"]) for r in records}
+    for preset in ("safecav", "strict"):
+        for start in ("moving", "standstill"):
+            for comm in (c == "on" for c in args.comm):
+                for driver in args.drivers:
+                    if args.write_only or (preset, start, comm, driver) in have:
+                        continue
+                    env = safecav.make(
+                        "intersection",
+                        num_envs=min(args.num_envs, args.episodes),
+                        seed=args.seed,
+                        comm=comm,
+                        shield="mask",
+                        shield_preset=preset,
+                        hazard_start=start,
+                    )
+                    t0 = time.perf_counter()
+                    r = run_cell(env, _driver(driver, env, args.seed), args.episodes)
+                    r.update(
+                        preset=preset,
+                        hazard_start=start,
+                        comm=comm,
+                        driver=driver,
+                        seed=args.seed,
+                        seconds=time.perf_counter() - t0,
+                    )
+                    records.append(r)
+                    _append(path, r)
+                    print(
+                        f"{preset} {start} comm={'on' if comm else 'off'} {driver}: free "
+                        f"{r['collision_free_rate']:.3f} return {r['mean_return']:.0f}",
+                        flush=True,
+                    )
+    if args.no_write or not records:
+        return 0
+    lines = [
+        f"Measured by `{command_line()}` ({_episodes_text(records)}): the intersection, its "
+        "red-light runner approaching (`hazard_start=moving`, the scenario's) or starting from "
+        "standstill at its stop line (`hazard_start=standstill`, timed to reach its target "
+        "CAV), with the shield trusting a car that stands at its red light to stay (preset "
+        "safecav) or not (preset strict).",
+        "",
+        "| preset | runner starts | comm | driver | collision-free | return |",
+        "| --- | --- | --- | --- | ---: | ---: |",
+    ]
+    order = {d: i for i, d in enumerate(DRIVERS)}
+    for r in sorted(
+        records,
+        key=lambda r: (r["preset"], r["hazard_start"], not r["comm"], order[r["driver"]]),
+    ):
+        lines.append(
+            f"| {r['preset']} | {r['hazard_start']} | {'on' if r['comm'] else 'off'} | "
+            f"{r['driver']} | {_fmt_rate(r)} | {_fmt_ret(r)} |"
+        )
+    write_section("red_light_risk", "\n".join(lines))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=300)
@@ -405,9 +477,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jsonl", default=str(JSONL))
     ap.add_argument("--write-only", action="store_true", help="write the reports, run nothing")
     ap.add_argument("--no-write", action="store_true", help="run cells, write no report")
+    ap.add_argument(
+        "--red-light",
+        action="store_true",
+        help="what trusting a car waiting at red risks (section red_light_risk)",
+    )
     args = ap.parse_args(argv)
     if args.seed < TEST_SEED_BASE:
         ap.error(f"--seed must be a test seed (>= {TEST_SEED_BASE}); training seeds lie below")
+    if args.red_light:
+        return red_light(args)
     path = Path(args.jsonl)
     records = _load(path)
     have = {_key(r) for r in records}

@@ -43,7 +43,7 @@ take differences of gaps)."""
 
 
 def pull_out_progress(
-    x: torch.Tensor,  # [E] ego centre [m]
+    x: torch.Tensor,  # [E] ego centre [m] (E: any leading dims, the same for every input)
     y: torch.Tensor,  # [E]
     heading: torch.Tensor,  # [E] [rad]
     d: torch.Tensor,  # [E] lateral offset on its road [m]
@@ -61,8 +61,8 @@ def pull_out_progress(
     the path passes the standing car within `LENGTH`)."""
     g = target_lane.shape[0]
 
-    def rep(t: torch.Tensor) -> torch.Tensor:  # [E] -> [G, E]
-        return t.unsqueeze(0).expand(g, -1)
+    def rep(t: torch.Tensor) -> torch.Tensor:  # [E...] -> [G, E...]
+        return t.unsqueeze(0).expand(g, *t.shape)
 
     px, py, psi, dd, rid = rep(x), rep(y), rep(heading), rep(d), rep(road_id)
     ox, oy, oh, ol, ow, os, od = (rep(t) for t in other)
