@@ -68,10 +68,11 @@ class HighwayConfig:
     """Brake pedal of the braking HAZV, drawn each step [-]."""
     pass_s: float = 450.0
     """Progress at which a CAV has passed the scene [m]."""
-    spawn_reaction: float = 0.5
-    """A CAV starts no faster than lets it stop behind the vehicle ahead in its lane (braking
-    as hard as it) after this reaction time, `spawn_buffer` short of it [s]: inside the
-    shield's safe set (its c1) from the first step."""
+    spawn_reaction: float = 1.0
+    """A vehicle starts no faster than lets it stop behind the vehicles ahead in its lane (braking
+    as hard as it) after this reaction time, `spawn_buffer` short of it [s]: twice the shield's
+    c1, so that a CAV starts inside the shield's safe set with room for its ordinary actions
+    (with 0.5 s, 45% of the CAVs started in an emergency; with 0, the earlier spawns, 59%)."""
     spawn_buffer: float = 1.0
     """Bumper gap left at that stop [m] (the shield's buffer D)."""
 
@@ -166,7 +167,7 @@ class Highway:
         s_all = s_all + front.unsqueeze(1) + jitter
         v0 = draws.range(*c.platoon_speed, _S_SPEED)
         speed = v0.unsqueeze(1) + draws.range_index(-c.speed_jitter, c.speed_jitter, _S_VJIT, n)
-        speed = self._cap_cav_speeds(s_all, lane_all, speed)
+        speed = self._cap_speeds(s_all, lane_all, speed)
         behavior = draws.range_index(*c.ucv_throttle, _S_BEHAV, n)
         onset = draws.range(*c.hazard_onset, _S_ONSET)
         if not c.hazard:
@@ -181,27 +182,24 @@ class Highway:
             signal_offset=torch.zeros(e, device=dev),
         )
 
-    def _cap_cav_speeds(self, s: torch.Tensor, lane: torch.Tensor, speed: torch.Tensor):
-        """`speed` [E, N] with each CAV no faster than lets it stop `spawn_buffer` behind the
-        vehicle ahead in its lane after `spawn_reaction`, both braking at `max_decel`:
-        v^2 / 2b + t v <= gap - D + v_f^2 / 2b. A capped CAV slows the one behind it, so the
-        cap is applied from the front back (one pass per CAV, a fixed count)."""
-        c, a, b = self.config, self.num_agents, self.vehicle.max_decel
-        length = self.vehicle.length
+    def _cap_speeds(self, s: torch.Tensor, lane: torch.Tensor, speed: torch.Tensor):
+        """`speed` [E, N] with every vehicle no faster than lets it stop `spawn_buffer` behind
+        every vehicle ahead in its lane after `spawn_reaction`, both braking at `max_decel`:
+        v^2 / 2b + t v <= gap - D + v_f^2 / 2b (the shield checks them all, not only the
+        nearest). Unconnected vehicles too: a slowed CAV must not leave the car behind it
+        unable to keep its gap (the shield's RSS rule counts on it). A capped vehicle slows
+        the ones behind it, so the cap is applied once per vehicle (a fixed count of
+        passes)."""
+        c, b = self.config, self.vehicle.max_decel
         same = lane.unsqueeze(2) == lane.unsqueeze(1)  # [E, i, j]
-        ahead = s.unsqueeze(1) > s.unsqueeze(2)  # j ahead of i
-        gap = s.unsqueeze(1) - s.unsqueeze(2) - length  # bumper to bumper
-        gap = torch.where(same & ahead, gap, torch.inf)
-        nearest, lead = gap.min(-1)  # [E, N]
-        has = torch.isfinite(nearest)
-        cav = torch.arange(speed.shape[1], device=speed.device) < a
-        for _ in range(a):  # a fixed count of passes, not a loop over vehicles
-            v_f = speed.gather(1, lead)
-            room = (torch.where(has, nearest, 0.0) - c.spawn_buffer).clamp(min=0.0)
-            room = room + v_f * v_f / (2.0 * b)
-            t = c.spawn_reaction
-            v_max = b * (torch.sqrt(t * t + 2.0 * room / b) - t)
-            speed = torch.where(cav & has, torch.minimum(speed, v_max), speed)
+        ahead = same & (s.unsqueeze(1) > s.unsqueeze(2))  # j ahead of i
+        gap = s.unsqueeze(1) - s.unsqueeze(2) - self.vehicle.length  # bumper to bumper
+        room = (gap - c.spawn_buffer).clamp(min=0.0)
+        t = c.spawn_reaction
+        for _ in range(speed.shape[1]):  # a fixed count of passes, not a loop over vehicles
+            v_f = speed.unsqueeze(1)  # [E, 1, j]
+            v_max = b * (torch.sqrt(t * t + 2.0 * (room + v_f * v_f / (2.0 * b)) / b) - t)
+            speed = torch.minimum(speed, torch.where(ahead, v_max, torch.inf).amin(-1))
         return speed
 
     def hazard_pedals(
