@@ -25,8 +25,15 @@ def replace_checked(config: T, **overrides: Any) -> T:
         raise ConfigError(
             f"unknown {type(config).__name__} key(s) {unknown}; valid keys: {', '.join(valid)}"
         )
+    optional = {
+        f.name
+        for f in dataclasses.fields(config)  # type: ignore[arg-type]
+        if "None" in str(f.type)
+    }
     for name, value in overrides.items():
         current = getattr(config, name)
+        if value is None and name in optional:
+            continue  # an optional field (`float | None`) switched off
         if isinstance(current, bool) and not isinstance(value, bool):
             raise ConfigError(f"{name} must be a bool, got {value!r}")
         if isinstance(current, (int, float)) and not isinstance(current, bool):

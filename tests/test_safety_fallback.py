@@ -138,8 +138,15 @@ def test_least_violating_control_is_the_lexicographic_optimum():
 
 
 def test_least_violating_fallback_is_applied_in_an_emergency():
+    # Spawned too close (no speed cap at spawn): some CAVs start in an emergency.
     env = safecav.make(
-        "highway-hard", num_envs=16, seed=2, comm=False, shield="mask", fallback="least-violating"
+        "highway-hard",
+        num_envs=16,
+        seed=2,
+        comm=False,
+        shield="mask",
+        fallback="least-violating",
+        spawn_reaction=0.0,
     )
     _, info = env.reset()
     res = info["shield"]

@@ -14,7 +14,13 @@ import torch
 import safecav
 from safecav.safety import pullout
 from safecav.safety.fallback import rows_of_group
-from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, FIRST_THROTTLE, KEEP_LANE_SPEED
+from safecav.sim.actions import (
+    BRAKE,
+    CHANGE_LANE_LEFT,
+    CHANGE_LANE_RIGHT,
+    FIRST_THROTTLE,
+    KEEP_LANE_SPEED,
+)
 
 
 def _stopped_behind_a_standing_car(**kw):
@@ -122,3 +128,34 @@ def test_a_check_with_a_box_narrower_than_the_car_is_caught(monkeypatch):
     monkeypatch.setattr(pullout, "MARGIN", -0.3)
     wrong, touched, _ = contact_errors(torch.linspace(0.5, 5.0, 19))
     assert wrong > 0, touched
+
+
+def _pull_out_past_a_hidden_lane(**kw):
+    """Lane 1: CAV 0 standing 4 m behind the standing HAZV, the UCV standing right behind it
+    (its view behind shadowed); CAV 1 coming up lane 0 at 20 m/s, 30 m back, hidden from CAV 0
+    by the UCV; no communication."""
+    env = safecav.make("highway", num_envs=1, seed=5, shield="mask", comm=False, **kw)
+    env.reset()
+    st, vp = env.state, env.config.vehicle
+    s = torch.tensor([200.0, 170.0, 700.0, 192.0, 200.0 + vp.length + 4.0])
+    lane = torch.tensor([1, 0, 2, 1, 1])
+    st.s[0], st.lane[0], st.target_lane[0] = s, lane, lane
+    st.speed[0] = torch.tensor([0.0, 20.0, 25.0, 0.0, 0.0])
+    st.d[0] = env.road.lane_offset(lane)
+    st.pos[0] = env.road.cartesian(st.s[0], st.d[0], st.road[0])
+    st.heading[0] = env.road.heading[st.road[0]]
+    st.hazard_onset[0] = 0.0
+    obs, info = env.current()
+    assert not bool(obs["known"][0, 0, 1]), "CAV 1 should be hidden from CAV 0"
+    return info
+
+
+def test_a_pull_out_leaves_room_for_a_car_hidden_behind():
+    # The right lane behind is hidden by the car behind: a vehicle up to the road's speed may
+    # be coming, so the pull-out to the right waits; to the left (lane 2, empty and seen) it
+    # may go. Without the assumed hidden vehicle the shield lets CAV 0 cut in front of CAV 1.
+    info = _pull_out_past_a_hidden_lane()
+    safe = info["safe_actions"][0, 0]
+    assert not bool(safe[CHANGE_LANE_RIGHT])
+    blind = _pull_out_past_a_hidden_lane(hidden_speed=None)
+    assert bool(blind["safe_actions"][0, 0, CHANGE_LANE_RIGHT])

@@ -179,6 +179,7 @@ class Setting:
     lookahead_min: float  # and its shortest look-ahead distance [m]
     control: ControlParams  # the path tracker's gains (for the pull-out's path)
     pull_out: bool  # ShieldConfig.pull_out
+    hidden_speed: float | None  # ShieldConfig.hidden_speed [m/s]
     stopped_speed: float
     drift_offset: float
     drift_time: float

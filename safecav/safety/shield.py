@@ -44,10 +44,11 @@ CROSSING_REARS = ("clear", "brake")
 REAR_VEHICLES = ("responsible", "worst-case")
 """Values of ShieldConfig.rear_vehicles."""
 
-ROW_KINDS = ("vehicle", "range phantom", "crossing vehicle", "junction phantom")
+ROW_KINDS = ("vehicle", "road phantom", "crossing vehicle", "junction phantom")
 """Kinds of barrier row, by their columns (see `Shield.row_labels`): a vehicle on the ego's
-road, the assumed standing vehicle beyond what the ego knows of a lane, a crossing vehicle and
-the assumed hidden vehicle of a crossing lane."""
+road, an assumed vehicle of a lane of the ego's road (in front: standing beyond what the ego
+knows of the lane; behind: hidden from its sensors in a lane change's target lane), a
+crossing vehicle and the assumed hidden vehicle of a crossing lane."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,13 @@ class ShieldConfig:
     than full braking would and the rear rows least; `fallback.py`). Near crossing traffic it
     brakes fully, unless the ego is going first at a crossing ("clear" rows): then it may
     accelerate up to full throttle to clear, as far as the rows in front allow."""
+    hidden_speed: float | None = 30.0
+    """Fastest speed of a vehicle hidden behind the ego [m/s], a stated assumption (the road's
+    speed limit; the scenarios' unconnected cars want at most 30 m/s): a lane change assumes one
+    at the nearest point of its target lane behind the ego that its own sensors cannot see
+    (`relevant.hidden_rear_rows`), and must leave it a safe gap. None: no vehicle is assumed
+    behind (the earlier versions: a CAV pulling out of a queue without V2X cut in front of a
+    fast CAV the car behind it hid)."""
     pull_out: bool = True
     """A slow car behind a standing one may pull out into the next lane: that car's front row
     is a 2-D swept-box check of the path the tracker steers (`pullout.py`) for the actions
@@ -140,6 +148,15 @@ class ShieldConfig:
     """Tolerance of the QP's feasibility test [m/s^2]."""
 
     def validate(self) -> None:
+        if self.hidden_speed is not None:
+            require(
+                isinstance(self.hidden_speed, (int, float))
+                and not isinstance(self.hidden_speed, bool)
+                and self.hidden_speed >= 0,
+                "hidden_speed",
+                f"must be None (no hidden vehicle behind) or a number >= 0, "
+                f"got {self.hidden_speed!r}",
+            )
         if self.phantom_speed is not None:
             require(
                 isinstance(self.phantom_speed, (int, float))
@@ -241,6 +258,7 @@ SHIELD_PRESETS: dict[str, ShieldConfig] = {
         fallback="full-brake",
         fresh_rows=False,
         pull_out=False,
+        hidden_speed=None,
         trust_red_stop=True,
     ),
 }
@@ -421,6 +439,7 @@ class Shield:
             lookahead_min=env.config.control.lookahead_min,
             control=env.config.control,
             pull_out=c.pull_out,
+            hidden_speed=c.hidden_speed,
             stopped_speed=c.stopped_speed,
             drift_offset=c.drift_offset,
             drift_time=c.drift_time,
@@ -518,9 +537,8 @@ class Shield:
         road = self.env.road
         block = [f"vehicle {i}" for i in range(self.env.num_vehicles)]
         if self.config.range_phantoms:
-            block += [
-                f"unseen vehicle beyond sensing on lane {lane}" for lane in range(road.max_lanes)
-            ]
+            # (In front: beyond what the ego knows of the lane; behind: hidden from its sensors.)
+            block += [f"unseen vehicle on lane {lane}" for lane in range(road.max_lanes)]
         if road.has_junction:
             block += [f"crossing vehicle {i}" for i in range(self.env.num_vehicles)]
             if self.config.phantoms:
