@@ -278,8 +278,9 @@ def test_collision_form_lambda_grows_above_zeta_and_needs_a_probability():
     jc, lam, violation = seen[-1]
     assert 1e-4 < jc <= 1.0  # a discounted probability, not a distance
     # The violation is the agents' mean of max(J^C_i - zeta, 0): at least the mean J^C less
-    # zeta (equal when every agent's J^C is above zeta), at most the mean J^C.
-    assert lam > 0 and jc - 1e-4 - 1e-9 <= violation <= jc + 1e-9
+    # zeta, equal when every agent's J^C is above zeta (an agent's bootstrapped J^C can be
+    # below zeta, even below 0, where the others' are above).
+    assert lam > 0 and violation >= jc - 1e-4 - 1e-9
     assert all(lam_ == 0.0 for jc_, lam_, _ in seen[:-1] if jc_ == 0.0)  # no collision, no push
     for bad in (0.0, 1.0, 10.0):
         with pytest.raises(ConfigError, match="zeta"):
