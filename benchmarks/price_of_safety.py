@@ -61,6 +61,11 @@ MODES = {
     "perfect": {"shield": "off", "perfect_sensing": True},
 }
 """Keyword arguments of `safecav.make` per mode (see the module doc)."""
+MEASURED_BY = (
+    "`python benchmarks/price_of_safety.py --label after` (and `... --label before --modes "
+    "shield paper` on commit d409abf)"
+)
+"""How the cells of the reports were measured (the reports are written from the file)."""
 STANDING_SPEED = 0.5
 """A CAV below this speed stands [m/s]."""
 
@@ -223,22 +228,16 @@ def write_reports(records: list[dict], args) -> None:
     labels = sorted({r["label"] for r in records}, key=lambda x: (x != "before", x))
     _plot(cells, groups, labels)
     lines = [
-        "# The price of safety",
-        "",
-        "What the shield costs, per scenario and communication, for the IDM-MOBIL and the",
-        "random driver: the mean return (95% interval) on held-out episodes with the shield",
-        "(before this version's liveness work, `before`, and now), with the paper's shield",
-        "preset, and without any shield but with perfect knowledge of every vehicle (with its",
-        "collision-free rate: what safety is bought from). Written by",
-        "`benchmarks/price_of_safety.py` from `benchmarks/results/price_of_safety.jsonl`;",
-        'docs/benchmarks.md (section "price_of_safety") has every cell with its standing',
-        "shares, exits and the aggressive driver.",
+        f"Measured by {MEASURED_BY}; {_episodes_text(records)}. Mean return (95% "
+        "interval); collision-free rates as the rate and the lower end of its 95% Wilson "
+        "interval.",
         "",
         "![price of safety](figures/price_of_safety.png)",
         "",
         "| scenario | comm | driver | shield, before | shield, now | shield, 50 m sensing | "
-        "paper preset | no shield, perfect knowledge | its collision-free rate |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "paper preset | its collision-free | no shield, perfect knowledge | its "
+        "collision-free |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     now = [x for x in labels if x != "before"]
     now_label = now[-1] if now else "before"
@@ -249,23 +248,19 @@ def write_reports(records: list[dict], args) -> None:
                 return cells.get((label, scenario, comm, driver, mode))
 
             perfect = get(now_label, "perfect") or get("before", "perfect")
+            paper = get(now_label, "paper")
             if not any([get("before", "shield"), get(now_label, "shield"), perfect]):
                 continue
             lines.append(
                 f"| {scenario} | {'on' if comm else 'off'} | {driver} | "
                 f"{_fmt_ret(get('before', 'shield'))} | {_fmt_ret(get(now_label, 'shield'))} | "
-                f"{_fmt_ret(get(now_label, 'shield-50m'))} | "
-                f"{_fmt_ret(get(now_label, 'paper'))} | {_fmt_ret(perfect)} | "
+                f"{_fmt_ret(get(now_label, 'shield-50m'))} | {_fmt_ret(paper)} | "
+                f"{_fmt_rate(paper) if paper else '-'} | {_fmt_ret(perfect)} | "
                 f"{_fmt_rate(perfect) if perfect else '-'} |"
             )
-    lines += [
-        "",
-        "Episodes per cell and seeds: " + _episodes_text(records) + ".",
-        "",
-    ]
-    _write_atomic(PAGE, "\n".join(lines))
+    write_section("price_of_safety_table", "\n".join(lines), PAGE)
     body = [
-        f"Measured by `{command_line()}` (held-out episodes; {_episodes_text(records)}). "
+        f"Measured by {MEASURED_BY} (held-out episodes; {_episodes_text(records)}). "
         "Standing: share of agent-steps below 0.5 m/s (CAV 0 alone in brackets). Exits per "
         "1000 agent-steps: steps / onsets, and of them avoidable (some control of the ego "
         "would have kept the broken row; `-`: not measured by that version). Emergency: share "
@@ -326,19 +321,6 @@ def _episodes_text(records: list[dict]) -> str:
     return (
         f"{', '.join(map(str, episodes))} episodes per cell, test seed {', '.join(map(str, seeds))}"
     )
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _plot(cells: dict, groups: list, labels: list) -> None:

@@ -53,7 +53,14 @@ def test_keep_lane_highway_agrees_with_embedded(lane):
     for _ in range(50):  # 5 s
         _, _, _, t1, _, i1 = sumo.step(keep)
         _, _, _, t2, _, i2 = emb.step(keep)
-        assert bool(t1) == bool(t2)
+        if bool(t1) != bool(t2):
+            # A collision with the braking HAZV, whose position the two simulators put up to
+            # HAZV_BOUND apart, may come one step apart: the other ends at the next step.
+            late = emb if bool(t1) else sumo
+            _, _, _, t_late, _, i_late = late.step(keep)
+            assert bool(t_late)
+            i1, i2 = (i1, i_late) if bool(t1) else (i_late, i2)
+            t1 = t2 = t_late
         if bool(t1):
             assert bool(i1["episode"]["collided"]) == bool(i2["episode"]["collided"])
             break
