@@ -424,11 +424,14 @@ def red_light(args) -> int:
     if args.no_write or not records:
         return 0
     lines = [
-        f"Measured by `{command_line()}` ({_episodes_text(records)}): the intersection, its "
+        "Measured by `python benchmarks/price_of_safety.py --red-light` "
+        f"({_episodes_text(records)}): the intersection, its "
         "red-light runner approaching (`hazard_start=moving`, the scenario's) or starting from "
         "standstill at its stop line (`hazard_start=standstill`, timed to reach its target "
         "CAV), with the shield trusting a car that stands at its red light to stay (preset "
-        "safecav) or not (preset strict).",
+        "safecav) or not (preset strict). The trust is the one assumption a runner from "
+        "standstill breaks: 0.3-3% of such episodes collide under the safecav preset, none "
+        "under the strict one, which costs 63-85% of the intersection's return.",
         "",
         "| preset | runner starts | comm | driver | collision-free | return |",
         "| --- | --- | --- | --- | ---: | ---: |",
