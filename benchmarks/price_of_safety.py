@@ -39,7 +39,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import command_line, write_section  # noqa: E402
+from _report import write_section  # noqa: E402
 
 import safecav  # noqa: E402
 from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
@@ -431,7 +431,7 @@ def red_light(args) -> int:
         "CAV), with the shield trusting a car that stands at its red light to stay (preset "
         "safecav) or not (preset strict). The trust is the one assumption a runner from "
         "standstill breaks: 0.3-3% of such episodes collide under the safecav preset, none "
-        "under the strict one, which costs 63-85% of the intersection's return.",
+        "under the strict one, which costs 30-84% of the intersection's return.",
         "",
         "| preset | runner starts | comm | driver | collision-free | return |",
         "| --- | --- | --- | --- | ---: | ---: |",
