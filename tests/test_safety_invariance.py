@@ -140,7 +140,7 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
     seen), from the agents' observations and the shield's sight memory under the shielded
     random policy; the truth comes from the world state. Vehicles behind a car the shield
     trusts to wait at its red light (a blocked lane) are the trust's, not the phantom's."""
-    from safecav.safety.junction import phantoms
+    from safecav.safety.phantoms import phantoms
 
     shield = env.shield
     geo = shield._geometry
@@ -205,15 +205,15 @@ def test_a_remembered_lane_hides_no_vehicle():
 def test_a_memory_that_forgets_known_vehicles_misses_hidden_ones(monkeypatch):
     # Broken: the memory hands on the phantom as far out as sight and memory put it, past the
     # known vehicles of its lane, so a known car that is hidden next step is covered by nothing.
-    from safecav.safety import junction
+    from safecav.safety import phantoms as phantom_module
 
-    real_phantoms = junction.phantoms
+    real_phantoms = phantom_module.phantoms
 
     def phantoms(obs, st, memory=None):
         ph = real_phantoms(obs, st, memory)
-        return ph._replace(memory=junction.SightMemory(edge=ph.t, speed=ph.speed))
+        return ph._replace(memory=phantom_module.SightMemory(edge=ph.t, speed=ph.speed))
 
-    monkeypatch.setattr(junction, "phantoms", phantoms)
+    monkeypatch.setattr(phantom_module, "phantoms", phantoms)
     env = safecav.make("intersection", num_envs=64, seed=303, comm=False, shield="mask")
     misses, total = phantom_misses(env, steps=100)
     assert misses > 0, total
@@ -223,7 +223,7 @@ def phantom_memory_jumps(env, steps: int = 60) -> tuple[int, int]:
     """(phantoms that came nearer the junction than their lane's memory of the step before,
     driven one step, allowed, lanes with a memory followed), under the shielded random
     policy: the memory must reach the next step's shield (the env carries it)."""
-    from safecav.safety.junction import NO_MEMORY, phantom_motion, phantoms
+    from safecav.safety.phantoms import NO_MEMORY, phantom_motion, phantoms
 
     shield = env.shield
     obs, info = env.reset()
@@ -283,7 +283,7 @@ def radar_phantom_jumps(env, steps: int = 60) -> tuple[int, int]:
     The row predicts the phantom at its speed under full throttle; the next step places it
     afresh, whether or not the radar's next packet came."""
     from safecav.safety.context import full_throttle, predict
-    from safecav.safety.junction import sight_phantoms
+    from safecav.safety.phantoms import sight_phantoms
 
     shield = env.shield
     obs, info = env.reset()
@@ -328,7 +328,7 @@ def test_a_phantom_at_the_radar_edge_moves_no_further_than_predicted(channel):
 def test_a_radar_edge_retreating_faster_than_its_phantom_fails_the_property(monkeypatch):
     # Broken: the earlier rule, the view shrinking at the engine's top speed while the phantom
     # at its edge drives at the speed of the disc's edge (the silent radar's leak).
-    from safecav.safety import junction
+    from safecav.safety import phantoms as phantom_module
 
     def top_speed_edge(obs, st):
         view, age = st.radar_view, obs["radar_age"].unsqueeze(-1)
@@ -336,7 +336,7 @@ def test_a_radar_edge_retreating_faster_than_its_phantom_fails_the_property(monk
         edge = torch.where(age <= st.channel.max_age, edge, -torch.inf)
         return edge, view.speed[0].expand_as(edge)
 
-    monkeypatch.setattr(junction, "radar_edge_now", top_speed_edge)
+    monkeypatch.setattr(phantom_module, "radar_edge_now", top_speed_edge)
     env = safecav.make(
         "intersection", num_envs=32, seed=303, shield="mask", **RADAR_CHANNELS["radar-silent"]
     )

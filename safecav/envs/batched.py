@@ -16,7 +16,7 @@ import torch
 from safecav.compiling import compile_static
 from safecav.config import ConfigError
 from safecav.safety.fallback import ExitCheck
-from safecav.safety.junction import SightMemory
+from safecav.safety.phantoms import SightMemory
 from safecav.safety.shield import ROW_KINDS
 from safecav.scenarios import Scenario, SpawnKeys
 from safecav.scenarios.base import lane_hash

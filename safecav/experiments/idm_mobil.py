@@ -33,9 +33,8 @@ from safecav.sim.actions import (
     FIRST_THROTTLE,
     KEEP_LANE_SPEED,
     accel_band,
-    lane_change_under_way,
 )
-from safecav.sim.observation import EGO, FAR, VEH
+from safecav.sim.observation import EGO, FAR, VEH, ego_changing_lanes
 from safecav.sim.road import SIGNAL_GREEN, SIGNAL_YELLOW
 
 
@@ -179,13 +178,8 @@ def idm_mobil_policy(env, params: IDMMobilParams | None = None):
         change_action = torch.where(best_side == 1, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT)
         # Map onto the safe set.
         every = action_ids.expand(*v.shape, k)
-        changing = lane_change_under_way(
-            ego[..., EGO["lane"]],
-            ego[..., EGO["target_lane"]],
-            ego[..., EGO["d"]],
-            env.road.lane_width,
-            env.config.lane_settled,
-        ).unsqueeze(-1)
+        changing = ego_changing_lanes(obs, env.road.lane_width, env.config.lane_settled)
+        changing = changing.unsqueeze(-1)
         _, _, nominal = accel_band(
             env.actions, env.config.vehicle, every, v.unsqueeze(-1), changing
         )

@@ -175,9 +175,7 @@ class Setting:
     phantom_rear: str  # ShieldConfig.phantom_rear
     clear_accel: torch.Tensor | None  # [R] the ego's backup acceleration of "clear" rows [m/s^2]
     fresh_rows: bool
-    lookahead_time: float  # the path tracker's look-ahead time [s]
-    lookahead_min: float  # and its shortest look-ahead distance [m]
-    control: ControlParams  # the path tracker's gains (for the pull-out's path)
+    control: ControlParams  # the path tracker's gains (its look-ahead; the pull-out's path)
     pull_out: bool  # ShieldConfig.pull_out
     hidden_speed: float | None  # ShieldConfig.hidden_speed [m/s]
     stopped_speed: float

@@ -24,8 +24,11 @@ touching it at its end.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
+from safecav.safety.context import Setting, as_index, ego, full_throttle, veh
 from safecav.sim.collision import box_overlap
 from safecav.sim.control import ControlParams, pure_pursuit_steering
 from safecav.sim.road import RoadMap
@@ -100,3 +103,72 @@ def pull_out_progress(
     behind = s_end - 0.5 * vp.length < os + 0.5 * ol + MARGIN
     free = torch.where(~touched & beside & behind, s_end - s0, free)
     return free.clamp(min=0.0)
+
+
+def pull_out_rows(obs, st: Setting, front, tr, same, ds_f, ds_r, half, lo_occ, hi_occ, mine):
+    """The front row of the standing vehicle nearest ahead of the ego in its lanes, for the
+    groups whose target lane that vehicle does not occupy, as the free progress of their
+    pull-out path (`pull_out_progress`): the row's gap is that progress (plus the half
+    lengths the row subtracts), the vehicle stands. Only a vehicle the ego knows exactly (its
+    own sensing, or the perfect channel) and that stands at its fastest estimate."""
+    road, geo = st.road, st.geometry
+    road_e = as_index(ego(obs, "road"))
+    v = ego(obs, "speed")
+    alive = ego(obs, "alive") > 0.5
+    bumper = ds_f - half.squeeze(0)  # [B, A, N]
+    cand = same & (ds_r > 0) & (mine.squeeze(0) > 0.5) & (tr.v_rear <= st.stopped_speed)
+    cand = cand & tr.own & (bumper < LENGTH)
+    best, lead = torch.where(cand, bumper, torch.inf).min(-1)  # [B, A]
+    has_lead = (best < torch.inf) & alive
+    target = ego(obs, "target_lane").unsqueeze(0) + geo.delta  # [G, B, A]
+    lanes = road.num_lanes[road_e].unsqueeze(0)
+
+    def at_lead(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [B, A]
+        return x.gather(-1, lead.unsqueeze(-1)).squeeze(-1)
+
+    away = (target < at_lead(lo_occ.squeeze(0))) | (target > at_lead(hi_occ.squeeze(0)))
+    need = has_lead.unsqueeze(0) & away & (target >= 0) & (target < lanes)  # [G, B, A]
+
+    poses = [
+        ego(obs, "x"),
+        ego(obs, "y"),
+        torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")),
+        ego(obs, "d"),
+        ego(obs, "s"),
+        road_e,
+    ]
+    other = [at_lead(veh(obs, k)) for k in ("x", "y", "heading", "length", "width", "s", "d")]
+    # The fastest speed within the step sets the look-ahead of the path (`pullout.py`).
+    v_top = v + full_throttle(st.vehicle, v).clamp(min=0.0) * st.params.dt
+    args = (road, st.vehicle, st.control)
+    if torch.compiler.is_compiling():
+        # Fixed shapes: every agent (the others' results are not used).
+        free = pull_out_progress(*poses, target.long(), tuple(other), v_top, *args)
+    else:
+        idx = need.any(0).nonzero(as_tuple=True)
+        free = torch.full(target.shape, CLEAR, dtype=v.dtype, device=v.device)
+        if idx[0].numel() == 0:
+            return front
+        sub = pull_out_progress(
+            *(x[idx] for x in poses),
+            target.long()[:, idx[0], idx[1]],
+            tuple(x[idx] for x in other),
+            v_top[idx],
+            *args,
+        )
+        free[:, idx[0], idx[1]] = sub
+    n = ds_f.shape[-1]
+    mask = need.unsqueeze(-1) & (torch.arange(n, device=v.device) == lead.unsqueeze(-1))
+    shape = torch.broadcast_shapes(mask.shape, front.gap.shape)
+
+    def put(x, value):
+        return torch.where(mask, value, x.expand(shape) if isinstance(x, torch.Tensor) else x)
+
+    zero = torch.zeros((), dtype=v.dtype, device=v.device)
+    return dataclasses.replace(
+        front,
+        gap=put(front.gap, free.unsqueeze(-1) + half),
+        v_other=put(front.v_other, zero),
+        v_next=put(front.v_next, zero),
+        travel=put(front.travel, zero),
+    )

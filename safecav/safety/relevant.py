@@ -33,11 +33,9 @@ trusted to stay with `trust_red_stop`.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import torch
 
-from safecav.safety import pullout
 from safecav.safety.barriers import BIG, Rows
 from safecav.safety.context import (
     GROUP_DELTAS,
@@ -56,7 +54,10 @@ from safecav.safety.context import (
     worst_brake,
     worst_throttle,
 )
-from safecav.safety.junction import SightMemory, crossing_rows, phantom_rows
+from safecav.safety.hidden import hidden_rear_rows
+from safecav.safety.junction import crossing_rows
+from safecav.safety.phantoms import SightMemory, phantom_rows
+from safecav.safety.pullout import pull_out_rows
 from safecav.sim.sensing import SOURCE_OWN
 
 __all__ = ["GROUP_DELTAS", "Geometry", "Setting", "all_rows", "follower_keeps", "same_road_rows"]
@@ -203,7 +204,7 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
 
     front, rear = block(pen_f, True), block(pen_r, False)
     if st.pull_out:
-        front = _pull_out_rows(obs, st, front, tr, same, ds_f, ds_r, half, lo_occ, hi_occ, mine)
+        front = pull_out_rows(obs, st, front, tr, same, ds_f, ds_r, half, lo_occ, hi_occ, mine)
     if st.range_phantoms:
         extra = range_phantom_rows(
             obs, st, g_lo, g_hi, e_lo, e_hi, lo_occ, hi_occ, same, ds_f, tr.s_rear
@@ -217,78 +218,6 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
             behind_rows = hidden_rear_rows(obs, st, r_lo, r_hi, lo_occ, hi_occ, same, ds_r)
         rear = _cat([rear, behind_rows])
     return front, rear
-
-
-def _pull_out_rows(obs, st: Setting, front, tr, same, ds_f, ds_r, half, lo_occ, hi_occ, mine):
-    """The front row of the standing vehicle nearest ahead of the ego in its lanes, for the
-    groups whose target lane that vehicle does not occupy, as the free progress of their
-    pull-out path (`pullout.pull_out_progress`): the row's gap is that progress (plus the half
-    lengths the row subtracts), the vehicle stands. Only a vehicle the ego knows exactly (its
-    own sensing, or the perfect channel) and that stands at its fastest estimate."""
-    road, geo = st.road, st.geometry
-    road_e = as_index(ego(obs, "road"))
-    v = ego(obs, "speed")
-    alive = ego(obs, "alive") > 0.5
-    bumper = ds_f - half.squeeze(0)  # [B, A, N]
-    cand = same & (ds_r > 0) & (mine.squeeze(0) > 0.5) & (tr.v_rear <= st.stopped_speed)
-    cand = cand & tr.own & (bumper < pullout.LENGTH)
-    best, lead = torch.where(cand, bumper, torch.inf).min(-1)  # [B, A]
-    has_lead = (best < torch.inf) & alive
-    target = ego(obs, "target_lane").unsqueeze(0) + geo.delta  # [G, B, A]
-    lanes = road.num_lanes[road_e].unsqueeze(0)
-
-    def of_lead(x: torch.Tensor) -> torch.Tensor:  # [1, B, A, N] -> [1, B, A]
-        return x.squeeze(0).gather(-1, lead.unsqueeze(-1)).squeeze(-1).unsqueeze(0)
-
-    away = (target < of_lead(lo_occ)) | (target > of_lead(hi_occ))
-    need = has_lead.unsqueeze(0) & away & (target >= 0) & (target < lanes)  # [G, B, A]
-
-    def lead_of(name: str) -> torch.Tensor:  # [B, A]
-        return veh(obs, name).gather(-1, lead.unsqueeze(-1)).squeeze(-1)
-
-    poses = [
-        ego(obs, "x"),
-        ego(obs, "y"),
-        torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")),
-        ego(obs, "d"),
-        ego(obs, "s"),
-        road_e,
-    ]
-    other = [lead_of(k) for k in ("x", "y", "heading", "length", "width", "s", "d")]
-    # The fastest speed within the step sets the look-ahead of the path (`pullout.py`).
-    v_top = v + full_throttle(st.vehicle, v).clamp(min=0.0) * st.params.dt
-    args = (road, st.vehicle, st.control)
-    if torch.compiler.is_compiling():
-        # Fixed shapes: every agent (the others' results are not used).
-        free = pullout.pull_out_progress(*poses, target.long(), tuple(other), v_top, *args)
-    else:
-        idx = need.any(0).nonzero(as_tuple=True)
-        free = torch.full(target.shape, pullout.CLEAR, dtype=v.dtype, device=v.device)
-        if idx[0].numel() == 0:
-            return front
-        sub = pullout.pull_out_progress(
-            *(x[idx] for x in poses),
-            target.long()[:, idx[0], idx[1]],
-            tuple(x[idx] for x in other),
-            v_top[idx],
-            *args,
-        )
-        free[:, idx[0], idx[1]] = sub
-    n = ds_f.shape[-1]
-    mask = need.unsqueeze(-1) & (torch.arange(n, device=v.device) == lead.unsqueeze(-1))
-    shape = torch.broadcast_shapes(mask.shape, front.gap.shape)
-
-    def put(x, value):
-        return torch.where(mask, value, x.expand(shape) if isinstance(x, torch.Tensor) else x)
-
-    zero = torch.zeros((), dtype=v.dtype, device=v.device)
-    return dataclasses.replace(
-        front,
-        gap=put(front.gap, free.unsqueeze(-1) + half),
-        v_other=put(front.v_other, zero),
-        v_next=put(front.v_next, zero),
-        travel=put(front.travel, zero),
-    )
 
 
 def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
@@ -396,82 +325,6 @@ def range_phantom_rows(
     )
 
 
-HIDDEN_STEP = 4.0
-"""Spacing of the points behind the ego where a hidden vehicle is looked for [m]."""
-
-
-def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> Rows:
-    """The vehicle that may be hidden behind the ego in the lane a lane change goes to,
-    [G, B, A, L] rear rows (L: the lanes of the road, as the range phantoms' columns): at the
-    nearest point of that lane behind the ego that its own sensors cannot see (out of range,
-    or a known vehicle on the sight line, widened as `junction._coverage` widens them), at
-    `hidden_speed` and no faster (the stated assumption: a speed limit of the road). A lane
-    change cuts in front of it, so its row is fresh (it must hold after the step); none where a
-    known vehicle of that lane stands between (it cannot be passed; its own row covers what is
-    behind it; `ds` [m] is its foremost distance ahead, negative behind), and none for a lane
-    the ego's body already reaches into. Without it a CAV that pulls out of a queue, its view
-    behind shadowed by the car behind it, cut in front of a fast car it could not see."""
-    road, vp, geo = st.road, st.vehicle, st.geometry
-    num = road.max_lanes
-    dev = ds.device
-    lanes = torch.arange(num, device=dev)
-    lane_f = lanes.to(ds.dtype)
-    s_e, road_e = ego(obs, "s"), as_index(ego(obs, "road"))
-    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
-    count = int(math.ceil(st.sensor_range / HIDDEN_STEP))
-    back = HIDDEN_STEP * torch.arange(1, count + 1, device=dev, dtype=ds.dtype)  # [P]
-    s_pts = s_e.unsqueeze(-1).unsqueeze(-1) - back  # [B, A, 1, P]
-    d_pts = road.lane_offset(lanes).to(ds.dtype).view(1, 1, -1, 1).expand(*s_e.shape, num, count)
-    s_pts = s_pts.expand_as(d_pts)
-    pts = road.cartesian(s_pts, d_pts, road_e.unsqueeze(-1).unsqueeze(-1).expand_as(d_pts))
-    rel = pts - pos_e.unsqueeze(2).unsqueeze(2)  # [B, A, L, P, 2]
-    seen = (rel * rel).sum(-1) <= st.sensor_range**2
-    if st.vehicle_occlusion:
-        occ = torch.stack([veh(obs, "x"), veh(obs, "y")], -1) - pos_e.unsqueeze(2)  # [B, A, N, 2]
-        occ = occ.unsqueeze(2).unsqueeze(2)  # [B, A, 1, 1, N, 2]
-        line = rel.unsqueeze(-2)  # [B, A, L, P, 1, 2]
-        len2 = (line * line).sum(-1)
-        dot = (occ * line).sum(-1)  # [B, A, L, P, N]
-        cross = occ[..., 0] * line[..., 1] - occ[..., 1] * line[..., 0]
-        margin = st.occluder_radius_factor * vp.width
-        radius = (st.occluder_radius_factor * veh(obs, "width") + margin).unsqueeze(2).unsqueeze(2)
-        hides = obs["known"].unsqueeze(2).unsqueeze(2) & (dot > 0) & (dot < len2)
-        hides = hides & (cross * cross < radius * radius * len2)
-        seen = seen & ~hides.any(-1)
-    hidden = ~seen & (s_pts >= 0.0)  # [B, A, L, P]
-    has = hidden.any(-1)
-    first = hidden.to(torch.uint8).argmax(-1)
-    gap = back[first]  # [B, A, L] centre distance behind the ego
-    # A known vehicle of the lane between the ego and that point stands between.
-    occupies = (lo_occ.squeeze(0).unsqueeze(-1) <= lane_f) & (
-        hi_occ.squeeze(0).unsqueeze(-1) >= lane_f
-    )
-    nearer = same.unsqueeze(-1) & occupies & (ds.unsqueeze(-1) < 0)
-    nearer = nearer & (-ds.unsqueeze(-1) < gap.unsqueeze(2))
-    alive = (ego(obs, "alive") > 0.5).unsqueeze(-1)
-    exists = lanes.view(1, 1, -1) < road.num_lanes[road_e].unsqueeze(-1)
-    valid = (has & ~nearer.any(2) & alive & exists).unsqueeze(0)  # [1, B, A, L]
-    # Only the lane a lane change goes to, outside the lanes the ego's body reaches into.
-    target = (ego(obs, "target_lane").unsqueeze(0) + geo.delta).unsqueeze(-1)  # [G, B, A, 1]
-    changing = (geo.delta != 0).unsqueeze(-1)  # [G, 1, 1, 1]
-    mine = (lane_f >= r_lo.unsqueeze(-1)) & (lane_f <= r_hi.unsqueeze(-1))  # [1, B, A, L]
-    apply = valid & changing & (lane_f == target) & ~mine
-    v = torch.full_like(gap, float(st.hidden_speed)).unsqueeze(0)
-    zero = torch.zeros_like(v)
-    return Rows(
-        pen=BIG * (~apply).to(ds.dtype),
-        front=torch.zeros_like(v, dtype=torch.bool),
-        gap=gap.unsqueeze(0),
-        half=zero + vp.length,
-        v_other=v,
-        v_next=v,
-        travel=v * st.params.dt,
-        gdt=zero + 1.0,
-        fresh=zero + 1.0,
-        phantom=zero + 1.0,
-    )
-
-
 def follower_keeps(obs, st: Setting) -> torch.Tensor:
     """Connected vehicles whose own shield checks the ego as a front vehicle on their road in
     every action, [B, A, N] bool: the lanes the ego occupies as they see it (its lane, its
@@ -544,7 +397,7 @@ def all_rows(
 ) -> tuple[Rows, Rows, SightMemory | None]:
     """The front and the rear block, each broadcastable to [G, B, A, J] (J = L, plus N + M at
     a junction, in that order), and with phantoms at a junction the sight memory to hand on
-    (`junction.phantoms`; `sight` is the last step's, None: nothing remembered)."""
+    (`phantoms.phantoms`; `sight` is the last step's, None: nothing remembered)."""
     blocks = [same_road_rows(obs, st)]
     memory = None
     if st.road.has_junction:
@@ -574,7 +427,7 @@ def progress_deficit(obs, st: Setting) -> torch.Tensor:
     psi_road = road.heading[as_index(ego(obs, "road"))]
     psi = (torch.atan2(ego(obs, "sin_heading"), ego(obs, "cos_heading")) - psi_road).abs()
     psi = torch.minimum(psi, 2 * torch.pi - psi)  # wrapped to [0, pi]
-    lookahead = (st.lookahead_time * v).clamp(min=st.lookahead_min)
+    lookahead = (st.control.lookahead_time * v).clamp(min=st.control.lookahead_min)
     target = ego(obs, "target_lane") + st.geometry.delta  # [G, B, A]
     lateral = road.lane_offset(target.clamp(min=0).to(torch.long)) - ego(obs, "d")
     bearing = torch.atan(lateral.abs() / lookahead)

@@ -24,13 +24,11 @@ from safecav.safety.barriers import (
     row_terms,
 )
 from safecav.safety.context import RadarView, fastest_speed, full_brake, full_throttle
-from safecav.safety.context import ego as ego_feature
 from safecav.safety.fallback import ExitCheck, exit_check, least_violating
-from safecav.safety.junction import SightMemory, empty_sight
+from safecav.safety.phantoms import SightMemory, empty_sight
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
-from safecav.sim.actions import lane_change_under_way
-from safecav.sim.observation import EGO
+from safecav.sim.observation import EGO, ego_changing_lanes
 
 FALLBACKS = ("full-brake", "least-violating")
 """Values of ShieldConfig.fallback."""
@@ -148,23 +146,16 @@ class ShieldConfig:
     """Tolerance of the QP's feasibility test [m/s^2]."""
 
     def validate(self) -> None:
-        if self.hidden_speed is not None:
+        for name, off in (
+            ("phantom_speed", "derived from the scenario"),
+            ("hidden_speed", "no hidden vehicle behind"),
+        ):
+            value = getattr(self, name)
             require(
-                isinstance(self.hidden_speed, (int, float))
-                and not isinstance(self.hidden_speed, bool)
-                and self.hidden_speed >= 0,
-                "hidden_speed",
-                f"must be None (no hidden vehicle behind) or a number >= 0, "
-                f"got {self.hidden_speed!r}",
-            )
-        if self.phantom_speed is not None:
-            require(
-                isinstance(self.phantom_speed, (int, float))
-                and not isinstance(self.phantom_speed, bool)
-                and self.phantom_speed >= 0,
-                "phantom_speed",
-                f"must be None (derived from the scenario) or a number >= 0, "
-                f"got {self.phantom_speed!r}",
+                value is None
+                or (isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0),
+                name,
+                f"must be None ({off}) or a number >= 0, got {value!r}",
             )
         for name in (
             "c1",
@@ -286,7 +277,7 @@ class ShieldResult:
     rows: tuple[Rows, Rows]  # the front and rear rows (for `Shield.exits`)
     speed: torch.Tensor  # [B, A] ego speed the rows were built at [m/s]
     sight: SightMemory | None = None  # what each agent remembers of the junction's lanes for
-    # its next step (`junction.phantoms`; None without junction phantoms)
+    # its next step (`phantoms.phantoms`; None without junction phantoms)
 
 
 class Shield:
@@ -301,7 +292,6 @@ class Shield:
         config.validate()
         dt = env.config.dt
         require(config.gamma * dt <= 1.0, "gamma", f"gamma * dt must be <= 1, i.e. <= {1 / dt:g}")
-
         self.config = config
         self.env = env
         vp = env.config.vehicle
@@ -435,8 +425,6 @@ class Shield:
             phantom_rear=c.phantom_rear,
             clear_accel=self._clear_accel,
             fresh_rows=c.fresh_rows,
-            lookahead_time=env.config.control.lookahead_time,
-            lookahead_min=env.config.control.lookahead_min,
             control=env.config.control,
             pull_out=c.pull_out,
             hidden_speed=c.hidden_speed,
@@ -469,13 +457,7 @@ class Shield:
         t_front = row_terms(front, vb, p, front=True)
         t_rear = row_terms(rear, vb, p, front=False)
         vp, dt = self.env.config.vehicle, p.dt
-        changing = lane_change_under_way(
-            ego_feature(obs, "lane"),
-            ego_feature(obs, "target_lane"),
-            ego_feature(obs, "d"),
-            self.env.road.lane_width,
-            self.env.config.lane_settled,
-        )
+        changing = ego_changing_lanes(obs, self.env.road.lane_width, self.env.config.lane_settled)
         low, high, nominal = action_bands(self._bands, vp, v, changing)  # [K+1, B, A]
         # Speed cannot go negative: anything below -v/dt stops the car within the step, which
         # the QP's variable (the step's mean acceleration) expresses as -v/dt.

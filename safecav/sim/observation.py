@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from safecav.sim.actions import lane_change_under_way
 from safecav.sim.channel import UNKNOWN_AGE, Received
 from safecav.sim.channel import F as CHANNEL_FIELDS
 from safecav.sim.road import RoadMap
@@ -80,6 +81,15 @@ NO_INTENTION = -1
 """Intention value where no shared action is known."""
 FAR = 100.0
 """Distance reported when there is no stop line ahead [m]."""
+
+
+def ego_changing_lanes(obs: dict[str, torch.Tensor], lane_width: float, settled: float):
+    """Which agents are still changing lanes, from their observation, [B, A] bool
+    (`safecav.sim.actions.lane_change_under_way` of the ego features)."""
+    ego = obs["ego"]
+    return lane_change_under_way(
+        ego[..., EGO["lane"]], ego[..., EGO["target_lane"]], ego[..., EGO["d"]], lane_width, settled
+    )
 
 
 def lane_nodes(road: RoadMap) -> tuple[torch.Tensor, torch.Tensor]:

@@ -56,6 +56,21 @@ def _segment_hits_boxes(p0: torch.Tensor, p1: torch.Tensor, boxes: torch.Tensor)
     return ((t_near <= t_far) & (t_far >= 0) & (t_near <= 1)).any(-1)
 
 
+def hides_sight_line(
+    occluder: torch.Tensor,  # [..., N, 2] occluder centres relative to the sensor [m]
+    line: torch.Tensor,  # [..., 1, 2] sight line from the sensor to the point [m]
+    radius: torch.Tensor,  # [..., N] occluder radii [m]
+) -> torch.Tensor:
+    """Which occluders hide the point at the end of `line`, [..., N] bool: the occluder's
+    projection on the line falls strictly between sensor and point, and the line passes within
+    its radius of the occluder's centre (the model `own_detection` senses with; the distance
+    squared is cross^2 / len2, compared without dividing)."""
+    len2 = (line * line).sum(-1)
+    dot = (occluder * line).sum(-1)
+    cross = occluder[..., 0] * line[..., 1] - occluder[..., 1] * line[..., 0]
+    return (dot > 0) & (dot < len2) & (cross * cross < radius * radius * len2)
+
+
 def own_detection(
     pos: torch.Tensor,  # [B, N, 2]
     width: torch.Tensor,  # [B, N]

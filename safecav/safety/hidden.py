@@ -1,0 +1,93 @@
+"""The vehicle that may be hidden behind the ego in the lane a lane change goes to.
+
+A lane change cuts in front of whatever drives in its target lane behind the ego, seen or not:
+the rows of `hidden_rear_rows` assume a vehicle at the nearest point of that lane the ego's own
+sensors cannot see, at `ShieldConfig.hidden_speed` (a stated speed limit), which the change
+must leave a safe gap. They take the rear block's columns of the road phantoms
+(`relevant.range_phantom_rows` has the front block's).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from safecav.safety.barriers import BIG, Rows
+from safecav.safety.context import Setting, as_index, ego, veh
+from safecav.sim.sensing import hides_sight_line
+
+HIDDEN_STEP = 4.0
+"""Spacing of the points behind the ego where a hidden vehicle is looked for [m]."""
+
+
+def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> Rows:
+    """The vehicle that may be hidden behind the ego in the lane a lane change goes to,
+    [G, B, A, L] rear rows (L: the lanes of the road, as the range phantoms' columns): at the
+    nearest point of that lane behind the ego that its own sensors cannot see (out of range,
+    or a known vehicle on the sight line, widened as `phantoms._coverage` widens them), at
+    `hidden_speed` and no faster (the stated assumption: a speed limit of the road). A lane
+    change cuts in front of it, so its row is fresh (it must hold after the step); none where a
+    known vehicle of that lane stands between (it cannot be passed; its own row covers what is
+    behind it; `ds` [m] is its foremost distance ahead, negative behind), and none for a lane
+    the ego's body already reaches into. Without it a CAV that pulls out of a queue, its view
+    behind shadowed by the car behind it, cut in front of a fast car it could not see."""
+    road, vp, geo = st.road, st.vehicle, st.geometry
+    num = road.max_lanes
+    dev = ds.device
+    lanes = torch.arange(num, device=dev)
+    lane_f = lanes.to(ds.dtype)
+    s_e, road_e = ego(obs, "s"), as_index(ego(obs, "road"))
+    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
+    count = int(math.ceil(st.sensor_range / HIDDEN_STEP))
+    back = HIDDEN_STEP * torch.arange(1, count + 1, device=dev, dtype=ds.dtype)  # [P]
+    s_pts = s_e.unsqueeze(-1).unsqueeze(-1) - back  # [B, A, 1, P]
+    d_pts = road.lane_offset(lanes).to(ds.dtype).view(1, 1, -1, 1).expand(*s_e.shape, num, count)
+    s_pts = s_pts.expand_as(d_pts)
+    pts = road.cartesian(s_pts, d_pts, road_e.unsqueeze(-1).unsqueeze(-1).expand_as(d_pts))
+    rel = pts - pos_e.unsqueeze(2).unsqueeze(2)  # [B, A, L, P, 2]
+    seen = (rel * rel).sum(-1) <= st.sensor_range**2
+    if st.vehicle_occlusion:
+        occ = torch.stack([veh(obs, "x"), veh(obs, "y")], -1) - pos_e.unsqueeze(2)  # [B, A, N, 2]
+        margin = st.occluder_radius_factor * vp.width
+        radius = st.occluder_radius_factor * veh(obs, "width") + margin
+
+        def per_point(x: torch.Tensor) -> torch.Tensor:  # [B, A, N, ...] -> [B, A, 1, 1, N, ...]
+            return x.unsqueeze(2).unsqueeze(2)
+
+        hides = per_point(obs["known"]) & hides_sight_line(
+            per_point(occ), rel.unsqueeze(-2), per_point(radius)
+        )  # [B, A, L, P, N]
+        seen = seen & ~hides.any(-1)
+    hidden = ~seen & (s_pts >= 0.0)  # [B, A, L, P]
+    has = hidden.any(-1)
+    first = hidden.to(torch.uint8).argmax(-1)
+    gap = back[first]  # [B, A, L] centre distance behind the ego
+    # A known vehicle of the lane between the ego and that point stands between.
+    occupies = (lo_occ.squeeze(0).unsqueeze(-1) <= lane_f) & (
+        hi_occ.squeeze(0).unsqueeze(-1) >= lane_f
+    )
+    nearer = same.unsqueeze(-1) & occupies & (ds.unsqueeze(-1) < 0)
+    nearer = nearer & (-ds.unsqueeze(-1) < gap.unsqueeze(2))
+    alive = (ego(obs, "alive") > 0.5).unsqueeze(-1)
+    exists = lanes.view(1, 1, -1) < road.num_lanes[road_e].unsqueeze(-1)
+    valid = (has & ~nearer.any(2) & alive & exists).unsqueeze(0)  # [1, B, A, L]
+    # Only the lane a lane change goes to, outside the lanes the ego's body reaches into.
+    target = (ego(obs, "target_lane").unsqueeze(0) + geo.delta).unsqueeze(-1)  # [G, B, A, 1]
+    changing = (geo.delta != 0).unsqueeze(-1)  # [G, 1, 1, 1]
+    mine = (lane_f >= r_lo.unsqueeze(-1)) & (lane_f <= r_hi.unsqueeze(-1))  # [1, B, A, L]
+    apply = valid & changing & (lane_f == target) & ~mine
+    v = torch.full_like(gap, float(st.hidden_speed)).unsqueeze(0)
+    zero = torch.zeros_like(v)
+    return Rows(
+        pen=BIG * (~apply).to(ds.dtype),
+        front=torch.zeros_like(v, dtype=torch.bool),
+        gap=gap.unsqueeze(0),
+        half=zero + vp.length,
+        v_other=v,
+        v_next=v,
+        travel=v * st.params.dt,
+        gdt=zero + 1.0,
+        fresh=zero + 1.0,
+        phantom=zero + 1.0,
+    )
