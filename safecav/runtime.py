@@ -1,4 +1,5 @@
-"""Process-wide settings under which the batched CPU code runs fast.
+"""Process-wide settings under which the batched CPU code runs fast: torch's thread count and
+glibc's handling of freed memory.
 
 A training cycle and a compiled env step allocate and free many large tensors every call.
 glibc's malloc serves large sizes from fresh `mmap` pages and gives them back on `free`, so
@@ -15,7 +16,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import platform
+
+import torch
 
 # mallopt parameters (glibc's malloc.h).
 _M_TRIM_THRESHOLD = -1
@@ -59,3 +63,29 @@ def keep_freed_memory() -> bool:
     )
     _kept = all(mallopt(param, value) == 1 for param, value in settings)
     return _kept
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def set_threads(threads: int) -> int:
+    """Set torch's intra-op threads to `threads` (0: keep the process's current count, torch's
+    default of every core unless a caller set it); returns the count in use.
+
+    Results do not depend on it: training and the env give the same numbers bit for bit with
+    one thread or several (tests/test_train.py), so it only trades speed. On a machine whose
+    cores other processes keep busy, one thread per process is much faster than oversubscribed
+    ones (docs/benchmarks.md, "Threads under load").
+    """
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+        raise ValueError(
+            f"threads must be a number of torch threads >= 1 (0: keep the current count), "
+            f"got {threads!r}"
+        )
+    if threads:
+        torch.set_num_threads(threads)
+    return torch.get_num_threads()

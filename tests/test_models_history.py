@@ -98,6 +98,37 @@ def test_rollout_windows_reproduce_the_history():
     assert torch.equal(got, torch.stack(windows))
 
 
+def test_gather_windows_gradient_does_not_depend_on_the_threads():
+    # The rollout's window gather at training size (L = 20 frames, B = 64, A = 3, 64-wide
+    # tokens): its gradient must be the one the serial order gives, on every call with two
+    # threads. Advanced indexing's accumulating backward adds across threads in the order
+    # they are scheduled: it differed from the one-thread gradient on every call, and from
+    # call to call in 42 of 300 repeats on a loaded machine.
+    threads = torch.get_num_threads()
+    gen = torch.Generator().manual_seed(0)
+    frames = torch.randn(20, 64, 3, 64, generator=gen, requires_grad=True)
+    index = window_index(torch.rand(16, 64, generator=gen) < 0.05, 5)
+    upstream = torch.randn(16, 64, 3, 5, 64, generator=gen)
+
+    def gradient() -> torch.Tensor:
+        frames.grad = None
+        (gather_windows(frames, index) * upstream).sum().backward()
+        return frames.grad.clone()
+
+    try:
+        torch.set_num_threads(1)
+        serial = gradient()
+        torch.set_num_threads(2)
+        threaded = [gradient() for _ in range(20)]
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(serial, g) for g in threaded)
+    lane = torch.arange(64).view(1, -1, 1).expand_as(index)
+    expect = torch.zeros(20, 64, 3, 64, dtype=torch.float64)
+    expect.index_put_((index, lane), upstream.double().transpose(2, 3), accumulate=True)
+    assert torch.allclose(serial.double(), expect, atol=1e-5)
+
+
 def test_frame_stack_load():
     h = FrameStack(3, frame_dim=2)
     tokens = torch.randn(2, 4, 3, 8)

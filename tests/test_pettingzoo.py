@@ -285,3 +285,42 @@ def test_shielded_env_masks_unsafe_actions():
     safe = env.env.current()[1]["safe_actions"][0]
     for i, agent in enumerate(env.possible_agents):
         assert (obs[agent]["action_mask"] == safe[i].numpy()).all()
+
+
+def test_rgb_array_render_draws_the_current_scene():
+    env = safecav.parallel_env("highway", seed=0, render_mode="rgb_array", horizon=SHORT)
+    assert "rgb_array" in env.metadata["render_modes"]
+    env.reset(seed=0)
+    first = env.render()
+    assert isinstance(first, np.ndarray) and first.dtype == np.uint8
+    assert first.ndim == 3 and first.shape[2] == 3 and min(first.shape[:2]) > 100
+    cav = np.array([44, 160, 44], dtype=np.uint8)  # COLOR_CAV #2ca02c: the CAVs are drawn
+    assert (first == cav).all(-1).sum() > 50 * env.env.num_agents
+    assert np.array_equal(env.render(), first)  # same state, same picture
+    for _ in range(10):
+        env.step({a: KEEP_LANE_SPEED for a in env.agents})
+    later = env.render()
+    assert later.shape == first.shape  # one figure, one size, for the env's lifetime
+    assert (later != first).any(-1).mean() > 0.005
+    while env.agents:
+        env.step({a: KEEP_LANE_SPEED for a in env.agents})
+    env.reset()
+    assert env.render().shape == first.shape
+    env.close()
+    env.close()
+    assert env.render().shape == first.shape  # a closed env draws again on a new figure
+
+
+def test_render_modes_are_checked():
+    with pytest.raises(ValueError, match=r"render_mode.*\['rgb_array'\].*'human'"):
+        safecav.parallel_env("highway", render_mode="human")
+    env = safecav.parallel_env("intersection", seed=0)
+    env.reset(seed=0)
+    with pytest.raises(RuntimeError, match='render_mode="rgb_array"'):
+        env.render()
+
+
+def test_parallel_api_with_render_mode():
+    env = safecav.parallel_env("intersection", seed=0, render_mode="rgb_array", horizon=SHORT)
+    parallel_api_test(env, num_cycles=40)
+    assert env.render().dtype == np.uint8

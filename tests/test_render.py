@@ -1,6 +1,12 @@
-"""Renderer: PNG/GIF files are valid, show the scene, and follow the overwrite/suffix rules."""
+"""Renderer: PNG/GIF/MP4 files are valid, show the scene, and follow the overwrite/suffix rules;
+videos follow the CAVs at a fixed scale."""
 
 from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -11,15 +17,21 @@ from matplotlib.figure import Figure
 from PIL import Image, ImageSequence
 
 import safecav
+from safecav.experiments import render
+from safecav.experiments.idm_mobil import idm_mobil_policy
 from safecav.experiments.policies import keep_lane_policy, random_policy
 from safecav.experiments.render import (
     COLOR_CAV,
     COLOR_HAZARD_MARK,
     COLOR_UCV,
+    FOLLOW_VIEW_WIDTH,
     HEADER_HEIGHT,
+    HOLD_LAST_FRAME,
     draw_scene,
+    episode_frames,
     save_gif,
     save_png,
+    save_video,
 )
 
 DPI = 100
@@ -142,3 +154,175 @@ def test_policies():
     assert (counts[4:] == 0).all() and (counts[[0, 3]] > 0.18 * draws.numel()).all()
     with pytest.raises(ValueError, match="seed"):
         random_policy(env, seed=1.5)
+
+
+# --- follow camera -------------------------------------------------------------------------
+def _exact_count(image: np.ndarray, color: str, dpi: float) -> int:
+    """Map pixels (below the title/legend band) of exactly `color`: a car's interior, without
+    its antialiased edge, whose width would depend on the scale."""
+    target = np.array([round(255 * c) for c in to_rgb(color)], dtype=np.uint8)
+    return int((image[int(np.ceil(HEADER_HEIGHT * dpi)) + 2 :] == target).all(-1).sum())
+
+
+def _assert_fixed_scale_follow(env, frames, dpi: float) -> np.ndarray:
+    """Same view size and image size in every frame, every alive CAV in view, and the CAVs'
+    size in pixels steady; returns the view centres [F, 2] [m]."""
+    a = env.num_agents
+    size = np.array([(f.view[1] - f.view[0], f.view[3] - f.view[2]) for f in frames])
+    np.testing.assert_allclose(size, np.broadcast_to(size[0], size.shape), rtol=1e-9, atol=1e-6)
+    assert size[0, 0] >= FOLLOW_VIEW_WIDTH
+    assert len({f.image.shape for f in frames}) == 1
+    assert all(f.image.dtype == np.uint8 for f in frames)
+    per_cav, fill = [], []
+    for f in frames:
+        alive = f.state.alive[0, :a]
+        assert alive.any(), f.time
+        assert not f.state.crashed[0, :a].any(), f.time  # a crash cross would hide green
+        pos = f.state.pos[0, :a][alive].numpy()
+        x0, x1, y0, y1 = f.view
+        half_car = 2.5  # [m]: the whole car is in view, not just its centre
+        assert (pos[:, 0] > x0 + half_car).all() and (pos[:, 0] < x1 - half_car).all(), f.time
+        assert (pos[:, 1] > y0 + half_car).all() and (pos[:, 1] < y1 - half_car).all(), f.time
+        green = _exact_count(f.image, COLOR_CAV, dpi)
+        assert green > 0, f.time
+        per_cav.append(green / int(alive.sum()))
+        # Pixels a car's body covers at this view's scale (the axes span 99% of the figure).
+        px_per_m = 0.99 * f.image.shape[1] / (x1 - x0)
+        body = (f.state.length[0, :a] * f.state.width[0, :a])[alive].mean().item()
+        fill.append(per_cav[-1] / (body * px_per_m**2))
+    per_cav = np.array(per_cav)
+    median = np.median(per_cav)
+    # Sub-pixel placement and lane-change headings move a ~9 px tall car's interior by ~10%.
+    assert (np.abs(per_cav - median) <= 0.2 * median).all(), per_cav.round()
+    # Windshield, label and outline take about half of the body.
+    assert min(fill) > 0.25 and max(fill) < 0.9, (min(fill), max(fill))
+    return np.array([((f.view[0] + f.view[1]) / 2, (f.view[2] + f.view[3]) / 2) for f in frames])
+
+
+def test_video_frames_follow_the_cavs_at_a_fixed_scale_on_the_highway():
+    env = safecav.make("highway", num_envs=1, seed=0)
+    obs, info = env.reset()
+    frames = episode_frames(env, idm_mobil_policy(env), every=4, dpi=DPI, obs=obs, info=info)
+    assert frames[0].time == 0.0 and frames[-1].time >= 20.0 - 1e-3  # the whole 20 s horizon
+    assert [f.time for f in frames] == sorted(f.time for f in frames)
+    centres = _assert_fixed_scale_follow(env, frames, DPI)
+    # The CAVs drive ~400 m: the camera went with them, and the road band stayed in view.
+    assert centres[-1, 0] - centres[0, 0] > 300.0
+    assert np.ptp(centres[:, 1]) < 1e-6
+
+
+def test_video_frames_follow_the_cavs_at_a_fixed_scale_at_the_intersection():
+    env = safecav.make("intersection", num_envs=1, seed=0)
+    env.reset()
+    dpi = 60
+    frames = episode_frames(env, keep_lane_policy(env), max_steps=120, every=4, dpi=dpi)
+    assert frames[-1].time >= 12.0 - 1e-3
+    centres = _assert_fixed_scale_follow(env, frames, dpi)
+    # The approach shows the junction ahead; afterwards the camera follows the CAVs north.
+    (cx, cy), x0, x1, y0, y1 = env.road.junction_center, *frames[0].view
+    assert x0 < cx < x1 and y0 < cy < y1
+    assert centres[-1, 1] - centres[0, 1] > 100.0
+
+
+# --- MP4 -----------------------------------------------------------------------------------
+needs_ffmpeg = pytest.mark.skipif(
+    render.find_ffmpeg() is None, reason="no ffmpeg on PATH and imageio-ffmpeg not installed"
+)
+
+
+@needs_ffmpeg
+def test_mp4_holds_the_episode_frames(tmp_path):
+    dpi, steps = 50, 20
+
+    def env_and_policy():
+        env = safecav.make("highway", num_envs=1, seed=0)
+        env.reset()
+        return env, keep_lane_policy(env)
+
+    path = save_video(*env_and_policy(), tmp_path / "hw.mp4", max_steps=steps, dpi=dpi)
+    assert path == tmp_path / "hw.mp4"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hw.mp4"]  # no temp file left
+    data = path.read_bytes()
+    assert data[4:8] == b"ftyp"  # an ISO media file's first box
+    frames = episode_frames(*env_and_policy(), max_steps=steps, dpi=dpi)  # the same rollout
+    h, w, _ = frames[0].image.shape
+    raw = subprocess.run(
+        [render.find_ffmpeg(), "-v", "error", "-i", str(path), "-f", "rawvideo"]
+        + ["-pix_fmt", "rgb24", "pipe:1"],
+        capture_output=True,
+        check=True,
+    ).stdout
+    video = np.frombuffer(raw, np.uint8).reshape(-1, h + h % 2, w + w % 2, 3)[:, :h, :w]
+    hold = math.ceil(HOLD_LAST_FRAME * 10.0 / 2)  # default fps 10 steps/s, every 2 steps
+    assert len(video) == len(frames) - 1 + hold
+    expected = np.stack([f.image for f in frames] + [frames[-1].image] * (hold - 1))
+    error = np.abs(video.astype(int) - expected).mean(axis=(1, 2, 3))
+    # Lossy (4:2:0 chroma), but each video frame is its own picture and not its neighbour.
+    assert error.max() < 4.0, error
+    assert np.abs(video[0].astype(int) - frames[-1].image).mean() > 2 * error[0]
+    with pytest.raises(FileExistsError, match="overwrite"):
+        save_video(*env_and_policy(), path, max_steps=2, dpi=dpi)
+    assert path.read_bytes() == data
+    save_video(*env_and_policy(), path, max_steps=4, dpi=dpi, overwrite=True)
+    assert path.read_bytes() != data
+
+
+@needs_ffmpeg
+def test_mp4_without_libx264_falls_back_to_mpeg4(tmp_path, monkeypatch):
+    # What an ffmpeg built without libx264 gets (the choice is made from `ffmpeg -encoders`).
+    monkeypatch.setattr(render, "_codec_args", lambda exe: ("-c:v", "mpeg4", "-q:v", "3"))
+    env = safecav.make("intersection", num_envs=1, seed=0)
+    path = save_video(env, keep_lane_policy(env), tmp_path / "x.mp4", max_steps=4, dpi=30)
+    assert path.read_bytes()[4:8] == b"ftyp"
+    probe = subprocess.run(
+        [render.find_ffmpeg(), "-hide_banner", "-i", str(path)], capture_output=True, text=True
+    )
+    assert "Video: mpeg4" in probe.stderr
+
+
+def test_mp4_without_ffmpeg_is_refused_clearly(tmp_path, monkeypatch):
+    monkeypatch.setattr(render, "find_ffmpeg", lambda: None)
+    env = safecav.make("highway", num_envs=1, seed=0)
+    with pytest.raises(ValueError) as err:
+        save_video(env, keep_lane_policy(env), tmp_path / "ep.mp4", max_steps=2)
+    message = str(err.value)
+    for part in ("ep.mp4", "install ffmpeg", "pip install imageio-ffmpeg", ".gif"):
+        assert part in message
+    assert list(tmp_path.iterdir()) == []
+    assert int(env.state.step[0]) == 0  # refused before running anything
+    path = save_video(env, keep_lane_policy(env), tmp_path / "ep.gif", max_steps=2, dpi=30)
+    with Image.open(path) as im:
+        assert im.format == "GIF"
+
+
+def test_find_ffmpeg_prefers_path_then_imageio_ffmpeg(monkeypatch):
+    monkeypatch.setattr(shutil, "which", lambda name: f"/opt/bin/{name}")
+    assert render.find_ffmpeg() == "/opt/bin/ffmpeg"
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import fails: not installed
+    assert render.find_ffmpeg() is None
+
+
+def test_failing_ffmpeg_leaves_no_file(tmp_path, monkeypatch):
+    false = shutil.which("false")
+    if false is None:
+        pytest.skip("no `false` program to stand in for a broken ffmpeg")
+    monkeypatch.setattr(render, "find_ffmpeg", lambda: false)
+    env = safecav.make("highway", num_envs=1, seed=0)
+    with pytest.raises(RuntimeError, match="ffmpeg.*ep.mp4"):
+        save_video(env, keep_lane_policy(env), tmp_path / "ep.mp4", max_steps=2, dpi=30)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_video_bad_arguments(tmp_path):
+    env = safecav.make("highway", num_envs=1, seed=0)
+    with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
+        save_video(env, keep_lane_policy(env), tmp_path / "a.avi", max_steps=2)
+    with pytest.raises(ValueError, match="fps"):
+        save_video(env, keep_lane_policy(env), tmp_path / "a.gif", fps=0)
+    with pytest.raises(ValueError, match="max_steps"):
+        episode_frames(env, keep_lane_policy(env), max_steps=0)
+    with pytest.raises(ValueError, match="dpi"):
+        episode_frames(env, keep_lane_policy(env), max_steps=1, dpi=0)
+    assert list(tmp_path.iterdir()) == []
+    assert int(env.state.step[0]) == 0

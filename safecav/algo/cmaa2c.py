@@ -80,6 +80,7 @@ from safecav.models import (
 )
 from safecav.models.graph import Graph
 from safecav.models.history import FrameStack
+from safecav.runtime import set_threads
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 from safecav.sim.observation import EGO
@@ -203,8 +204,14 @@ class TrainConfig:
     """Map node slots of the model."""
     checkpoint_every: int = 50
     """Training cycles between checkpoints."""
+    checkpoint_minutes: float = 5.0
+    """Wall time [min] after which the next finished cycle is checkpointed, whatever
+    `checkpoint_every` says, so that a crash loses at most a few minutes."""
     threads: int = 0
-    """torch CPU threads (0: torch's default; 1 is faster when other processes load the cores)."""
+    """torch CPU threads (0: the process's current count, torch's default of every core unless
+    the caller set it; config.json records the count used). Training gives the same result
+    bit for bit with any thread count (tests/test_train.py); 1 is faster when other processes
+    load the cores."""
     device: str = "cpu"
     """Torch device."""
     model: dict[str, Any] = field(default_factory=dict)
@@ -232,6 +239,21 @@ class TrainConfig:
         require(not taken, "env", f"{taken} are TrainConfig fields, not env overrides")
         require(self.total_steps >= 1 and self.num_envs >= 1, "total_steps", "positive")
         require(self.rollout_steps >= 1, "rollout_steps", "at least 1")
+        require(
+            isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
+            "checkpoint_every",
+            f"a positive number of cycles, got {self.checkpoint_every!r}",
+        )
+        require(
+            self.checkpoint_minutes > 0,
+            "checkpoint_minutes",
+            f"a positive wall time [min], got {self.checkpoint_minutes!r}",
+        )
+        require(
+            isinstance(self.threads, int) and self.threads >= 0,
+            "threads",
+            f"a number of torch threads >= 1 (0: the current count), got {self.threads!r}",
+        )
         for name in ("gamma_r", "gamma_c"):
             require(0.0 <= getattr(self, name) < 1.0, name, "in [0, 1)")
         for name in ("epsilon_start", "epsilon_end", "epsilon_decay", "consensus_self_weight"):
@@ -341,8 +363,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig):
         cfg.validate()
         self.cfg = cfg
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        set_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.env = safecav.make(
             cfg.scenario,

@@ -315,6 +315,24 @@ class BatchedEnv:
         """The observation dict of `state` (default: the current state)."""
         return self._observe(self.state if state is None else state)
 
+    @property
+    def observation_spec(self) -> dict[str, Any]:
+        """Every key of `observe()` with its shape per agent (without [B, A]) and dtype, and
+        for the feature tables every feature's name, unit, frame and bounds: a dict key ->
+        `safecav.envs.spaces.FieldSpec` (docs/observation.md lists them)."""
+        from safecav.envs.spaces import observation_spec
+
+        return observation_spec(self)
+
+    @property
+    def action_spec(self) -> Any:
+        """The action set, a `safecav.envs.spaces.ActionSpec`: the K policy actions
+        (`action_names`) and EMERGENCY_STOP at index K (`emergency_stop`), which lies outside
+        the policy's Discrete(K) but is what the env executes when no action is safe."""
+        from safecav.envs.spaces import action_spec
+
+        return action_spec(self)
+
     def state_dict(self) -> dict[str, Any]:
         """World state, running episode statistics and the channel's memory, as tensors (for
         checkpoints)."""

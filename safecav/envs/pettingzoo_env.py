@@ -50,7 +50,9 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
     `safecav.make(name, num_envs=1, seed=s)`; `reset()` without a seed starts the next episode.
     """
 
-    metadata = {"name": "safecav_v0", "render_modes": [], "is_parallelizable": True}
+    metadata = {"name": "safecav_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
+    render_dpi = 100
+    """Resolution of `render()`'s image [dots per inch]: 750 px wide."""
 
     def __init__(
         self,
@@ -60,12 +62,13 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         invalid_action: str = "substitute",
         **overrides: Any,
     ):
-        if render_mode is not None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
-                f"render_mode must be None (allowed render modes: "
-                f"{self.metadata['render_modes'] or 'none yet'}), got {render_mode!r}"
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
             )
         self.render_mode = render_mode
+        self._renderer = None  # made by the first render() and reused: one figure, one scale
         self.env = safecav.make(
             name, num_envs=1, seed=seed, invalid_action=invalid_action, **overrides
         )
@@ -181,12 +184,32 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         self.agents = [ag for ag in live if not (term[ag] or trunc[ag])]
         return observations, rewards, term, trunc, infos
 
-    def render(self) -> None:
-        """No render mode yet; `safecav.experiments` draws episodes from BatchedEnv states."""
-        raise NotImplementedError("SafeCAVParallelEnv has no render mode")
+    def render(self) -> np.ndarray:
+        """The current scene as an RGB image [H, W, 3] uint8 (render_mode="rgb_array").
+
+        Drawn as `safecav.experiments.render` draws video frames: the view's size in metres and
+        the image's size in pixels are fixed by the first call (until `close`), and the view
+        follows the alive CAVs. After an episode has ended (until `reset`), the batched
+        lane already holds the next episode's start, and that is what is drawn.
+        """
+        if self.render_mode is None:
+            raise RuntimeError(
+                'render() needs a render mode: create the env with render_mode="rgb_array" '
+                f"(allowed render modes: {self.metadata['render_modes']})"
+            )
+        from safecav.experiments.render import SceneRenderer  # matplotlib only when rendering
+
+        env = self.env
+        state = env.state.select(torch.zeros(1, dtype=torch.long, device=env.device))
+        if self._renderer is None:
+            self._renderer = SceneRenderer(env, state, dpi=self.render_dpi)
+        return self._renderer.frame(state).image
 
     def close(self) -> None:
         self.agents = []
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
     def state(self) -> np.ndarray:
         """A global state for centralised critics: all agents' ego features, [A * F_e] float32."""

@@ -21,6 +21,7 @@ import concurrent.futures as cf
 import json
 import multiprocessing
 import os
+import shutil
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -127,11 +128,15 @@ def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
 
 def _train(job: Job, root: Path) -> dict[str, Any]:
     from safecav.algo.cmaa2c import TrainConfig
-    from safecav.experiments.train import CONFIG_FILE, train
+    from safecav.experiments.train import CHECKPOINT_FILE, CONFIG_FILE, train
 
     cfg = TrainConfig(**job.spec["config"])
     run = root / job.folder
-    resume = (run / CONFIG_FILE).exists()  # a half-finished run continues where it stopped
+    # A half-finished run continues from its checkpoint; one stopped before its first
+    # checkpoint holds nothing to continue (this harness-owned folder starts afresh).
+    resume = (run / CHECKPOINT_FILE).exists()
+    if not resume and (run / CONFIG_FILE).exists():
+        shutil.rmtree(run)
     cycles_before = _cycles_done(run)
     trainer = train(cfg, run, resume=resume, progress=False)
     return {
@@ -146,14 +151,11 @@ def _train(job: Job, root: Path) -> dict[str, Any]:
 
 def _cycles_done(run: Path) -> int:
     """Cycles of a (partial) run folder's checkpoint, 0 without one."""
-    from safecav.experiments.train import CHECKPOINT_FILE
+    from safecav.experiments.train import CHECKPOINT_FILE, read_checkpoint
 
     if not (run / CHECKPOINT_FILE).exists():
         return 0
-    import torch
-
-    state = torch.load(run / CHECKPOINT_FILE, weights_only=True, map_location="cpu")
-    return int(state["cycles"])
+    return int(read_checkpoint(run / CHECKPOINT_FILE)["cycles"])
 
 
 def make_env(spec: dict[str, Any], shield: str):

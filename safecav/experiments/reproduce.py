@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -301,7 +300,9 @@ def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
 
 def default_jobs() -> int:
     """One job per two cores."""
-    return max(1, (os.cpu_count() or 1) // 2)
+    from safecav.runtime import available_cores
+
+    return max(1, available_cores() // 2)
 
 
 def reproduce(
@@ -362,6 +363,13 @@ def add_reproduce_parser(sub, positive_int) -> None:
         "--jobs", type=int, default=None, help="parallel local jobs (default one per 2 cores)"
     )
     rp.add_argument("--ray", default=None, metavar="ADDRESS", help="Ray address, auto or local")
+    rp.add_argument(
+        "--threads",
+        type=positive_int,
+        default=None,
+        help="torch threads per job, the CPUs each Ray task asks for (default 1, so that jobs x "
+        "threads <= cores)",
+    )
     add_set_option(rp)  # ReproduceConfig keys, e.g. --set test_episodes=200
 
 
@@ -375,7 +383,7 @@ def main(args) -> int:
     from safecav.experiments.jobs import JobFailed
 
     try:
-        report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray)
+        report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray, threads=args.threads)
     except JobFailed as err:
         print(f"safecav: error: {err} (see {out / 'jobs.log'}; a second call continues)")
         return 1

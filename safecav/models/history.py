@@ -222,6 +222,17 @@ def gather_windows(frames: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
     Used with `window_index` so that a training update embeds each of the L frames once
     (encoder.encode_frames on [L, B, A, ...]) instead of S * T times.
+
+    A gather, not advanced indexing (`frames[index, lane]`): the backward of advanced
+    indexing is an accumulating index_put, which torch's CPU kernel runs with atomic float
+    adds across threads, in an order that depends on how the threads are scheduled. With two
+    threads on a loaded machine the gradients then differed from run to run (42 of 300
+    repeats of the same backward; tests/test_models_history.py). The backward of gather is a
+    scatter-add whose order is fixed.
     """
-    lane = torch.arange(frames.shape[1], device=frames.device).view(1, -1, 1)
-    return frames[index, lane].transpose(2, 3)
+    s, b, t = index.shape
+    lanes, agents = frames.shape[1:3]
+    rest = frames.shape[3:]
+    flat = index.transpose(1, 2).reshape(s * t, b, *([1] * (frames.dim() - 2)))
+    picked = frames.gather(0, flat.expand(s * t, lanes, agents, *rest)).view(s, t, b, agents, *rest)
+    return picked.permute(0, 2, 3, 1, *range(4, 4 + len(rest)))

@@ -1,0 +1,605 @@
+"""Observation and action specs of a `BatchedEnv`: names, units, frames and bounds.
+
+`observation_spec(env)` describes every key of `env.observe()` (shape per agent, without the
+leading [B, A]; dtype; for the feature tables "ego", "vehicles" and "map" every feature with its
+unit, frame and bounds), `action_spec(env)` the action set with the emergency stop. The feature
+table itself lives next to the feature names in `safecav.sim.observation` (`EGO_INFO`,
+`VEHICLE_INFO`, `MAP_INFO`); this module resolves its environment-dependent bounds and adds the
+other keys. docs/observation.md is generated from both: `python -m safecav.envs.spaces` rewrites
+its generated sections, `--check` reports the stale ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from safecav.sim.actions import KEEP_LANE_SPEED, KIND_BRAKE, KIND_HOLD, KIND_THROTTLE
+from safecav.sim.channel import UNKNOWN_AGE
+from safecav.sim.observation import (
+    BOUND_SYMBOLS,
+    EGO_FEATURES,
+    EGO_INFO,
+    FRAMES,
+    MAP_FEATURES,
+    MAP_INFO,
+    NO_INTENTION,
+    QUANTITIES,
+    UNITS,
+    VEHICLE_FEATURES,
+    VEHICLE_INFO,
+    FeatureInfo,
+    num_map_nodes,
+)
+from safecav.sim.sensing import SOURCE_INFRA, SOURCE_NONE
+
+EMERGENCY_STOP_NAME = "EMERGENCY_STOP"
+"""Name of the action with index K (`env.emergency_stop`)."""
+
+DOC_PATH = Path(__file__).resolve().parents[2] / "docs" / "observation.md"
+"""The document generated from these specs."""
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One feature (last-axis column) of a feature table, its bounds resolved for an env."""
+
+    name: str
+    unit: str
+    """A key of `safecav.sim.observation.UNITS`."""
+    frame: str
+    """A key of `safecav.sim.observation.FRAMES`."""
+    quantity: str
+    """A key of `safecav.sim.observation.QUANTITIES` (what `safecav.envs.normalize` scales by)."""
+    low: float
+    """Smallest value it takes (-inf: no hard bound)."""
+    high: float
+    """Largest value it takes (inf: no hard bound)."""
+    description: str
+
+    @property
+    def bounded(self) -> bool:
+        """Both bounds are finite."""
+        return math.isfinite(self.low) and math.isfinite(self.high)
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One key of the observation dict, per agent: `obs[key]` has shape [B, A, *shape]."""
+
+    key: str
+    shape: tuple[int, ...]
+    """Shape per agent, without the leading [B, A]."""
+    dtype: torch.dtype
+    description: str
+    features: tuple[Feature, ...] | None = None
+    """The columns of the last axis, for the feature tables; None for the other keys."""
+    unit: str | None = None
+    """Unit of every element, for a key without features."""
+    quantity: str | None = None
+    """Quantity of every element, for a float key without features."""
+    low: float | None = None
+    """Smallest element, for a key without features."""
+    high: float | None = None
+    """Largest element, for a key without features."""
+    mask: str | None = None
+    """The key whose False entries mark rows that are all zero here ("known", "map_mask")."""
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Feature names in column order (empty for a key without features)."""
+        return () if self.features is None else tuple(f.name for f in self.features)
+
+    def index(self, name: str) -> int:
+        """Column of feature `name`."""
+        names = self.names
+        if name not in names:
+            raise KeyError(f"{self.key!r} has no feature {name!r}; its features: {names}")
+        return names.index(name)
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Element-wise (low, high), float64 tensors of `shape` (+-inf where unbounded)."""
+        if self.features is None:
+            lo = torch.tensor(self.low, dtype=torch.float64)
+            hi = torch.tensor(self.high, dtype=torch.float64)
+        else:
+            lo = torch.tensor([f.low for f in self.features], dtype=torch.float64)
+            hi = torch.tensor([f.high for f in self.features], dtype=torch.float64)
+        return lo.expand(self.shape).clone(), hi.expand(self.shape).clone()
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """The action set: K policy actions, then the emergency stop at index K."""
+
+    names: tuple[str, ...]
+    """Names of the K policy actions, in index order (`env.action_names`)."""
+    num_actions: int
+    """K: the policy chooses from Discrete(K)."""
+    emergency_stop: int
+    """Index of EMERGENCY_STOP (= K), outside the policy's choices."""
+    emergency_stop_name: str
+    lane_delta: tuple[int, ...]
+    """Lane change of each of the K + 1 actions: +1 left, -1 right, 0 keep."""
+    descriptions: tuple[str, ...]
+    """What each of the K + 1 actions does."""
+    description: str
+
+    @property
+    def all_names(self) -> tuple[str, ...]:
+        """The K + 1 names `step` accepts, the emergency stop last."""
+        return (*self.names, self.emergency_stop_name)
+
+
+# --- the observation's keys ----------------------------------------------------------------
+
+SHAPE_SYMBOLS = {
+    "N": "vehicles in the scene, the agents' own slots 0..A-1 included (`env.num_vehicles`)",
+    "M": "map nodes: one per lane of every road, then the junction node where there is one",
+    "F_e": f"ego features ({len(EGO_FEATURES)})",
+    "F_v": f"vehicle features ({len(VEHICLE_FEATURES)})",
+    "F_m": f"map features ({len(MAP_FEATURES)})",
+}
+"""Sizes of the per-agent shapes (docs/observation.md lists their values per scenario)."""
+
+
+@dataclass(frozen=True)
+class _Field:
+    shape: tuple[str, ...]
+    dtype: torch.dtype
+    description: str
+    table: dict[str, FeatureInfo] | None = None
+    unit: str | None = None
+    quantity: str | None = None
+    low: float | str | None = None
+    high: float | str | None = None
+    mask: str | None = None
+
+
+OBSERVATION_FIELDS: dict[str, _Field] = {
+    "ego": _Field(("F_e",), torch.float32, "The agent's own state.", table=EGO_INFO),
+    "vehicles": _Field(
+        ("N", "F_v"),
+        torch.float32,
+        "Every vehicle slot of the scene as the agent knows it; all zero where `known` is False "
+        "(the agent's own slot, vehicles it does not know, vehicles that left).",
+        table=VEHICLE_INFO,
+        mask="known",
+    ),
+    "known": _Field(
+        ("N",),
+        torch.bool,
+        "The agent knows the vehicle this step: own sensing, and with comm=True V2V, relayed "
+        "detections and the roadside radar. Never True for its own slot.",
+        unit="flag",
+        low=0.0,
+        high=1.0,
+    ),
+    "source": _Field(
+        ("N",),
+        torch.int64,
+        "How the agent knows it: 0 not at all, 1 own sensing, 2 V2V (the vehicle's own packet), "
+        "3 relay (another CAV's detection), 4 infrastructure (the radar); `SOURCE_*` of "
+        "safecav/sim/sensing.py.",
+        unit="code",
+        low=float(SOURCE_NONE),
+        high=float(SOURCE_INFRA),
+    ),
+    "intention": _Field(
+        ("N",),
+        torch.int64,
+        "The vehicle's last action as its own packet shares it, an action index (K: "
+        f"EMERGENCY_STOP); {NO_INTENTION} (`NO_INTENTION`) where not accel_known.",
+        unit="index",
+        low=float(NO_INTENTION),
+        high="K",
+    ),
+    "age": _Field(
+        ("N",),
+        torch.float32,
+        "The same as vehicles[..., age]: how old the agent's knowledge of each vehicle is "
+        "(0 where unknown).",
+        unit="s",
+        quantity="age",
+        low=0.0,
+        high="max_age",
+        mask="known",
+    ),
+    "shared_age": _Field(
+        ("N",),
+        torch.float32,
+        "Age of the vehicle's own packet that arrived this step (the channel's latency); 0 where "
+        "none arrived and on the perfect channel. For the shield.",
+        unit="s",
+        quantity="age",
+        low=0.0,
+        high="max_age",
+        mask="known",
+    ),
+    "heard": _Field(
+        ("N",),
+        torch.bool,
+        "A CAV one of whose own packets reached the agent within max_age (it is known to be "
+        "connected and to run the shield); all False on the perfect channel. For the shield.",
+        unit="flag",
+        low=0.0,
+        high=1.0,
+    ),
+    "radar_age": _Field(
+        (),
+        torch.float32,
+        f"Age of the newest roadside-radar packet received; UNKNOWN_AGE ({UNKNOWN_AGE:g} s) where "
+        "none ever arrived (no radar, comm=False); 0 on the perfect channel at a radar. For the "
+        "shield.",
+        unit="s",
+        quantity="age",
+        low=0.0,
+        high=UNKNOWN_AGE,
+    ),
+    "map": _Field(
+        ("M", "F_m"),
+        torch.float32,
+        "Lane nodes (road by road, lane by lane) and the junction node, relative to the agent.",
+        table=MAP_INFO,
+        mask="map_mask",
+    ),
+    "map_mask": _Field(
+        ("M",),
+        torch.bool,
+        "Which map nodes are real (all of them in every preset).",
+        unit="flag",
+        low=0.0,
+        high=1.0,
+    ),
+}
+"""Every key of `env.observe()`, in its order."""
+
+
+_REQUIRED = (
+    "road",
+    "config",
+    "channel",
+    "num_vehicles",
+    "actions",
+    "num_actions",
+    "emergency_stop",
+    "action_names",
+)
+
+
+def _check_env(env: Any, what: str) -> None:
+    missing = [name for name in _REQUIRED if not hasattr(env, name)]
+    if missing:
+        raise TypeError(
+            f"{what} needs a safecav BatchedEnv (safecav.make(...)), got "
+            f"{type(env).__name__} without {', '.join(missing)}"
+        )
+
+
+def bound_values(env: Any) -> dict[str, float]:
+    """The value of every symbol of `safecav.sim.observation.BOUND_SYMBOLS` for `env`."""
+    _check_env(env, "bound_values")
+    vp = env.config.vehicle
+    values = {
+        "L-1": float(env.road.max_lanes - 1),
+        "L": float(env.road.max_lanes),
+        "R-1": float(env.road.num_roads - 1),
+        "K": float(env.emergency_stop),
+        "max_steering": float(vp.max_steering),
+        "max_accel": float(vp.max_accel),
+        "max_age": 0.0 if env.channel is None else float(env.channel.max_age),
+    }
+    if set(values) != set(BOUND_SYMBOLS):
+        raise RuntimeError(
+            f"bound symbols out of step: resolved {sorted(values)}, declared "
+            f"{sorted(BOUND_SYMBOLS)} (safecav/sim/observation.py)"
+        )
+    return values
+
+
+def _resolve(bound: float | str, values: dict[str, float]) -> float:
+    if isinstance(bound, str):
+        sign = -1.0 if bound.startswith("-") else 1.0
+        return sign * values[bound.removeprefix("-")]
+    return float(bound)
+
+
+def observation_spec(env: Any) -> dict[str, FieldSpec]:
+    """Spec of every key of `env.observe()`, in its order (see the module docstring)."""
+    _check_env(env, "observation_spec")
+    values = bound_values(env)
+    sizes = {
+        "N": int(env.num_vehicles),
+        "M": num_map_nodes(env.road),
+        "F_e": len(EGO_FEATURES),
+        "F_v": len(VEHICLE_FEATURES),
+        "F_m": len(MAP_FEATURES),
+    }
+    out: dict[str, FieldSpec] = {}
+    for key, f in OBSERVATION_FIELDS.items():
+        features = None
+        if f.table is not None:
+            features = tuple(
+                Feature(
+                    name,
+                    i.unit,
+                    i.frame,
+                    i.quantity,
+                    _resolve(i.low, values),
+                    _resolve(i.high, values),
+                    i.description,
+                )
+                for name, i in f.table.items()
+            )
+        out[key] = FieldSpec(
+            key=key,
+            shape=tuple(sizes[s] for s in f.shape),
+            dtype=f.dtype,
+            description=f.description,
+            features=features,
+            unit=f.unit,
+            quantity=f.quantity,
+            low=None if f.low is None else _resolve(f.low, values),
+            high=None if f.high is None else _resolve(f.high, values),
+            mask=f.mask,
+        )
+    return out
+
+
+# --- the actions -----------------------------------------------------------------------------
+
+_LATERAL = {
+    0: "keep lane",
+    1: "change to the lane on the left",
+    -1: "change to the lane on the right",
+}
+
+
+def action_spec(env: Any) -> ActionSpec:
+    """The action set of `env`: its K policy actions and the emergency stop (index K)."""
+    _check_env(env, "action_spec")
+    table, cfg = env.actions, env.config
+    k = int(env.num_actions)
+    if int(env.emergency_stop) != k or len(env.action_names) != k:
+        raise RuntimeError(
+            f"inconsistent action set: {len(env.action_names)} names, num_actions {k}, "
+            f"emergency_stop {env.emergency_stop} (expected K = num_actions)"
+        )
+    kind, lo, hi = table.kind.tolist(), table.low.tolist(), table.high.tolist()
+    nominal, delta = table.nominal.tolist(), table.lane_delta.tolist()
+    descriptions = []
+    for i in range(k):
+        if kind[i] == KIND_HOLD:
+            band = (
+                f"speed-holding controller, acceleration in [{lo[i]:+.3g}, {hi[i]:+.3g}] m/s^2 "
+                f"(nominal {nominal[i]:.3g})"
+            )
+            floor = (
+                f"below {cfg.lane_change_speed:g} m/s it accelerates at "
+                f"{cfg.lane_change_accel:g} m/s^2 instead (the lane change's speed floor)"
+            )
+            if delta[i] != 0:
+                band += f"; {floor}"
+            elif i == KEEP_LANE_SPEED:
+                band += f"; while a lane change is under way, {floor}"
+        elif kind[i] == KIND_THROTTLE:
+            band = (
+                f"throttle pedal in [{lo[i]:.3g}, {hi[i]:.3g}] (nominal {nominal[i]:.3g}), no brake"
+            )
+        elif kind[i] == KIND_BRAKE:
+            band = (
+                f"brake pedal in [{lo[i]:.3g}, {hi[i]:.3g}] (nominal {nominal[i]:.3g}), no throttle"
+            )
+        else:
+            raise RuntimeError(f"action {i} has an unknown kind {kind[i]}")
+        descriptions.append(f"{_LATERAL[delta[i]].capitalize()}; {band}.")
+    shield = getattr(env, "shield", None)
+    fallback = (
+        "with a shield, the shield's fallback control instead (`ShieldConfig.fallback`: "
+        '"least-violating" by default, or "full-brake")'
+        if shield is None
+        else f'with this env\'s shield, its fallback control instead ("{shield.config.fallback}", '
+        "`ShieldConfig.fallback`)"
+    )
+    descriptions.append(
+        "Not a policy action: `step` accepts it at any time, and it is what the env carries out "
+        'for an agent with no safe action (invalid_action="substitute", the PettingZoo env) '
+        f"and what a caller should send then. Keep lane, brake pedal {nominal[k]:.3g} (full "
+        f"brake); {fallback}."
+    )
+    return ActionSpec(
+        names=tuple(env.action_names),
+        num_actions=k,
+        emergency_stop=k,
+        emergency_stop_name=EMERGENCY_STOP_NAME,
+        lane_delta=tuple(int(x) for x in delta),
+        descriptions=tuple(descriptions),
+        description=(
+            f"The policy chooses from Discrete({k}): actions 0..{k - 1}. Index {k}, "
+            f"{EMERGENCY_STOP_NAME}, lies outside the policy's choices; the env executes it when "
+            "nothing is safe (with a shield: no action in info['safe_actions'])."
+        ),
+    )
+
+
+# --- docs/observation.md -------------------------------------------------------------------
+
+
+def _fmt_bound(bound: float | str) -> str:
+    if isinstance(bound, str):
+        return bound
+    if math.isinf(bound):
+        return "inf" if bound > 0 else "-inf"
+    return f"{bound:g}"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _fields_markdown() -> str:
+    rows = []
+    for key, f in OBSERVATION_FIELDS.items():
+        shape = "[B, A" + "".join(f", {s}" for s in f.shape) + "]"
+        if f.table is None:
+            unit, bounds = f"`{f.unit}`", f"[{_fmt_bound(f.low)}, {_fmt_bound(f.high)}]"
+        else:
+            unit, bounds = "per feature", "per feature"
+        dtype = str(f.dtype).removeprefix("torch.")
+        rows.append((f"`{key}`", shape, dtype, unit, bounds, f.description))
+    table = _table(("key", "shape", "dtype", "unit", "bounds", "what it is"), rows)
+    sizes = "\n".join(f"- `{s}`: {text}" for s, text in SHAPE_SYMBOLS.items())
+    return f"{table}\n\nB is `num_envs`, A the number of agents (CAVs);\n{sizes}."
+
+
+def _sizes_markdown() -> str:
+    import safecav
+
+    rows = []
+    for name in safecav.SCENARIO_NAMES:
+        env = safecav.make(name)
+        rows.append(
+            (
+                f"`{name}`",
+                str(env.num_agents),
+                str(env.num_vehicles),
+                str(num_map_nodes(env.road)),
+                str(env.road.num_roads),
+                str(env.road.max_lanes),
+                str(env.num_actions),
+                "yes" if env.road.has_junction else "no",
+                "yes" if env.road.radar_position is not None else "no",
+            )
+        )
+    header = ("scenario", "A", "N", "M", "roads", "L", "K", "junction", "radar")
+    return _table(header, rows) + "\n\n(Default settings; `k` sets K = 4 + k.)"
+
+
+def _features_markdown(key: str) -> str:
+    from safecav.envs.normalize import feature_rule
+
+    table = OBSERVATION_FIELDS[key].table
+    assert table is not None
+    rows = [
+        (
+            str(i),
+            f"`{name}`",
+            f"`{f.unit}`",
+            f.frame,
+            f"[{_fmt_bound(f.low)}, {_fmt_bound(f.high)}]",
+            feature_rule(key, name, f.quantity),
+            f.description,
+        )
+        for i, (name, f) in enumerate(table.items())
+    ]
+    header = ("#", "feature", "unit", "frame", "bounds", "normalised", "what it is")
+    return _table(header, rows)
+
+
+def _vocabulary_markdown() -> str:
+    parts = []
+    for title, vocabulary in (
+        ("Units", UNITS),
+        ("Frames", FRAMES),
+        ("Bound symbols", BOUND_SYMBOLS),
+        ("Quantities", QUANTITIES),
+    ):
+        items = "\n".join(f"- `{name}`: {text}" for name, text in vocabulary.items())
+        parts.append(f"{title}:\n\n{items}")
+    return "\n\n".join(parts)
+
+
+def _actions_markdown() -> str:
+    import safecav
+
+    spec = action_spec(safecav.make("highway"))
+    rows = [
+        (str(i), f"`{name}`", f"{spec.lane_delta[i]:+d}", spec.descriptions[i])
+        for i, name in enumerate(spec.all_names)
+    ]
+    table = _table(("index", "name", "lane", "what it does"), rows)
+    return f"{table}\n\n{spec.description} (Default settings, k = {spec.num_actions - 4}.)"
+
+
+def doc_sections() -> dict[str, str]:
+    """Body of every generated section of docs/observation.md, by section name."""
+    from safecav.envs.normalize import scales_markdown
+
+    return {
+        "obs_fields": _fields_markdown(),
+        "obs_sizes": _sizes_markdown(),
+        "ego_features": _features_markdown("ego"),
+        "vehicle_features": _features_markdown("vehicles"),
+        "map_features": _features_markdown("map"),
+        "vocabulary": _vocabulary_markdown(),
+        "actions": _actions_markdown(),
+        "normalization": scales_markdown(),
+    }
+
+
+def _markers(name: str) -> tuple[str, str]:
+    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+
+
+def render_doc(text: str, sections: dict[str, str] | None = None) -> str:
+    """`text` with every generated section replaced by its current body; every section's
+    markers must be in `text` once, in order."""
+    sections = doc_sections() if sections is None else sections
+    for name, body in sections.items():
+        start, end = _markers(name)
+        i, j = text.find(start), text.find(end)
+        if text.count(start) != 1 or text.count(end) != 1 or j < i:
+            raise ValueError(
+                f"docs/observation.md needs the section markers {start} ... {end} once, in order"
+            )
+        text = f"{text[:i]}{start}\n{body}\n{end}{text[j + len(end) :]}"
+    return text
+
+
+def stale_sections(path: Path | str = DOC_PATH) -> list[str]:
+    """Names of the generated sections of `path` that differ from what the code says now."""
+    text = Path(path).read_text(encoding="utf-8")
+    sections = doc_sections()
+    stale = []
+    for name, body in sections.items():
+        start, end = _markers(name)
+        if f"{start}\n{body}\n{end}" not in text:
+            stale.append(name)
+    return stale
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m safecav.envs.spaces",
+        description="Regenerate the generated sections of docs/observation.md.",
+    )
+    ap.add_argument("--path", default=str(DOC_PATH), help="the Markdown file")
+    ap.add_argument("--check", action="store_true", help="only report stale sections")
+    args = ap.parse_args(argv)
+    path = Path(args.path)
+    if args.check:
+        stale = stale_sections(path)
+        if stale:
+            print(f"{path}: stale sections {', '.join(stale)}; run python -m safecav.envs.spaces")
+            return 1
+        print(f"{path}: up to date")
+        return 0
+    path.write_text(render_doc(path.read_text(encoding="utf-8")), encoding="utf-8")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
