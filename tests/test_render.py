@@ -224,6 +224,39 @@ def test_video_frames_follow_the_cavs_at_a_fixed_scale_at_the_intersection():
     assert centres[-1, 1] - centres[0, 1] > 100.0
 
 
+def test_render_checkpoint_drives_the_trained_policy_at_a_fixed_scale(tmp_path, capsys):
+    from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config
+    from safecav.experiments.cli import main
+    from safecav.experiments.train import train, trained_policy
+
+    run = tmp_path / "run"
+    cfg = method_config("gt-ca2c", scenario="highway", num_envs=4, total_steps=64)
+    train(cfg, run, progress=False)
+    out = tmp_path / "episode.gif"
+    argv = ["render", "--checkpoint", str(run / "checkpoint.pt"), "--set", "horizon=6"]
+    assert main([*argv, "--out", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    with Image.open(out) as gif:
+        assert gif.n_frames > 10
+    assert main(["render", "--checkpoint", str(run), "--policy", "random", "--out", "x.gif"]) == 2
+    assert "give one" in capsys.readouterr().err
+    # The run's own settings (shield, comm) on a test seed, as the command drives it.
+    env = safecav.make("highway", num_envs=1, seed=TEST_SEED_BASE, shield=cfg.shield)
+    obs, info = env.reset()
+    policy = trained_policy(run, env, seed=TEST_SEED_BASE)
+    frames = episode_frames(env, policy, every=4, dpi=DPI, obs=obs, info=info)
+    assert frames[-1].time >= 20.0 - 1e-3
+    # A barely trained policy lets its CAVs spread further apart than the view is wide: the
+    # scale stays, the view keeps to the middle of the group, and CAVs are in every frame.
+    sizes = {(round(f.view[1] - f.view[0], 6), round(f.view[3] - f.view[2], 6)) for f in frames}
+    assert len(sizes) == 1 and next(iter(sizes))[0] >= FOLLOW_VIEW_WIDTH
+    a = env.num_agents
+    for f in frames:
+        x = f.state.pos[0, :a, 0][f.state.alive[0, :a]]
+        assert x.min() <= (f.view[0] + f.view[1]) / 2 <= x.max() or len(x) == 1, f.time
+        assert _exact_count(f.image, COLOR_CAV, DPI) > 0, f.time
+
+
 # --- MP4 -----------------------------------------------------------------------------------
 needs_ffmpeg = pytest.mark.skipif(
     render.find_ffmpeg() is None, reason="no ffmpeg on PATH and imageio-ffmpeg not installed"
