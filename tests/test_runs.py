@@ -1,9 +1,12 @@
 """Runs a researcher can trust: the same run whatever the threads and the load, Ctrl-C that
 keeps the work, resume from the run folder alone, one clear line for every bad file."""
 
+import collections
 import csv
 import json
 import os
+import pickle
+import random
 import signal
 import subprocess
 import sys
@@ -140,13 +143,14 @@ def test_sigterm_finishes_the_cycle_and_checkpoints(tmp_path, monkeypatch):
         return real_cycle(self)
 
     monkeypatch.setattr(train_module.Trainer, "cycle", cycle)
+    handler = signal.getsignal(signal.SIGTERM)
     run = tmp_path / "r"
     with pytest.raises(TrainingInterrupted, match="SIGTERM.*cycle 2") as stop:
         train(_cfg(total_steps=CYCLE * 5, checkpoint_every=1000), run, progress=False)
     assert stop.value.signum == signal.SIGTERM
     assert int(read_checkpoint(run / "checkpoint.pt")["cycles"]) == 2
     assert len(_rows(run)) == 2
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
+    assert signal.getsignal(signal.SIGTERM) is handler  # the caller's handler is put back
 
 
 def test_checkpoints_by_wall_time(tmp_path, monkeypatch):
@@ -194,10 +198,12 @@ def run_folder(tmp_path_factory):
 def _bad_checkpoint(kind: str, path: Path, good: bytes) -> None:
     if kind == "truncated":
         path.write_bytes(good[: len(good) // 2])
-    elif kind == "garbage":
-        path.write_bytes(os.urandom(4096))
+    elif kind.startswith("garbage"):
+        path.write_bytes(random.Random(kind).randbytes(4096))
     elif kind == "empty":
         path.write_bytes(b"")
+    elif kind == "pickle":  # a plain pickle that weights_only refuses to run
+        path.write_bytes(pickle.dumps(collections.OrderedDict(a=print)))
     elif kind == "foreign":
         torch.save({"weights": torch.zeros(3)}, path)
     elif kind == "wrong-version":
@@ -208,7 +214,8 @@ def _bad_checkpoint(kind: str, path: Path, good: bytes) -> None:
 
 BAD_CHECKPOINTS = {
     "truncated": "not a readable checkpoint",
-    "garbage": "not a readable checkpoint",
+    **{f"garbage-{i}": "not a readable checkpoint" for i in range(4)},
+    "pickle": "not a readable checkpoint",
     "empty": "not a readable checkpoint",
     "foreign": "not a safecav checkpoint",
     "wrong-version": "checkpoint format 99",

@@ -23,13 +23,11 @@ import dataclasses
 import io
 import json
 import os
-import pickle
 import signal
 import sys
 import tempfile
 import threading
 import time
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -160,7 +158,10 @@ def read_checkpoint(path: Path, device: str = "cpu") -> dict[str, Any]:
         raise ConfigError(f"{path}: no such checkpoint file")
     try:
         state = torch.load(path, weights_only=True, map_location=device)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError) as err:
+    # Any exception: arbitrary bytes reach torch's legacy unpickler, which then fails with
+    # whatever the bytes trip (IndexError, KeyError, struct.error, ... as well as the zip
+    # reader's RuntimeError); none of them means more than "not a readable checkpoint".
+    except Exception as err:
         reason = str(err).strip().splitlines()
         reason = reason[0] if reason else type(err).__name__
         raise ConfigError(
