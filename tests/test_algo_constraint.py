@@ -14,7 +14,7 @@ from safecav.algo.cmaa2c import (
 from safecav.algo.dual import DualVariable
 from safecav.config import ConfigError
 from safecav.models import build_model
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 
 
 def _trainer(method="gt-ca2c", **kw):

@@ -147,7 +147,7 @@ def test_the_batched_channel_matches_a_plain_per_link_reference(name):
     states = [st for _, st in seen]
     assert all(int(st.step[0]) == t for t, st in enumerate(states)), "an episode ended"
     ref = _reference(env, states, loss=0.4)
-    from safecav.sim.observation import VEH
+    from safecav.sim.features import VEH
 
     for t, ((obs, _), (known, source, age, s_val)) in enumerate(zip(seen, ref, strict=True)):
         assert torch.equal(obs["known"], known), t
@@ -220,7 +220,7 @@ def test_every_vehicle_now_lies_in_the_reach_the_shield_assumes(name, kw):
     lie in [s_lo, s_hi] and [v_lo, v_hi] of what the agent received (`reach`), and the true
     lateral offset within `lateral_reach`."""
     from safecav.sim.channel import lateral_reach
-    from safecav.sim.observation import VEH
+    from safecav.sim.features import VEH
 
     env = safecav.make(name, num_envs=8, seed=SEED, shield="mask", **kw)
     seen = _rollout(env, 60)
@@ -244,7 +244,7 @@ def test_every_vehicle_now_lies_in_the_reach_the_shield_assumes(name, kw):
 
 def test_shared_noise_is_bounded_and_unbiased():
     env = safecav.make("highway-hard", num_envs=16, seed=SEED, v2x_position_noise=1.0)
-    from safecav.sim.observation import VEH
+    from safecav.sim.features import VEH
 
     errors = []
     for obs, st in _rollout(env, 20):
@@ -284,7 +284,7 @@ def test_a_shifted_sender_is_caught_by_own_sensing_and_ignored():
     seen = _rollout(env, 30)
     flagged = env._channel_after().flagged[:, :, 0]  # receivers that flagged sender 0
     assert bool(flagged[:, 1:].any()), "nobody caught the faulty sender"
-    from safecav.sim.observation import VEH
+    from safecav.sim.features import VEH
 
     # Wherever a receiver knows the faulty CAV, it knows it where it really is (its own
     # sensing wins; once flagged, the shifted packets are ignored).
@@ -297,7 +297,7 @@ def test_a_shifted_sender_is_caught_by_own_sensing_and_ignored():
 
 @pytest.mark.parametrize("fault", ["silent-sender", "silent-radar"])
 def test_a_silent_sender_stops_being_heard(fault):
-    from safecav.sim.observation import VEH
+    from safecav.sim.features import VEH
 
     env = safecav.make("intersection", num_envs=6, seed=SEED, v2x_fault=fault, v2x_fault_onset=0.5)
     before = after = 0

@@ -6,7 +6,7 @@ import torch
 import safecav
 from safecav.models import ModelConfig, build_graph, node_feature_names
 from safecav.models import graph as g
-from safecav.sim import observation as sim_obs
+from safecav.sim import features as sim_obs
 
 
 def observations(name, b=4, steps=3, seed=0, comm=True):

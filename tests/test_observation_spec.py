@@ -17,7 +17,7 @@ from safecav.envs.normalize import (
     normalize_observation,
     normalized_spec,
 )
-from safecav.sim import observation as sim_obs
+from safecav.sim import features as sim_obs
 from safecav.sim.channel import UNKNOWN_AGE
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,7 +13,7 @@ import safecav
 from safecav.config import ConfigError
 from safecav.envs.pettingzoo_env import SafeCAVParallelEnv
 from safecav.sim.actions import KEEP_LANE_SPEED
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 
 SHORT = 3.0  # horizon [s] that keeps every episode within a few dozen steps
 

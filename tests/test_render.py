@@ -17,20 +17,22 @@ from matplotlib.figure import Figure
 from PIL import Image, ImageSequence
 
 import safecav
-from safecav.experiments import render
 from safecav.experiments.idm_mobil import idm_mobil_policy
 from safecav.experiments.policies import keep_lane_policy, random_policy
-from safecav.experiments.render import (
+from safecav.viz import video
+from safecav.viz.scene import (
     COLOR_CAV,
     COLOR_HAZARD_MARK,
     COLOR_UCV,
-    FOLLOW_VIEW_WIDTH,
     HEADER_HEIGHT,
-    HOLD_LAST_FRAME,
     draw_scene,
+    save_png,
+)
+from safecav.viz.video import (
+    FOLLOW_VIEW_WIDTH,
+    HOLD_LAST_FRAME,
     episode_frames,
     save_gif,
-    save_png,
     save_video,
 )
 
@@ -259,7 +261,7 @@ def test_render_checkpoint_drives_the_trained_policy_at_a_fixed_scale(tmp_path, 
 
 # --- MP4 -----------------------------------------------------------------------------------
 needs_ffmpeg = pytest.mark.skipif(
-    render.find_ffmpeg() is None, reason="no ffmpeg on PATH and imageio-ffmpeg not installed"
+    video.find_ffmpeg() is None, reason="no ffmpeg on PATH and imageio-ffmpeg not installed"
 )
 
 
@@ -280,19 +282,19 @@ def test_mp4_holds_the_episode_frames(tmp_path):
     frames = episode_frames(*env_and_policy(), max_steps=steps, dpi=dpi)  # the same rollout
     h, w, _ = frames[0].image.shape
     raw = subprocess.run(
-        [render.find_ffmpeg(), "-v", "error", "-i", str(path), "-f", "rawvideo"]
+        [video.find_ffmpeg(), "-v", "error", "-i", str(path), "-f", "rawvideo"]
         + ["-pix_fmt", "rgb24", "pipe:1"],
         capture_output=True,
         check=True,
     ).stdout
-    video = np.frombuffer(raw, np.uint8).reshape(-1, h + h % 2, w + w % 2, 3)[:, :h, :w]
+    decoded = np.frombuffer(raw, np.uint8).reshape(-1, h + h % 2, w + w % 2, 3)[:, :h, :w]
     hold = math.ceil(HOLD_LAST_FRAME * 10.0 / 2)  # default fps 10 steps/s, every 2 steps
-    assert len(video) == len(frames) - 1 + hold
+    assert len(decoded) == len(frames) - 1 + hold
     expected = np.stack([f.image for f in frames] + [frames[-1].image] * (hold - 1))
-    error = np.abs(video.astype(int) - expected).mean(axis=(1, 2, 3))
-    # Lossy (4:2:0 chroma), but each video frame is its own picture and not its neighbour.
+    error = np.abs(decoded.astype(int) - expected).mean(axis=(1, 2, 3))
+    # Lossy (4:2:0 chroma), but each decoded frame is its own picture and not its neighbour.
     assert error.max() < 4.0, error
-    assert np.abs(video[0].astype(int) - frames[-1].image).mean() > 2 * error[0]
+    assert np.abs(decoded[0].astype(int) - frames[-1].image).mean() > 2 * error[0]
     with pytest.raises(FileExistsError, match="overwrite"):
         save_video(*env_and_policy(), path, max_steps=2, dpi=dpi)
     assert path.read_bytes() == data
@@ -303,18 +305,18 @@ def test_mp4_holds_the_episode_frames(tmp_path):
 @needs_ffmpeg
 def test_mp4_without_libx264_falls_back_to_mpeg4(tmp_path, monkeypatch):
     # What an ffmpeg built without libx264 gets (the choice is made from `ffmpeg -encoders`).
-    monkeypatch.setattr(render, "_codec_args", lambda exe: ("-c:v", "mpeg4", "-q:v", "3"))
+    monkeypatch.setattr(video, "_codec_args", lambda exe: ("-c:v", "mpeg4", "-q:v", "3"))
     env = safecav.make("intersection", num_envs=1, seed=0)
     path = save_video(env, keep_lane_policy(env), tmp_path / "x.mp4", max_steps=4, dpi=30)
     assert path.read_bytes()[4:8] == b"ftyp"
     probe = subprocess.run(
-        [render.find_ffmpeg(), "-hide_banner", "-i", str(path)], capture_output=True, text=True
+        [video.find_ffmpeg(), "-hide_banner", "-i", str(path)], capture_output=True, text=True
     )
     assert "Video: mpeg4" in probe.stderr
 
 
 def test_mp4_without_ffmpeg_is_refused_clearly(tmp_path, monkeypatch):
-    monkeypatch.setattr(render, "find_ffmpeg", lambda: None)
+    monkeypatch.setattr(video, "find_ffmpeg", lambda: None)
     env = safecav.make("highway", num_envs=1, seed=0)
     with pytest.raises(ValueError) as err:
         save_video(env, keep_lane_policy(env), tmp_path / "ep.mp4", max_steps=2)
@@ -330,17 +332,17 @@ def test_mp4_without_ffmpeg_is_refused_clearly(tmp_path, monkeypatch):
 
 def test_find_ffmpeg_prefers_path_then_imageio_ffmpeg(monkeypatch):
     monkeypatch.setattr(shutil, "which", lambda name: f"/opt/bin/{name}")
-    assert render.find_ffmpeg() == "/opt/bin/ffmpeg"
+    assert video.find_ffmpeg() == "/opt/bin/ffmpeg"
     monkeypatch.setattr(shutil, "which", lambda name: None)
     monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import fails: not installed
-    assert render.find_ffmpeg() is None
+    assert video.find_ffmpeg() is None
 
 
 def test_failing_ffmpeg_leaves_no_file(tmp_path, monkeypatch):
     false = shutil.which("false")
     if false is None:
         pytest.skip("no `false` program to stand in for a broken ffmpeg")
-    monkeypatch.setattr(render, "find_ffmpeg", lambda: false)
+    monkeypatch.setattr(video, "find_ffmpeg", lambda: false)
     env = safecav.make("highway", num_envs=1, seed=0)
     with pytest.raises(RuntimeError, match="ffmpeg.*ep.mp4"):
         save_video(env, keep_lane_policy(env), tmp_path / "ep.mp4", max_steps=2, dpi=30)

@@ -19,7 +19,7 @@ from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.policies import random_policy
 from safecav.safety.context import predict
 from safecav.safety.junction import clearing_rows
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 from safecav.sim.vehicle import powertrain_accel
 
 

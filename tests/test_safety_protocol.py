@@ -15,7 +15,7 @@ from conftest import safe_random_actions
 import safecav
 import safecav.safety.relevant as relevant
 from safecav.safety import Shield, ShieldConfig
-from safecav.sim.observation import VEH
+from safecav.sim.features import VEH
 
 SCENARIOS = ["intersection", "highway", "highway-hard"]
 

@@ -9,7 +9,7 @@ import safecav
 from safecav.config import ConfigError
 from safecav.safety import Shield, ShieldConfig, ShieldResult
 from safecav.sim.actions import BRAKE, KEEP_LANE_SPEED
-from safecav.sim.observation import VEH
+from safecav.sim.features import VEH
 
 
 def _rollout(name, steps, b=32, seed=0, comm=True, config=None, every=None):

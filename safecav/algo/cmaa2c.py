@@ -83,7 +83,7 @@ from safecav.models.history import FrameStack
 from safecav.runtime import set_threads
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 
 ZETA_DEFAULT = 10.0
 """Default lower bound of the normalised discounted mean distance [m] with the shield on. At

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from safecav.envs.spaces import OBSERVATION_FIELDS, FieldSpec
-from safecav.sim.observation import FAR, QUANTITIES
+from safecav.sim.features import FAR, QUANTITIES
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ SCALES: dict[str, Scale] = {
         "[0, 1]; ages are clipped at AGE_CLIP first",
     ),
 }
-"""Scale of every quantity of `safecav.sim.observation.QUANTITIES`."""
+"""Scale of every quantity of `safecav.sim.features.QUANTITIES`."""
 
 AGE_CLIP = 7.0
 """Ages are clipped at this before scaling [s]: twice the longest default memory, so every age

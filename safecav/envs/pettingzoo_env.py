@@ -31,7 +31,7 @@ from gymnasium import spaces
 
 import safecav
 from safecav.sim.actions import KEEP_LANE_SPEED
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 from safecav.sim.sensing import SOURCE_INFRA
 
 AgentObs = dict[str, np.ndarray]
@@ -187,7 +187,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
     def render(self) -> np.ndarray:
         """The current scene as an RGB image [H, W, 3] uint8 (render_mode="rgb_array").
 
-        Drawn as `safecav.experiments.render` draws video frames: the view's size in metres and
+        Drawn as `safecav.viz.video` draws video frames: the view's size in metres and
         the image's size in pixels are fixed by the first call (until `close`), and the view
         follows the alive CAVs. After an episode has ended (until `reset`), the batched
         lane already holds the next episode's start, and that is what is drawn.
@@ -197,7 +197,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
                 'render() needs a render mode: create the env with render_mode="rgb_array" '
                 f"(allowed render modes: {self.metadata['render_modes']})"
             )
-        from safecav.experiments.render import SceneRenderer  # matplotlib only when rendering
+        from safecav.viz.video import SceneRenderer  # matplotlib only when rendering
 
         env = self.env
         state = env.state.select(torch.zeros(1, dtype=torch.long, device=env.device))

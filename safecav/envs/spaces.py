@@ -3,7 +3,7 @@
 `observation_spec(env)` describes every key of `env.observe()` (shape per agent, without the
 leading [B, A]; dtype; for the feature tables "ego", "vehicles" and "map" every feature with its
 unit, frame and bounds), `action_spec(env)` the action set with the emergency stop. The feature
-table itself lives next to the feature names in `safecav.sim.observation` (`EGO_INFO`,
+table itself lives next to the feature names in `safecav.sim.features` (`EGO_INFO`,
 `VEHICLE_INFO`, `MAP_INFO`); this module resolves its environment-dependent bounds and adds the
 other keys. docs/observation.md is generated from both: `python -m safecav.envs.spaces` rewrites
 its generated sections, `--check` reports the stale ones.
@@ -22,7 +22,7 @@ import torch
 
 from safecav.sim.actions import KEEP_LANE_SPEED, KIND_BRAKE, KIND_HOLD, KIND_THROTTLE
 from safecav.sim.channel import UNKNOWN_AGE
-from safecav.sim.observation import (
+from safecav.sim.features import (
     BOUND_SYMBOLS,
     EGO_FEATURES,
     EGO_INFO,
@@ -35,8 +35,8 @@ from safecav.sim.observation import (
     VEHICLE_FEATURES,
     VEHICLE_INFO,
     FeatureInfo,
-    num_map_nodes,
 )
+from safecav.sim.observation import num_map_nodes
 from safecav.sim.sensing import SOURCE_INFRA, SOURCE_NONE
 
 EMERGENCY_STOP_NAME = "EMERGENCY_STOP"
@@ -52,11 +52,11 @@ class Feature:
 
     name: str
     unit: str
-    """A key of `safecav.sim.observation.UNITS`."""
+    """A key of `safecav.sim.features.UNITS`."""
     frame: str
-    """A key of `safecav.sim.observation.FRAMES`."""
+    """A key of `safecav.sim.features.FRAMES`."""
     quantity: str
-    """A key of `safecav.sim.observation.QUANTITIES` (what `safecav.envs.normalize` scales by)."""
+    """A key of `safecav.sim.features.QUANTITIES` (what `safecav.envs.normalize` scales by)."""
     low: float
     """Smallest value it takes (-inf: no hard bound)."""
     high: float
@@ -283,7 +283,7 @@ def _check_env(env: Any, what: str) -> None:
 
 
 def bound_values(env: Any) -> dict[str, float]:
-    """The value of every symbol of `safecav.sim.observation.BOUND_SYMBOLS` for `env`."""
+    """The value of every symbol of `safecav.sim.features.BOUND_SYMBOLS` for `env`."""
     _check_env(env, "bound_values")
     vp = env.config.vehicle
     values = {
@@ -298,7 +298,7 @@ def bound_values(env: Any) -> dict[str, float]:
     if set(values) != set(BOUND_SYMBOLS):
         raise RuntimeError(
             f"bound symbols out of step: resolved {sorted(values)}, declared "
-            f"{sorted(BOUND_SYMBOLS)} (safecav/sim/observation.py)"
+            f"{sorted(BOUND_SYMBOLS)} (safecav/sim/features.py)"
         )
     return values
 

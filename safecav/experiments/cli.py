@@ -478,7 +478,8 @@ def _save_evaluation(args: argparse.Namespace, summary: dict) -> Path:
 
 
 def _render(args: argparse.Namespace) -> int:
-    from safecav.experiments.render import save_png, save_video
+    from safecav.viz.scene import save_png
+    from safecav.viz.video import save_video
 
     out = args.out
     suffix = Path(out).suffix.lower()

@@ -1,6 +1,6 @@
 """Figures of the harness (PNG): the paper's Fig. 4a return scatter, Fig. 4b collision-free
 bars, Fig. 3's learning curves with seed bands, and scenario snapshots (Figs. 1 and 3) drawn
-by `safecav.experiments.render`.
+by `safecav.viz.scene`.
 
 Figures use matplotlib's object API on their own Agg canvas (never pyplot's global state) and
 are written atomically; each carries its title, axis labels with units and a legend, so that
@@ -37,10 +37,10 @@ def _figure(width: float, height: float) -> Figure:
 
 
 def _save(fig: Figure, path: Path) -> str:
-    from safecav.experiments.render import _atomic_write
+    from safecav.viz.scene import atomic_write
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", bbox_inches="tight"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", bbox_inches="tight"))
     return str(path)
 
 
@@ -211,8 +211,8 @@ def scenario_snapshots(spec: dict[str, Any], root: Path, folder: Path) -> dict[s
     import torch
 
     import safecav
-    from safecav.experiments.render import save_png, save_state_png
     from safecav.experiments.train import read_config, trained_policy
+    from safecav.viz.scene import save_png, save_state_png
 
     scenario, seed, n = spec["scenario"], spec["seed"], spec["num_envs"]
     files: dict[str, Any] = {}

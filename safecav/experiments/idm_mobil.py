@@ -34,7 +34,8 @@ from safecav.sim.actions import (
     KEEP_LANE_SPEED,
     accel_band,
 )
-from safecav.sim.observation import EGO, FAR, VEH, ego_changing_lanes
+from safecav.sim.features import EGO, FAR, VEH
+from safecav.sim.observation import ego_changing_lanes
 from safecav.sim.road import SIGNAL_GREEN, SIGNAL_YELLOW
 
 

@@ -14,7 +14,7 @@ import torch
 from safecav.safety.barriers import BarrierParams
 from safecav.sim.channel import ChannelParams, lateral_reach, reach
 from safecav.sim.control import ControlParams
-from safecav.sim.observation import EGO, VEH
+from safecav.sim.features import EGO, VEH
 from safecav.sim.road import RoadMap
 from safecav.sim.sensing import SOURCE_OWN
 from safecav.sim.vehicle import VehicleParams, engine_accel, powertrain_accel, resistance

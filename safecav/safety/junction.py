@@ -42,7 +42,7 @@ from safecav.safety.context import (
     worst_accels,
     worst_throttle,
 )
-from safecav.sim.observation import MAP
+from safecav.sim.features import MAP
 from safecav.sim.vehicle import resistance
 
 

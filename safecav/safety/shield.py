@@ -28,7 +28,8 @@ from safecav.safety.fallback import ExitCheck, exit_check, least_violating
 from safecav.safety.phantoms import SightMemory, empty_sight
 from safecav.safety.qp import RowBounds, solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
-from safecav.sim.observation import EGO, ego_changing_lanes
+from safecav.sim.features import EGO
+from safecav.sim.observation import ego_changing_lanes
 
 FALLBACKS = ("full-brake", "least-violating")
 """Values of ShieldConfig.fallback."""
