@@ -8,6 +8,8 @@ ones, never a silent default.
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -57,3 +59,17 @@ def require(condition: bool, field: str, message: str) -> None:
 def to_dict(config: Any) -> dict[str, Any]:
     """A JSON-ready dict of a (possibly nested) config dataclass."""
     return dataclasses.asdict(config)
+
+
+def read_json_object(path: Path | str, what: str) -> dict[str, Any]:
+    """The JSON object in file `path` (`what` it should hold, for the message); a ConfigError
+    naming the file for one that is not readable text, not valid JSON or not an object."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        reason = f"{what}; truncated or corrupt?"
+        raise ConfigError(f"{path} is not valid JSON ({reason}): {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} must hold a JSON object ({what})")
+    return data

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from safecav.algo.cmaa2c import method_config
+from safecav.config import ConfigError
 from safecav.experiments import train as train_module
 from safecav.experiments.cli import main
 from safecav.experiments.train import TrainingInterrupted, read_checkpoint, train
@@ -306,3 +307,29 @@ def test_tensorboard_steps_are_environment_steps(run_folder):
     events.Reload()
     steps = [e.step for e in events.Scalars("charts/lambda")]
     assert steps == [int(r["step"]) for r in _rows(run_folder)] == [CYCLE]
+
+
+def test_a_corrupt_harness_file_is_one_line(tmp_path, capsys):
+    from safecav.experiments.jobs import read_result
+    from safecav.experiments.reproduce import (
+        HARNESS_FILE,
+        build_jobs,
+        claim_folder,
+        preset_config,
+    )
+
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / HARNESS_FILE).write_text('{"preset": "qui')
+    assert main(["reproduce", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out / HARNESS_FILE) in err[0] and "not valid JSON" in err[0]
+    # A job's result.json cut short: the harness names it instead of reusing or failing deep.
+    cfg = preset_config("quick")
+    fresh = tmp_path / "fresh"
+    claim_folder(cfg, fresh)
+    job = build_jobs(cfg)[0]
+    (fresh / job.folder).mkdir(parents=True)
+    (fresh / job.folder / "result.json").write_text('{"spec": {')
+    with pytest.raises(ConfigError, match="result.json is not valid JSON"):
+        read_result(fresh, job)

@@ -36,6 +36,23 @@ def add_threads_option(parser: argparse.ArgumentParser, default_help: str) -> No
     )
 
 
+def _run_options(parser: argparse.ArgumentParser) -> None:
+    """--comm / --no-comm and --shield of a command that can drive a trained run (their
+    defaults come from the run with --checkpoint)."""
+    parser.add_argument(
+        "--no-comm", dest="comm", action="store_false", default=None, help="own sensing only"
+    )
+    parser.add_argument(
+        "--comm", dest="comm", action="store_true", help="V2X on (default: the run's)"
+    )
+    parser.add_argument(
+        "--shield",
+        default=None,
+        choices=SHIELD_MODES,
+        help="CBF-QP safety shield mode (default: the run's with --checkpoint, else off)",
+    )
+
+
 def _env_options(parser: argparse.ArgumentParser) -> None:
     """--set and --shield-preset, shared by every command that builds an env."""
     add_set_option(parser)
@@ -69,16 +86,7 @@ def _parser() -> argparse.ArgumentParser:
         help=f"test seed (default {TEST_SEED_BASE}; training seeds lie below it)",
     )
     ev.add_argument("--num-envs", type=_positive_int, default=64, help="parallel episodes")
-    ev.add_argument(
-        "--no-comm", dest="comm", action="store_false", default=None, help="own sensing only"
-    )
-    ev.add_argument("--comm", dest="comm", action="store_true", help="V2X on (default: the run's)")
-    ev.add_argument(
-        "--shield",
-        default=None,
-        choices=SHIELD_MODES,
-        help="CBF-QP safety shield mode (default: the run's with --checkpoint, else off)",
-    )
+    _run_options(ev)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument(
         "--save",
@@ -161,16 +169,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument(
         "--checkpoint", default=None, help="drive a trained policy: RUN_DIR or its checkpoint.pt"
     )
-    rd.add_argument(
-        "--no-comm", dest="comm", action="store_false", default=None, help="own sensing only"
-    )
-    rd.add_argument("--comm", dest="comm", action="store_true", help="V2X on (default: the run's)")
-    rd.add_argument(
-        "--shield",
-        default=None,
-        choices=SHIELD_MODES,
-        help="safety shield mode (default: the run's with --checkpoint, else off)",
-    )
+    _run_options(rd)
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
     _env_options(rd)
     rd.set_defaults(shield_preset=None)

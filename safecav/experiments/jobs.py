@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from safecav.config import ConfigError
+from safecav.config import ConfigError, read_json_object
 from safecav.experiments.train import atomic_write_bytes
 from safecav.runtime import keep_freed_memory
 
@@ -74,7 +74,7 @@ def read_result(root: Path, job: Job) -> dict[str, Any] | None:
     path = root / job.folder / RESULT_FILE
     if not path.exists():
         return None
-    result = json.loads(path.read_text(encoding="utf-8"))
+    result = read_json_object(path, f"the result of job {job.id}")
     now = json.loads(json.dumps(job.spec))  # the form it takes in result.json
     saved = result.get("spec", {})
     if saved != now:

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE, TrainConfig, method_config
-from safecav.config import ConfigError, replace_checked, require
+from safecav.config import ConfigError, read_json_object, replace_checked, require
 from safecav.experiments.jobs import (
     Job,
     LocalExecutor,
@@ -278,7 +278,7 @@ def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
     mine = _harness_dict(cfg)
     path = out / HARNESS_FILE
     if path.exists():
-        saved = json.loads(path.read_text(encoding="utf-8"))
+        saved = read_json_object(path, "the harness configuration of this folder")
         # a key the folder lacks was added to the harness since: it was made with its default
         default = _harness_dict(ReproduceConfig())
         saved = {**{k: default[k] for k in set(mine) - set(saved) if k in default}, **saved}

@@ -34,7 +34,7 @@ from typing import Any
 import torch
 
 from safecav.algo.cmaa2c import TEST_SEED_BASE, TrainConfig, Trainer
-from safecav.config import ConfigError
+from safecav.config import ConfigError, read_json_object
 from safecav.runtime import set_threads
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.pt"
@@ -232,12 +232,7 @@ def read_config(run: Path) -> TrainConfig:
     path = run / CONFIG_FILE
     if not path.is_file():
         raise ConfigError(f"{run} is not a run folder: it has no {CONFIG_FILE}")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path} is not valid JSON: {err}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path} must hold a JSON object of TrainConfig fields")
+    data = read_json_object(path, "the run's TrainConfig fields")
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(data) - fields)
     if unknown:

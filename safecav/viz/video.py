@@ -409,20 +409,8 @@ def save_video(
     return atomic_write(path, write)
 
 
-def save_gif(
-    env,
-    policy,
-    path: str | os.PathLike,
-    lane: int = 0,
-    max_steps: int | None = None,
-    fps: float = 10.0,
-    every: int = 2,
-    overwrite: bool = False,
-    dpi: float = 100,
-    obs: dict | None = None,
-    info: dict | None = None,
-) -> Path:
-    """`save_video` for a path that must end in .gif (ValueError otherwise)."""
+def save_gif(env, policy, path: str | os.PathLike, **options) -> Path:
+    """`save_video` (the same options) for a path that must end in .gif (ValueError otherwise)."""
     if Path(path).suffix.lower() not in GIF_SUFFIXES:
         raise ValueError(f"path must end in {' or '.join(GIF_SUFFIXES)}, got {str(path)!r}")
-    return save_video(env, policy, path, lane, max_steps, fps, every, overwrite, dpi, obs, info)
+    return save_video(env, policy, path, **options)
