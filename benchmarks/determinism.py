@@ -158,9 +158,9 @@ def main(argv: list[str] | None = None) -> int:
             ),
             "",
             "Threads change the speed, never the result: `--threads` (every command) picks "
-            "them, the default is every core, and `safecav reproduce` gives each of its jobs "
-            "one thread (jobs x threads <= cores). On cores other processes keep busy, one "
-            "thread is the faster choice.",
+            "them; the default is the cores other processes leave free (the 1-minute load "
+            "average taken off the cores, `safecav.runtime.default_threads`), and `safecav "
+            "reproduce` gives each of its jobs one thread (jobs x threads <= cores).",
         ]
     )
     if not args.no_write:

@@ -72,6 +72,22 @@ def available_cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+def default_threads() -> int:
+    """Threads for one command of ours: the cores other processes leave free (this machine's
+    1-minute load average taken off the cores this process may use), at least one.
+
+    Results do not depend on it (see `set_threads`). Two threads on two cores that another
+    process keeps busy trained 8x slower than one (docs/benchmarks.md, "Determinism and threads
+    under load"), while on quiet cores they gained little, so a busy machine gets fewer.
+    """
+    cores = available_cores()
+    try:
+        busy = os.getloadavg()[0]
+    except (AttributeError, OSError):  # no load average on this OS
+        busy = 0.0
+    return max(1, min(cores, round(cores - busy)))
+
+
 def set_threads(threads: int) -> int:
     """Set torch's intra-op threads to `threads` (0: keep the process's current count, torch's
     default of every core unless a caller set it); returns the count in use.

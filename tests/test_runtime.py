@@ -40,3 +40,14 @@ def test_kept_memory_is_reused_without_page_faults():
     default, kept = _faults_per_step("default"), _faults_per_step("keep")
     assert kept < 50, (default, kept)
     assert default > 5 * kept, (default, kept)  # glibc's default returns and re-faults pages
+
+
+@pytest.mark.parametrize(
+    "cores, load, threads", [(2, 0.1, 2), (2, 1.2, 1), (2, 6.0, 1), (8, 3.0, 5), (8, 0.0, 8)]
+)
+def test_default_threads_leave_the_cores_other_processes_use(monkeypatch, cores, load, threads):
+    from safecav import runtime
+
+    monkeypatch.setattr(runtime, "available_cores", lambda: cores)
+    monkeypatch.setattr(runtime.os, "getloadavg", lambda: (load, load, load))
+    assert runtime.default_threads() == threads

@@ -10,7 +10,7 @@ from pathlib import Path
 from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE
 from safecav.config import ConfigError
 from safecav.experiments.overrides import add_set_option, split_overrides
-from safecav.runtime import available_cores, keep_freed_memory, set_threads
+from safecav.runtime import default_threads, keep_freed_memory, set_threads
 from safecav.safety import SHIELD_PRESETS
 from safecav.scenarios import SCENARIO_NAMES
 
@@ -129,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
         help="most vehicles other than agents on the mapped roads at once (--routes; default 16)",
     )
     _env_options(ev)
-    add_threads_option(ev, "default: every core")
+    add_threads_option(ev, "default: the cores other processes leave free")
     ev.set_defaults(shield_preset=None)
 
     tr = sub.add_parser("train", help="train CMAA2C agents into a run folder")
@@ -151,7 +151,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     _env_options(tr)
     tr.set_defaults(shield_preset=None)
-    add_threads_option(tr, "default: every core; recorded in config.json")
+    add_threads_option(tr, "default: the cores other processes leave free; in config.json")
 
     rd = sub.add_parser("render", help="top-down PNG of a scene, GIF or MP4 of an episode")
     rd.add_argument(
@@ -173,7 +173,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
     _env_options(rd)
     rd.set_defaults(shield_preset=None)
-    add_threads_option(rd, "default: every core")
+    add_threads_option(rd, "default: the cores other processes leave free")
 
     from safecav.experiments.reproduce import add_reproduce_parser
 
@@ -205,7 +205,7 @@ def _train(args: argparse.Namespace) -> int:
             overrides["num_envs"] = args.num_envs
         training, env = split_overrides(args.overrides, args.scenario, train=True)
         overrides.update(training, shield_preset=args.shield_preset or "safecav", env=env)
-        overrides["threads"] = args.threads or available_cores()
+        overrides["threads"] = args.threads or default_threads()
         cfg = method_config(args.method, **overrides)
         out = args.out or f"runs/{args.scenario}-{args.method}-s{seed}"
     trainer = train(cfg, out, resume=args.resume is not None)
@@ -234,8 +234,7 @@ def _resumed_config(args: argparse.Namespace, saved):
     changes = {key: value for key, value in given.items() if value is not None}
     if args.steps is not None:
         changes["total_steps"] = args.steps
-    if args.threads is not None:
-        changes["threads"] = args.threads
+    changes["threads"] = args.threads or default_threads()  # speed only, never the result
     return dataclasses.replace(saved, **changes)
 
 
@@ -390,7 +389,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             "policy": None if args.checkpoint else "random",
         },
     )
-    set_threads(args.threads or 0)
+    set_threads(args.threads or default_threads())
     # Built first on either backend: it checks the scenario, --set keys and the checkpoint.
     env, overrides = _make_env(args, num_envs=min(args.num_envs, args.episodes))
     policy, policy_name = _driver(args, env)
@@ -496,7 +495,7 @@ def _render(args: argparse.Namespace) -> int:
             "policy": None if args.checkpoint else "keep-lane",
         },
     )
-    set_threads(args.threads or 0)
+    set_threads(args.threads or default_threads())
     env, _ = _make_env(args, num_envs=1)
     obs, info = env.reset()
     if suffix == ".png":
