@@ -8,11 +8,12 @@ so a reader never sees half a file.
 from __future__ import annotations
 
 import os
-import re
 import shlex
 import sys
 import tempfile
 from pathlib import Path
+
+from safecav.docsections import replace_section
 
 DOC_PATH = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 """Default Markdown file the benchmarks report into."""
@@ -23,8 +24,6 @@ HEADER = (
     "`benchmarks/`. Each section is written by its script (between its markers); the figures\n"
     "depend on the machine and its load, which every section records.\n"
 )
-
-_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
 def command_line(argv: list[str] | None = None, elide: tuple[str, ...] = ("--note",)) -> str:
@@ -45,29 +44,6 @@ def command_line(argv: list[str] | None = None, elide: tuple[str, ...] = ("--not
     threads = os.environ.get("OMP_NUM_THREADS")
     prefix = f"OMP_NUM_THREADS={threads} " if threads else ""
     return prefix + "python " + " ".join(words)
-
-
-def markers(name: str) -> tuple[str, str]:
-    """Start and end marker lines of section `name`."""
-    if not _NAME.match(name):
-        raise ValueError(f"section name must match [a-z][a-z0-9_]*, got {name!r}")
-    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-
-
-def replace_section(text: str, name: str, body: str) -> str:
-    """`text` with section `name` set to `body` (appended at the end if absent)."""
-    start, end = markers(name)
-    block = f"{start}\n{body.strip()}\n{end}"
-    n_start, n_end = text.count(start), text.count(end)
-    if n_start == 0 and n_end == 0:
-        return text.rstrip("\n") + "\n\n" + block + "\n"
-    i, j = text.find(start), text.find(end)
-    if n_start != 1 or n_end != 1 or j < i:
-        raise ValueError(
-            f"section {name!r} markers are malformed in the document: expected one {start} "
-            f"followed by one {end}, found {n_start} and {n_end}"
-        )
-    return text[:i] + block + text[j + len(end) :]
 
 
 def write_section(name: str, body: str, path: Path | str = DOC_PATH) -> Path:

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from safecav.docsections import replace_section, section_block
 from safecav.sim.actions import KEEP_LANE_SPEED, KIND_BRAKE, KIND_HOLD, KIND_THROTTLE
 from safecav.sim.channel import UNKNOWN_AGE
 from safecav.sim.features import (
@@ -549,35 +550,19 @@ def doc_sections() -> dict[str, str]:
     }
 
 
-def _markers(name: str) -> tuple[str, str]:
-    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-
-
 def render_doc(text: str, sections: dict[str, str] | None = None) -> str:
     """`text` with every generated section replaced by its current body; every section's
     markers must be in `text` once, in order."""
     sections = doc_sections() if sections is None else sections
     for name, body in sections.items():
-        start, end = _markers(name)
-        i, j = text.find(start), text.find(end)
-        if text.count(start) != 1 or text.count(end) != 1 or j < i:
-            raise ValueError(
-                f"docs/observation.md needs the section markers {start} ... {end} once, in order"
-            )
-        text = f"{text[:i]}{start}\n{body}\n{end}{text[j + len(end) :]}"
+        text = replace_section(text, name, body, append=False)
     return text
 
 
 def stale_sections(path: Path | str = DOC_PATH) -> list[str]:
     """Names of the generated sections of `path` that differ from what the code says now."""
     text = Path(path).read_text(encoding="utf-8")
-    sections = doc_sections()
-    stale = []
-    for name, body in sections.items():
-        start, end = _markers(name)
-        if f"{start}\n{body}\n{end}" not in text:
-            stale.append(name)
-    return stale
+    return [name for name, body in doc_sections().items() if section_block(name, body) not in text]
 
 
 def main(argv: list[str] | None = None) -> int:
