@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from safecav.algo.cmaa2c import Trainer, method_config, n_step_returns
+from safecav.algo.config import method_config
 from safecav.algo.consensus import (
     GradientTracker,
     is_doubly_stochastic,
@@ -11,6 +11,8 @@ from safecav.algo.consensus import (
     uniform_weights,
 )
 from safecav.algo.dual import DualVariable
+from safecav.algo.returns import n_step_returns
+from safecav.algo.trainer import Trainer
 from safecav.config import ConfigError
 
 

@@ -4,16 +4,13 @@ cannot leave the safe set, agents that left the scene masked, the test-seed prot
 import pytest
 import torch
 
-from safecav.algo.cmaa2c import (
-    TEST_SEED_BASE,
-    Trainer,
-    method_config,
-    model_config,
-    sample_in_support,
-)
+from safecav.algo.config import method_config, model_config
 from safecav.algo.dual import DualVariable
+from safecav.algo.returns import sample_in_support
+from safecav.algo.trainer import Trainer
 from safecav.config import ConfigError
 from safecav.models import build_model
+from safecav.protocol import TEST_SEED_BASE
 from safecav.sim.features import EGO
 
 
@@ -69,7 +66,7 @@ def test_trainer_samples_safe_actions_when_the_policy_rounds_badly(monkeypatch):
     """A masked distribution whose cdf ends below u with the last action unsafe: the Trainer's
     rollout stays valid (the env raises on an unsafe action), so there is no crash to replay
     on --resume."""
-    import safecav.algo.cmaa2c as mod
+    import safecav.algo.trainer as mod
 
     real = mod.masked_distribution
 
@@ -216,7 +213,7 @@ def test_a_diverging_step_is_a_clear_error():
 
 
 def test_zeta_defaults_per_preset():
-    from safecav.algo.cmaa2c import ZETA_COLLISION, ZETA_DEFAULT
+    from safecav.algo.config import ZETA_COLLISION, ZETA_DEFAULT
 
     assert method_config("gt-ca2c").zeta == method_config("fc-ca2c").zeta == ZETA_DEFAULT == 10.0
     assert method_config("gt-ca2c").constraint_form == "mean"

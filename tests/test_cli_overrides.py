@@ -5,6 +5,8 @@ import json
 import pytest
 
 import safecav
+from safecav.algo import trainer
+from safecav.experiments import commands
 from safecav.experiments.cli import main
 
 FAST = ["--scenario", "highway", "--episodes", "2", "--num-envs", "2", "--set", "horizon=1.0"]
@@ -21,7 +23,9 @@ def made(monkeypatch):
         calls.append((kwargs, env))
         return env
 
-    monkeypatch.setattr(safecav, "make", make)
+    # every command builds its env through safecav.envs.factory.make (imported by name)
+    monkeypatch.setattr(commands, "make", make)
+    monkeypatch.setattr(trainer, "make", make)
     return calls
 
 
@@ -97,7 +101,7 @@ def test_value_that_is_not_json_is_a_string(monkeypatch):
         seen.update(kwargs)
         raise Made
 
-    monkeypatch.setattr(safecav, "make", make)
+    monkeypatch.setattr(commands, "make", make)
     items = ["horizon=fast", "hazard=false", "num_cavs=2", "brake_band=[0, 0.4]", "c2=a=b"]
     with pytest.raises(Made):
         main(["evaluate", "--scenario", "highway", *(x for i in items for x in ("--set", i))])

@@ -11,15 +11,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from safecav.algo.cmaa2c import method_config
+from safecav.algo.config import method_config
+from safecav.algo.runs import HEADER, read_run
 from safecav.config import ConfigError
 from safecav.experiments.compare import (
-    HEADER,
     add_compare_parser,
     compare_main,
     group_curve,
     group_runs,
-    read_run,
     write_png,
 )
 

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from safecav.algo.cmaa2c import TEST_SEED_BASE
 from safecav.experiments.cli import main
+from safecav.protocol import TEST_SEED_BASE
 
 
 @pytest.fixture(scope="module")

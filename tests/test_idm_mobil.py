@@ -5,7 +5,7 @@ import torch
 
 import safecav
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.idm_mobil import IDMMobilParams, idm_acceleration, idm_mobil_policy
+from safecav.policies.idm_mobil import IDMMobilParams, idm_acceleration, idm_mobil_policy
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, FIRST_THROTTLE
 
 
@@ -51,7 +51,7 @@ def test_idm_follows_a_slow_leader_and_mobil_overtakes_it():
     env = safecav.make("highway", num_envs=50, seed=11, shield="off")
     idm = run_episodes(env, idm_mobil_policy(env), 50, progress=False)
     env = safecav.make("highway", num_envs=50, seed=11, shield="off")
-    from safecav.experiments.policies import keep_lane_policy
+    from safecav.policies.reference import keep_lane_policy
 
     keep = run_episodes(env, keep_lane_policy(env), 50, progress=False)
     assert idm.collided.float().mean() < keep.collided.float().mean() - 0.5

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import safecav
-from safecav.envs import spaces
+from safecav.envs import observation_doc, spaces
 from safecav.envs.normalize import (
     AGE_CLIP,
     SCALES,
@@ -360,10 +360,10 @@ def test_doc_lists_every_feature_and_key():
 
 
 def test_doc_is_up_to_date_and_refers_to_repo_files():
-    assert spaces.stale_sections(DOC) == []
+    assert observation_doc.stale_sections(DOC) == []
     text = DOC.read_text(encoding="utf-8")
     paths = set(re.findall(r"\b((?:safecav|docs|tests|benchmarks)/[\w/.-]*\w\.(?:py|md))", text))
     assert paths and all((ROOT / p).is_file() for p in paths), sorted(paths)
     assert "/work/" not in text and "http" not in text
     with pytest.raises(ValueError, match="section markers"):
-        spaces.render_doc("no markers here")
+        observation_doc.render_doc("no markers here")

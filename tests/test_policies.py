@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import safecav
-from safecav.experiments.policies import aggressive_policy
+from safecav.policies.reference import aggressive_policy
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT
 
 

@@ -17,8 +17,8 @@ from matplotlib.figure import Figure
 from PIL import Image, ImageSequence
 
 import safecav
-from safecav.experiments.idm_mobil import idm_mobil_policy
-from safecav.experiments.policies import keep_lane_policy, random_policy
+from safecav.policies.idm_mobil import idm_mobil_policy
+from safecav.policies.reference import keep_lane_policy, random_policy
 from safecav.viz import video
 from safecav.viz.scene import (
     COLOR_CAV,
@@ -227,9 +227,11 @@ def test_video_frames_follow_the_cavs_at_a_fixed_scale_at_the_intersection():
 
 
 def test_render_checkpoint_drives_the_trained_policy_at_a_fixed_scale(tmp_path, capsys):
-    from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config
+    from safecav.algo.config import method_config
     from safecav.experiments.cli import main
-    from safecav.experiments.train import train, trained_policy
+    from safecav.experiments.train import train
+    from safecav.policies import trained_policy
+    from safecav.protocol import TEST_SEED_BASE
 
     run = tmp_path / "run"
     cfg = method_config("gt-ca2c", scenario="highway", num_envs=4, total_steps=64)

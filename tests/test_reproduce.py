@@ -10,19 +10,16 @@ from pathlib import Path
 
 import pytest
 
-from safecav.algo.cmaa2c import TEST_SEED_BASE, TrainConfig
+from safecav.algo.config import TrainConfig
+from safecav.algo.runs import METRICS_FILE
 from safecav.config import ConfigError
-from safecav.experiments.jobs import LOG_FILE, RESULT_FILE
-from safecav.experiments.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
-from safecav.experiments.reproduce import (
-    TEST_ROWS,
-    build_jobs,
-    claim_folder,
-    preset_config,
-    reproduce,
-)
+from safecav.experiments.harness.jobs import LOG_FILE, RESULT_FILE
+from safecav.experiments.harness.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
+from safecav.experiments.harness.protocol import TEST_ROWS, build_jobs, preset_config
+from safecav.experiments.harness.reproduce import claim_folder, reproduce
 from safecav.experiments.stats import wilson_interval
-from safecav.experiments.train import METRICS_FILE, train
+from safecav.experiments.train import train
+from safecav.protocol import TEST_SEED_BASE
 
 # Two cycles of 128 transitions per run, 8 test episodes of at most 2 s per cell.
 TINY = {
@@ -172,7 +169,7 @@ def test_second_call_reruns_only_the_deleted_result(local_run):
     assert [p.stat().st_mtime_ns for p in trains] == stamps  # nothing trained twice
     assert again["table2"] == report["table2"]  # the rerun cell is the same
     with pytest.raises(FileExistsError):  # a finished result is never overwritten
-        from safecav.experiments.jobs import run_job
+        from safecav.experiments.harness.jobs import run_job
 
         run_job(victim, out, threads=1)
 
@@ -309,7 +306,7 @@ class _InlineExecutor:
 
 
 def test_a_finished_run_is_evaluated_before_the_next_run_trains(tmp_path):
-    from safecav.experiments.jobs import Job, run_graph
+    from safecav.experiments.harness.jobs import Job, run_graph
 
     graph = [
         Job("train-a", "train", "runs/a", {}),

@@ -16,11 +16,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from safecav.algo.cmaa2c import method_config
+from safecav.algo.config import method_config
+from safecav.algo.runs import read_checkpoint
 from safecav.config import ConfigError
 from safecav.experiments import train as train_module
 from safecav.experiments.cli import main
-from safecav.experiments.train import TrainingInterrupted, read_checkpoint, train
+from safecav.experiments.train import TrainingInterrupted, train
 
 CYCLE = 8 * 16  # transitions per cycle of the runs below (num_envs 8, rollout_steps 16)
 RUN_OPTIONS = ["--scenario", "highway", "--method", "gt-ca2c", "--num-envs", "8"]
@@ -310,13 +311,9 @@ def test_tensorboard_steps_are_environment_steps(run_folder):
 
 
 def test_a_corrupt_harness_file_is_one_line(tmp_path, capsys):
-    from safecav.experiments.jobs import read_result
-    from safecav.experiments.reproduce import (
-        HARNESS_FILE,
-        build_jobs,
-        claim_folder,
-        preset_config,
-    )
+    from safecav.experiments.harness.jobs import read_result
+    from safecav.experiments.harness.protocol import HARNESS_FILE, build_jobs, preset_config
+    from safecav.experiments.harness.reproduce import claim_folder
 
     out = tmp_path / "results"
     out.mkdir()

@@ -16,7 +16,7 @@ import torch
 
 import safecav
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.policies import random_policy
+from safecav.policies.reference import random_policy
 from safecav.safety.context import predict
 from safecav.safety.junction import clearing_rows
 from safecav.sim.features import EGO

@@ -109,7 +109,7 @@ def test_a_shield_that_accepts_every_control_makes_avoidable_exits(monkeypatch):
 
 def test_evaluate_reports_onsets_avoidable_exits_and_standing():
     from safecav.experiments.evaluate import run_episodes
-    from safecav.experiments.policies import random_policy
+    from safecav.policies.reference import random_policy
 
     env = safecav.make("highway", num_envs=16, seed=1_000_003, shield="mask", horizon=4.0)
     s = run_episodes(env, random_policy(env, 1), 16).summary()

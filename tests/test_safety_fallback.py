@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import safecav
-from safecav.experiments.policies import random_policy
+from safecav.policies.reference import random_policy
 from safecav.safety import shield as shield_module
 from safecav.safety.barriers import BarrierParams
 from safecav.safety.context import full_brake

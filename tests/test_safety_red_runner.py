@@ -15,7 +15,7 @@ import pytest
 
 import safecav
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.policies import keep_lane_policy, random_policy
+from safecav.policies.reference import keep_lane_policy, random_policy
 
 
 def _run(comm: bool, shield: str, episodes: int = 48, seed: int = 211, **overrides):

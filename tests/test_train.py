@@ -7,10 +7,11 @@ import pytest
 import torch
 
 import safecav
-from safecav.algo.cmaa2c import method_config
+from safecav.algo.config import method_config
 from safecav.experiments.cli import main
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.train import train, trained_policy
+from safecav.experiments.train import train
+from safecav.policies import trained_policy
 
 
 def _cfg(**kw):
@@ -143,7 +144,7 @@ def test_short_training_improves_return_on_highway(tmp_path):
 def test_the_trained_policy_acts_as_the_model_on_whole_windows(tmp_path, method):
     """trained_policy encodes each frame once and reuses its token; its greedy actions must be
     those of the saved model run on each step's whole window of graphs, across resets."""
-    from safecav.experiments.train import load_policy
+    from safecav.algo.runs import load_policy
     from safecav.models import GraphHistory
 
     run = tmp_path / "run"
@@ -183,7 +184,7 @@ def test_a_checkpoint_with_graphs_at_the_models_slot_counts_resumes_exactly(tmp_
     """Checkpoints of earlier versions hold the frame history at the model's slot counts (19
     nodes; the scene's own are 8 on highway): resuming one ends where an uninterrupted run
     does."""
-    from safecav.algo.cmaa2c import model_config
+    from safecav.algo.config import model_config
 
     whole = train(_cfg(), tmp_path / "whole", progress=False)
     train(_cfg(), tmp_path / "split", progress=False, stop_after_cycles=2)

@@ -29,7 +29,7 @@ import pettingzoo
 import torch
 from gymnasium import spaces
 
-import safecav
+from safecav.envs.factory import make
 from safecav.sim.actions import KEEP_LANE_SPEED
 from safecav.sim.features import EGO
 from safecav.sim.sensing import SOURCE_INFRA
@@ -69,9 +69,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
             )
         self.render_mode = render_mode
         self._renderer = None  # made by the first render() and reused: one figure, one scale
-        self.env = safecav.make(
-            name, num_envs=1, seed=seed, invalid_action=invalid_action, **overrides
-        )
+        self.env = make(name, num_envs=1, seed=seed, invalid_action=invalid_action, **overrides)
         self.name = name
         a = self.env.num_agents
         self.possible_agents: list[str] = [f"cav_{i}" for i in range(a)]
@@ -275,3 +273,8 @@ def _python_metrics(episode: dict[str, torch.Tensor]) -> dict[str, float | int |
         else:
             out[key] = int(v)
     return out
+
+
+def parallel_env(name: str, seed: int = 0, **overrides: Any) -> SafeCAVParallelEnv:
+    """A PettingZoo ParallelEnv over one episode lane of scenario `name` (safecav.parallel_env)."""
+    return SafeCAVParallelEnv(name, seed=seed, **overrides)

@@ -5,34 +5,26 @@ leading [B, A]; dtype; for the feature tables "ego", "vehicles" and "map" every 
 unit, frame and bounds), `action_spec(env)` the action set with the emergency stop. The feature
 table itself lives next to the feature names in `safecav.sim.features` (`EGO_INFO`,
 `VEHICLE_INFO`, `MAP_INFO`); this module resolves its environment-dependent bounds and adds the
-other keys. docs/observation.md is generated from both: `python -m safecav.envs.spaces` rewrites
-its generated sections, `--check` reports the stale ones.
+other keys. docs/observation.md is generated from both (safecav/envs/observation_doc.py).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
 
-from safecav.docsections import replace_section, section_block
 from safecav.sim.actions import KEEP_LANE_SPEED, KIND_BRAKE, KIND_HOLD, KIND_THROTTLE
 from safecav.sim.channel import UNKNOWN_AGE
 from safecav.sim.features import (
     BOUND_SYMBOLS,
     EGO_FEATURES,
     EGO_INFO,
-    FRAMES,
     MAP_FEATURES,
     MAP_INFO,
     NO_INTENTION,
-    QUANTITIES,
-    UNITS,
     VEHICLE_FEATURES,
     VEHICLE_INFO,
     FeatureInfo,
@@ -43,7 +35,6 @@ from safecav.sim.sensing import SOURCE_INFRA, SOURCE_NONE
 EMERGENCY_STOP_NAME = "EMERGENCY_STOP"
 """Name of the action with index K (`env.emergency_stop`)."""
 
-DOC_PATH = Path(__file__).resolve().parents[2] / "docs" / "observation.md"
 """The document generated from these specs."""
 
 
@@ -430,161 +421,3 @@ def action_spec(env: Any) -> ActionSpec:
 
 
 # --- docs/observation.md -------------------------------------------------------------------
-
-
-def _fmt_bound(bound: float | str) -> str:
-    if isinstance(bound, str):
-        return bound
-    if math.isinf(bound):
-        return "inf" if bound > 0 else "-inf"
-    return f"{bound:g}"
-
-
-def _cell(text: str) -> str:
-    return text.replace("|", "\\|")
-
-
-def _table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-def _fields_markdown() -> str:
-    rows = []
-    for key, f in OBSERVATION_FIELDS.items():
-        shape = "[B, A" + "".join(f", {s}" for s in f.shape) + "]"
-        if f.table is None:
-            unit, bounds = f"`{f.unit}`", f"[{_fmt_bound(f.low)}, {_fmt_bound(f.high)}]"
-        else:
-            unit, bounds = "per feature", "per feature"
-        dtype = str(f.dtype).removeprefix("torch.")
-        rows.append((f"`{key}`", shape, dtype, unit, bounds, f.description))
-    table = _table(("key", "shape", "dtype", "unit", "bounds", "what it is"), rows)
-    sizes = "\n".join(f"- `{s}`: {text}" for s, text in SHAPE_SYMBOLS.items())
-    return f"{table}\n\nB is `num_envs`, A the number of agents (CAVs);\n{sizes}."
-
-
-def _sizes_markdown() -> str:
-    import safecav
-
-    rows = []
-    for name in safecav.SCENARIO_NAMES:
-        env = safecav.make(name)
-        rows.append(
-            (
-                f"`{name}`",
-                str(env.num_agents),
-                str(env.num_vehicles),
-                str(num_map_nodes(env.road)),
-                str(env.road.num_roads),
-                str(env.road.max_lanes),
-                str(env.num_actions),
-                "yes" if env.road.has_junction else "no",
-                "yes" if env.road.radar_position is not None else "no",
-            )
-        )
-    header = ("scenario", "A", "N", "M", "roads", "L", "K", "junction", "radar")
-    return _table(header, rows) + "\n\n(Default settings; `k` sets K = 4 + k.)"
-
-
-def _features_markdown(key: str) -> str:
-    from safecav.envs.normalize import feature_rule
-
-    table = OBSERVATION_FIELDS[key].table
-    assert table is not None
-    rows = [
-        (
-            str(i),
-            f"`{name}`",
-            f"`{f.unit}`",
-            f.frame,
-            f"[{_fmt_bound(f.low)}, {_fmt_bound(f.high)}]",
-            feature_rule(key, name, f.quantity),
-            f.description,
-        )
-        for i, (name, f) in enumerate(table.items())
-    ]
-    header = ("#", "feature", "unit", "frame", "bounds", "normalised", "what it is")
-    return _table(header, rows)
-
-
-def _vocabulary_markdown() -> str:
-    parts = []
-    for title, vocabulary in (
-        ("Units", UNITS),
-        ("Frames", FRAMES),
-        ("Bound symbols", BOUND_SYMBOLS),
-        ("Quantities", QUANTITIES),
-    ):
-        items = "\n".join(f"- `{name}`: {text}" for name, text in vocabulary.items())
-        parts.append(f"{title}:\n\n{items}")
-    return "\n\n".join(parts)
-
-
-def _actions_markdown() -> str:
-    import safecav
-
-    spec = action_spec(safecav.make("highway"))
-    rows = [
-        (str(i), f"`{name}`", f"{spec.lane_delta[i]:+d}", spec.descriptions[i])
-        for i, name in enumerate(spec.all_names)
-    ]
-    table = _table(("index", "name", "lane", "what it does"), rows)
-    return f"{table}\n\n{spec.description} (Default settings, k = {spec.num_actions - 4}.)"
-
-
-def doc_sections() -> dict[str, str]:
-    """Body of every generated section of docs/observation.md, by section name."""
-    from safecav.envs.normalize import scales_markdown
-
-    return {
-        "obs_fields": _fields_markdown(),
-        "obs_sizes": _sizes_markdown(),
-        "ego_features": _features_markdown("ego"),
-        "vehicle_features": _features_markdown("vehicles"),
-        "map_features": _features_markdown("map"),
-        "vocabulary": _vocabulary_markdown(),
-        "actions": _actions_markdown(),
-        "normalization": scales_markdown(),
-    }
-
-
-def render_doc(text: str, sections: dict[str, str] | None = None) -> str:
-    """`text` with every generated section replaced by its current body; every section's
-    markers must be in `text` once, in order."""
-    sections = doc_sections() if sections is None else sections
-    for name, body in sections.items():
-        text = replace_section(text, name, body, append=False)
-    return text
-
-
-def stale_sections(path: Path | str = DOC_PATH) -> list[str]:
-    """Names of the generated sections of `path` that differ from what the code says now."""
-    text = Path(path).read_text(encoding="utf-8")
-    return [name for name, body in doc_sections().items() if section_block(name, body) not in text]
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m safecav.envs.spaces",
-        description="Regenerate the generated sections of docs/observation.md.",
-    )
-    ap.add_argument("--path", default=str(DOC_PATH), help="the Markdown file")
-    ap.add_argument("--check", action="store_true", help="only report stale sections")
-    args = ap.parse_args(argv)
-    path = Path(args.path)
-    if args.check:
-        stale = stale_sections(path)
-        if stale:
-            print(f"{path}: stale sections {', '.join(stale)}; run python -m safecav.envs.spaces")
-            return 1
-        print(f"{path}: up to date")
-        return 0
-    path.write_text(render_doc(path.read_text(encoding="utf-8")), encoding="utf-8")
-    print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

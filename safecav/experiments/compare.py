@@ -11,7 +11,6 @@ average, with the 95% interval across seeds as a band.
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
@@ -23,17 +22,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from safecav.algo.config import method_config
+from safecav.algo.runs import METRIC_KEYS, METRICS_FILE, Run, read_run
 from safecav.config import ConfigError
 from safecav.experiments.stats import mean_interval, mean_text, rate_text
-from safecav.experiments.train import (
-    CONFIG_FILE,
-    METRIC_KEYS,
-    METRICS_FILE,
-    atomic_write_bytes,
-    read_config,
-)
+from safecav.files import atomic_write_bytes
+from safecav.viz.plots import METHOD_COLORS, new_figure
 
-HEADER = ("step", "cycle", *METRIC_KEYS)
 """The header of metrics.csv as `train.train` writes it."""
 
 TABLE_METRICS = (
@@ -59,116 +54,10 @@ DEFAULT_METRIC = "charts/return"
 
 
 @dataclass
-class Run:
-    """One run folder: its config and the columns of its metrics.csv."""
-
-    folder: Path
-    config: dict[str, Any]
-    steps: np.ndarray  # [cycles] int64, the `step` column
-    values: dict[str, np.ndarray]  # metric -> [cycles] float64, NaN where the cell is empty
-    present: dict[str, np.ndarray]  # metric -> [cycles] bool, False where the cell is empty
-    unfinished_row: bool  # the last line had no line end and was left out
-
-
-@dataclass
 class Group:
     key: str
     runs: list[Run]
     label: str = ""
-
-
-# --- reading run folders ----------------------------------------------------------------------
-def read_metrics(
-    run: Path,
-) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray], bool]:
-    """(steps, values, present, unfinished last row) of run/metrics.csv; a ConfigError naming
-    the file when it is missing, empty, has another header, ragged rows or non-numeric cells."""
-    path = run / METRICS_FILE
-    if not path.is_file():
-        raise ConfigError(f"{run} has no {METRICS_FILE} (not a training run, or not started yet)")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{path} is not a text file: {err}") from None
-    if not text.strip():
-        raise ConfigError(f"{path} is empty: it has no header and no training cycles")
-    # The trainer appends rows through a buffered file: while a run is still training, the
-    # last line may be cut mid-row. csv.writer ends every row with a line end, so a last line
-    # without one is such a cut, not data.
-    unfinished = not text.endswith(("\n", "\r"))
-    lines = text.splitlines(keepends=True)
-    if unfinished and len(lines) > 1:
-        lines = lines[:-1]
-    try:
-        rows = list(csv.reader(lines))
-    except csv.Error as err:
-        raise ConfigError(f"{path} is not a CSV file: {err}") from None
-    header = rows[0]
-    if tuple(header) != HEADER:
-        missing = [c for c in HEADER if c not in header]
-        extra = [c for c in header if c not in HEADER]
-        detail = f"missing {missing}" if missing else ""
-        detail += ("; " if detail and extra else "") + (f"unexpected {extra}" if extra else "")
-        raise ConfigError(
-            f"{path} does not have the header safecav writes (step, cycle, then "
-            f"train.METRIC_KEYS in order): {detail or 'the columns are in another order'}"
-        )
-    body = [(i, r) for i, r in enumerate(rows[1:], start=2) if r]  # blank lines hold no cycle
-    if not body:
-        raise ConfigError(f"{path} has a header but no training cycles yet")
-    steps = np.empty(len(body), dtype=np.int64)
-    cells = np.full((len(body), len(METRIC_KEYS)), np.nan)
-    filled = np.zeros((len(body), len(METRIC_KEYS)), dtype=bool)
-    for n, (line, row) in enumerate(body):
-        if len(row) != len(HEADER):
-            raise ConfigError(f"{path} line {line}: {len(row)} cells, the header has {len(HEADER)}")
-        for col in (0, 1):
-            try:
-                value = int(row[col])
-            except ValueError:
-                raise ConfigError(
-                    f"{path} line {line}: {HEADER[col]} must be an integer, got {row[col]!r}"
-                ) from None
-            if col == 0:
-                steps[n] = value
-        for j, cell in enumerate(row[2:]):
-            if cell == "":
-                continue
-            try:
-                cells[n, j] = float(cell)
-            except ValueError:
-                raise ConfigError(
-                    f"{path} line {line}: {METRIC_KEYS[j]} is not a number: {cell!r}"
-                ) from None
-            filled[n, j] = True
-    bad = np.nonzero(np.diff(steps) <= 0)[0]
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise ConfigError(
-            f"{path} line {body[i][0]}: step {int(steps[i])} does not follow step "
-            f"{int(steps[i - 1])} (steps must increase from cycle to cycle)"
-        )
-    values = {k: cells[:, j] for j, k in enumerate(METRIC_KEYS)}
-    present = {k: filled[:, j] for j, k in enumerate(METRIC_KEYS)}
-    return steps, values, present, unfinished
-
-
-def read_run(folder: Path | str) -> Run:
-    """The run in `folder` (a ConfigError naming the folder or file if it is not one)."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ConfigError(f"{folder} is not a run folder: no such directory")
-    try:
-        config = asdict(read_config(folder))
-    except TypeError as err:  # a field of the wrong type, e.g. "total_steps": "many"
-        raise ConfigError(f"{folder / CONFIG_FILE}: {err}") from None
-    except ConfigError as err:
-        # TrainConfig.validate names the field, not the file it was read from.
-        if str(folder) in str(err):
-            raise
-        raise ConfigError(f"{folder / CONFIG_FILE}: {err}") from None
-    steps, values, present, unfinished = read_metrics(folder)
-    return Run(folder, config, steps, values, present, unfinished)
 
 
 # --- groups -----------------------------------------------------------------------------------
@@ -197,8 +86,6 @@ def _describe(name: str, value: Any) -> str:
 def _deviations(config: dict[str, Any]) -> dict[str, Any]:
     """The fields (env / model keys spread) in which `config` departs from its method's
     preset: what a label needs to say beyond the method name."""
-    from safecav.algo.cmaa2c import method_config
-
     preset = _flat(_experiment(asdict(method_config(config["method"]))))
     flat = _flat(_experiment(config))
     return {k: v for k, v in flat.items() if k not in preset or preset[k] != v}
@@ -398,9 +285,7 @@ def group_curve(g: Group, metric: str) -> dict[str, np.ndarray]:
 
 def plot_curves(groups: list[Group], metric: str) -> bytes:
     """The learning curves of `metric` as PNG bytes."""
-    from safecav.experiments.figures import METHOD_COLORS, _figure
-
-    fig = _figure(8.0, 4.8)
+    fig = new_figure(8.0, 4.8)
     ax = fig.add_subplot()
     methods = [g.runs[0].config["method"] for g in groups]
     # The project's method colours only while they tell the groups apart.

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import torch
+from tqdm import tqdm
 
 from safecav.experiments.stats import mean_interval, wilson_interval
-
-Policy = Callable[[dict[str, torch.Tensor], dict[str, Any]], torch.Tensor]
+from safecav.policies.base import Policy
 
 
 @dataclass
@@ -101,8 +100,6 @@ def run_episodes(env, policy: Policy, episodes: int, progress: bool | None = Non
     show = sys.stderr.isatty() if progress is None else progress
     bar = None
     if show:
-        from tqdm import tqdm
-
         bar = tqdm(total=episodes, unit="ep", desc=env.scenario.name, leave=False)
     obs, info = env.reset()
     while bool((done < quota).any()):

@@ -14,7 +14,11 @@ import dataclasses
 import json
 from typing import Any
 
+from safecav.algo.config import TrainConfig
 from safecav.config import ConfigError
+from safecav.safety import ShieldConfig
+from safecav.scenarios import build_scenario
+from safecav.sim.world import WorldConfig
 
 TRAIN_OPTIONS = {
     "scenario": "--scenario",
@@ -60,10 +64,6 @@ def _names(config: Any) -> list[str]:
 
 def valid_keys(scenario: str, train: bool = False) -> dict[str, list[str]]:
     """The keys --set accepts, grouped by the config that owns them."""
-    from safecav.safety import ShieldConfig
-    from safecav.scenarios import build_scenario
-    from safecav.sim.world import WorldConfig
-
     scene, _ = build_scenario(scenario)
     groups = {
         f"scenario {scenario!r}": _names(scene.config),
@@ -73,8 +73,6 @@ def valid_keys(scenario: str, train: bool = False) -> dict[str, list[str]]:
         "step": ["compile"],
     }
     if train:
-        from safecav.algo.cmaa2c import TrainConfig
-
         groups["training"] = [k for k in _names(TrainConfig) if k not in TRAIN_OPTIONS]
     return {group: sorted(keys) for group, keys in groups.items()}
 

@@ -24,7 +24,12 @@ from safecav.safety.shield import (
     shield_preset,
 )
 
+SHIELD_MODES = ("off", "mask", "filter")
+"""How an env applies the shield: not at all, as the safe set the policy chooses from (the
+paper), or also with the CBF-QP's corrected acceleration."""
+
 __all__ = [
+    "SHIELD_MODES",
     "SHIELD_PRESETS",
     "shield_preset",
     "Shield",

@@ -11,10 +11,7 @@ with overwrite=True. Videos: `safecav.viz.video`.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +24,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
+from safecav.files import atomic_write
 from safecav.sim.road import SIGNAL_GREEN, SIGNAL_RED, SIGNAL_YELLOW
 from safecav.sim.state import ROLE_CAV, ROLE_HAZV, ROLE_UCV, WorldState
 
@@ -397,21 +395,6 @@ def check_output(path: str | os.PathLike, suffixes: tuple[str, ...], overwrite: 
             f"{path} already exists; pass overwrite=True (CLI flag --overwrite) to replace it"
         )
     path.parent.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def atomic_write(path: Path, write: Callable[[str], None]) -> Path:
-    """Run `write(tmp)` on a temporary file next to `path`, then move it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a figure is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
     return path
 
 

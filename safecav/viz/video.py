@@ -32,13 +32,13 @@ import numpy as np
 import torch
 from PIL import Image
 
+from safecav.files import atomic_write
 from safecav.sim.state import WorldState
 from safecav.viz.scene import (
     MIN_VIEW_HEIGHT,
     VIEW_PAD,
     WORLD_MARGIN,
     Box,
-    atomic_write,
     axes_aspect,
     check_lane,
     check_output,

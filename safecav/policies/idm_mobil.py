@@ -98,7 +98,7 @@ def idm_acceleration(
     return acc.clamp(-p.acc_max, p.acc_max)
 
 
-def idm_mobil_policy(env, params: IDMMobilParams | None = None):
+def idm_mobil_policy(env, seed: int = 0, params: IDMMobilParams | None = None):
     """(obs, info) -> actions [B, A] of the IDM-MOBIL driver on `env` (see module doc)."""
     p = (params or IDMMobilParams()).validate()
     k = env.num_actions

@@ -28,8 +28,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from safecav.algo.config import TrainConfig
+from safecav.algo.runs import (
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    check_test_seed,
+    read_checkpoint,
+    read_config,
+)
 from safecav.config import ConfigError, read_json_object
-from safecav.experiments.train import atomic_write_bytes
+from safecav.envs.factory import make
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.harness.snapshots import scenario_snapshots
+from safecav.experiments.train import train
+from safecav.files import atomic_write_bytes, write_new
+from safecav.policies import make_policy
 from safecav.runtime import keep_freed_memory
 
 RESULT_FILE = "result.json"
@@ -56,16 +71,6 @@ class Job:
     """Ids of the jobs whose results this one reads (the training runs it evaluates)."""
     dep_folders: tuple[str, ...] = field(default=())
     """Folders of those jobs (shipped to a remote worker)."""
-
-
-def write_new(path: Path, data: bytes) -> None:
-    """Write `data` to `path` atomically, refusing to replace an existing file.
-
-    The bytes go to a temp file in the same folder which is then hard-linked into place:
-    the link fails if `path` exists, so a finished result is never overwritten.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, data, overwrite=False)
 
 
 def read_result(root: Path, job: Job) -> dict[str, Any] | None:
@@ -100,8 +105,6 @@ def _differences(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -
 # --- the job function ------------------------------------------------------------------------
 def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
     """Do `job` inside `root` with `threads` torch threads; returns its result (also written)."""
-    import torch
-
     torch.set_num_threads(max(1, threads))
     keep_freed_memory()  # the job may run in a fresh worker process (safecav/runtime.py)
     root = Path(root)
@@ -127,9 +130,6 @@ def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
 
 
 def _train(job: Job, root: Path) -> dict[str, Any]:
-    from safecav.algo.cmaa2c import TrainConfig
-    from safecav.experiments.train import CHECKPOINT_FILE, CONFIG_FILE, train
-
     cfg = TrainConfig(**job.spec["config"])
     run = root / job.folder
     # A half-finished run continues from its checkpoint; one stopped before its first
@@ -151,17 +151,14 @@ def _train(job: Job, root: Path) -> dict[str, Any]:
 
 def _cycles_done(run: Path) -> int:
     """Cycles of a (partial) run folder's checkpoint, 0 without one."""
-    from safecav.experiments.train import CHECKPOINT_FILE, read_checkpoint
-
     if not (run / CHECKPOINT_FILE).exists():
         return 0
     return int(read_checkpoint(run / CHECKPOINT_FILE)["cycles"])
 
 
 def make_env(spec: dict[str, Any], shield: str):
-    import safecav
-
-    return safecav.make(
+    """The env of an evaluation cell's `spec` under shield mode `shield`."""
+    return make(
         spec["scenario"],
         num_envs=spec["num_envs"],
         seed=spec["seed"],
@@ -173,22 +170,16 @@ def make_env(spec: dict[str, Any], shield: str):
 
 
 def _evaluate(job: Job, root: Path) -> dict[str, Any]:
-    from safecav.experiments.evaluate import run_episodes
-
     spec = job.spec
     if spec["run"] is not None:
-        from safecav.experiments.train import check_test_seed, read_config, trained_policy
-
         run = root / spec["run"]
         cfg = read_config(run)
         check_test_seed(run, cfg, spec["seed"])
         env = make_env(spec, shield=cfg.shield)
-        policy = trained_policy(run, env, seed=spec["seed"])
+        policy = make_policy(None, env, spec["seed"], checkpoint=run)
     else:
-        from safecav.experiments.cli import _policy
-
         env = make_env(spec, shield=spec["shield"])
-        policy = _policy(spec["policy"], env, spec["seed"])
+        policy = make_policy(spec["policy"], env, spec["seed"])
     result = run_episodes(env, policy, spec["episodes"], progress=False)
     return {
         "summary": result.summary(),
@@ -199,16 +190,12 @@ def _evaluate(job: Job, root: Path) -> dict[str, Any]:
 
 
 def _snapshot(job: Job, root: Path) -> dict[str, Any]:
-    from safecav.experiments.figures import scenario_snapshots
-
     files = scenario_snapshots(job.spec, root, root / job.folder)
     return {"files": files}
 
 
 # --- executors --------------------------------------------------------------------------------
 def _init_worker(threads: int) -> None:
-    import torch
-
     torch.set_num_threads(max(1, threads))
 
 

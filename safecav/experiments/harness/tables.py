@@ -17,9 +17,12 @@ from typing import Any
 
 import torch
 
-from safecav.experiments.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
+from safecav.algo.runs import METRICS_FILE
+from safecav.experiments.harness.figures import make_figures
+from safecav.experiments.harness.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
+from safecav.experiments.harness.protocol import TEST_ROWS, build_jobs, harness_dict, preset_config
 from safecav.experiments.stats import mean_interval, mean_text, rate_text, wilson_interval
-from safecav.experiments.train import METRICS_FILE, atomic_write_bytes
+from safecav.files import atomic_write_bytes
 
 CELL_COLUMNS = (
     "seeds",
@@ -101,8 +104,6 @@ def table1(cfg, graph, root: Path) -> list[dict[str, Any]]:
 
 def table2(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """Test results per (row, policy), pooled over training seeds (same test episodes)."""
-    from safecav.experiments.reproduce import TEST_ROWS
-
     evals = [j for j in graph if j.kind == "eval"]
     policies = [*cfg.methods, *cfg.baselines]
     out = []
@@ -284,8 +285,6 @@ def measured_rates(graph, results) -> dict[str, Any]:
 
 def paper_budget(rates: dict[str, Any]) -> dict[str, Any] | None:
     """Predicted wall time of the paper preset (one job at a time) from `rates`."""
-    from safecav.experiments.reproduce import build_jobs, preset_config
-
     paper = preset_config("paper")
     train = test = 0.0
     per_t, per_e = rates["train_seconds_per_transition"], rates["test_seconds_per_episode"]
@@ -314,9 +313,6 @@ def paper_budget(rates: dict[str, Any]) -> dict[str, Any] | None:
 def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[str, Any]:
     """Tables (Markdown, CSV), the side-by-side with the paper's tables, figures and
     results.json into `root`; returns results.json."""
-    from safecav.experiments.figures import make_figures
-    from safecav.experiments.reproduce import TEST_ROWS, _harness_dict
-
     t1, t2 = table1(cfg, graph, root), table2(cfg, graph, results)
     side_by_side = comparison(t1, t2)
     files = {
@@ -331,7 +327,7 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
     figures = make_figures(cfg, graph, results, root, t2)
     rates = measured_rates(graph, results)
     report = {
-        "harness": _harness_dict(cfg),
+        "harness": harness_dict(cfg),
         "test_rows": [r.__dict__ for r in TEST_ROWS],
         "table1": t1,
         "table2": t2,

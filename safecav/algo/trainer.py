@@ -55,19 +55,19 @@ Deviations, each for a stated reason:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
-import safecav
+from safecav.algo.buffer import Rollout
+from safecav.algo.config import TrainConfig, model_config
 from safecav.algo.consensus import GradientTracker, uniform_weights
 from safecav.algo.dual import DualVariable
+from safecav.algo.returns import n_step_returns, sample_in_support
 from safecav.compiling import compile_static
-from safecav.config import ConfigError, require
+from safecav.envs.factory import make
 from safecav.models import (
     GraphHistory,
-    ModelConfig,
     PerAgent,
     build_graph,
     build_model,
@@ -81,280 +81,7 @@ from safecav.models import (
 from safecav.models.graph import Graph
 from safecav.models.history import FrameStack
 from safecav.runtime import set_threads
-from safecav.safety import SHIELD_PRESETS
-from safecav.scenarios import SCENARIO_NAMES
 from safecav.sim.features import EGO
-
-ZETA_DEFAULT = 10.0
-"""Default lower bound of the normalised discounted mean distance [m] with the shield on. At
-the shielded intersection (3 seeds, docs/benchmarks.md "Constraint: does it constrain?
-(intersection)") 10 m does not bind and 15 m binds and costs return; on the shielded highway
-10 m binds late in a 30-minute run (a platoon follower keeps less) and costs 19% of the test
-return against lambda held at 0 (learning section); colliding episodes keep 9-11.5 m
-("Cost levels")."""
-
-ZETA_COLLISION = 0.01
-"""zeta of the unshielded preset gt-ca2c-noss: an upper bound on the discounted collision
-probability (constraint_form "collision"). Measured on highway, 3 seeds: it binds and its
-greedy policies are collision-free in 596 of 600 test episodes, against 400 with lambda held
-at 0 and 200 with the distance bound of 15 m (docs/benchmarks.md, "Constraint: does it
-constrain? (highway)")."""
-
-GAMMA_C_COLLISION = 0.97
-"""Cost discount of gt-ca2c-noss: 33 decision steps (3.3 s at 0.1 s per step), about the time
-a CAV at highway speed needs to brake to a stop, so that the collision ahead is seen early
-enough to avoid it (gamma_c = 0.9 looks 1 s ahead)."""
-
-DUAL_LR_COLLISION = 1.0
-"""Dual step of gt-ca2c-noss [lambda per unit of probability per cycle]: violations are of
-order 0.1 (not metres), so 0.01 would need thousands of cycles to bind."""
-
-TEST_SEED_BASE = 1_000_000
-"""First test seed: training seeds lie in [0, TEST_SEED_BASE), evaluation of a trained policy
-in [TEST_SEED_BASE, ...), so no test episode (keyed by seed, lane, episode) was seen in
-training."""
-
-CONSTRAINT_FORMS = ("mean", "paper", "collision")
-"""Forms of J^C (see the module doc): distance lower bounds ("mean", "paper") or the
-collision-probability upper bound ("collision")."""
-
-METHODS: dict[str, dict[str, Any]] = {
-    "gt-ca2c": {"encoder": "gt", "shield": "mask"},
-    "fc-ca2c": {"encoder": "fc", "shield": "mask"},
-    "gt-ca2c-noss": {
-        "encoder": "gt",
-        "shield": "off",
-        "constraint_form": "collision",
-        "zeta": ZETA_COLLISION,
-        "gamma_c": GAMMA_C_COLLISION,
-        "dual_lr": DUAL_LR_COLLISION,
-    },
-}
-"""The paper's methods, each a preset of TrainConfig, not a code path of its own."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run depends on; written to the run folder as config.json."""
-
-    scenario: str = "highway"
-    """Scenario to train on (one of safecav.SCENARIO_NAMES)."""
-    method: str = "gt-ca2c"
-    """Method preset (gt-ca2c, fc-ca2c, gt-ca2c-noss); sets encoder and shield."""
-    encoder: str = "gt"
-    """Encoder kind: "gt" GCN-Transformer or "fc" fully connected."""
-    shield: str = "mask"
-    """Safety shield mode during training: "mask", "filter" or "off"."""
-    shield_preset: str = "safecav"
-    """Shield configuration to start from (one of safecav.safety.SHIELD_PRESETS)."""
-    comm: bool = True
-    """Whether CAVs communicate (V2V and infrastructure)."""
-    seed: int = 0
-    """Seed of the environment episodes, the initial weights and the action sampling."""
-    total_steps: int = 200_000
-    """Environment transitions to train for (decision steps x parallel episodes) [-]."""
-    num_envs: int = 64
-    """B, parallel episodes."""
-    rollout_steps: int = 16
-    """Decision steps per training cycle (the paper trains every 16 steps)."""
-    gamma_r: float = 0.99
-    """Discount of the reward."""
-    gamma_c: float = 0.9
-    """Discount of the cost."""
-    constraint_form: str = "mean"
-    """J^C: "mean" normalised discounted mean distance [m], "paper" its discounted sum,
-    "collision" the discounted collision probability (an upper bound; gt-ca2c-noss)."""
-    zeta: float = ZETA_DEFAULT
-    """Bound zeta_i of every agent's J^C_i: lower bound [m] in the distance forms, upper bound
-    on the probability in (0, 1) in the "collision" form (gt-ca2c-noss: 0.01)."""
-    dual_update: bool = True
-    """Whether lambda follows the dual step; False holds it at 0 (the unconstrained ablation)."""
-    optimizer: str = "adam"
-    """How the tracked direction is applied: "adam" (per agent) or "sgd" (the paper's step)."""
-    lr: float = 3e-4
-    """Step size sigma of the consensus / gradient-tracking update."""
-    dual_lr: float = 0.01
-    """Step size rho of the dual update [lambda per unit of J^C per cycle]."""
-    dual_decay: float = 0.0
-    """Regularising gamma of the dual update (1 - rho gamma^tau) lambda; 0: plain projection."""
-    consensus_self_weight: float = 0.5
-    """Diagonal of the doubly stochastic consensus matrix W (rest shared evenly)."""
-    epsilon_start: float = 0.2
-    """Epsilon-greedy exploration over the safe set at the start."""
-    epsilon_end: float = 0.02
-    """Epsilon at the end of the decay."""
-    epsilon_decay: float = 0.5
-    """Fraction of total_steps over which epsilon decays linearly."""
-    value_coef: float = 0.5
-    """Weight of the critic and cost-critic losses in each agent's loss."""
-    entropy_coef: float = 0.01
-    """Weight of the policy entropy bonus."""
-    reward_scale: float = 0.01
-    """Multiplier of the reward before the critic sees it (speeds of ~20 m/s) [s/m]."""
-    cost_scale: float = 0.01
-    """Multiplier of the distance cost before the cost critic sees it (distances of ~10-100 m)
-    [1/m]; the collision cost (0 or 1) is not scaled."""
-    max_grad_norm: float = 1.0
-    """Clip of each agent's tracked direction norm before the Adam step."""
-    num_frames: int = 5
-    """T, frames of history the encoder sees."""
-    max_vehicles: int = 10
-    """Vehicle slots of the model (trained on highway, runs on highway-hard)."""
-    max_map_nodes: int = 9
-    """Map node slots of the model."""
-    checkpoint_every: int = 50
-    """Training cycles between checkpoints."""
-    checkpoint_minutes: float = 5.0
-    """Wall time [min] after which the next finished cycle is checkpointed, whatever
-    `checkpoint_every` says, so that a crash loses at most a few minutes."""
-    threads: int = 0
-    """torch CPU threads (0: the process's current count, torch's default of every core unless
-    the caller set it; config.json records the count used). Training gives the same result
-    bit for bit with any thread count (tests/test_train.py); 1 is faster when other processes
-    load the cores."""
-    device: str = "cpu"
-    """Torch device."""
-    model: dict[str, Any] = field(default_factory=dict)
-    """Extra ModelConfig fields (e.g. {"gcn_hidden": 64})."""
-    env: dict[str, Any] = field(default_factory=dict)
-    """Extra safecav.make overrides (scenario, world and shield config keys)."""
-
-    @property
-    def upper_bound(self) -> bool:
-        """Whether the constraint is J^C <= zeta (the collision form), not J^C >= zeta."""
-        return self.constraint_form == "collision"
-
-    def validate(self) -> None:
-        require(self.scenario in SCENARIO_NAMES, "scenario", f"one of {', '.join(SCENARIO_NAMES)}")
-        require(self.method in METHODS, "method", f"one of {', '.join(METHODS)}")
-        require(self.encoder in ("gt", "fc"), "encoder", "gt or fc")
-        require(self.shield in ("mask", "filter", "off"), "shield", "mask, filter or off")
-        require(
-            self.shield_preset in SHIELD_PRESETS,
-            "shield_preset",
-            f"one of {', '.join(SHIELD_PRESETS)}",
-        )
-        require(isinstance(self.env, dict), "env", "a dict of safecav.make overrides")
-        taken = sorted(set(self.env) & _MAKE_ARGUMENTS)
-        require(not taken, "env", f"{taken} are TrainConfig fields, not env overrides")
-        require(self.total_steps >= 1 and self.num_envs >= 1, "total_steps", "positive")
-        require(self.rollout_steps >= 1, "rollout_steps", "at least 1")
-        require(
-            isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
-            "checkpoint_every",
-            f"a positive number of cycles, got {self.checkpoint_every!r}",
-        )
-        require(
-            self.checkpoint_minutes > 0,
-            "checkpoint_minutes",
-            f"a positive wall time [min], got {self.checkpoint_minutes!r}",
-        )
-        require(
-            isinstance(self.threads, int) and self.threads >= 0,
-            "threads",
-            f"a number of torch threads >= 1 (0: the current count), got {self.threads!r}",
-        )
-        for name in ("gamma_r", "gamma_c"):
-            require(0.0 <= getattr(self, name) < 1.0, name, "in [0, 1)")
-        for name in ("epsilon_start", "epsilon_end", "epsilon_decay", "consensus_self_weight"):
-            require(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
-        require(self.lr > 0 and self.dual_lr > 0, "lr", "learning rates must be positive")
-        require(
-            self.constraint_form in CONSTRAINT_FORMS,
-            "constraint_form",
-            f"one of {', '.join(CONSTRAINT_FORMS)}, got {self.constraint_form!r}",
-        )
-        if self.upper_bound:
-            require(
-                0.0 < self.zeta < 1.0,
-                "zeta",
-                f"a probability in (0, 1) with constraint_form='collision', got {self.zeta}",
-            )
-        require(
-            self.optimizer in ("adam", "sgd"), "optimizer", f"adam or sgd, got {self.optimizer!r}"
-        )
-        require(isinstance(self.dual_update, bool), "dual_update", "true or false")
-        require(
-            0 <= self.seed < TEST_SEED_BASE,
-            "seed",
-            f"a training seed in [0, {TEST_SEED_BASE}) (seeds from {TEST_SEED_BASE} on are "
-            f"test seeds), got {self.seed}",
-        )
-        require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
-
-
-_MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shield_preset"}
-"""Arguments of safecav.make that the Trainer sets from TrainConfig fields (not from `env`)."""
-
-
-def method_config(method: str, **overrides: Any) -> TrainConfig:
-    """The preset of `method` with `overrides` (unknown keys are an error listing valid ones)."""
-    from safecav.config import replace_checked
-
-    if method not in METHODS:
-        raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
-    return replace_checked(TrainConfig(method=method, **METHODS[method]), **overrides)
-
-
-def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
-    from safecav.config import replace_checked
-
-    base = ModelConfig(
-        kind=cfg.encoder,
-        num_frames=cfg.num_frames,
-        num_actions=num_actions,
-        max_vehicles=cfg.max_vehicles,
-        max_map_nodes=cfg.max_map_nodes,
-        fc_frames=0,  # FC sees all num_frames, the window GT sees (fair ablation)
-    )
-    return replace_checked(base, **cfg.model).validate()
-
-
-def n_step_returns(
-    rewards: torch.Tensor,  # [S, B, A]
-    dones: torch.Tensor,  # [S, B] bool, episode ended after step s
-    truncated: torch.Tensor,  # [S, B] bool, ended by the horizon
-    values: torch.Tensor,  # [S, B, A] value of each step's state
-    bootstrap: torch.Tensor,  # [B, A] value of the state after the last step
-    gamma: float,
-) -> torch.Tensor:
-    """Discounted n-step returns R_s = r_s + gamma R_{s+1}, cut at episode ends, [S, B, A].
-
-    A terminated episode adds nothing after its end; a truncated one bootstraps from the value
-    of its last state (see module doc).
-    """
-    out = torch.empty_like(rewards)
-    ret = bootstrap
-    for s in range(rewards.shape[0] - 1, -1, -1):  # over the 16 steps of a cycle
-        cut = dones[s].unsqueeze(-1)
-        tail = torch.where(truncated[s].unsqueeze(-1), values[s], torch.zeros_like(ret))
-        ret = rewards[s] + gamma * torch.where(cut, tail, ret)
-        out[s] = ret
-    return out
-
-
-def sample_in_support(
-    probs: torch.Tensor,  # [*, K] rows summing to about 1
-    allowed: torch.Tensor,  # [*, K] bool, where probs may be positive
-    u: torch.Tensor,  # [*] uniform in [0, 1)
-) -> torch.Tensor:
-    """Inverse-CDF draw [*] long that never lands outside `allowed & (probs > 0)`.
-
-    A plain `(u > cdf).sum()` picks index K-1 whenever rounding leaves cdf[-1] < u, even if that
-    action is unsafe. Here u is scaled by the row's own total and the draw is capped at the last
-    index of the support, so every row with some support returns an action in it; a row without
-    (no safe action) returns its last allowed index or 0, which the caller overrides.
-    """
-    support = allowed & (probs > 0)
-    p = torch.where(support, probs, torch.zeros_like(probs))
-    cdf = p.cumsum(-1)
-    target = u * cdf[..., -1]
-    drawn = (target.unsqueeze(-1) >= cdf).sum(-1)
-    k = probs.shape[-1]
-    ranks = torch.arange(1, k + 1, device=probs.device)
-    last = (support * ranks).amax(-1) - 1  # -1 where the support is empty
-    last = torch.where(last < 0, (allowed * ranks).amax(-1).sub(1).clamp(min=0), last)
-    return torch.minimum(drawn, last)
 
 
 class Trainer:
@@ -365,7 +92,7 @@ class Trainer:
         self.cfg = cfg
         set_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.env = safecav.make(
+        self.env = make(
             cfg.scenario,
             num_envs=cfg.num_envs,
             seed=cfg.seed,
@@ -469,26 +196,24 @@ class Trainer:
         start = self.graphs.window()  # Graph [B, A, T, ...]: the first T-1 frames are context
         context = [Graph(*(x[:, :, i] for x in start)) for i in range(c.num_frames - 1)]
         frames = list(context) + [Graph(*(x[:, :, -1] for x in start))]
-        actions, safes, rewards, costs, dones, truncs, present = [], [], [], [], [], [], []
+        rollout = Rollout.empty(s_len, b, a, env.num_actions, c.device)
+        rollout.frames = frames
         episodes: list[dict[str, torch.Tensor]] = []
         interventions = 0.0
         for s in range(s_len):
             safe = self.info["safe_actions"]
             emergency = self.info.get("emergency", ~safe.any(-1))
             action = self.act(safe, emergency, eps)
-            present.append(self.obs["ego"][..., EGO["alive"]] > 0.5)  # [B, A] in the scene
+            present = self.obs["ego"][..., EGO["alive"]] > 0.5  # [B, A] in the scene
             obs, reward, cost, term, trunc, info = env.step(action)
             if c.upper_bound:
                 cost = self._collision_cost(info, b, a)
             done = term | trunc
             if "shield" in self.info:
                 interventions += float((self.info["available_actions"] & ~safe).sum())
-            actions.append(action)
-            safes.append(safe & ~emergency.unsqueeze(-1))
-            rewards.append(reward)
-            costs.append(cost)
-            dones.append(done)
-            truncs.append(trunc)
+            rollout.record(
+                s, action, safe & ~emergency.unsqueeze(-1), reward, cost, done, trunc, present
+            )
             if "episode" in info:
                 episodes.append(info["episode"])
             self.obs, self.info = obs, info
@@ -497,16 +222,7 @@ class Trainer:
             if s < s_len - 1:
                 frames.append(frame)
         self.steps += s_len * b
-        metrics = self._update(
-            frames,
-            torch.stack(actions),
-            torch.stack(safes),
-            torch.stack(rewards),
-            torch.stack(costs),
-            torch.stack(dones),
-            torch.stack(truncs),
-            torch.stack(present),
-        )
+        metrics = self._update(rollout)
         self.refresh_tokens()
         self.cycles += 1
         metrics.update(self._episode_metrics(episodes))
@@ -514,13 +230,16 @@ class Trainer:
         metrics["charts/shield_interventions"] = interventions / (s_len * b * a)
         return metrics
 
-    def _update(self, frames, actions, safes, rewards, costs, dones, truncs, present):
+    def _update(self, rollout: Rollout) -> dict[str, float]:
         """Losses, gradient tracking then the consensus step, dual step; metrics of the update.
 
-        `present` [S, B, A] bool: the agent's vehicle was in the scene when it decided; agents
-        that had left are masked out of every loss and of J^C.
+        Agents whose vehicle had left the scene when they decided (`rollout.present` False)
+        are masked out of every loss and of J^C.
         """
         c = self.cfg
+        frames, actions, safes = rollout.frames, rollout.actions, rollout.safe
+        rewards, costs, present = rollout.rewards, rollout.costs, rollout.present
+        dones, truncs = rollout.dones, rollout.truncated
         s_len, b, a = actions.shape
         t = c.num_frames
         # Step s's window = frames[s .. s + T - 1], cut where the episode before step s ended.

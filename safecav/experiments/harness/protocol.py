@@ -1,7 +1,4 @@
-"""`safecav reproduce`: the paper's Tables I and II and its figures from one command.
-
-    from safecav.experiments.reproduce import preset_config, reproduce
-    reproduce(preset_config("quick"), "results/quick")          # or jobs=2, ray="auto"
+"""The reproduction protocol: which runs and test cells Tables I and II are made of.
 
 Protocol (the paper's, docs/design.md "The reproduction harness"): train gt-ca2c, fc-ca2c and
 gt-ca2c-noss on `intersection` and `highway` (`seeds` training seeds 0, 1, ...), then
@@ -11,35 +8,18 @@ gt-ca2c-noss on `intersection` and `highway` (`seeds` training seeds 0, 1, ...),
   keep-lane, all with the mask shield) run on the same test seeds, so every policy of a row
   meets the same episodes. A learned policy runs with its run's shield mode; the
   no-communication rows run with this project's shield preset and with the paper's.
-
-Output folder (--out):
-  reproduce.json         the harness config (a second call must use the same one)
-  jobs.log               one line per job event of every call
-  runs/SCEN-METHOD-sS/   training runs (the trainer's run folder + result.json)
-  evals/ROW/POLICY-sS/   evaluation cells (result.json with the summary and every episode)
-  snapshots/SCEN/        scenario snapshots (PNG)
-  table1.md/.csv, table2.md/.csv, figures/*.png, results.json (every figure, every config)
-  paper_comparison.md    the paper's published Tables I and II next to this run's cells
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from safecav.algo.cmaa2c import METHODS, TEST_SEED_BASE, TrainConfig, method_config
-from safecav.config import ConfigError, read_json_object, replace_checked, require
-from safecav.experiments.jobs import (
-    Job,
-    LocalExecutor,
-    RayExecutor,
-    run_graph,
-)
-from safecav.experiments.train import atomic_write_bytes
+from safecav.algo.config import METHODS, TrainConfig, method_config
+from safecav.config import ConfigError, replace_checked, require
+from safecav.experiments.harness.jobs import Job
+from safecav.protocol import TEST_SEED_BASE
 
 BASELINES = ("idm-mobil", "random", "keep-lane")
 """Reference drivers of Table II, all with the mask shield."""
@@ -267,133 +247,7 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
 
 
 # --- the output folder ------------------------------------------------------------------------
-def _harness_dict(cfg: ReproduceConfig) -> dict[str, Any]:
+def harness_dict(cfg: ReproduceConfig) -> dict[str, Any]:
     data = dataclasses.asdict(cfg)
     data["methods"], data["baselines"] = list(cfg.methods), list(cfg.baselines)
     return data
-
-
-def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
-    """Make `out` this harness's folder, or check that it already is, with the same config."""
-    mine = _harness_dict(cfg)
-    path = out / HARNESS_FILE
-    if path.exists():
-        saved = read_json_object(path, "the harness configuration of this folder")
-        # a key the folder lacks was added to the harness since: it was made with its default
-        default = _harness_dict(ReproduceConfig())
-        saved = {**{k: default[k] for k in set(mine) - set(saved) if k in default}, **saved}
-        differ = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
-        if differ:
-            detail = "; ".join(f"{k}: {saved.get(k)!r} there, {mine.get(k)!r} now" for k in differ)
-            raise ConfigError(
-                f"--out {out} holds results of a different configuration ({detail}); "
-                "use another --out, or the same options to continue it"
-            )
-        return
-    if out.exists() and any(out.iterdir()):
-        raise ConfigError(
-            f"--out {out} is not empty and holds no {HARNESS_FILE}: choose an empty or new folder"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, json.dumps(mine, indent=2).encode())
-
-
-def default_jobs() -> int:
-    """One job per two cores."""
-    from safecav.runtime import available_cores
-
-    return max(1, available_cores() // 2)
-
-
-def reproduce(
-    cfg: ReproduceConfig,
-    out: Path | str,
-    jobs: int | None = None,
-    ray: str | None = None,
-    threads: int | None = None,
-    echo=print,
-) -> dict[str, Any]:
-    """Run (or continue) the harness into `out`; returns the contents of results.json.
-
-    `jobs`: local worker processes (default one per two cores); `ray`: a Ray address, "auto"
-    or "local" instead; `threads`: torch threads per job, and the CPUs each Ray task asks for
-    (default 1: on a loaded machine two threads per job ran training about ten times slower
-    than one, docs/benchmarks.md "CMAA2C constraint, optimizer and baselines", while on a
-    quiet one they gained only 25%).
-    """
-    from safecav.experiments.tables import write_report
-
-    cfg.validate()
-    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
-        raise ConfigError(f"jobs: a positive number of parallel jobs, got {jobs!r}")
-    if threads is not None and (not isinstance(threads, int) or threads < 1):
-        raise ConfigError(f"threads: a positive number of torch threads, got {threads!r}")
-    if ray is not None and (not isinstance(ray, str) or not ray):
-        raise ConfigError(f"ray: an address, 'auto' or 'local', got {ray!r}")
-    if ray is not None and jobs is not None:
-        raise ConfigError("jobs: --jobs sets local processes; with --ray, Ray schedules the tasks")
-    out = Path(out)
-    claim_folder(cfg, out)
-    graph = build_jobs(cfg)
-    started = time.perf_counter()
-    if ray is not None:
-        executor = RayExecutor(out, ray, threads or 1)
-        where = f"Ray ({ray}, {executor.slots} tasks at a time)"
-    else:
-        jobs = jobs or default_jobs()
-        per_job = threads or 1
-        executor = LocalExecutor(out, jobs, per_job)
-        where = f"{jobs} local process(es), {per_job} torch thread(s) each"
-    echo(f"safecav reproduce --preset {cfg.preset}: {len(graph)} jobs on {where}; output {out}")
-    results = run_graph(graph, out, executor, echo=echo)
-    report = write_report(cfg, graph, results, out, wall_seconds=time.perf_counter() - started)
-    return report
-
-
-# --- command line -----------------------------------------------------------------------------
-def add_reproduce_parser(sub, positive_int) -> None:
-    """`safecav reproduce` options (the CLI's subparsers `sub`)."""
-    from safecav.experiments.overrides import add_set_option
-
-    rp = sub.add_parser("reproduce", help="train, evaluate and tabulate the paper's protocol")
-    rp.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)}")
-    rp.add_argument("--out", default=None, help="output folder (default results/PRESET)")
-    rp.add_argument("--seeds", type=positive_int, default=None, help="training seeds")
-    rp.add_argument(
-        "--jobs", type=int, default=None, help="parallel local jobs (default one per 2 cores)"
-    )
-    rp.add_argument("--ray", default=None, metavar="ADDRESS", help="Ray address, auto or local")
-    rp.add_argument(
-        "--threads",
-        type=positive_int,
-        default=None,
-        help="torch threads per job, the CPUs each Ray task asks for (default 1, so that jobs x "
-        "threads <= cores)",
-    )
-    add_set_option(rp)  # ReproduceConfig keys, e.g. --set test_episodes=200
-
-
-def main(args) -> int:
-    """Run `safecav reproduce` and print Table II."""
-    overrides = dict(args.overrides)
-    if args.seeds is not None:
-        overrides["seeds"] = args.seeds
-    cfg = preset_config(args.preset, **overrides)
-    out = Path(args.out or f"results/{cfg.preset}")
-    from safecav.experiments.jobs import JobFailed
-
-    try:
-        report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray, threads=args.threads)
-    except JobFailed as err:
-        print(f"safecav: error: {err} (see {out / 'jobs.log'}; a second call continues)")
-        return 1
-    print()
-    print((out / "table2.md").read_text(encoding="utf-8"))
-    budget = report.get("paper_budget_estimate")
-    if budget:
-        print(
-            f"the paper preset would take about {budget['total_hours']:.1f} h at the rates "
-            "measured here, one job at a time"
-        )
-    print(f"tables, figures and results.json in {out}")
-    return 0

@@ -15,7 +15,10 @@ from typing import Any
 
 import torch
 
-from safecav.experiments.evaluate import EvalResult
+from safecav.backends.routes import make_routes
+from safecav.backends.sumo import make_sumo
+from safecav.experiments.evaluate import EvalResult, run_episodes
+from safecav.policies import make_policy
 
 
 @dataclass(frozen=True)
@@ -30,8 +33,8 @@ class SumoJob:
     """Batch lane whose episodes are played [-]."""
     episodes: int
     """Number of episodes of the lane [-]."""
-    policy: str = "random"
-    """Built-in policy name (ignored with `checkpoint`)."""
+    policy: str | None = "random"
+    """Registered policy name (None with `checkpoint`)."""
     checkpoint: str | None = None
     """Run folder of a trained policy."""
     comm: bool = True
@@ -59,25 +62,13 @@ def lane_quotas(episodes: int, lanes: int) -> list[int]:
     return [episodes // lanes + (1 if b < episodes % lanes else 0) for b in range(lanes)]
 
 
-def build_policy(name: str, checkpoint: str | None, env, seed: int):
-    """A built-in or trained policy for `env`."""
-    if checkpoint:
-        from safecav.experiments.train import trained_policy
-
-        return trained_policy(checkpoint, env, seed=seed)
-    from safecav.experiments.cli import _policy
-
-    return _policy(name, env, seed)
-
-
 def run_job(job: SumoJob) -> dict[str, torch.Tensor]:
     """Run one lane's episodes in SUMO; their metrics, with `lane` set to the job's lane."""
-    from safecav.experiments.evaluate import run_episodes
-
     torch.set_num_threads(1)  # one core per worker process
     env = _make_env(job)
     try:
-        policy = build_policy(job.policy, job.checkpoint, env, job.seed + job.lane)
+        name = None if job.checkpoint else job.policy
+        policy = make_policy(name, env, job.seed + job.lane, checkpoint=job.checkpoint)
         result = run_episodes(env, policy, job.episodes, progress=False)
     finally:
         env.close()
@@ -99,8 +90,6 @@ def _make_env(job: SumoJob):
         **job.overrides,
     )
     if job.routes is not None:
-        from safecav.backends.routes import make_routes
-
         assert job.network is not None
         return make_routes(
             job.scenario,
@@ -110,8 +99,6 @@ def _make_env(job: SumoJob):
             ucv_slots=job.ucv_slots,
             **common,
         )
-    from safecav.backends.sumo import make_sumo
-
     return make_sumo(job.scenario, network=job.network, **common)
 
 

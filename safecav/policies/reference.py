@@ -1,16 +1,15 @@
 """Fixed reference policies for a `BatchedEnv`: keep the lane, act at random, or aggressively.
 
-A policy is a callable `(obs, info) -> actions`, actions a LongTensor [B, A] on the env's device,
-so that rollout code (renderer, evaluation) treats learned and reference policies alike.
+Each is a policy factory `(env, seed) -> Policy` of the registry (safecav/policies/__init__.py).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import torch
 
+from safecav.policies.base import Policy
 from safecav.sim.actions import (
     BRAKE,
     CHANGE_LANE_LEFT,
@@ -19,17 +18,14 @@ from safecav.sim.actions import (
     KEEP_LANE_SPEED,
 )
 
-Policy = Callable[[dict[str, torch.Tensor], dict[str, Any]], torch.Tensor]
-"""(obs, info) -> actions [B, A] long."""
-
 
 def _safe_set(info: dict[str, Any]) -> torch.Tensor:
     """The actions a policy may pick: the shield's safe set, or the available ones without it."""
     return info["safe_actions"] if "safe_actions" in info else info["available_actions"]
 
 
-def keep_lane_policy(env) -> Policy:
-    """Every agent keeps its lane and speed (KEEP_LANE_SPEED).
+def keep_lane_policy(env, seed: int = 0) -> Policy:
+    """Every agent keeps its lane and speed (KEEP_LANE_SPEED); deterministic (`seed` unused).
 
     With a shield, an agent whose KEEP_LANE_SPEED is unsafe takes the first safe action in the
     order BRAKE, THROTTLE_1..k, lane changes, and the emergency stop when none is safe.

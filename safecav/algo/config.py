@@ -1,0 +1,231 @@
+"""What a training run depends on: `TrainConfig`, the paper's method presets and the model
+config a run builds (the algorithm itself is in safecav/algo/trainer.py)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from safecav.config import ConfigError, replace_checked, require
+from safecav.models import ModelConfig
+from safecav.protocol import TEST_SEED_BASE
+from safecav.safety import SHIELD_MODES, SHIELD_PRESETS
+from safecav.scenarios import scenario_names
+
+ZETA_DEFAULT = 10.0
+"""Default lower bound of the normalised discounted mean distance [m] with the shield on. At
+the shielded intersection (3 seeds, docs/benchmarks.md "Constraint: does it constrain?
+(intersection)") 10 m does not bind and 15 m binds and costs return; on the shielded highway
+10 m binds late in a 30-minute run (a platoon follower keeps less) and costs 19% of the test
+return against lambda held at 0 (learning section); colliding episodes keep 9-11.5 m
+("Cost levels")."""
+
+ZETA_COLLISION = 0.01
+"""zeta of the unshielded preset gt-ca2c-noss: an upper bound on the discounted collision
+probability (constraint_form "collision"). Measured on highway, 3 seeds: it binds and its
+greedy policies are collision-free in 596 of 600 test episodes, against 400 with lambda held
+at 0 and 200 with the distance bound of 15 m (docs/benchmarks.md, "Constraint: does it
+constrain? (highway)")."""
+
+GAMMA_C_COLLISION = 0.97
+"""Cost discount of gt-ca2c-noss: 33 decision steps (3.3 s at 0.1 s per step), about the time
+a CAV at highway speed needs to brake to a stop, so that the collision ahead is seen early
+enough to avoid it (gamma_c = 0.9 looks 1 s ahead)."""
+
+DUAL_LR_COLLISION = 1.0
+"""Dual step of gt-ca2c-noss [lambda per unit of probability per cycle]: violations are of
+order 0.1 (not metres), so 0.01 would need thousands of cycles to bind."""
+
+
+CONSTRAINT_FORMS = ("mean", "paper", "collision")
+"""Forms of J^C (see the module doc): distance lower bounds ("mean", "paper") or the
+collision-probability upper bound ("collision")."""
+
+METHODS: dict[str, dict[str, Any]] = {
+    "gt-ca2c": {"encoder": "gt", "shield": "mask"},
+    "fc-ca2c": {"encoder": "fc", "shield": "mask"},
+    "gt-ca2c-noss": {
+        "encoder": "gt",
+        "shield": "off",
+        "constraint_form": "collision",
+        "zeta": ZETA_COLLISION,
+        "gamma_c": GAMMA_C_COLLISION,
+        "dual_lr": DUAL_LR_COLLISION,
+    },
+}
+"""The paper's methods, each a preset of TrainConfig, not a code path of its own."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on; written to the run folder as config.json."""
+
+    scenario: str = "highway"
+    """Scenario to train on (one of safecav.SCENARIO_NAMES)."""
+    method: str = "gt-ca2c"
+    """Method preset (gt-ca2c, fc-ca2c, gt-ca2c-noss); sets encoder and shield."""
+    encoder: str = "gt"
+    """Encoder kind: "gt" GCN-Transformer or "fc" fully connected."""
+    shield: str = "mask"
+    """Safety shield mode during training: "mask", "filter" or "off"."""
+    shield_preset: str = "safecav"
+    """Shield configuration to start from (one of safecav.safety.SHIELD_PRESETS)."""
+    comm: bool = True
+    """Whether CAVs communicate (V2V and infrastructure)."""
+    seed: int = 0
+    """Seed of the environment episodes, the initial weights and the action sampling."""
+    total_steps: int = 200_000
+    """Environment transitions to train for (decision steps x parallel episodes) [-]."""
+    num_envs: int = 64
+    """B, parallel episodes."""
+    rollout_steps: int = 16
+    """Decision steps per training cycle (the paper trains every 16 steps)."""
+    gamma_r: float = 0.99
+    """Discount of the reward."""
+    gamma_c: float = 0.9
+    """Discount of the cost."""
+    constraint_form: str = "mean"
+    """J^C: "mean" normalised discounted mean distance [m], "paper" its discounted sum,
+    "collision" the discounted collision probability (an upper bound; gt-ca2c-noss)."""
+    zeta: float = ZETA_DEFAULT
+    """Bound zeta_i of every agent's J^C_i: lower bound [m] in the distance forms, upper bound
+    on the probability in (0, 1) in the "collision" form (gt-ca2c-noss: 0.01)."""
+    dual_update: bool = True
+    """Whether lambda follows the dual step; False holds it at 0 (the unconstrained ablation)."""
+    optimizer: str = "adam"
+    """How the tracked direction is applied: "adam" (per agent) or "sgd" (the paper's step)."""
+    lr: float = 3e-4
+    """Step size sigma of the consensus / gradient-tracking update."""
+    dual_lr: float = 0.01
+    """Step size rho of the dual update [lambda per unit of J^C per cycle]."""
+    dual_decay: float = 0.0
+    """Regularising gamma of the dual update (1 - rho gamma^tau) lambda; 0: plain projection."""
+    consensus_self_weight: float = 0.5
+    """Diagonal of the doubly stochastic consensus matrix W (rest shared evenly)."""
+    epsilon_start: float = 0.2
+    """Epsilon-greedy exploration over the safe set at the start."""
+    epsilon_end: float = 0.02
+    """Epsilon at the end of the decay."""
+    epsilon_decay: float = 0.5
+    """Fraction of total_steps over which epsilon decays linearly."""
+    value_coef: float = 0.5
+    """Weight of the critic and cost-critic losses in each agent's loss."""
+    entropy_coef: float = 0.01
+    """Weight of the policy entropy bonus."""
+    reward_scale: float = 0.01
+    """Multiplier of the reward before the critic sees it (speeds of ~20 m/s) [s/m]."""
+    cost_scale: float = 0.01
+    """Multiplier of the distance cost before the cost critic sees it (distances of ~10-100 m)
+    [1/m]; the collision cost (0 or 1) is not scaled."""
+    max_grad_norm: float = 1.0
+    """Clip of each agent's tracked direction norm before the Adam step."""
+    num_frames: int = 5
+    """T, frames of history the encoder sees."""
+    max_vehicles: int = 10
+    """Vehicle slots of the model (trained on highway, runs on highway-hard)."""
+    max_map_nodes: int = 9
+    """Map node slots of the model."""
+    checkpoint_every: int = 50
+    """Training cycles between checkpoints."""
+    checkpoint_minutes: float = 5.0
+    """Wall time [min] after which the next finished cycle is checkpointed, whatever
+    `checkpoint_every` says, so that a crash loses at most a few minutes."""
+    threads: int = 0
+    """torch CPU threads (0: the process's current count, torch's default of every core unless
+    the caller set it; config.json records the count used). Training gives the same result
+    bit for bit with any thread count (tests/test_train.py); 1 is faster when other processes
+    load the cores."""
+    device: str = "cpu"
+    """Torch device."""
+    model: dict[str, Any] = field(default_factory=dict)
+    """Extra ModelConfig fields (e.g. {"gcn_hidden": 64})."""
+    env: dict[str, Any] = field(default_factory=dict)
+    """Extra safecav.make overrides (scenario, world and shield config keys)."""
+
+    @property
+    def upper_bound(self) -> bool:
+        """Whether the constraint is J^C <= zeta (the collision form), not J^C >= zeta."""
+        return self.constraint_form == "collision"
+
+    def validate(self) -> None:
+        names = scenario_names()
+        require(self.scenario in names, "scenario", f"one of {', '.join(names)}")
+        require(self.method in METHODS, "method", f"one of {', '.join(METHODS)}")
+        require(self.encoder in ("gt", "fc"), "encoder", "gt or fc")
+        require(self.shield in SHIELD_MODES, "shield", f"one of {', '.join(SHIELD_MODES)}")
+        require(
+            self.shield_preset in SHIELD_PRESETS,
+            "shield_preset",
+            f"one of {', '.join(SHIELD_PRESETS)}",
+        )
+        require(isinstance(self.env, dict), "env", "a dict of safecav.make overrides")
+        taken = sorted(set(self.env) & _MAKE_ARGUMENTS)
+        require(not taken, "env", f"{taken} are TrainConfig fields, not env overrides")
+        require(self.total_steps >= 1 and self.num_envs >= 1, "total_steps", "positive")
+        require(self.rollout_steps >= 1, "rollout_steps", "at least 1")
+        require(
+            isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
+            "checkpoint_every",
+            f"a positive number of cycles, got {self.checkpoint_every!r}",
+        )
+        require(
+            self.checkpoint_minutes > 0,
+            "checkpoint_minutes",
+            f"a positive wall time [min], got {self.checkpoint_minutes!r}",
+        )
+        require(
+            isinstance(self.threads, int) and self.threads >= 0,
+            "threads",
+            f"a number of torch threads >= 1 (0: the current count), got {self.threads!r}",
+        )
+        for name in ("gamma_r", "gamma_c"):
+            require(0.0 <= getattr(self, name) < 1.0, name, "in [0, 1)")
+        for name in ("epsilon_start", "epsilon_end", "epsilon_decay", "consensus_self_weight"):
+            require(0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
+        require(self.lr > 0 and self.dual_lr > 0, "lr", "learning rates must be positive")
+        require(
+            self.constraint_form in CONSTRAINT_FORMS,
+            "constraint_form",
+            f"one of {', '.join(CONSTRAINT_FORMS)}, got {self.constraint_form!r}",
+        )
+        if self.upper_bound:
+            require(
+                0.0 < self.zeta < 1.0,
+                "zeta",
+                f"a probability in (0, 1) with constraint_form='collision', got {self.zeta}",
+            )
+        require(
+            self.optimizer in ("adam", "sgd"), "optimizer", f"adam or sgd, got {self.optimizer!r}"
+        )
+        require(isinstance(self.dual_update, bool), "dual_update", "true or false")
+        require(
+            0 <= self.seed < TEST_SEED_BASE,
+            "seed",
+            f"a training seed in [0, {TEST_SEED_BASE}) (seeds from {TEST_SEED_BASE} on are "
+            f"test seeds), got {self.seed}",
+        )
+        require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
+
+
+_MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shield_preset"}
+"""Arguments of safecav.make that the Trainer sets from TrainConfig fields (not from `env`)."""
+
+
+def method_config(method: str, **overrides: Any) -> TrainConfig:
+    """The preset of `method` with `overrides` (unknown keys are an error listing valid ones)."""
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    return replace_checked(TrainConfig(method=method, **METHODS[method]), **overrides)
+
+
+def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
+    """The ModelConfig of a run of `cfg` on an env with `num_actions` actions."""
+    base = ModelConfig(
+        kind=cfg.encoder,
+        num_frames=cfg.num_frames,
+        num_actions=num_actions,
+        max_vehicles=cfg.max_vehicles,
+        max_map_nodes=cfg.max_map_nodes,
+        fc_frames=0,  # FC sees all num_frames, the window GT sees (fair ablation)
+    )
+    return replace_checked(base, **cfg.model).validate()

@@ -1,0 +1,157 @@
+"""`safecav reproduce`: the paper's Tables I and II and its figures from one command.
+
+    from safecav.experiments.harness.reproduce import preset_config, reproduce
+    reproduce(preset_config("quick"), "results/quick")          # or jobs=2, ray="auto"
+
+What is run is the protocol (safecav/experiments/harness/protocol.py); the jobs run through the
+job engine (harness/jobs.py), and the report is written by harness/tables.py.
+
+Output folder (--out):
+  reproduce.json         the harness config (a second call must use the same one)
+  jobs.log               one line per job event of every call
+  runs/SCEN-METHOD-sS/   training runs (the trainer's run folder + result.json)
+  evals/ROW/POLICY-sS/   evaluation cells (result.json with the summary and every episode)
+  snapshots/SCEN/        scenario snapshots (PNG)
+  table1.md/.csv, table2.md/.csv, figures/*.png, results.json (every figure, every config)
+  paper_comparison.md    the paper's published Tables I and II next to this run's cells
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from safecav.config import ConfigError, read_json_object
+from safecav.experiments.harness.jobs import JobFailed, LocalExecutor, RayExecutor, run_graph
+from safecav.experiments.harness.protocol import (
+    HARNESS_FILE,
+    PRESETS,
+    ReproduceConfig,
+    build_jobs,
+    harness_dict,
+    preset_config,
+)
+from safecav.experiments.harness.tables import write_report
+from safecav.experiments.overrides import add_set_option
+from safecav.files import atomic_write_bytes
+from safecav.runtime import available_cores
+
+
+def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
+    """Make `out` this harness's folder, or check that it already is, with the same config."""
+    mine = harness_dict(cfg)
+    path = out / HARNESS_FILE
+    if path.exists():
+        saved = read_json_object(path, "the harness configuration of this folder")
+        # a key the folder lacks was added to the harness since: it was made with its default
+        default = harness_dict(ReproduceConfig())
+        saved = {**{k: default[k] for k in set(mine) - set(saved) if k in default}, **saved}
+        differ = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+        if differ:
+            detail = "; ".join(f"{k}: {saved.get(k)!r} there, {mine.get(k)!r} now" for k in differ)
+            raise ConfigError(
+                f"--out {out} holds results of a different configuration ({detail}); "
+                "use another --out, or the same options to continue it"
+            )
+        return
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(
+            f"--out {out} is not empty and holds no {HARNESS_FILE}: choose an empty or new folder"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, json.dumps(mine, indent=2).encode())
+
+
+def default_jobs() -> int:
+    """One job per two cores."""
+    return max(1, available_cores() // 2)
+
+
+def reproduce(
+    cfg: ReproduceConfig,
+    out: Path | str,
+    jobs: int | None = None,
+    ray: str | None = None,
+    threads: int | None = None,
+    echo=print,
+) -> dict[str, Any]:
+    """Run (or continue) the harness into `out`; returns the contents of results.json.
+
+    `jobs`: local worker processes (default one per two cores); `ray`: a Ray address, "auto"
+    or "local" instead; `threads`: torch threads per job, and the CPUs each Ray task asks for
+    (default 1: on a loaded machine two threads per job ran training about ten times slower
+    than one, docs/benchmarks.md "CMAA2C constraint, optimizer and baselines", while on a
+    quiet one they gained only 25%).
+    """
+    cfg.validate()
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise ConfigError(f"jobs: a positive number of parallel jobs, got {jobs!r}")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ConfigError(f"threads: a positive number of torch threads, got {threads!r}")
+    if ray is not None and (not isinstance(ray, str) or not ray):
+        raise ConfigError(f"ray: an address, 'auto' or 'local', got {ray!r}")
+    if ray is not None and jobs is not None:
+        raise ConfigError("jobs: --jobs sets local processes; with --ray, Ray schedules the tasks")
+    out = Path(out)
+    claim_folder(cfg, out)
+    graph = build_jobs(cfg)
+    started = time.perf_counter()
+    if ray is not None:
+        executor = RayExecutor(out, ray, threads or 1)
+        where = f"Ray ({ray}, {executor.slots} tasks at a time)"
+    else:
+        jobs = jobs or default_jobs()
+        per_job = threads or 1
+        executor = LocalExecutor(out, jobs, per_job)
+        where = f"{jobs} local process(es), {per_job} torch thread(s) each"
+    echo(f"safecav reproduce --preset {cfg.preset}: {len(graph)} jobs on {where}; output {out}")
+    results = run_graph(graph, out, executor, echo=echo)
+    report = write_report(cfg, graph, results, out, wall_seconds=time.perf_counter() - started)
+    return report
+
+
+# --- command line -----------------------------------------------------------------------------
+def add_reproduce_parser(sub, positive_int) -> None:
+    """`safecav reproduce` options (the CLI's subparsers `sub`)."""
+    rp = sub.add_parser("reproduce", help="train, evaluate and tabulate the paper's protocol")
+    rp.add_argument("--preset", default="quick", help=f"one of {', '.join(PRESETS)}")
+    rp.add_argument("--out", default=None, help="output folder (default results/PRESET)")
+    rp.add_argument("--seeds", type=positive_int, default=None, help="training seeds")
+    rp.add_argument(
+        "--jobs", type=int, default=None, help="parallel local jobs (default one per 2 cores)"
+    )
+    rp.add_argument("--ray", default=None, metavar="ADDRESS", help="Ray address, auto or local")
+    rp.add_argument(
+        "--threads",
+        type=positive_int,
+        default=None,
+        help="torch threads per job, the CPUs each Ray task asks for (default 1, so that jobs x "
+        "threads <= cores)",
+    )
+    add_set_option(rp)  # ReproduceConfig keys, e.g. --set test_episodes=200
+
+
+def main(args) -> int:
+    """Run `safecav reproduce` and print Table II."""
+    overrides = dict(args.overrides)
+    if args.seeds is not None:
+        overrides["seeds"] = args.seeds
+    cfg = preset_config(args.preset, **overrides)
+    out = Path(args.out or f"results/{cfg.preset}")
+    try:
+        report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray, threads=args.threads)
+    except JobFailed as err:
+        print(f"safecav: error: {err} (see {out / 'jobs.log'}; a second call continues)")
+        return 1
+    print()
+    print((out / "table2.md").read_text(encoding="utf-8"))
+    budget = report.get("paper_budget_estimate")
+    if budget:
+        print(
+            f"the paper preset would take about {budget['total_hours']:.1f} h at the rates "
+            "measured here, one job at a time"
+        )
+    print(f"tables, figures and results.json in {out}")
+    return 0
