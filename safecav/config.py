@@ -56,11 +56,6 @@ def require(condition: bool, field: str, message: str) -> None:
         raise ConfigError(f"{field}: {message}")
 
 
-def to_dict(config: Any) -> dict[str, Any]:
-    """A JSON-ready dict of a (possibly nested) config dataclass."""
-    return dataclasses.asdict(config)
-
-
 def read_json_object(path: Path | str, what: str) -> dict[str, Any]:
     """The JSON object in file `path` (`what` it should hold, for the message); a ConfigError
     naming the file for one that is not readable text, not valid JSON or not an object."""

@@ -32,7 +32,7 @@ def test_consensus_without_gradients_converges_to_the_average():
     mean = params.mean(0)
     tracker = GradientTracker(uniform_weights(4, 0.5), 20)
     for _ in range(60):
-        params = tracker.consensus_step(params, step_size=0.1)  # tracker stays 0: pure mixing
+        params = tracker.mix(params)  # theta <- W theta: the consensus step without gradients
         assert torch.allclose(params.mean(0), mean, atol=1e-5)
     assert (params - mean).abs().max() < 1e-6
 

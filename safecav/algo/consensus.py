@@ -57,10 +57,6 @@ class GradientTracker:
         """sum_j W_ij theta_j for every agent: params [A, P] -> [A, P]."""
         return self.weights.to(params) @ params
 
-    def consensus_step(self, params: torch.Tensor, step_size: float) -> torch.Tensor:
-        """theta <- W theta - sigma vartheta, [A, P]."""
-        return self.mix(params) - step_size * self.tracker.to(params)
-
     def track(self, new_grad: torch.Tensor) -> torch.Tensor:
         """vartheta <- W vartheta + g(new) - g(old); returns vartheta [A, P]."""
         self.tracker = self.mix(self.tracker) + new_grad - self.last_grad

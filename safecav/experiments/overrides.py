@@ -17,7 +17,7 @@ from typing import Any
 from safecav.algo.config import TrainConfig
 from safecav.config import ConfigError
 from safecav.safety import ShieldConfig
-from safecav.scenarios import build_scenario
+from safecav.scenarios import SCENARIOS, build_scenario
 from safecav.sim.world import WorldConfig
 
 TRAIN_OPTIONS = {
@@ -64,9 +64,9 @@ def _names(config: Any) -> list[str]:
 
 def valid_keys(scenario: str, train: bool = False) -> dict[str, list[str]]:
     """The keys --set accepts, grouped by the config that owns them."""
-    scene, _ = build_scenario(scenario)
+    build_scenario(scenario)  # a ConfigError listing the valid names for an unknown one
     groups = {
-        f"scenario {scenario!r}": _names(scene.config),
+        f"scenario {scenario!r}": _names(SCENARIOS[scenario].config),
         "world": _names(WorldConfig),
         "shield": _names(ShieldConfig),
         # safecav.make's own switch: the step (and shield) under torch.compile

@@ -35,68 +35,7 @@ from typing import NamedTuple
 import torch
 
 from safecav.models.config import ModelConfig
-
-EGO_FEATURES = (
-    "x",
-    "y",
-    "speed",
-    "cos_heading",
-    "sin_heading",
-    "accel",
-    "steering",
-    "road",
-    "lane",
-    "target_lane",
-    "num_lanes",
-    "s",
-    "d",
-    "signal",
-    "dist_to_stop_line",
-    "in_junction",
-    "alive",
-    "time",
-)
-VEHICLE_FEATURES = (
-    "rel_x",
-    "rel_y",
-    "rel_vx",
-    "rel_vy",
-    "cos_rel_heading",
-    "sin_rel_heading",
-    "speed",
-    "accel",
-    "accel_known",
-    "length",
-    "width",
-    "connected",
-    "road",
-    "lane",
-    "target_lane",
-    "s",
-    "d",
-    "in_junction",
-    "x",
-    "y",
-    "heading",
-    "age",
-)
-MAP_FEATURES = (
-    "rel_x",
-    "rel_y",
-    "cos_rel_heading",
-    "sin_rel_heading",
-    "is_ego_lane",
-    "is_target_lane",
-    "signal_green",
-    "signal_yellow",
-    "signal_red",
-    "is_junction",
-    "lane",
-    "road",
-)
-EGO = {name: i for i, name in enumerate(EGO_FEATURES)}
-VEH = {name: i for i, name in enumerate(VEHICLE_FEATURES)}
-MAP = {name: i for i, name in enumerate(MAP_FEATURES)}
+from safecav.sim.features import EGO, EGO_FEATURES, MAP, MAP_FEATURES, VEH, VEHICLE_FEATURES
 
 DIST_SCALE = 50.0
 """Positions and distances are divided by this [m] (the sensing range), so features are O(1)."""

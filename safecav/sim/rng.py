@@ -93,14 +93,6 @@ def uniform(*keys: torch.Tensor | int) -> torch.Tensor:
     return to_unit(hash_keys(*keys))
 
 
-def uniform_range(
-    low: float | torch.Tensor, high: float | torch.Tensor, *keys: torch.Tensor | int
-) -> torch.Tensor:
-    """Uniform floats in [low, high) from integer keys."""
-    u = uniform(*keys)
-    return low + (high - low) * u
-
-
 _STREAM_CACHE: dict[tuple[tuple[int, ...], torch.device], torch.Tensor] = {}
 
 

@@ -59,11 +59,6 @@ class BatchOps:
             **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)}
         )
 
-    def assign(self, index: torch.Tensor, other) -> None:
-        """Overwrite the episodes at `index` [E] with `other` (batch E), in place."""
-        for f in dataclasses.fields(self):
-            getattr(self, f.name)[index] = getattr(other, f.name)
-
     def nbytes(self) -> int:
         """Memory held by the tensors [bytes]."""
         return sum(

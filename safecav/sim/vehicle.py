@@ -134,8 +134,3 @@ def bicycle_step(
     heading_new = heading + speed * torch.sin(beta) / p.rear_axle_to_cg * dt
     speed_new = (speed + accel * dt).clamp(min=0.0)
     return x_new, y_new, heading_new, speed_new
-
-
-def stopping_distance(p: VehicleParams, speed: float, reaction_time: float = 0.0) -> float:
-    """Distance to stop from `speed` under full brake after `reaction_time` [m] (no drag)."""
-    return speed * reaction_time + speed * speed / (2.0 * p.max_decel)
