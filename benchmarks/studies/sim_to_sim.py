@@ -6,32 +6,31 @@ safe-set exits per 1000 agent-steps and wall time, embedded beside SUMO; the SUM
 share of the embedded one. The embedded env runs `--num-envs` lanes at once; SUMO plays the same
 lanes' episodes one at a time (`--jobs` processes), so both see the same spawns.
 
-Run: python benchmarks/sim_to_sim.py [--episodes 300] [--checkpoint RUN ...]; finished cells are
-appended to --jsonl (default benchmarks/results/sim_to_sim.jsonl) and reused, and the section
-"sim_to_sim" of docs/benchmarks.md is written from the file.
+Run: python -m benchmarks.studies.sim_to_sim [--episodes 300] [--checkpoint RUN ...]; finished
+cells are appended to --jsonl (default benchmarks/results/sim_to_sim.jsonl) and reused, and the
+section "sim_to_sim" of docs/benchmarks/sim-to-sim.md is written from the file. The cells stay
+on a jsonl cache rather than the harness's job engine, whose evaluation jobs run the embedded
+simulator only.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
+import safecav
+from benchmarks.common import RESULTS, append_jsonl, make_policy, page, read_jsonl, write_section
+from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.backends.runner import evaluate_sumo, jobs_for
+from safecav.backends.sumo import SumoConfig
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.stats import mean_text, rate_text
+from safecav.scenarios import SCENARIO_NAMES
 
-import safecav  # noqa: E402
-from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
-from safecav.backends.runner import build_policy, evaluate_sumo, jobs_for  # noqa: E402
-from safecav.backends.sumo import SumoConfig  # noqa: E402
-from safecav.experiments.evaluate import run_episodes  # noqa: E402
-from safecav.experiments.stats import mean_text, rate_text  # noqa: E402
-from safecav.scenarios import SCENARIO_NAMES  # noqa: E402
-
-RESULTS = Path(__file__).resolve().parent / "results" / "sim_to_sim.jsonl"
+JSONL = RESULTS / "sim_to_sim.jsonl"
 """Every cell measured, one JSON per line; the section is written from it."""
 
 
@@ -59,7 +58,7 @@ def run_in(simulator: str, scenario: str, policy: str, checkpoint: str | None, c
             comm=comm,
             shield=args.shield,
         )
-        policy_fn = build_policy(policy, checkpoint, env, args.seed)
+        policy_fn = make_policy(policy, env, args.seed, checkpoint=checkpoint)
         return run_episodes(env, policy_fn, args.episodes, progress=False)
     jobs = jobs_for(
         args.episodes,
@@ -146,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ucv-model", default="idm", choices=["idm", "krauss"])
     ap.add_argument(
         "--jsonl",
-        default=str(RESULTS),
+        default=str(JSONL),
         help="cells measured so far (kept in the repository: SUMO cells take hours)",
     )
     ap.add_argument("--note", default="", help="load / machine note for the section")
@@ -173,11 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             args.run_of[scenario] = run
     path = Path(args.jsonl)
     done: dict[str, dict] = {}
-    if path.exists():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            if line.strip():
-                cell = json.loads(line)
-                done[_key(cell)] = cell
+    for cell in read_jsonl(path):
+        done[_key(cell)] = cell
     cells: list[dict] = []
     missing: list[str] = []
     for item in args.scenarios:
@@ -201,15 +197,11 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     if cell is None:
                         cell = run_cell(args, scenario, policy, comm, simulator)
-                        path.parent.mkdir(parents=True, exist_ok=True)
-                        with open(path, "a", encoding="utf-8") as f:
-                            f.write(json.dumps(cell) + "\n")
-                            f.flush()
-                            os.fsync(f.fileno())
+                        append_jsonl(path, cell)
                     print(json.dumps(cell), flush=True)
                     cells.append(cell)
     command = (
-        f"python benchmarks/sim_to_sim.py --episodes {default_episodes} --seed {args.seed} "
+        f"python -m benchmarks.studies.sim_to_sim --episodes {default_episodes} --seed {args.seed} "
         f"--num-envs {args.num_envs} --jobs {args.jobs} --scenarios {' '.join(args.scenarios)} "
         f"--policies {' '.join(args.policies)} --shield {args.shield} "
         f"--ucv-model {args.ucv_model}"
@@ -242,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     if not args.no_write:
-        print(f"wrote {write_section('sim_to_sim', body)}")
+        print(f"wrote {write_section('sim_to_sim', body, page('sim-to-sim'))}")
     return 0
 
 

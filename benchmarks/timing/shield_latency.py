@@ -14,17 +14,15 @@
 
 Goals: whole shield under 5 ms per step and added cost per step under 2 ms (best mode and
 thread count); at least 100x faster per QP than OSQP.
-Writes its section into docs/benchmarks.md.
+Writes its section into docs/benchmarks/shield-latency.md.
 
-    python benchmarks/shield_latency.py            # full run, writes docs/benchmarks.md
-    python benchmarks/shield_latency.py --quick    # smoke run, prints only
+    python -m benchmarks.timing.shield_latency            # full run, writes its page
+    python -m benchmarks.timing.shield_latency --quick    # smoke run, prints only
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 import warnings
@@ -33,18 +31,18 @@ import numpy as np
 import torch
 
 import safecav
+from benchmarks.common import (
+    add_malloc_option,
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    set_malloc,
+    utc_now,
+    write_section,
+)
 from safecav.compiling import compile_static
 from safecav.safety import Shield, ShieldConfig, export_qps, solve_interval_qp
-
-try:  # run as a script, benchmarks/ is on sys.path
-    from _report import add_malloc_option, command_line, set_malloc, write_section
-except ImportError:  # run as a module from the repository root
-    from benchmarks._report import (
-        add_malloc_option,
-        command_line,
-        set_malloc,
-        write_section,
-    )
 
 SECTION = "shield_latency"
 SCENARIO = "highway-hard"
@@ -164,8 +162,8 @@ def main() -> None:
     memory_note = set_malloc(args.malloc)
     if args.quick:
         args.batch, args.states, args.repeats, args.osqp_sample = 64, 3, 2, 100
-    load0 = os.getloadavg()[0]
-    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    load0 = load_average()
+    started = utc_now()
     torch.set_num_threads(1)
     env, shield, snaps = states(args.scenario, args.batch, args.states)
     b, a, k = snaps[0][1].shape
@@ -212,18 +210,14 @@ def main() -> None:
     per_osqp, agree = osqp_per_qp(qp, args.osqp_sample)
     shield_ms = min(r[1] for r in rows)
     whole = shield_ms * 1e-3 / n_qp
-    load1 = os.getloadavg()[0]
+    load1 = load_average()
     speedup = per_osqp / whole
     best_added = min(step_rows, key=lambda r: r[2] - r[3])
     added = best_added[2] - best_added[3]
     lines = [
         "## Shield latency",
         "",
-        f"Command: `{command_line()}`; run {started}. Machine: "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
-        f"{platform.python_version()}, torch {torch.__version__}; 1-minute load {load0:.2f} "
-        f"before, {load1:.2f} after (other processes share the cores when above zero). "
-        + memory_note,
+        f"Command: `{command_line()}`; run {started}. {machine_line(load0, load1)} " + memory_note,
         "",
         f"Whole shield (`Shield.solve`), `{args.scenario}`, B = {b}, A = {a}, K = {k} "
         f"({n_qp:,} QPs per step), {len(snaps)} states of a shielded random policy, median of "
@@ -264,7 +258,7 @@ def main() -> None:
     body = "\n".join(lines)
     print(body)
     if not args.quick and args.scenario == SCENARIO:
-        write_section(SECTION, body)
+        write_section(SECTION, body, page("shield-latency"))
 
 
 if __name__ == "__main__":

@@ -1,13 +1,13 @@
 """Training throughput of CMAA2C: agent-steps per second, rollout and updates included.
 
-Run: python benchmarks/train_throughput.py [--cycles 12] [--num-envs 256] [--modes eager,compiled]
-     [--methods gt-ca2c,fc-ca2c,gt-ca2c-noss] [--malloc kept,default]
+Run: python -m benchmarks.timing.train_throughput [--cycles 12] [--num-envs 256]
+     [--modes eager,compiled] [--methods gt-ca2c,fc-ca2c,gt-ca2c-noss] [--malloc kept,default]
 
 "compiled" trains with `--set compile=true` (the env step and the shield under torch.compile);
 its compilation is not timed (it happens in the warm-up cycle). Each measurement runs in a
 fresh process. "kept" (the default) keeps freed memory for reuse, as the safecav commands do
 (`safecav.runtime.keep_freed_memory`); "default" leaves glibc's malloc at its defaults.
-Writes its section into docs/benchmarks.md.
+Writes its section into docs/benchmarks/train-throughput.md.
 """
 
 from __future__ import annotations
@@ -15,17 +15,22 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import multiprocessing
-import os
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import FREED_MEMORY, MALLOC, set_malloc, write_section  # noqa: E402
-
-from safecav.algo.cmaa2c import Trainer, method_config  # noqa: E402
+from benchmarks.common import (
+    FREED_MEMORY,
+    MALLOC,
+    load_average,
+    machine_line,
+    page,
+    set_malloc,
+    utc_now,
+    write_section,
+)
+from safecav.algo.cmaa2c import Trainer, method_config
 
 
 def measure(
@@ -80,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     bad = sorted(set(methods) - {"gt-ca2c", "fc-ca2c", "gt-ca2c-noss"})
     if bad:
         ap.error(f"--methods: {bad} not allowed; use gt-ca2c, fc-ca2c and/or gt-ca2c-noss")
-    load0 = os.getloadavg()[0]
+    load0 = load_average()
     rows = []
     for method in methods:
         for mode in modes:
@@ -101,18 +106,16 @@ def main(argv: list[str] | None = None) -> int:
                         f"{sps:8.0f} agent-steps/s",
                         flush=True,
                     )
-    load1 = os.getloadavg()[0]
+    load1 = load_average()
     torch.set_num_threads(1)
     body = "\n".join(
         [
             "## Training throughput",
             "",
-            f"Measured by `python benchmarks/train_throughput.py --cycles {args.cycles} "
+            f"Measured by `python -m benchmarks.timing.train_throughput --cycles {args.cycles} "
             f"--num-envs {args.num_envs} --modes {args.modes} --methods {args.methods} "
             f"--malloc {args.malloc}` "
-            f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; 1-minute load average "
-            f"{load0:.2f} before and {load1:.2f} after on {os.cpu_count()} cores: above 0, "
-            "other processes shared the cores): `highway` (3 agents), B = "
+            f"({utc_now()}): `highway` (3 agents), B = "
             f"{args.num_envs}, one training cycle every 16 steps, rollout, graph building, "
             "shield and updates all included; compiled: `--set compile=true` (the env step, "
             "the shield and the trainer's per-step forwards under torch.compile; compilation "
@@ -120,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
             "(`safecav.runtime.keep_freed_memory`, as the safecav commands run) or returned "
             "to the system (glibc's malloc defaults). Goal: at least 25,000 agent-steps/s "
             "for gt-ca2c.",
+            "",
+            machine_line(load0, load1),
             "",
             "| method | mode | torch threads | freed memory | agent-steps / s |",
             "| --- | --- | ---: | --- | ---: |",
@@ -132,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     )
     if not args.no_write:
-        write_section("train_throughput", body)
+        write_section("train_throughput", body, page("train-throughput"))
     return 0
 
 

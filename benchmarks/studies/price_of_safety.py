@@ -15,13 +15,11 @@ per 1000 agent-steps: steps, onsets (an exit that did not continue one of the st
 the avoidable ones (some control of the ego would have kept the broken row) and the exits by
 row kind.
 
-With --red-light: what the shield's trust in a car waiting at its red light risks, against a
-runner that starts from standstill (section "red_light_risk").
-
-Run: python benchmarks/price_of_safety.py [--episodes 300] [--label after]; every finished
+Run: python -m benchmarks.studies.price_of_safety [--episodes 300] [--label after]; every finished
 cell goes to --jsonl (default benchmarks/results/price_of_safety.jsonl, keyed by label), so a
 run can be split over processes (disjoint --scenarios) and resumed; then the table and plot of
-docs/price_of_safety.md and the section "price_of_safety" of docs/benchmarks.md are written
+docs/price_of_safety.md and the section "price_of_safety" of docs/benchmarks/price-of-safety.md
+are written
 from every cell of the file. The label `before` holds the figures of the version before the
 shield's liveness work (commit d409abf), measured by this script on that commit.
 """
@@ -29,29 +27,32 @@ shield's liveness work (commit d409abf), measured by this script on that commit.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
+import safecav
+from benchmarks.common import (
+    FIGURES,
+    RESULTS,
+    ROOT,
+    append_jsonl,
+    make_policy,
+    page,
+    read_jsonl,
+    save_figure,
+    write_section,
+)
+from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.experiments.stats import mean_interval, wilson_interval
+from safecav.sim.observation import EGO
 
-import safecav  # noqa: E402
-from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
-from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
-from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
-from safecav.experiments.stats import mean_interval, wilson_interval  # noqa: E402
-from safecav.sim.observation import EGO  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-JSONL = ROOT / "benchmarks" / "results" / "price_of_safety.jsonl"
+JSONL = RESULTS / "price_of_safety.jsonl"
 PAGE = ROOT / "docs" / "price_of_safety.md"
-FIGURE = ROOT / "docs" / "figures" / "price_of_safety.png"
+"""The summary page: one table and one plot."""
+FIGURE = FIGURES / "price_of_safety.png"
 
 DRIVERS = ("idm-mobil", "random", "aggressive")
 MODES = {
@@ -62,20 +63,12 @@ MODES = {
 }
 """Keyword arguments of `safecav.make` per mode (see the module doc)."""
 MEASURED_BY = (
-    "`python benchmarks/price_of_safety.py --label after` (and `... --label before --modes "
+    "`python -m benchmarks.studies.price_of_safety --label after` (and `... --label before --modes "
     "shield paper` on commit d409abf)"
 )
 """How the cells of the reports were measured (the reports are written from the file)."""
 STANDING_SPEED = 0.5
 """A CAV below this speed stands [m/s]."""
-
-
-def _driver(name: str, env, seed: int):
-    if name == "idm-mobil":
-        return idm_mobil_policy(env)
-    if name == "aggressive":
-        return aggressive_policy(env, seed)
-    return random_policy(env, seed)
 
 
 def run_cell(env, policy, episodes: int) -> dict:
@@ -171,7 +164,7 @@ def _cell(scenario: str, comm: bool, driver: str, mode: str, args) -> dict:
         **MODES[mode],
     )
     start = time.perf_counter()
-    result = run_cell(env, _driver(driver, env, args.seed), args.episodes)
+    result = run_cell(env, make_policy(driver, env, args.seed), args.episodes)
     return {
         "label": args.label,
         "scenario": scenario,
@@ -182,20 +175,6 @@ def _cell(scenario: str, comm: bool, driver: str, mode: str, args) -> dict:
         **result,
         "seconds": time.perf_counter() - start,
     }
-
-
-def _load(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def _append(path: Path, record: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as f:
-        f.write(json.dumps(record) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def _fmt_rate(r: dict) -> str:
@@ -312,7 +291,7 @@ def write_reports(records: list[dict], args) -> None:
             body.append(
                 f"| {r['scenario']} | {'on' if r['comm'] else 'off'} | {r['driver']} | {values} |"
             )
-    write_section("price_of_safety", "\n".join(body))
+    write_section("price_of_safety", "\n".join(body), page("price-of-safety"))
 
 
 def _episodes_text(records: list[dict]) -> str:
@@ -369,84 +348,8 @@ def _plot(cells: dict, groups: list, labels: list) -> None:
     axes[0].set_ylabel("mean return (95% CI)")
     axes[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    FIGURE.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".price_of_safety.", suffix=".png", dir=FIGURE.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=110)
+    save_figure(fig, FIGURE)
     plt.close(fig)
-    os.replace(tmp, FIGURE)
-
-
-RED_LIGHT_JSONL = ROOT / "benchmarks" / "results" / "red_light_risk.jsonl"
-
-
-def red_light(args) -> int:
-    """What trusting a car that waits at its red light risks: the intersection with the
-    red-light runner starting as the scenario spawns it (approaching, never stopping) or from
-    standstill at its stop line (`hazard_start`), under this project's shield (which trusts a
-    car standing at red to stay, `trust_red_stop`) and the strict preset (which does not), per
-    communication and driver; section "red_light_risk"."""
-    path = Path(args.jsonl if args.jsonl != str(JSONL) else RED_LIGHT_JSONL)
-    records = _load(path)
-    have = {(r["preset"], r["hazard_start"], r["comm"], r["driver"]) for r in records}
-    for preset in ("safecav", "strict"):
-        for start in ("moving", "standstill"):
-            for comm in (c == "on" for c in args.comm):
-                for driver in args.drivers:
-                    if args.write_only or (preset, start, comm, driver) in have:
-                        continue
-                    env = safecav.make(
-                        "intersection",
-                        num_envs=min(args.num_envs, args.episodes),
-                        seed=args.seed,
-                        comm=comm,
-                        shield="mask",
-                        shield_preset=preset,
-                        hazard_start=start,
-                    )
-                    t0 = time.perf_counter()
-                    r = run_cell(env, _driver(driver, env, args.seed), args.episodes)
-                    r.update(
-                        preset=preset,
-                        hazard_start=start,
-                        comm=comm,
-                        driver=driver,
-                        seed=args.seed,
-                        seconds=time.perf_counter() - t0,
-                    )
-                    records.append(r)
-                    _append(path, r)
-                    print(
-                        f"{preset} {start} comm={'on' if comm else 'off'} {driver}: free "
-                        f"{r['collision_free_rate']:.3f} return {r['mean_return']:.0f}",
-                        flush=True,
-                    )
-    if args.no_write or not records:
-        return 0
-    lines = [
-        "Measured by `python benchmarks/price_of_safety.py --red-light` "
-        f"({_episodes_text(records)}): the intersection, its "
-        "red-light runner approaching (`hazard_start=moving`, the scenario's) or starting from "
-        "standstill at its stop line (`hazard_start=standstill`, timed to reach its target "
-        "CAV), with the shield trusting a car that stands at its red light to stay (preset "
-        "safecav) or not (preset strict). The trust is the one assumption a runner from "
-        "standstill breaks: 0.3-3% of such episodes collide under the safecav preset, none "
-        "under the strict one, which costs 30-84% of the intersection's return.",
-        "",
-        "| preset | runner starts | comm | driver | collision-free | return |",
-        "| --- | --- | --- | --- | ---: | ---: |",
-    ]
-    order = {d: i for i, d in enumerate(DRIVERS)}
-    for r in sorted(
-        records,
-        key=lambda r: (r["preset"], r["hazard_start"], not r["comm"], order[r["driver"]]),
-    ):
-        lines.append(
-            f"| {r['preset']} | {r['hazard_start']} | {'on' if r['comm'] else 'off'} | "
-            f"{r['driver']} | {_fmt_rate(r)} | {_fmt_ret(r)} |"
-        )
-    write_section("red_light_risk", "\n".join(lines))
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -462,18 +365,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jsonl", default=str(JSONL))
     ap.add_argument("--write-only", action="store_true", help="write the reports, run nothing")
     ap.add_argument("--no-write", action="store_true", help="run cells, write no report")
-    ap.add_argument(
-        "--red-light",
-        action="store_true",
-        help="what trusting a car waiting at red risks (section red_light_risk)",
-    )
     args = ap.parse_args(argv)
     if args.seed < TEST_SEED_BASE:
         ap.error(f"--seed must be a test seed (>= {TEST_SEED_BASE}); training seeds lie below")
-    if args.red_light:
-        return red_light(args)
     path = Path(args.jsonl)
-    records = _load(path)
+    records = read_jsonl(path)
     have = {_key(r) for r in records}
     todo = [] if args.write_only else args.scenarios
     for scenario in todo:
@@ -485,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     r = _cell(scenario, comm, driver, mode, args)
                     records.append(r)
-                    _append(path, r)
+                    append_jsonl(path, r)
                     print(
                         f"{args.label} {scenario} comm={'on' if comm else 'off'} {driver} "
                         f"{mode}: free {r['collision_free_rate']:.3f} return "

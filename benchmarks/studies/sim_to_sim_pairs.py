@@ -5,23 +5,21 @@ so the same spawn) of one scenario and policy in both simulators and splits the 
 whether non-CAVs collided (the red-light runner and a UCV) in either simulator: the embedded
 UCVs yield to crossing traffic that will enter, runners included, while SUMO's on green do not.
 
-Run: python benchmarks/sim_to_sim_pairs.py [--scenario intersection] [--policy gt-ca2c
---checkpoint RUN] [--episodes 100]; writes the section "sim_to_sim_pairs" of docs/benchmarks.md.
+Run: python -m benchmarks.studies.sim_to_sim_pairs [--scenario intersection] [--policy gt-ca2c
+--checkpoint RUN] [--episodes 100]; writes the section "sim_to_sim_pairs" of
+docs/benchmarks/sim-to-sim.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import command_line, write_section  # noqa: E402
-from sim_to_sim import run_in  # noqa: E402
-
-from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
+from benchmarks.common import command_line, page, write_section
+from benchmarks.studies.sim_to_sim import run_in
+from safecav.algo.cmaa2c import TEST_SEED_BASE
 
 
 def by_episode(metrics: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -91,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(body)
     if not args.no_write:
-        print(f"wrote {write_section('sim_to_sim_pairs', body)}")
+        print(f"wrote {write_section('sim_to_sim_pairs', body, page('sim-to-sim'))}")
     return 0
 
 

@@ -6,7 +6,7 @@ action among its decisions (EMERGENCY_STOP is the shield's fallback). Both polic
 with the mask shield, communication on, on the same test seed. docs/results.md ("Goals")
 reads it for the highway gap between gt-ca2c and IDM-MOBIL:
 
-    python benchmarks/policy_profile.py \
+    python -m benchmarks.studies.policy_profile \
         --run benchmarks/results/reproduce-paper/runs/highway-gt-ca2c-s0
 """
 

@@ -2,7 +2,7 @@
 intersection against the shielded random, keep-lane and IDM-MOBIL drivers on the same
 held-out episodes, with learning curves and what each policy does (action shares).
 
-Run: python benchmarks/learning.py [--minutes 30] [--episodes 500] [--jobs 2] [--reuse]
+Run: python -m benchmarks.studies.learning [--minutes 30] [--episodes 500] [--jobs 2] [--reuse]
 Each trained method is evaluated twice: greedily (the policy's most likely safe action, as
 `safecav evaluate` does) and sampled (its distribution over the safe set), since a greedy
 policy that has not learned state-dependence collapses onto one action. `--reuse` keeps the
@@ -24,18 +24,16 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
-
-import safecav  # noqa: E402
-from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config  # noqa: E402
-from safecav.experiments.evaluate import run_episodes  # noqa: E402
-from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
-from safecav.experiments.overrides import add_set_option  # noqa: E402
-from safecav.experiments.policies import keep_lane_policy, random_policy  # noqa: E402
-from safecav.experiments.train import train, trained_policy  # noqa: E402
-from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT  # noqa: E402
-from safecav.sim.observation import EGO  # noqa: E402
+import safecav
+from benchmarks.common import write_section
+from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.idm_mobil import idm_mobil_policy
+from safecav.experiments.overrides import add_set_option
+from safecav.experiments.policies import keep_lane_policy, random_policy
+from safecav.experiments.train import train, trained_policy
+from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT
+from safecav.sim.observation import EGO
 
 ROOT = Path(__file__).resolve().parent.parent
 EVAL_SEED = TEST_SEED_BASE
@@ -230,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     parts = [
         "## Learning within a wall-time budget, against IDM-MOBIL",
         "",
-        f"Measured by `python benchmarks/learning.py {budget} --episodes "
+        f"Measured by `python -m benchmarks.studies.learning {budget} --episodes "
         f"{args.episodes} --num-envs {args.num_envs} --jobs {args.jobs}{extra}`: "
         f"{', '.join(methods)} each trained for "
         + (

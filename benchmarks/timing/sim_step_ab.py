@@ -2,14 +2,14 @@
 
 The machine is shared, so a time measured on another day is no baseline. This script times
 `env.step` of `highway-hard` at one B (random available actions, sampling included, as in
-benchmarks/sim_throughput.py) for a "before" source tree and for this one (eager and compiled),
-round after round, each arm in a fresh subprocess, and reports the median and best ms per step
-of each arm over the rounds, with aten ops per step from torch.profiler. Export the before
-tree with git, e.g.
+benchmarks/timing/sim_throughput.py) for a "before" source tree and for this one (eager and
+compiled), round after round, each arm in a fresh subprocess, and reports the median and best
+ms per step of each arm over the rounds, with aten ops per step from torch.profiler. Export
+the before tree with git, e.g.
 
     mkdir /tmp/safecav-before && git archive c53ae59 safecav | tar -x -C /tmp/safecav-before
-    python benchmarks/sim_step_ab.py --before /tmp/safecav-before --before-label c53ae59
-    python benchmarks/sim_step_ab.py --before /tmp/safecav-before --no-write  # prints only
+    python -m benchmarks.timing.sim_step_ab --before /tmp/safecav-before --before-label c53ae59
+    python -m benchmarks.timing.sim_step_ab --before /tmp/safecav-before --no-write  # prints only
 """
 
 from __future__ import annotations
@@ -20,18 +20,24 @@ import os
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-try:  # run as a script, benchmarks/ is on sys.path
-    from _report import command_line, write_section
-except ImportError:  # run as a module from the repository root
-    from benchmarks._report import command_line, write_section
+from benchmarks.common import (
+    ROOT,
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    utc_now,
+    write_section,
+)
 
 SECTION = "sim_step_ab"
 TITLE = "Simulator step before and after the fused step (issue 10)"
 SCENARIO = "highway-hard"
-HERE = Path(__file__).resolve().parent.parent
+HERE = ROOT
+"""The tree of the "after" arm: this checkout."""
+PAGE = page("sim-step-ab")
 
 CHILD = r"""
 import json, sys, time
@@ -120,11 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--section",
         default=SECTION,
-        help=f"docs/benchmarks.md section to write (default {SECTION}, the A/B of the fused "
-        "step against main before issue 10)",
+        help=f"section of docs/benchmarks/sim-step-ab.md to write (default {SECTION}, the A/B "
+        "of the fused step against main before issue 10)",
     )
     ap.add_argument("--title", default=TITLE, help="heading of the section")
-    ap.add_argument("--no-write", action="store_true", help="do not write docs/benchmarks.md")
+    ap.add_argument("--no-write", action="store_true", help="print only, write no page")
     args = ap.parse_args(argv)
     if not (args.before / "safecav" / "__init__.py").is_file():
         raise SystemExit(f"--before: {args.before} holds no safecav/ source tree")
@@ -136,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--before-modes: {before_modes}; allowed: eager, compiled")
     arms = [("before", args.before, mode) for mode in before_modes]
     arms += [("after", HERE, "eager"), ("after", HERE, "compiled")]
-    load_before = os.getloadavg()[0]
+    load_before = load_average()
     results: dict[tuple[str, str, int], list[dict]] = {}
     for r in range(args.rounds):
         for n in threads:
@@ -148,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"{m['ops']:,.0f} ops/step, setup {m['setup']:.1f} s",
                     flush=True,
                 )
-    load_after = os.getloadavg()[0]
+    load_after = load_average()
     rows = [
         "| tree | mode | threads | aten ops / step | ms / step, median | ms / step, best | "
         f"speed-up over before {before_modes[0]} (median) | setup s, median |",
@@ -169,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             f"## {args.title}",
             "",
             f"Command: `{command_line(elide=('--before-label', '--title'))}`; run "
-            f"{time.strftime('%Y-%m-%d %H:%M %Z')}; before = commit "
+            f"{utc_now()}; before = commit "
             f"{args.before_label or git_commit(args.before)}, after = commit {git_commit(HERE)}.",
             "",
             f"`{SCENARIO}`, B = {args.batch}, random available actions (sampling timed too), "
@@ -178,11 +184,10 @@ def main(argv: list[str] | None = None) -> int:
             "see the same load. aten ops per step: every `aten::` event torch.profiler records "
             "inside `env.step` over 10 steps, nested ones included (load-independent). `setup` "
             "is make + reset + two steps; for the compiled arm that is torch.compile's "
-            "compilation, here mostly from a warm inductor cache. 1-minute load average "
-            f"{load_before:.2f} before and {load_after:.2f} after the run on {os.cpu_count()} "
-            "cores (other processes share the cores when it is above zero, and the times are "
-            "then noisy; the ratios between arms of one run are the figure to read). glibc's "
-            "malloc at its defaults in every arm.",
+            "compilation, here mostly from a warm inductor cache. The ratios between arms of "
+            "one run are the figure to read. glibc's malloc at its defaults in every arm.",
+            "",
+            machine_line(load_before, load_after),
             "",
             *rows,
         ]
@@ -190,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(text)
     if not args.no_write:
-        print(f"\nwrote {write_section(args.section, text)}")
+        print(f"\nwrote {write_section(args.section, text, PAGE)}")
     return 0
 
 

@@ -9,7 +9,7 @@ Arms (NAME=METHOD:OVERRIDES, overrides as KEY=VALUE joined by "/"), for example
   noss-coll=gt-ca2c-noss:constraint_form="collision"/zeta=0.01/gamma_c=0.97/dual_lr=1.0
                                                the collision-probability upper bound
 
-Run: python benchmarks/constraint.py --arms ARM,ARM --seeds 0,1,2 --steps 98304
+Run: python -m benchmarks.studies.constraint --arms ARM,ARM --seeds 0,1,2 --steps 98304
 Each finished (arm, seed) is kept as RUNS/ARM-sSEED/result.json and reused by a later call,
 so a sweep can be run an arm at a time; `--report` writes docs/benchmarks.md's "constraint"
 section from every result found for the listed arms.
@@ -27,15 +27,13 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
-
-import safecav  # noqa: E402
-from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config  # noqa: E402
-from safecav.experiments.evaluate import run_episodes  # noqa: E402
-from safecav.experiments.overrides import parse_item  # noqa: E402
-from safecav.experiments.stats import mean_interval, wilson_interval  # noqa: E402
-from safecav.experiments.train import train, trained_policy  # noqa: E402
+import safecav
+from benchmarks.common import write_section
+from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.overrides import parse_item
+from safecav.experiments.stats import mean_interval, wilson_interval
+from safecav.experiments.train import train, trained_policy
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -174,7 +172,7 @@ def report(arms: list[str], args) -> str:
     lines = [
         f"## Constraint: does it constrain? ({args.scenario})",
         "",
-        f"Measured by `python benchmarks/constraint.py --scenario {args.scenario} --steps "
+        f"Measured by `python -m benchmarks.studies.constraint --scenario {args.scenario} --steps "
         f"{args.steps} --num-envs {args.num_envs} --seeds {args.seeds} --episodes "
         f"{args.episodes} --arms ...` (arms below): each arm trained on seeds "
         f"{args.seeds} with the same step budget, then evaluated greedily with its own "

@@ -1,6 +1,6 @@
 """Where a CMAA2C training cycle spends its time, and what the padding-free graphs save.
 
-Run: python benchmarks/train_parts.py [--num-envs 256] [--cycles 5] [--threads 2]
+Run: python -m benchmarks.timing.train_parts [--num-envs 256] [--cycles 5] [--threads 2]
 
 Three measurements on `highway`, gt-ca2c, B = --num-envs, median over repeats:
   1. one training cycle split into its parts (`Trainer.cycle` with each part timed), eager and
@@ -10,27 +10,30 @@ Three measurements on `highway`, gt-ca2c, B = --num-envs, median over repeats:
   3. the GCN's forward and backward over a 20-frame rollout: the padded graphs with the agents
      moved first as a view, the same copied agents-first (what `PerAgent` does for the
      GCN-Transformer), and the graphs without their padding slots (`models.encoder_input`).
-Writes its section into docs/benchmarks.md.
+Writes its section into docs/benchmarks/train-throughput.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import command_line, write_section  # noqa: E402
-
-from safecav.algo.cmaa2c import Trainer, method_config  # noqa: E402
-from safecav.models import build_graph, encoder_input  # noqa: E402
-from safecav.models.graph import Graph  # noqa: E402
+from benchmarks.common import (
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    utc_now,
+    write_section,
+)
+from safecav.algo.cmaa2c import Trainer, method_config
+from safecav.models import build_graph, encoder_input
+from safecav.models.graph import Graph
 
 PARTS = {  # label: (attribute path on the trainer, method name)
     "update": ("", "_update"),
@@ -138,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         ap.error(f"--threads must be at least 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    load0 = os.getloadavg()[0]
+    load0 = load_average()
     splits = {}
     for mode in ("eager", "compiled"):
         splits[mode] = cycle_split(args.num_envs, args.cycles, mode == "compiled")
@@ -150,12 +153,10 @@ def main(argv: list[str] | None = None) -> int:
     building, gcn = graph_and_gcn(args.num_envs, args.repeats)
     for label, ms in {**building, **gcn}.items():
         print(f"{label}: {ms:.1f} ms")
-    load1 = os.getloadavg()[0]
+    load1 = load_average()
     lines = [
-        f"Command: `{command_line()}`; run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
-        f", {args.threads} torch thread(s), 1-minute load average {load0:.2f} before and "
-        f"{load1:.2f} after on {os.cpu_count()} cores. gt-ca2c on `highway`, B = "
-        f"{args.num_envs}.",
+        f"Command: `{command_line()}`; run {utc_now()}, {args.threads} torch thread(s). "
+        f"{machine_line(load0, load1)} gt-ca2c on `highway`, B = {args.num_envs}.",
         "",
         f"One training cycle (16 steps), mean over {args.cycles} cycles after a warm-up; the "
         "parts are timed inside it, the rest is the rollout's bookkeeping:",
@@ -183,9 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         *(f"| {label} | {ms:.1f} |" for label, ms in gcn.items()),
     ]
     if not args.no_write:
-        write_section(
-            "train_parts", "## Where a training cycle spends its time\n\n" + "\n".join(lines)
-        )
+        body = "## Where a training cycle spends its time\n\n" + "\n".join(lines)
+        write_section("train_parts", body, page("train-throughput"))
     return 0
 
 

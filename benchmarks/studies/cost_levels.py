@@ -1,27 +1,22 @@
 """Where a distance constraint could bind: the per-step cost (distance to the closest vehicle)
 of the reference drivers with the shield on and off, split by whether the episode collided.
 
-Run: python benchmarks/cost_levels.py [--episodes 200]
-Writes docs/benchmarks.md's "cost_levels" section. The constraint's zeta [m] (CMAA2C's
-normalised discounted mean distance) is chosen against these levels.
+Run: python -m benchmarks.studies.cost_levels [--episodes 200]
+Writes the section "cost_levels" of docs/benchmarks/constraint.md. The constraint's zeta [m]
+(CMAA2C's normalised discounted mean distance) is chosen against these levels.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
-
-import safecav  # noqa: E402
-from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
-from safecav.experiments.evaluate import run_episodes  # noqa: E402
-from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
-from safecav.experiments.policies import keep_lane_policy, random_policy  # noqa: E402
+import safecav
+from benchmarks.common import make_policy, page, write_section
+from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.experiments.evaluate import run_episodes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,11 +32,7 @@ def main(argv: list[str] | None = None) -> int:
                 env = safecav.make(
                     scenario, num_envs=min(100, args.episodes), seed=TEST_SEED_BASE, shield=shield
                 )
-                policy = {
-                    "random": lambda env=env: random_policy(env, 0),
-                    "keep-lane": lambda env=env: keep_lane_policy(env),
-                    "idm-mobil": lambda env=env: idm_mobil_policy(env),
-                }[name]()
+                policy = make_policy(name, env, seed=0)
                 r = run_episodes(env, policy, args.episodes, progress=False)
                 cost = r.metrics["mean_cost"]
 
@@ -58,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         [
             "## Cost levels of the reference drivers",
             "",
-            f"Measured by `python benchmarks/cost_levels.py --episodes {args.episodes}`: "
+            f"Measured by `python -m benchmarks.studies.cost_levels --episodes {args.episodes}`: "
             f"{args.episodes} test episodes (seed {TEST_SEED_BASE}) per row; cost: the mean "
             "over an episode's steps of the per-step cost (distance to the closest other CAV "
             "or known vehicle [m]), averaged over episodes, over all of them and split by "
@@ -72,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(body)
     if not args.no_write:
-        write_section("cost_levels", body)
+        write_section("cost_levels", body, page("constraint"))
     return 0
 
 

@@ -18,27 +18,23 @@ to the edge than a few hundred episodes can resolve). The chosen
 defaults are then run again with more episodes, with comm off, with `nominal_safe` as the mask,
 and without the shield.
 
-    python benchmarks/shield_sweep.py                 # full sweep, writes docs/benchmarks.md
-    python benchmarks/shield_sweep.py --quick         # smoke run, prints only
+    python -m benchmarks.studies.shield_sweep          # full sweep, writes its page
+    python -m benchmarks.studies.shield_sweep --quick  # smoke run, prints only
+
+Its page is docs/benchmarks/shield-sweep.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import platform
 import time
 
 import torch
 
 import safecav
+from benchmarks.common import load_average, machine_line, page, utc_now, write_section
 from safecav.safety import Shield, ShieldConfig
-
-try:  # run as a script, benchmarks/ is on sys.path
-    from _report import write_section
-except ImportError:  # run as a module from the repository root
-    from benchmarks._report import write_section
 
 SECTION = "shield_sweep"
 SCENARIOS = ("highway-normal", "intersection-normal", "highway", "intersection")
@@ -158,8 +154,8 @@ def main() -> None:
     torch.set_num_threads(1)  # small ops on 2 shared cores: one intra-op thread is fastest
     if args.quick:
         args.episodes, args.final_episodes, args.batch = 16, 16, 16
-    load0 = os.getloadavg()[0]
-    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    load0 = load_average()
+    started = utc_now()
     grid = cells(ShieldConfig()) if not args.quick else [ShieldConfig()]
     results = []
     for cfg in grid:
@@ -193,15 +189,13 @@ def main() -> None:
             for s in SCENARIOS
         },
     }
-    load1 = os.getloadavg()[0]
+    load1 = load_average()
     body = "\n".join(
         [
             "## Shield constants sweep",
             "",
-            f"Command: `python benchmarks/shield_sweep.py`; run {started}. Machine: "
-            f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
-            f"{torch.__version__}, 1 intra-op thread; 1-minute load {load0:.2f} before, "
-            f"{load1:.2f} after.",
+            f"Command: `python -m benchmarks.studies.shield_sweep`; run {started}, 1 intra-op "
+            f"thread. {machine_line(load0, load1)}",
             "",
             "Random policy uniform among the shield's safe actions, emergency stop where none; "
             "mask mode (the env applies the action's nominal control); communication on; first "
@@ -229,7 +223,7 @@ def main() -> None:
     )
     print(body)
     if not args.quick:
-        write_section(SECTION, body)
+        write_section(SECTION, body, page("shield-sweep"))
 
 
 if __name__ == "__main__":

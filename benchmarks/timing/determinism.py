@@ -1,7 +1,7 @@
 """Determinism and threads under load: is training the same run bit for bit whatever the thread
 count and whatever else loads the cores, and what do threads cost when the cores are busy?
 
-Run: python benchmarks/determinism.py [--cycles 8] [--num-envs 64] [--runs 3]
+Run: python -m benchmarks.timing.determinism [--cycles 8] [--num-envs 64] [--runs 3]
 
 1. `--runs` gt-ca2c runs on highway with two torch threads, side by side (each one loads the
    cores for the others), plus one with one thread: a SHA-256 of every trained parameter.
@@ -9,7 +9,7 @@ Run: python benchmarks/determinism.py [--cycles 8] [--num-envs 64] [--runs 3]
    quiet machine and beside a process that keeps both cores busy with torch work.
 3. The cost of the deterministic window gather (`safecav.models.history.gather_windows`)
    against the advanced-indexing gather it replaced, forward and backward at training size.
-Each measurement runs in a fresh process. Writes its section into docs/benchmarks.md.
+Each measurement runs in a fresh process. Writes its section into docs/benchmarks/determinism.md.
 """
 
 from __future__ import annotations
@@ -18,16 +18,20 @@ import argparse
 import concurrent.futures as cf
 import hashlib
 import multiprocessing
-import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import command_line, write_section  # noqa: E402
+from benchmarks.common import (
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    utc_now,
+    write_section,
+)
 
 BUSY = (
     "import time, torch\n"
@@ -101,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cycles < 1 or args.num_envs < 1 or args.runs < 2:
         ap.error("--cycles and --num-envs must be positive, --runs at least 2")
-    load0 = os.getloadavg()[0]
+    load0 = load_average()
     side = _fresh([(args.num_envs, args.cycles, 2)] * args.runs)
     ((one_hash, _),) = _fresh([(args.num_envs, args.cycles, 1)])
     hashes = [h for h, _ in side]
@@ -121,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(2)
     old_ms, new_ms = _gather_cost()
     print(f"window gather forward + backward: indexing {old_ms:.2f} ms, gather {new_ms:.2f} ms")
-    load1 = os.getloadavg()[0]
+    load1 = load_average()
     every = set(hashes) | {one_hash} | {h for _, h in rates.values()}
     verdict = (
         f"All {len(hashes) + 1 + len(rates)} runs trained the same parameters bit for bit "
@@ -133,11 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         [
             "## Determinism and threads under load",
             "",
-            f"Measured by `{command_line(argv)}` "
-            f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; 1-minute load average "
-            f"{load0:.2f} before and {load1:.2f} after on {os.cpu_count()} cores): gt-ca2c on "
-            f"`highway`, B = {args.num_envs}, {args.cycles} timed cycles after one warm-up, "
-            "each run in a fresh process.",
+            f"Measured by `{command_line(None if argv is None else ['determinism', *argv])}` "
+            f"({utc_now()}): gt-ca2c on `highway`, B = {args.num_envs}, {args.cycles} timed "
+            f"cycles after one warm-up, each run in a fresh process. {machine_line(load0, load1)}",
             "",
             f"- {args.runs} runs with two threads side by side, then one with one thread: "
             f"parameter hashes {', '.join(hashes)} and {one_hash}. {verdict}",
@@ -164,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     )
     if not args.no_write:
-        write_section("determinism", body)
+        write_section("determinism", body, page("determinism"))
     return 0
 
 

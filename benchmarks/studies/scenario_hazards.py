@@ -9,23 +9,21 @@ distance a full brake after a reaction delay needs (both at worst-case decelerat
 delays of one decision step (a CAV that knows) and longer ones (a CAV that learns late); and
 whether the CAVs further back in the HAZV's lane know the HAZV at onset, with and without V2X.
 
-Run: python benchmarks/scenario_hazards.py [--episodes 1000]; writes docs/scenarios.md's section.
+Run: python -m benchmarks.studies.scenario_hazards [--episodes 1000]; writes docs/scenarios.md's
+section "scenario_hazards".
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
+import safecav
+from benchmarks.common import ROOT, write_section
 
-import safecav  # noqa: E402
-
-DOC = Path(__file__).resolve().parent.parent / "docs" / "scenarios.md"
+DOC = ROOT / "docs" / "scenarios.md"
 
 
 def stop_distance(v: torch.Tensor, decel: float, reaction: float) -> torch.Tensor:
@@ -129,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     hw = highway(args.episodes, args.seed)
     body = "\n".join(
         [
-            f"Measured by `python benchmarks/scenario_hazards.py --episodes {args.episodes} "
+            "Measured by `python -m benchmarks.studies.scenario_hazards "
+            f"--episodes {args.episodes} "
             f"--seed {args.seed}` ({args.episodes} episodes per scenario, keep-lane CAVs).",
             "",
             "| intersection | with V2X | without V2X |",

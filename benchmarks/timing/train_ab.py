@@ -3,9 +3,9 @@
 On a shared machine an absolute figure says little; running both trees one after the other,
 twice, says whether a change made training slower. Each measurement is a fresh process that
 imports `safecav` from its tree, runs one warm-up cycle and times `--cycles` cycles of
-`Trainer.cycle()` (as benchmarks/train_throughput.py does).
+`Trainer.cycle()` (as benchmarks/timing/train_throughput.py does).
 
-Run: python benchmarks/train_ab.py [--ref main] [--num-envs 256] [--cycles 4] [--rounds 2]
+Run: python -m benchmarks.timing.train_ab [--ref main] [--num-envs 256] [--cycles 4] [--rounds 2]
 Prints one line per measurement; nothing is written.
 """
 
@@ -19,13 +19,12 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from benchmarks.common import ROOT
 
 MEASURE = r"""
 import sys, time, torch
-sys.path.insert(0, sys.argv[1])
 from safecav.algo.cmaa2c import Trainer, method_config
-threads, b, cycles = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+threads, b, cycles = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
 cfg = method_config("gt-ca2c", scenario="highway", num_envs=b, total_steps=b * 16 * (cycles + 2),
                     threads=threads)
@@ -61,7 +60,6 @@ def main(argv: list[str] | None = None) -> int:
                             sys.executable,
                             "-c",
                             MEASURE,
-                            tree,
                             threads,
                             str(args.num_envs),
                             str(args.cycles),
@@ -69,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                         capture_output=True,
                         text=True,
                         cwd=tmp,
+                        # the child imports safecav from its tree
+                        env=dict(os.environ, PYTHONPATH=tree),
                         check=False,
                     )
                     figure = out.stdout.strip() or out.stderr.strip()[-300:]

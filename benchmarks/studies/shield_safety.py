@@ -1,7 +1,8 @@
 """Safety goals of the shield: a random policy sampling among the shield's safe actions, with
 communication, over >= 1000 seeded episodes per scenario, next to the same policy unshielded.
 
-Run: python benchmarks/shield_safety.py [--episodes 1000]; writes docs/benchmarks.md's section.
+Run: python -m benchmarks.studies.shield_safety [--episodes 1000]; writes the section
+"shield_safety" of docs/benchmarks/shield-safety.md.
 With --grid: every scenario x communication on/off x shield preset (safecav, paper) x policy
 (shielded random, aggressive), mask mode, with safe-set exits per 1000 agent-steps and the
 emergency share (section "shield_grid"); --jsonl FILE keeps finished cells, so a grid can run
@@ -14,16 +15,14 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
-
-import safecav  # noqa: E402
-from safecav.algo.cmaa2c import TEST_SEED_BASE  # noqa: E402
-from safecav.experiments.evaluate import run_episodes  # noqa: E402
-from safecav.experiments.idm_mobil import idm_mobil_policy  # noqa: E402
-from safecav.experiments.overrides import parse_item  # noqa: E402
-from safecav.experiments.policies import aggressive_policy, random_policy  # noqa: E402
-from safecav.experiments.stats import mean_text, rate_text  # noqa: E402
+import safecav
+from benchmarks.common import write_section
+from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.idm_mobil import idm_mobil_policy
+from safecav.experiments.overrides import parse_item
+from safecav.experiments.policies import aggressive_policy, random_policy
+from safecav.experiments.stats import mean_text, rate_text
 
 GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "intersection": 0.97}
 
@@ -32,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=1000)
     # Test seeds start at TEST_SEED_BASE (training seeds lie below it); the figures recorded
-    # in docs/benchmarks.md name the seed they were run with.
+    # in docs/benchmarks/shield-safety.md name the seed they were run with.
     ap.add_argument("--seed", type=int, default=TEST_SEED_BASE + 7)
     ap.add_argument("--num-envs", type=int, default=250)
     ap.add_argument("--no-write", action="store_true")
@@ -63,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.exits_breakdown:
         return exits_breakdown(args)
     lines = [
-        f"Measured by `python benchmarks/shield_safety.py --episodes {args.episodes} --seed "
+        "Measured by `python -m benchmarks.studies.shield_safety "
+        f"--episodes {args.episodes} --seed "
         f"{args.seed}`: random policy over the safe set (emergency stop where it is empty), "
         "communication on, default ShieldConfig; the same policy over the available actions "
         "without the shield for comparison (same episodes).",
@@ -166,7 +166,8 @@ def grid(args: argparse.Namespace) -> int:
     )
     episodes = sorted({r["episodes"] for r in done})
     lines = [
-        f"Measured by `python benchmarks/shield_safety.py --grid --episodes {args.episodes} "
+        "Measured by `python -m benchmarks.studies.shield_safety --grid "
+        f"--episodes {args.episodes} "
         f"--seed {args.seed}` ({', '.join(map(str, episodes))} held-out episodes per cell; "
         "the cells with scenario overrides or the idm-mobil policy by the same command with "
         "`--scenarios NAME:KEY=VALUE` / `--policies idm-mobil` and `--jsonl`): shielded "

@@ -1,0 +1,254 @@
+"""What every benchmark shares: where its page and results live, the machine line of its
+section, atomic writes, its generated section, jsonl result caches, the allocator option, the
+policy registry and the harness's job engine for studies declared as cells.
+
+A page is a Markdown file under docs/benchmarks/; each script owns the text between
+`<!-- NAME:start -->` and `<!-- NAME:end -->` of its sections (safecav.docsections), the rest
+of the page is written by hand.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from safecav.docsections import replace_section
+from safecav.experiments.train import atomic_write_bytes
+
+ROOT = Path(__file__).resolve().parent.parent
+"""The repository."""
+RESULTS = ROOT / "benchmarks" / "results"
+"""Raw results kept in the repository (benchmarks/results/README.md)."""
+FIGURES = ROOT / "docs" / "figures"
+PAGES = ROOT / "docs" / "benchmarks"
+
+
+def page(name: str) -> Path:
+    """The Markdown page docs/benchmarks/NAME.md."""
+    return PAGES / f"{name}.md"
+
+
+# --- the section's header lines ------------------------------------------------------------
+def utc_now() -> str:
+    return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+
+
+def load_average() -> float:
+    """The 1-minute load average: above zero, other processes share the cores."""
+    return os.getloadavg()[0]
+
+
+def machine_info(packages: Iterable[str] = ()) -> dict[str, str]:
+    """CPU, cores, Python, torch, safecav and the installed version of each of `packages`."""
+    import torch
+
+    import safecav
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = next(
+                (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu
+            )
+    except OSError:
+        pass
+    info = {
+        "cpu": cpu,
+        "cores": f"{os.cpu_count()} logical ({len(os.sched_getaffinity(0))} usable)",
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "safecav": safecav.__version__,
+    }
+    info.update({name: dist_version(name) for name in packages})
+    return info
+
+
+def dist_version(name: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "not installed"
+
+
+def machine_line(load_before: float, load_after: float, packages: Iterable[str] = ()) -> str:
+    """The sentence every section records its machine and load with."""
+    info = machine_info(packages)
+    versions = ", ".join(f"{k} {v}" for k, v in info.items() if k not in ("cpu", "cores"))
+    return (
+        f"Machine: {info['cpu']}, {info['cores']} cores; {versions}. 1-minute load average "
+        f"{load_before:.2f} before and {load_after:.2f} after the run on {os.cpu_count()} cores "
+        "(other processes share the cores when it is above zero, so the times are then lower "
+        "bounds and noisy)."
+    )
+
+
+def command_line(argv: list[str] | None = None, elide: tuple[str, ...] = ("--note",)) -> str:
+    """How this benchmark was run, for its section: `OMP_NUM_THREADS` when set, `python -m
+    MODULE` and the arguments (the values of `elide` shortened to "...", the section has them).
+    """
+    argv = list(sys.argv if argv is None else argv)
+    script = Path(argv[0]).resolve()
+    try:
+        module = ".".join(script.relative_to(ROOT).with_suffix("").parts)
+        words = ["-m", module]
+    except ValueError:  # not a file of this repository (e.g. an interactive session)
+        words = [argv[0]]
+    rest = iter(argv[1:])
+    for word in rest:
+        name = word.split("=", 1)[0]
+        if name in elide:
+            words.append(f'{name} "..."')
+            if "=" not in word:
+                next(rest, None)
+        else:
+            words.append(shlex.quote(word))
+    threads = os.environ.get("OMP_NUM_THREADS")
+    prefix = f"OMP_NUM_THREADS={threads} " if threads else ""
+    return prefix + "python " + " ".join(words)
+
+
+# --- atomic writes -------------------------------------------------------------------------
+def write_atomic(path: Path | str, data: bytes | str) -> Path:
+    """Replace `path` by `data` at once (temp file + rename): a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, data.encode() if isinstance(data, str) else data)
+    path.chmod(0o644)  # the temp file was private; a page or figure is for everyone
+    return path
+
+
+def save_figure(fig, path: Path | str, dpi: int = 110) -> Path:
+    """Write a matplotlib figure as PNG atomically."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return write_atomic(path, buf.getvalue())
+
+
+def write_section(name: str, body: str, path: Path | str) -> Path:
+    """Replace section `name` of the Markdown page `path` by `body` (appended when the page
+    does not have it yet), leaving the rest of the page alone; returns the path."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8") if path.exists() else ""
+    return write_atomic(path, replace_section(text, name, body))
+
+
+# --- jsonl result caches -------------------------------------------------------------------
+def read_jsonl(path: Path | str) -> list[dict[str, Any]]:
+    """Every record of a jsonl cache, oldest first ([] without the file). A last line without
+    its newline is a record whose append was cut off, and is left out."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    lines = path.read_text(encoding="utf-8").split("\n")
+    return [json.loads(line) for line in lines[:-1] if line.strip()]
+
+
+def append_jsonl(path: Path | str, record: dict[str, Any]) -> None:
+    """Append `record` as one line in one write to a file opened for appending, then fsync:
+    concurrent writers never interleave within a line, and a crash loses at most the line
+    being written (which `read_jsonl` then skips)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = (json.dumps(record) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# --- the allocator -------------------------------------------------------------------------
+MALLOC = ("kept", "default")
+"""Allocator settings a benchmark measures under: freed memory kept for reuse
+(`safecav.runtime.keep_freed_memory`, as the safecav commands run) or glibc's defaults."""
+FREED_MEMORY = {"kept": "kept", "default": "returned"}
+"""What each setting does with freed memory, as the sections' tables say it."""
+
+
+def add_malloc_option(ap) -> None:
+    """`--malloc kept|default`: the allocator setting to measure under (`MALLOC`)."""
+    ap.add_argument(
+        "--malloc",
+        choices=MALLOC,
+        default="kept",
+        help="kept: freed memory kept for reuse, as the safecav commands run "
+        "(safecav.runtime.keep_freed_memory); default: glibc's malloc at its defaults",
+    )
+
+
+def set_malloc(setting: str) -> str:
+    """Set the allocator to `setting` (one of `MALLOC`); returns the sentence for the section."""
+    from safecav.runtime import keep_freed_memory
+
+    if setting not in MALLOC:
+        raise ValueError(f"malloc setting must be one of {MALLOC}, got {setting!r}")
+    if setting == "default":
+        return "Memory: glibc's malloc at its defaults (`--malloc default`)."
+    if keep_freed_memory():
+        return (
+            "Memory: freed memory kept for reuse (`safecav.runtime.keep_freed_memory`, as the "
+            "safecav commands run)."
+        )
+    return "Memory: the system's malloc (keep_freed_memory needs glibc)."
+
+
+# --- policies and the job engine -----------------------------------------------------------
+def make_policy(name: str, env, seed: int, checkpoint: Path | str | None = None):
+    """A driver by name ("random", "keep-lane", "aggressive", "idm-mobil"), or the policy
+    trained in the run folder `checkpoint`."""
+    if checkpoint is not None:
+        from safecav.experiments.train import trained_policy
+
+        return trained_policy(checkpoint, env, seed=seed)
+    from safecav.experiments.cli import _policy
+
+    return _policy(name, env, seed)
+
+
+def run_cells(jobs: list, root: Path | str, threads: int = 1, workers: int = 1) -> dict:
+    """Run the harness jobs `jobs` in the folder `root` (each job's result.json written last,
+    atomically, and reused by a later call) and return every job's result by id."""
+    from safecav.experiments.jobs import LocalExecutor, run_graph
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    return run_graph(jobs, root, LocalExecutor(root, jobs=workers, threads=threads))
+
+
+def eval_spec(
+    scenario: str,
+    policy: str,
+    seed: int,
+    episodes: int,
+    num_envs: int,
+    comm: bool = True,
+    shield: str = "mask",
+    shield_preset: str = "safecav",
+    env: dict[str, Any] | None = None,
+    run: str | None = None,
+) -> dict[str, Any]:
+    """The spec of a harness "eval" job: `episodes` held-out episodes of `policy` (or of the
+    run folder `run`, evaluated with its own shield) on `scenario` built with `env`."""
+    return {
+        "policy": policy,
+        "run": run,
+        "scenario": scenario,
+        "comm": comm,
+        "shield": shield,
+        "shield_preset": shield_preset,
+        "seed": seed,
+        "num_envs": min(num_envs, episodes),
+        "episodes": episodes,
+        "env": dict(env or {}),
+    }
