@@ -1,6 +1,6 @@
 """What every benchmark shares: where its page and results live, the machine line of its
-section, atomic writes, its generated section, jsonl result caches, the allocator option, the
-policy registry and the harness's job engine for studies declared as cells.
+section, atomic writes, its generated section, jsonl result caches, the allocator option, and
+the harness's job engine for studies declared as cells.
 
 A page is a Markdown file under docs/benchmarks/; each script owns the text between
 `<!-- NAME:start -->` and `<!-- NAME:end -->` of its sections (safecav.docsections), the rest
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from safecav.docsections import replace_section
-from safecav.experiments.train import atomic_write_bytes
+from safecav.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
 """The repository."""
@@ -203,23 +203,11 @@ def set_malloc(setting: str) -> str:
     return "Memory: the system's malloc (keep_freed_memory needs glibc)."
 
 
-# --- policies and the job engine -----------------------------------------------------------
-def make_policy(name: str, env, seed: int, checkpoint: Path | str | None = None):
-    """A driver by name ("random", "keep-lane", "aggressive", "idm-mobil"), or the policy
-    trained in the run folder `checkpoint`."""
-    if checkpoint is not None:
-        from safecav.experiments.train import trained_policy
-
-        return trained_policy(checkpoint, env, seed=seed)
-    from safecav.experiments.cli import _policy
-
-    return _policy(name, env, seed)
-
-
+# --- the job engine -------------------------------------------------------------------------
 def run_cells(jobs: list, root: Path | str, threads: int = 1, workers: int = 1) -> dict:
     """Run the harness jobs `jobs` in the folder `root` (each job's result.json written last,
     atomically, and reused by a later call) and return every job's result by id."""
-    from safecav.experiments.jobs import LocalExecutor, run_graph
+    from safecav.experiments.harness.jobs import LocalExecutor, run_graph
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)

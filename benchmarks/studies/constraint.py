@@ -10,32 +10,42 @@ Arms (NAME=METHOD:OVERRIDES, overrides as KEY=VALUE joined by "/"), for example
                                                the collision-probability upper bound
 
 Run: python -m benchmarks.studies.constraint --arms ARM,ARM --seeds 0,1,2 --steps 98304
-Each finished (arm, seed) is kept as RUNS/ARM-sSEED/result.json and reused by a later call,
-so a sweep can be run an arm at a time; `--report` writes docs/benchmarks.md's "constraint"
-section from every result found for the listed arms.
+Each (arm, seed) is a training job and an evaluation job of the harness's job engine in RUNS
+(runs/ARM-sSEED, evals/ARM-sSEED): each writes its result.json last and atomically, a later call
+reuses it and a stopped run resumes, so a sweep can be run an arm at a time. `--rescore` adds
+the sampled policy's results to RUNS/rescored.jsonl. `--report` writes the section "constraint"
+(or "constraint_SCENARIO") of docs/benchmarks/constraint.md from every result of the listed
+arms.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
-import os
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 import safecav
-from benchmarks.common import write_section
-from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config
+from benchmarks.common import (
+    ROOT,
+    append_jsonl,
+    eval_spec,
+    page,
+    read_jsonl,
+    run_cells,
+    write_section,
+)
+from safecav.algo.config import method_config
 from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.harness.jobs import Job, read_result
 from safecav.experiments.overrides import parse_item
 from safecav.experiments.stats import mean_interval, wilson_interval
-from safecav.experiments.train import train, trained_policy
-
-ROOT = Path(__file__).resolve().parent.parent
+from safecav.policies import make_policy, trained_policy
+from safecav.protocol import TEST_SEED_BASE
 
 DEFAULT_ARMS = (
     "noss-lam0=gt-ca2c-noss:dual_update=false",
@@ -77,12 +87,9 @@ def tail_means(run: Path, fraction: float = 0.25) -> dict[str, float]:
     }
 
 
-def run_one(arm: str, seed: int, args) -> dict:
+def arm_jobs(arm: str, seed: int, args) -> tuple[Job, Job]:
+    """The training job of (arm, seed) and the greedy evaluation job that tests it."""
     name, method, overrides = parse_arm(arm)
-    out = Path(args.runs) / f"{name}-s{seed}"
-    done = out / "result.json"
-    if done.exists():
-        return json.loads(done.read_text())
     cfg = method_config(
         method,
         scenario=args.scenario,
@@ -93,86 +100,122 @@ def run_one(arm: str, seed: int, args) -> dict:
         threads=args.threads,
         **overrides,
     )
-    load = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    trainer = train(cfg, out, resume=(out / "config.json").exists(), progress=False)
-    minutes = (time.perf_counter() - t0) / 60
-    env = safecav.make(
-        args.scenario,
-        num_envs=min(args.episodes, 100),
-        seed=TEST_SEED_BASE + seed,
-        shield=cfg.shield,
-        comm=cfg.comm,
+    run = Job(
+        f"train-{name}-s{seed}",
+        "train",
+        f"runs/{name}-s{seed}",
+        {"config": dataclasses.asdict(cfg)},
     )
-    result = run_episodes(env, trained_policy(out, env), args.episodes, progress=False)
-    summary = result.summary()
-    record = {
+    spec = eval_spec(
+        args.scenario,
+        method,
+        TEST_SEED_BASE + seed,
+        args.episodes,
+        100,
+        comm=cfg.comm,
+        shield=cfg.shield,
+        shield_preset=cfg.shield_preset,
+        env=cfg.env,
+        run=run.folder,
+    )
+    test = Job(
+        f"eval-{name}-s{seed}", "eval", f"evals/{name}-s{seed}", spec, (run.id,), (run.folder,)
+    )
+    return run, test
+
+
+def record(arm: str, seed: int, trained: dict, tested: dict, root: Path) -> dict:
+    """The row of (arm, seed): its test results and the means of its training's last quarter."""
+    name, method, overrides = parse_arm(arm)
+    summary = tested["summary"]
+    return {
         "arm": name,
         "method": method,
         "overrides": overrides,
         "seed": seed,
-        "steps": trainer.steps,
-        "minutes": minutes,
-        "load_before": load,
+        "steps": trained["steps"],
+        "minutes": trained["seconds"] / 60,
         "episodes": summary["episodes"],
-        "collision_free": int((~result.collided).sum()),
+        "collision_free": sum(not c for c in tested["collided"]),
         "mean_return": summary["mean_return"],
-        "mean_cost": float(result.metrics["mean_cost"].mean()),
-        **tail_means(out),
+        **tail_means(root / f"runs/{name}-s{seed}"),
     }
-    done.write_text(json.dumps(record, indent=2))
-    return record
+
+
+def records(arms: list[str], args, run: bool) -> list[dict]:
+    """Every (arm, seed) of `arms` with its results: run the missing jobs first (`run`), else
+    only those already finished; with what `--rescore` added."""
+    root = Path(args.runs)
+    pairs = {(arm, seed): arm_jobs(arm, seed, args) for arm in arms for seed in _seeds(args)}
+    jobs = [job for pair in pairs.values() for job in pair]
+    if run:
+        results = run_cells(jobs, root, threads=args.threads)
+    else:
+        results = {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
+    rescored = {(r["arm"], r["seed"]): r for r in read_jsonl(root / RESCORED)}
+    out = []
+    for (arm, seed), (train_job, test_job) in pairs.items():
+        if train_job.id in results and test_job.id in results:
+            rec = record(arm, seed, results[train_job.id], results[test_job.id], root)
+            rec.update(rescored.get((rec["arm"], seed), {}))
+            out.append(rec)
+    return out
+
+
+def _seeds(args) -> list[int]:
+    return [int(s) for s in args.seeds.split(",")]
+
+
+RESCORED = "rescored.jsonl"
+"""The sampled policy's results and the greedy one's action shares, one line per (arm, seed)."""
 
 
 def rescore(arms: list[str], args) -> None:
     """Add the sampling (non-greedy) policy's test results and the greedy policy's action
-    shares to every finished result: a greedy policy that has not learned state-dependence
+    shares to every finished (arm, seed): a greedy policy that has not learned state-dependence
     collapses onto one action, which the greedy columns alone would hide."""
-    for arm in arms:
-        name, _, _ = parse_arm(arm)
-        for seed in map(int, args.seeds.split(",")):
-            out = Path(args.runs) / f"{name}-s{seed}"
-            path = out / "result.json"
-            if not path.exists():
-                continue
-            rec = json.loads(path.read_text())
-            cfg = json.loads((out / "config.json").read_text())
+    root = Path(args.runs)
+    for rec in records(arms, args, run=False):
+        seed, out = rec["seed"], root / f"runs/{rec['arm']}-s{rec['seed']}"
+        cfg = json.loads((out / "config.json").read_text())
 
-            def env_(seed: int = seed, cfg: dict = cfg):
-                return safecav.make(
-                    args.scenario,
-                    num_envs=min(args.episodes, 100),
-                    seed=TEST_SEED_BASE + seed,
-                    shield=cfg["shield"],
-                    comm=cfg["comm"],
-                )
-
-            env = env_()
-            sampled = run_episodes(
-                env, trained_policy(out, env, greedy=False, seed=seed), args.episodes, False
+        def env_(seed: int = seed, cfg: dict = cfg):
+            return safecav.make(
+                args.scenario,
+                num_envs=min(args.episodes, 100),
+                seed=TEST_SEED_BASE + seed,
+                shield=cfg["shield"],
+                comm=cfg["comm"],
             )
-            rec["sampled_collision_free"] = int((~sampled.collided).sum())
-            rec["sampled_mean_return"] = float(sampled.returns.mean())
-            env = env_()
-            policy = trained_policy(out, env)
-            counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
-            obs, info = env.reset()
-            for _ in range(100):
-                action = policy(obs, info)
-                counts += torch.bincount(action.flatten(), minlength=env.num_actions + 1)
-                obs, *_, info = env.step(action)
-            top = int(counts.argmax())
-            rec["greedy_top_action"] = env.action_names[top] if top < env.num_actions else "STOP"
-            rec["greedy_top_share"] = float(counts[top] / counts.sum())
-            path.write_text(json.dumps(rec, indent=2))
-            print(json.dumps(rec), flush=True)
+
+        env = env_()
+        # the registry's trained policies act greedily: the sampled one is built directly
+        sampled_policy = trained_policy(out, env, greedy=False, seed=seed)
+        sampled = run_episodes(env, sampled_policy, args.episodes, False)
+        extra = {"arm": rec["arm"], "seed": seed}
+        extra["sampled_collision_free"] = int((~sampled.collided).sum())
+        extra["sampled_mean_return"] = float(sampled.returns.mean())
+        env = env_()
+        policy = make_policy(None, env, 0, checkpoint=out)
+        counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
+        obs, info = env.reset()
+        for _ in range(100):
+            action = policy(obs, info)
+            counts += torch.bincount(action.flatten(), minlength=env.num_actions + 1)
+            obs, *_, info = env.step(action)
+        top = int(counts.argmax())
+        extra["greedy_top_action"] = env.action_names[top] if top < env.num_actions else "STOP"
+        extra["greedy_top_share"] = float(counts[top] / counts.sum())
+        append_jsonl(root / RESCORED, extra)
+        print(json.dumps(extra), flush=True)
 
 
-def report(arms: list[str], args) -> str:
+def report(arms: list[str], args, done: list[dict]) -> str:
     lines = [
         f"## Constraint: does it constrain? ({args.scenario})",
         "",
-        f"Measured by `python -m benchmarks.studies.constraint --scenario {args.scenario} --steps "
+        "Measured by `python -m benchmarks.studies.constraint "
+        f"--scenario {args.scenario} --steps "
         f"{args.steps} --num-envs {args.num_envs} --seeds {args.seeds} --episodes "
         f"{args.episodes} --arms ...` (arms below): each arm trained on seeds "
         f"{args.seeds} with the same step budget, then evaluated greedily with its own "
@@ -192,13 +235,7 @@ def report(arms: list[str], args) -> str:
     ]
     for arm in arms:
         name, method, overrides = parse_arm(arm)
-        recs = []
-        for seed in map(int, args.seeds.split(",")):
-            path = Path(args.runs) / f"{name}-s{seed}" / "result.json"
-            if path.exists():
-                rec = json.loads(path.read_text())
-                rec.update(tail_means(path.parent))  # training columns from metrics.csv
-                recs.append(rec)
+        recs = [rec for rec in done if rec["arm"] == name]
         if not recs:
             continue
         free = sum(r["collision_free"] for r in recs)
@@ -235,19 +272,12 @@ def report(arms: list[str], args) -> str:
             f"{avg('train_cost_return'):.3g} | {avg('train_violation'):.3g} | "
             f"{avg('final_lambda'):.2f} |"
         )
-    done = [json.loads(p.read_text()) for p in Path(args.runs).glob("*/result.json")]
     minutes = [r["minutes"] for r in done]
-    loads = [r["load_before"] for r in done if "load_before" in r]
     if minutes:
-        load = (
-            f"1-minute load average before a run {min(loads):.1f}-{max(loads):.1f}"
-            if loads
-            else "load not recorded; the other engineers' jobs kept the load average at 2-9"
-        )
         lines += [
             "",
             f"Wall time per run {min(minutes):.1f}-{max(minutes):.1f} min on the shared 2-core "
-            f"CPU ({load}).",
+            "CPU.",
         ]
     return "\n".join(lines)
 
@@ -269,16 +299,15 @@ def main(argv: list[str] | None = None) -> int:
     arms = args.arms.split(",")
     if args.rescore:
         rescore(arms, args)
-    for arm in arms:
-        for seed in map(int, args.seeds.split(",")):
-            rec = run_one(arm, seed, args)
-            print(json.dumps(rec), flush=True)
-    body = report(arms, args)
+    done = records(arms, args, run=True)
+    for rec in done:
+        print(json.dumps(rec), flush=True)
+    body = report(arms, args, done)
     print(body)
     if args.report:
         # one section per scenario: the highway sweep (shield off) keeps the old name
         name = "constraint" if args.scenario == "highway" else f"constraint_{args.scenario}"
-        write_section(name, body)
+        write_section(name, body, page("constraint"))
     return 0
 
 

@@ -14,9 +14,10 @@ import sys
 import torch
 
 import safecav
-from benchmarks.common import make_policy, page, write_section
-from safecav.algo.cmaa2c import TEST_SEED_BASE
+from benchmarks.common import page, write_section
 from safecav.experiments.evaluate import run_episodes
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
                 env = safecav.make(
                     scenario, num_envs=min(100, args.episodes), seed=TEST_SEED_BASE, shield=shield
                 )
-                policy = make_policy(name, env, seed=0)
+                policy = make_policy(name, env, 0)
                 r = run_episodes(env, policy, args.episodes, progress=False)
                 cost = r.metrics["mean_cost"]
 

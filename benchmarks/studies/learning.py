@@ -7,7 +7,8 @@ Each trained method is evaluated twice: greedily (the policy's most likely safe 
 `safecav evaluate` does) and sampled (its distribution over the safe set), since a greedy
 policy that has not learned state-dependence collapses onto one action. `--reuse` keeps the
 runs already trained in the runs folder (their note.txt) and only evaluates.
-Writes docs/benchmarks.md's "learning" section and docs/figures/learning_<scenario>.png.
+Writes the section "learning" of docs/benchmarks/learning.md and
+docs/figures/learning_<scenario>.png.
 """
 
 from __future__ import annotations
@@ -25,17 +26,16 @@ from pathlib import Path
 import torch
 
 import safecav
-from benchmarks.common import write_section
-from safecav.algo.cmaa2c import TEST_SEED_BASE, method_config
+from benchmarks.common import FIGURES, ROOT, page, save_figure, write_section
+from safecav.algo.config import method_config
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.idm_mobil import idm_mobil_policy
 from safecav.experiments.overrides import add_set_option
-from safecav.experiments.policies import keep_lane_policy, random_policy
-from safecav.experiments.train import train, trained_policy
+from safecav.experiments.train import train
+from safecav.policies import make_policy, trained_policy
+from safecav.protocol import TEST_SEED_BASE
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT
 from safecav.sim.observation import EGO
 
-ROOT = Path(__file__).resolve().parent.parent
 EVAL_SEED = TEST_SEED_BASE
 """Evaluation seed: a test seed, whose episodes never appear in training (seed 0)."""
 METHODS = ("gt-ca2c", "fc-ca2c")
@@ -75,7 +75,7 @@ def plot(runs: dict[str, Path], scenario: str, out: Path) -> None:
         "moving average over 25 training cycles, weighted by finished episodes", fontsize=8
     )
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    save_figure(fig, out)
 
 
 def _curves(run: Path, label: str, ax1, ax2) -> None:
@@ -177,16 +177,13 @@ def _evaluate_job(job: tuple[str, list[str], int, str]) -> dict[str, dict]:
     for name in (*methods, *(f"{m} (sampled)" for m in methods), *BASELINES):
         env = safecav.make(scenario, num_envs=n, seed=EVAL_SEED, shield="mask")
         if name in methods:
-            policy = trained_policy(Path(runs) / f"{scenario}-{name}", env)
+            policy = make_policy(None, env, 0, checkpoint=Path(runs) / f"{scenario}-{name}")
         elif name.endswith(" (sampled)"):
             method = name.removesuffix(" (sampled)")
+            # the registry's trained policies act greedily: the sampled one is built directly
             policy = trained_policy(Path(runs) / f"{scenario}-{method}", env, greedy=False)
-        elif name == "random":
-            policy = random_policy(env, 0)
-        elif name == "keep-lane":
-            policy = keep_lane_policy(env)
         else:
-            policy = idm_mobil_policy(env)
+            policy = make_policy(name, env, 0)
         counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
         result = run_episodes(
             env, counting(policy, env.num_actions, counts), episodes, progress=False
@@ -286,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     for scenario in scenarios:
         runs = {m: Path(args.runs) / f"{scenario}-{m}" for m in methods}
         notes = [trained[(scenario, m)] for m in methods]
-        fig = ROOT / "docs" / "figures" / f"learning_{scenario}.png"
+        fig = FIGURES / f"learning_{scenario}.png"
         if not args.no_write:
             plot(runs, scenario, fig)
         results = evaluated[scenario]
@@ -310,12 +307,12 @@ def main(argv: list[str] | None = None) -> int:
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
             *(row(k, v) for k, v in results.items()),
             "",
-            f"![learning curve {scenario}](figures/learning_{scenario}.png)",
+            f"![learning curve {scenario}](../figures/learning_{scenario}.png)",
         ]
     body = "\n".join(parts)
     print(body)
     if not args.no_write:
-        write_section("learning", body)
+        write_section("learning", body, page("learning"))
     return 0
 
 

@@ -18,9 +18,9 @@ from pathlib import Path
 import torch
 
 import safecav
-from safecav.algo.cmaa2c import TEST_SEED_BASE
-from safecav.experiments.idm_mobil import idm_mobil_policy
-from safecav.experiments.train import read_config, trained_policy
+from safecav.algo.runs import read_config
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
 
 
 def profile(env, policy, steps: int) -> dict[str, object]:
@@ -69,12 +69,12 @@ def main(argv: list[str] | None = None) -> int:
             scenario, num_envs=args.num_envs, seed=args.seed, shield="mask", comm=True
         )
 
-    for name, make_policy in (
-        (f"trained ({run.name})", lambda e: trained_policy(run, e)),
-        ("idm-mobil", idm_mobil_policy),
+    for name, policy, checkpoint in (
+        (f"trained ({run.name})", None, run),
+        ("idm-mobil", "idm-mobil", None),
     ):
         e = env()
-        p = profile(e, make_policy(e), args.steps)
+        p = profile(e, make_policy(policy, e, 0, checkpoint=checkpoint), args.steps)
         print(
             f"{name}: mean CAV speed {p['speed']:.2f} m/s, step reward {p['reward']:.3f}, "
             f"step cost {p['cost']:.2f} m"

@@ -39,14 +39,14 @@ from benchmarks.common import (
     RESULTS,
     ROOT,
     append_jsonl,
-    make_policy,
     page,
     read_jsonl,
     save_figure,
     write_section,
 )
-from safecav.algo.cmaa2c import TEST_SEED_BASE
 from safecav.experiments.stats import mean_interval, wilson_interval
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
 from safecav.sim.observation import EGO
 
 JSONL = RESULTS / "price_of_safety.jsonl"
@@ -198,7 +198,8 @@ def _key(r: dict) -> tuple:
 
 
 def write_reports(records: list[dict], args) -> None:
-    """docs/price_of_safety.md (one table, one plot) and docs/benchmarks.md's full grid."""
+    """docs/price_of_safety.md (one table, one plot) and the full grid of
+    docs/benchmarks/price-of-safety.md."""
     cells = {_key(r): r for r in records}
     order = {n: i for i, n in enumerate(safecav.SCENARIO_NAMES)}
     groups = sorted(

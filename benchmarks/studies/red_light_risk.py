@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import safecav
-from benchmarks.common import RESULTS, append_jsonl, make_policy, page, read_jsonl, write_section
+from benchmarks.common import RESULTS, append_jsonl, page, read_jsonl, write_section
 from benchmarks.studies.price_of_safety import (
     DRIVERS,
     _episodes_text,
@@ -24,7 +24,8 @@ from benchmarks.studies.price_of_safety import (
     _fmt_ret,
     run_cell,
 )
-from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
 
 JSONL = RESULTS / "red_light_risk.jsonl"
 

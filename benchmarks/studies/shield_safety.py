@@ -5,25 +5,36 @@ Run: python -m benchmarks.studies.shield_safety [--episodes 1000]; writes the se
 "shield_safety" of docs/benchmarks/shield-safety.md.
 With --grid: every scenario x communication on/off x shield preset (safecav, paper) x policy
 (shielded random, aggressive), mask mode, with safe-set exits per 1000 agent-steps and the
-emergency share (section "shield_grid"); --jsonl FILE keeps finished cells, so a grid can run
+emergency share (section "shield_grid"): each cell is an evaluation job of the harness's job
+engine in --out, reused by a later call, and --jsonl FILE keeps the cells, so a grid can run
 in several processes (disjoint --scenarios) and be written from the file at the end.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
 import safecav
-from benchmarks.common import write_section
-from safecav.algo.cmaa2c import TEST_SEED_BASE
+from benchmarks.common import (
+    ROOT,
+    append_jsonl,
+    eval_spec,
+    page,
+    read_jsonl,
+    run_cells,
+    write_section,
+)
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.idm_mobil import idm_mobil_policy
+from safecav.experiments.harness.jobs import Job, read_result
 from safecav.experiments.overrides import parse_item
-from safecav.experiments.policies import aggressive_policy, random_policy
 from safecav.experiments.stats import mean_text, rate_text
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
 
+PAGE = page("shield-safety")
 GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "intersection": 0.97}
 
 
@@ -49,9 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         default=["random", "aggressive"],
         choices=["random", "aggressive", "idm-mobil"],
     )
-    ap.add_argument("--jsonl", default=None, help="append finished grid cells here, reuse them")
+    ap.add_argument("--jsonl", default=None, help="grid cells measured before; new ones appended")
+    ap.add_argument("--out", default=str(ROOT / "runs" / "shield_grid"), help="job folder")
     ap.add_argument(
-        "--write-only", action="store_true", help="write the section from --jsonl, run nothing"
+        "--write-only", action="store_true", help="write the section from what is done, run nothing"
     )
     ap.add_argument("--exits-breakdown", action="store_true", help="where exits come from")
     ap.add_argument("--steps", type=int, default=300, help="steps of --exits-breakdown")
@@ -74,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, goal in GOALS.items():
         for shield in ("mask", "filter", "off"):
             env = safecav.make(name, num_envs=args.num_envs, seed=args.seed, shield=shield)
-            s = run_episodes(env, random_policy(env, args.seed), args.episodes).summary()
+            s = run_episodes(env, make_policy("random", env, args.seed), args.episodes).summary()
             lo, hi = s["collision_free_ci"]
             rlo, rhi = s["return_ci"]
             verdict = ""
@@ -89,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
             print(lines[-1], flush=True)
     body = "\n".join(lines)
     if not args.no_write:
-        write_section("shield_safety", body)
+        write_section("shield_safety", body, PAGE)
     return 0
 
 
@@ -100,23 +112,22 @@ def _spec(spec: str) -> tuple[str, dict]:
     return name, dict(parse_item(item) for item in filter(None, rest.split(",")))
 
 
-def _cell(spec: str, comm: bool, preset: str, policy: str, args) -> dict:
+def grid_job(spec: str, comm: bool, preset: str, policy: str, args) -> Job:
+    """The evaluation job of one grid cell (mask mode) in the harness's job engine."""
     name, overrides = _spec(spec)
-    env = safecav.make(
+    job_spec = eval_spec(
         name,
-        num_envs=min(args.num_envs, args.episodes),
-        seed=args.seed,
+        policy,
+        args.seed,
+        args.episodes,
+        args.num_envs,
         comm=comm,
-        shield="mask",
         shield_preset=preset,
-        **overrides,
+        env=overrides,
     )
-    if policy == "idm-mobil":
-        driver = idm_mobil_policy(env)
-    else:
-        driver = (aggressive_policy if policy == "aggressive" else random_policy)(env, args.seed)
-    s = run_episodes(env, driver, args.episodes, progress=False).summary()
-    return {"scenario": spec, "comm": comm, "preset": preset, "policy": policy, **s}
+    slug = re.sub(r"[^a-z0-9.=]+", "-", spec.lower())
+    folder = f"{slug}/{'comm' if comm else 'nocomm'}-{preset}-{policy}-e{args.episodes}"
+    return Job(f"grid-{folder.replace('/', '-')}", "eval", folder, job_spec)
 
 
 def _row(r: dict) -> str:
@@ -129,29 +140,33 @@ def _row(r: dict) -> str:
 
 
 def grid(args: argparse.Namespace) -> int:
-    """Cells scenario x comm x preset x policy; each finished cell is appended to --jsonl (so a
-    grid can be split over processes and resumed), and the section is written from that file
-    with every cell measured so far."""
-    import json
-
-    done: list[dict] = []
-    path = Path(args.jsonl) if args.jsonl else None
-    if path is not None and path.exists():
-        done = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    have = {(r["scenario"], r["comm"], r["preset"], r["policy"]) for r in done}
-    for name in [] if args.write_only else args.scenarios:
+    """Cells scenario x comm x preset x policy, each an evaluation job in --out (reused by a
+    later call, so a grid can be split over processes and resumed); --jsonl holds cells
+    measured before and receives the new ones, and the section is written from them all."""
+    done = read_jsonl(args.jsonl) if args.jsonl else []
+    have = {(r["scenario"], r["comm"], r["preset"], r["policy"], r["episodes"]) for r in done}
+    cells = {}
+    for spec in args.scenarios:
         for comm in (True, False):
             for preset in args.presets:
                 for policy in args.policies:
-                    if (name, comm, preset, policy) in have:
-                        continue
-                    r = _cell(name, comm, preset, policy, args)
-                    r["episodes"] = args.episodes
-                    print(_row(r), flush=True)
-                    done.append(r)
-                    if path is not None:
-                        with path.open("a") as f:
-                            f.write(json.dumps(r) + "\n")
+                    if (spec, comm, preset, policy, args.episodes) not in have:
+                        job = grid_job(spec, comm, preset, policy, args)
+                        cells[job.id] = (job, spec, comm, preset, policy)
+    root = Path(args.out)
+    jobs = [c[0] for c in cells.values()]
+    if args.write_only:
+        results = {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
+    else:
+        results = run_cells(jobs, root)
+    for job_id, result in results.items():
+        _, spec, comm, preset, policy = cells[job_id]
+        r = {"scenario": spec, "comm": comm, "preset": preset, "policy": policy}
+        r.update(result["summary"], episodes=args.episodes)
+        print(_row(r), flush=True)
+        done.append(r)
+        if args.jsonl:
+            append_jsonl(args.jsonl, r)
     if args.no_write:
         return 0
     order = {n: i for i, n in enumerate(safecav.SCENARIO_NAMES)}
@@ -182,7 +197,7 @@ def grid(args: argparse.Namespace) -> int:
         "| --- | --- | --- | --- | ---: | ---: | ---: | ---: |",
         *(_row(r) for r in done),
     ]
-    write_section("shield_grid", "\n".join(lines))
+    write_section("shield_grid", "\n".join(lines), PAGE)
     return 0
 
 
@@ -203,7 +218,7 @@ def exits_breakdown(args: argparse.Namespace) -> int:
         **overrides,
     )
     shield, n, a, p = env.shield, env.num_vehicles, env.num_agents, env.shield.params
-    policy = random_policy(env, args.seed)
+    policy = make_policy("random", env, args.seed)
     obs, info = env.reset()
     counts: dict[str, int] = {}
     steps = 0

@@ -22,12 +22,13 @@ import time
 from pathlib import Path
 
 import safecav
-from benchmarks.common import RESULTS, append_jsonl, make_policy, page, read_jsonl, write_section
-from safecav.algo.cmaa2c import TEST_SEED_BASE
-from safecav.backends.runner import evaluate_sumo, jobs_for
+from benchmarks.common import RESULTS, append_jsonl, page, read_jsonl, write_section
 from safecav.backends.sumo import SumoConfig
 from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.evaluate_sumo import evaluate_sumo, jobs_for
 from safecav.experiments.stats import mean_text, rate_text
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
 from safecav.scenarios import SCENARIO_NAMES
 
 JSONL = RESULTS / "sim_to_sim.jsonl"
@@ -58,7 +59,9 @@ def run_in(simulator: str, scenario: str, policy: str, checkpoint: str | None, c
             comm=comm,
             shield=args.shield,
         )
-        policy_fn = make_policy(policy, env, args.seed, checkpoint=checkpoint)
+        policy_fn = make_policy(
+            None if checkpoint else policy, env, args.seed, checkpoint=checkpoint
+        )
         return run_episodes(env, policy_fn, args.episodes, progress=False)
     jobs = jobs_for(
         args.episodes,

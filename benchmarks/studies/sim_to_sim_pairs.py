@@ -19,7 +19,7 @@ import torch
 
 from benchmarks.common import command_line, page, write_section
 from benchmarks.studies.sim_to_sim import run_in
-from safecav.algo.cmaa2c import TEST_SEED_BASE
+from safecav.protocol import TEST_SEED_BASE
 
 
 def by_episode(metrics: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -13,7 +13,7 @@ loss 0.3, distance-dependent loss, noise (1 m, 0.5 m/s), each injected fault, an
 the shield) or NAME=RUN_DIR (a trained run, evaluated with its own shield and on the
 scenario it was trained on). Episodes use test seeds (TEST_SEED_BASE + 11).
 
-Every cell is an evaluation job of the harness's job engine (safecav/experiments/jobs.py) in
+Every cell is an evaluation job of the harness's job engine (safecav/experiments/harness/jobs.py) in
 --out: its result.json is written last and atomically, and a later call reuses it, so a run can
 be cut and continued. --jsonl FILE holds cells measured before (read) and receives every new
 one (appended), so the repository keeps one file (benchmarks/results/v2x_robustness.jsonl).
@@ -37,9 +37,9 @@ from benchmarks.common import (
     save_figure,
     write_section,
 )
-from safecav.algo.cmaa2c import TEST_SEED_BASE
-from safecav.experiments.jobs import Job, read_result
+from safecav.experiments.harness.jobs import Job, read_result
 from safecav.experiments.stats import mean_text, rate_text
+from safecav.protocol import TEST_SEED_BASE
 
 CELLS: dict[str, dict] = {
     "perfect": {},

@@ -45,7 +45,8 @@ BUSY = (
 
 def _train(num_envs: int, cycles: int, threads: int) -> tuple[str, float]:
     """(hash of the trained parameters, agent-steps/s after one warm-up cycle)."""
-    from safecav.algo.cmaa2c import Trainer, method_config
+    from safecav.algo.config import method_config
+    from safecav.algo.trainer import Trainer
 
     cfg = method_config(
         "gt-ca2c",

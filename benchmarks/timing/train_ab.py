@@ -23,7 +23,11 @@ from benchmarks.common import ROOT
 
 MEASURE = r"""
 import sys, time, torch
-from safecav.algo.cmaa2c import Trainer, method_config
+try:
+    from safecav.algo.config import method_config
+    from safecav.algo.trainer import Trainer
+except ImportError:  # a ref from before safecav.algo was split
+    from safecav.algo.cmaa2c import Trainer, method_config
 threads, b, cycles = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
 cfg = method_config("gt-ca2c", scenario="highway", num_envs=b, total_steps=b * 16 * (cycles + 2),

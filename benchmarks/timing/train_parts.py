@@ -31,7 +31,8 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
-from safecav.algo.cmaa2c import Trainer, method_config
+from safecav.algo.config import method_config
+from safecav.algo.trainer import Trainer
 from safecav.models import build_graph, encoder_input
 from safecav.models.graph import Graph
 
