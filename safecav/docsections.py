@@ -1,7 +1,7 @@
 """Generated sections of Markdown documents: the text between `<!-- NAME:start -->` and
 `<!-- NAME:end -->` belongs to the code that writes it (docs/observation.md from
-`safecav.envs.observation_doc`, docs/benchmarks.md from the scripts in benchmarks/), the rest is
-written by hand and left alone."""
+`safecav.envs.observation_doc`, the pages of docs/benchmarks/ from the scripts in
+benchmarks/), the rest is written by hand and left alone."""
 
 from __future__ import annotations
 

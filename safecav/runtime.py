@@ -5,7 +5,7 @@ A training cycle and a compiled env step allocate and free many large tensors ev
 glibc's malloc serves large sizes from fresh `mmap` pages and gives them back on `free`, so
 every call first-touches (page-faults and zeroes) its buffers again (tests/test_runtime.py
 counts the faults of an env step both ways). Measured by
-`benchmarks/train_throughput.py` (docs/benchmarks.md, "Training throughput"), gt-ca2c trains
+`benchmarks/timing/train_throughput.py` (docs/benchmarks.md, "Training throughput"), gt-ca2c trains
 1.1-1.2x faster when freed memory is kept for reuse. PyTorch's CPU tuning guides get
 the same with jemalloc or tcmalloc through `LD_PRELOAD`, which needs a system library and must
 be set before the interpreter starts; glibc's own `mallopt` does it from inside the process.

@@ -253,6 +253,27 @@ def _corrupt(run, content):
     return message
 
 
+def test_a_metrics_csv_trimmed_to_some_columns_is_read(tmp_path, capsys):
+    """benchmarks/results keeps metrics.csv with the columns the figures read: the table
+    shows those, and a column out of METRIC_KEYS order is still refused."""
+    run = _write_run(tmp_path / "a", rows=_constant(2000.0, 1.0, 12.0, 0.5))
+    keep = ["step", "cycle", "charts/return", "charts/lambda"]
+    with (run / "metrics.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    with (run / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(keep)
+        w.writerows([[r[k] for k in keep] for r in rows])
+    out = _json([run], capsys)
+    metrics = out["groups"][0]["metrics"]
+    assert metrics["charts/return"]["mean"] == pytest.approx(2000.0)
+    assert metrics["charts/lambda"]["mean"] == pytest.approx(0.5)
+    assert metrics["charts/collision_free_rate"]["mean"] is None
+    swapped = ["step", "cycle", "charts/lambda", "charts/return"]
+    text = ",".join(swapped) + "\n" + "1024,1,0.5,2000\n"
+    assert "the columns are in another order" in _corrupt(run, text)
+
+
 def test_corrupt_metrics_csv(runs):
     run = runs[0]
     header = ",".join(HEADER)

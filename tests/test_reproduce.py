@@ -192,6 +192,26 @@ def test_a_result_made_with_other_settings_is_refused_not_reused(local_run, tmp_
     assert json.loads(path.read_text())["spec"]["config"]["zeta"] == 15.0  # left as it was
 
 
+def test_a_result_from_before_a_new_neutral_training_field_is_reused(local_run, tmp_path):
+    """A finished training job whose saved config lacks a field that never changes a result
+    (checkpoint_minutes, added after the published runs were made) or has other threads is
+    reused as it is: the tables come out the same and nothing is trained again."""
+    import shutil
+
+    cfg, out, report = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    job = next(j for j in build_jobs(cfg) if j.id == "train-highway-gt-ca2c-noss-s0")
+    path = copy / job.folder / RESULT_FILE
+    result = json.loads(path.read_text())
+    del result["spec"]["config"]["checkpoint_minutes"]
+    result["spec"]["config"]["threads"] = 7
+    path.write_text(json.dumps(result))
+    again = reproduce(cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    assert again["table1"] == report["table1"] and again["table2"] == report["table2"]
+    assert "checkpoint_minutes" not in json.loads(path.read_text())["spec"]["config"]
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='ray not installed (".[ray]")')
 def test_ray_executor_gives_the_local_tables(local_run, tmp_path):
     import ray

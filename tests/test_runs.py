@@ -330,3 +330,24 @@ def test_a_corrupt_harness_file_is_one_line(tmp_path, capsys):
     (fresh / job.folder / "result.json").write_text('{"spec": {')
     with pytest.raises(ConfigError, match="result.json is not valid JSON"):
         read_result(fresh, job)
+
+
+def test_a_networks_only_checkpoint_drives_its_policy_but_cannot_resume(
+    run_folder, tmp_path, capsys
+):
+    """The published runs keep only the networks (benchmarks/results): enough to evaluate,
+    and `--resume` names what is missing."""
+    run = _copy_run(run_folder, tmp_path / "run")
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    torch.save(
+        {k: state[k] for k in ("agents", "num_agents", "num_actions")}, run / "checkpoint.pt"
+    )
+    full = main(["evaluate", "--checkpoint", str(run_folder), "--episodes", "2", "--json"])
+    expected = json.loads(capsys.readouterr().out)
+    assert full == 0
+    assert main(["evaluate", "--checkpoint", str(run), "--episodes", "2", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["mean_return"] == expected["mean_return"] and got["episodes"] == 2
+    assert main(["train", "--resume", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "not a safecav checkpoint (no optimizer" in err

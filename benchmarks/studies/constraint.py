@@ -44,7 +44,7 @@ from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.jobs import Job, read_result
 from safecav.experiments.overrides import parse_item
 from safecav.experiments.stats import mean_interval, wilson_interval
-from safecav.policies import make_policy, trained_policy
+from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
 
 DEFAULT_ARMS = (
@@ -189,8 +189,7 @@ def rescore(arms: list[str], args) -> None:
             )
 
         env = env_()
-        # the registry's trained policies act greedily: the sampled one is built directly
-        sampled_policy = trained_policy(out, env, greedy=False, seed=seed)
+        sampled_policy = make_policy(None, env, seed, checkpoint=out, greedy=False)
         sampled = run_episodes(env, sampled_policy, args.episodes, False)
         extra = {"arm": rec["arm"], "seed": seed}
         extra["sampled_collision_free"] = int((~sampled.collided).sum())

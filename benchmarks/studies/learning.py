@@ -31,10 +31,10 @@ from safecav.algo.config import method_config
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.overrides import add_set_option
 from safecav.experiments.train import train
-from safecav.policies import make_policy, trained_policy
+from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 
 EVAL_SEED = TEST_SEED_BASE
 """Evaluation seed: a test seed, whose episodes never appear in training (seed 0)."""
@@ -180,8 +180,8 @@ def _evaluate_job(job: tuple[str, list[str], int, str]) -> dict[str, dict]:
             policy = make_policy(None, env, 0, checkpoint=Path(runs) / f"{scenario}-{name}")
         elif name.endswith(" (sampled)"):
             method = name.removesuffix(" (sampled)")
-            # the registry's trained policies act greedily: the sampled one is built directly
-            policy = trained_policy(Path(runs) / f"{scenario}-{method}", env, greedy=False)
+            run = Path(runs) / f"{scenario}-{method}"
+            policy = make_policy(None, env, 0, checkpoint=run, greedy=False)
         else:
             policy = make_policy(name, env, 0)
         counts = torch.zeros(env.num_actions + 1, dtype=torch.long)

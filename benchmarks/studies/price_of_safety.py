@@ -47,7 +47,7 @@ from benchmarks.common import (
 from safecav.experiments.stats import mean_interval, wilson_interval
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
-from safecav.sim.observation import EGO
+from safecav.sim.features import EGO
 
 JSONL = RESULTS / "price_of_safety.jsonl"
 PAGE = ROOT / "docs" / "price_of_safety.md"

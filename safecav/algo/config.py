@@ -207,6 +207,10 @@ class TrainConfig:
         require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
 
 
+RESULT_NEUTRAL_FIELDS = frozenset({"threads", "checkpoint_every", "checkpoint_minutes"})
+"""TrainConfig fields that change how a run is carried out (its speed, how often it is saved),
+never its result: a run may be resumed, and a harness result reused, when only they differ."""
+
 _MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shield_preset"}
 """Arguments of safecav.make that the Trainer sets from TrainConfig fields (not from `env`)."""
 

@@ -51,6 +51,10 @@ CHECKPOINT_KEYS = (
     "num_agents",
     "num_actions",
 )
+"""What a checkpoint holds to continue its run bit for bit."""
+POLICY_KEYS = ("agents", "num_agents", "num_actions")
+"""What a checkpoint needs to drive its policy: the networks only (benchmarks/results keeps
+such checkpoints of published runs)."""
 
 METRIC_KEYS = (
     "charts/return",
@@ -111,10 +115,12 @@ def _load_agents(agents, state: dict, where: Path) -> None:
         ) from None
 
 
-def read_checkpoint(path: Path, device: str = "cpu") -> dict[str, Any]:
+def read_checkpoint(
+    path: Path, device: str = "cpu", keys: tuple[str, ...] = CHECKPOINT_KEYS
+) -> dict[str, Any]:
     """The contents of checkpoint file `path`, loaded safely (tensors and plain containers
     only); a ConfigError naming the file for one that is missing, truncated, corrupt, not a
-    safecav checkpoint or of another layout version."""
+    safecav checkpoint (without every one of `keys`) or of another layout version."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such checkpoint file")
@@ -131,7 +137,7 @@ def read_checkpoint(path: Path, device: str = "cpu") -> dict[str, Any]:
         ) from None
     if not isinstance(state, dict):
         raise ConfigError(f"{path}: not a safecav checkpoint (it holds a {type(state).__name__})")
-    missing = [key for key in CHECKPOINT_KEYS if key not in state]
+    missing = [key for key in keys if key not in state]
     if missing:
         raise ConfigError(f"{path}: not a safecav checkpoint (no {', '.join(missing)})")
     version = state.get("format", torch.tensor(CHECKPOINT_FORMAT))
@@ -177,7 +183,7 @@ def load_policy(run_dir: Path | str, device: str = "cpu"):
     if not (run / CONFIG_FILE).exists() or not (run / CHECKPOINT_FILE).exists():
         raise ConfigError(f"{run} is not a run folder with {CONFIG_FILE} and {CHECKPOINT_FILE}")
     cfg = read_config(run)
-    state = read_checkpoint(run / CHECKPOINT_FILE, device)
+    state = read_checkpoint(run / CHECKPOINT_FILE, device, keys=POLICY_KEYS)
     mcfg = model_config(cfg, int(state["num_actions"]))
     agents = PerAgent(build_model(mcfg), int(state["num_agents"])).to(device)
     _load_agents(agents, state, run)
@@ -279,14 +285,19 @@ def read_metrics(
     except csv.Error as err:
         raise ConfigError(f"{path} is not a CSV file: {err}") from None
     header = rows[0]
-    if tuple(header) != HEADER:
-        missing = [c for c in HEADER if c not in header]
+    # A header of step, cycle and a subset of METRIC_KEYS in their order is read too (a run
+    # whose metrics.csv was trimmed to the columns the figures use, benchmarks/results);
+    # the metrics it lacks are empty.
+    metrics = [c for c in METRIC_KEYS if c in header]
+    if header != ["step", "cycle", *metrics]:
         extra = [c for c in header if c not in HEADER]
-        detail = f"missing {missing}" if missing else ""
-        detail += ("; " if detail and extra else "") + (f"unexpected {extra}" if extra else "")
+        # With an unknown column, the missing ones name what it may be a misspelling of.
+        missing = [c for c in HEADER if c not in header] if extra else []
+        detail = f"missing {missing}; " if missing else ""
+        detail += f"unexpected {extra}" if extra else "the columns are in another order"
         raise ConfigError(
             f"{path} does not have the header safecav writes (step, cycle, then "
-            f"train.METRIC_KEYS in order): {detail or 'the columns are in another order'}"
+            f"METRIC_KEYS or some of them, in order): {detail}"
         )
     body = [(i, r) for i, r in enumerate(rows[1:], start=2) if r]  # blank lines hold no cycle
     if not body:
@@ -294,9 +305,10 @@ def read_metrics(
     steps = np.empty(len(body), dtype=np.int64)
     cells = np.full((len(body), len(METRIC_KEYS)), np.nan)
     filled = np.zeros((len(body), len(METRIC_KEYS)), dtype=bool)
+    column = [METRIC_KEYS.index(c) for c in metrics]  # the METRIC_KEYS index of each column
     for n, (line, row) in enumerate(body):
-        if len(row) != len(HEADER):
-            raise ConfigError(f"{path} line {line}: {len(row)} cells, the header has {len(HEADER)}")
+        if len(row) != len(header):
+            raise ConfigError(f"{path} line {line}: {len(row)} cells, the header has {len(header)}")
         for col in (0, 1):
             try:
                 value = int(row[col])
@@ -306,7 +318,7 @@ def read_metrics(
                 ) from None
             if col == 0:
                 steps[n] = value
-        for j, cell in enumerate(row[2:]):
+        for j, cell in zip(column, row[2:], strict=True):
             if cell == "":
                 continue
             try:

@@ -24,7 +24,7 @@ from typing import Any
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from safecav.algo.config import TrainConfig
+from safecav.algo.config import RESULT_NEUTRAL_FIELDS, TrainConfig
 from safecav.algo.runs import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -87,9 +87,9 @@ class _StopRequests:
 
 def _resume_config(saved: TrainConfig, cfg: TrainConfig) -> None:
     """Refuse to resume `saved` with `cfg` unless they differ only in what a resume may change
-    (total_steps: train longer; threads: the result does not depend on them), naming every
-    other key that differs."""
-    free = {"total_steps", "threads", "checkpoint_minutes"}
+    (total_steps: train longer; RESULT_NEUTRAL_FIELDS: the result does not depend on them),
+    naming every other key that differs."""
+    free = {"total_steps", *RESULT_NEUTRAL_FIELDS}
     want, have = dataclasses.asdict(cfg), dataclasses.asdict(saved)
     differ = [key for key in want if key not in free and want[key] != have[key]]
     if differ:

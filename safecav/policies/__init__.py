@@ -46,14 +46,21 @@ def register_policy(name: str, factory: PolicyFactory) -> None:
 
 
 def make_policy(
-    name: str | None, env, seed: int = 0, checkpoint: Path | str | None = None
+    name: str | None,
+    env,
+    seed: int = 0,
+    checkpoint: Path | str | None = None,
+    greedy: bool = True,
 ) -> Policy:
     """The policy `name` for `env`, or with `checkpoint` (a run folder or its checkpoint.pt,
-    `name` None) the trained agents acting greedily over the safe set."""
+    `name` None) the trained agents over the safe set: greedy, or sampling from their policy
+    with draws seeded by `seed` (`greedy=False`)."""
     if checkpoint is not None:
         if name is not None:
             raise ConfigError(f"give a policy name or a checkpoint, not both (got {name!r})")
-        return trained_policy(checkpoint, env, seed=seed)
+        return trained_policy(checkpoint, env, greedy=greedy, seed=seed)
+    if not greedy:
+        raise ConfigError(f"greedy=False is for a trained checkpoint; {name!r} is a fixed driver")
     if name not in POLICIES:
         raise ConfigError(f"unknown policy {name!r}; valid policies: {', '.join(POLICIES)}")
     return POLICIES[name](env, seed)

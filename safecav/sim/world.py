@@ -61,8 +61,8 @@ class WorldConfig:
     """Whether vehicles hide what lies behind them from on-board sensors."""
     perfect_sensing: bool = False
     """Every agent knows every vehicle exactly, whatever the range and the sight lines: a
-    privileged reference (benchmarks/price_of_safety.py runs unshielded drivers with it), not
-    a sensor model."""
+    privileged reference (benchmarks/studies/price_of_safety.py runs unshielded drivers with
+    it), not a sensor model."""
     v2x_latency: float = 0.0
     """V2X delay from send to receipt, rounded to whole steps [s] (0: the perfect channel)."""
     v2x_loss: float = 0.0

@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from safecav.algo.config import TrainConfig
+from safecav.algo.config import RESULT_NEUTRAL_FIELDS, TrainConfig
 from safecav.algo.runs import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -82,8 +82,8 @@ def read_result(root: Path, job: Job) -> dict[str, Any] | None:
     result = read_json_object(path, f"the result of job {job.id}")
     now = json.loads(json.dumps(job.spec))  # the form it takes in result.json
     saved = result.get("spec", {})
-    if saved != now:
-        differ = _differences(saved, now)
+    differ = _differences(saved, now)
+    if differ:
         raise ConfigError(
             f"{path} was made with other settings than job {job.id} has now "
             f"({'; '.join(differ)}); use another --out to run it again"
@@ -92,8 +92,13 @@ def read_result(root: Path, job: Job) -> dict[str, Any] | None:
 
 
 def _differences(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
+    """The keys in which a saved job spec and the current one differ, as "key: a there, b now";
+    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, so
+    that a folder made before such a field existed is still reused."""
     out = []
     for key in sorted(set(saved) | set(now)):
+        if prefix == "config." and key in RESULT_NEUTRAL_FIELDS:
+            continue
         a, b = saved.get(key), now.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _differences(a, b, f"{prefix}{key}.")
