@@ -188,7 +188,15 @@ class BatchedEnv:
         if shield != "off":
             from safecav.safety import Shield, ShieldConfig
 
-            self.shield = Shield(shield_config or ShieldConfig(), self)
+            self.shield = Shield(
+                shield_config or ShieldConfig(),
+                scenario,
+                config,
+                mode=shield,
+                comm=comm,
+                channel=self.channel,
+                device=self.device,
+            )
         # The shield's sight memory for the current state's decision (None: nothing to
         # remember, no shield or no junction phantoms).
         self._sight = self._empty_sight(num_envs)
