@@ -10,6 +10,9 @@ SHIELD_MODES = ("off", "mask", "filter")
 """Values of an env's `shield`: off: no shield; mask: the paper, unsafe actions are removed;
 filter: also apply the QP's corrected acceleration."""
 
+ENV_SHIELD_MODES = tuple(mode for mode in SHIELD_MODES if mode != "off")
+"""Values of `Shield.mode`: the shield modes of an env that has a shield."""
+
 FALLBACKS = ("full-brake", "least-violating")
 """Values of ShieldConfig.fallback."""
 

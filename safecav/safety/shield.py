@@ -20,7 +20,7 @@ from safecav.safety.action_qps import QPData, action_bounds, qpsolvers_form
 from safecav.safety.bands import BandTable, action_bands
 from safecav.safety.barriers import BIG, BarrierParams, Rows
 from safecav.safety.columns import ROW_KINDS, RowColumns
-from safecav.safety.config import SHIELD_MODES, ShieldConfig
+from safecav.safety.config import ENV_SHIELD_MODES, ShieldConfig
 from safecav.safety.context import RadarView, fastest_speed
 from safecav.safety.exits import ExitCheck, exit_check
 from safecav.safety.fallback import fallback_control
@@ -33,9 +33,6 @@ from safecav.sim.channel import ChannelParams
 from safecav.sim.features import EGO
 from safecav.sim.observation import ego_changing_lanes
 from safecav.sim.world import WorldConfig
-
-ENV_SHIELD_MODES = tuple(mode for mode in SHIELD_MODES if mode != "off")
-"""Values of `Shield.mode`: the shield modes of an env that has a shield."""
 
 
 @dataclass
