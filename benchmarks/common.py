@@ -20,8 +20,13 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import torch
+
+import safecav
 from safecav.docsections import replace_section
+from safecav.experiments.harness.jobs import LocalExecutor, run_graph
 from safecav.files import atomic_write_bytes
+from safecav.runtime import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parent.parent
 """The repository."""
@@ -48,10 +53,6 @@ def load_average() -> float:
 
 def machine_info(packages: Iterable[str] = ()) -> dict[str, str]:
     """CPU, cores, Python, torch, safecav and the installed version of each of `packages`."""
-    import torch
-
-    import safecav
-
     cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
@@ -189,8 +190,6 @@ def add_malloc_option(ap) -> None:
 
 def set_malloc(setting: str) -> str:
     """Set the allocator to `setting` (one of `MALLOC`); returns the sentence for the section."""
-    from safecav.runtime import keep_freed_memory
-
     if setting not in MALLOC:
         raise ValueError(f"malloc setting must be one of {MALLOC}, got {setting!r}")
     if setting == "default":
@@ -207,8 +206,6 @@ def set_malloc(setting: str) -> str:
 def run_cells(jobs: list, root: Path | str, threads: int = 1, workers: int = 1) -> dict:
     """Run the harness jobs `jobs` in the folder `root` (each job's result.json written last,
     atomically, and reused by a later call) and return every job's result by id."""
-    from safecav.experiments.harness.jobs import LocalExecutor, run_graph
-
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     return run_graph(jobs, root, LocalExecutor(root, jobs=workers, threads=threads))

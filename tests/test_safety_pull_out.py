@@ -13,7 +13,7 @@ import torch
 
 import safecav
 from safecav.safety import pullout
-from safecav.safety.fallback import rows_of_group
+from safecav.safety.exits import rows_of_group
 from safecav.sim.actions import (
     BRAKE,
     CHANGE_LANE_LEFT,

@@ -33,6 +33,8 @@ from safecav.experiments.overrides import parse_item
 from safecav.experiments.stats import mean_text, rate_text
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
+from safecav.safety.exits import EXIT_TOL, row_shortfalls
+from safecav.sim.state import ROLE_NAMES
 
 PAGE = page("shield-safety")
 GOALS = {"highway-normal": 1.0, "intersection-normal": 1.0, "highway": 0.99, "intersection": 0.97}
@@ -204,9 +206,6 @@ def grid(args: argparse.Namespace) -> int:
 def exits_breakdown(args: argparse.Namespace) -> int:
     """Where safe-set exits come from: per block (vehicle in front / behind) and by the other
     vehicle's role, for the shielded random policy (prints only)."""
-
-    from safecav.safety.fallback import EXIT_TOL, row_shortfalls
-    from safecav.sim.state import ROLE_NAMES
 
     name, overrides = _spec(args.scenarios[0])
     env = safecav.make(

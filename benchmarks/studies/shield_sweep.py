@@ -58,7 +58,15 @@ def run(
 ) -> dict[str, float]:
     """Random policy among the safe actions (`mask`: safe, nominal_safe or none: available)."""
     env = safecav.make(name, num_envs=batch, seed=seed, comm=comm)
-    shield = Shield(config or ShieldConfig(), env)
+    shield = Shield(
+        config or ShieldConfig(),
+        env.scenario,
+        env.config,
+        mode="filter",
+        comm=env.comm,
+        channel=env.channel,
+        device=env.device,
+    )
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
     per_lane = max(1, episodes // batch)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import safecav
 from benchmarks.common import RESULTS, append_jsonl, page, read_jsonl, write_section
+from safecav.algo.runs import read_config
 from safecav.backends.sumo import SumoConfig
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.evaluate_sumo import evaluate_sumo, jobs_for
@@ -163,8 +164,6 @@ def main(argv: list[str] | None = None) -> int:
     policies = list(args.policies) + (["gt-ca2c"] if args.checkpoint else [])
     args.run_of = {}
     if args.checkpoint:
-        from safecav.experiments.train import read_config
-
         for item in args.checkpoint:
             named, _, run = item.rpartition("=")
             if named and named not in SCENARIO_NAMES:

@@ -32,6 +32,8 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
+from safecav.algo.config import method_config
+from safecav.algo.trainer import Trainer
 
 BUSY = (
     "import time, torch\n"
@@ -45,9 +47,6 @@ BUSY = (
 
 def _train(num_envs: int, cycles: int, threads: int) -> tuple[str, float]:
     """(hash of the trained parameters, agent-steps/s after one warm-up cycle)."""
-    from safecav.algo.config import method_config
-    from safecav.algo.trainer import Trainer
-
     cfg = method_config(
         "gt-ca2c",
         scenario="highway",

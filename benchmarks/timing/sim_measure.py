@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 
 import safecav
+import safecav.envs.batched as batched
 
 PARTS = ("observe", "knowledge", "physics", "controls", "spawn")
 """Parts of the step counted separately in the eager op breakdown."""
@@ -146,8 +147,6 @@ def count_ops(
     load, so it is the figure to compare across runs.
     """
     from torch.profiler import ProfilerActivity, profile, record_function
-
-    import safecav.envs.batched as batched
 
     env = make_env(scenario, batch, mode, seed, **overrides)
     patched: list[tuple[object, str, object]] = []

@@ -42,19 +42,23 @@ PAGE = page("sim-step-ab")
 CHILD = r"""
 import json, sys, time
 import torch
-threads, mode, batch, window, warmup, ops_steps = sys.argv[1:7]
+threads, mode, batch, window, warmup, ops_steps, shield = sys.argv[1:8]
 torch.set_num_threads(int(threads))
 import safecav
 from torch.profiler import ProfilerActivity, profile, record_function
 kw = {"compile": True} if mode == "compiled" else {}
 t0 = time.perf_counter()
-env = safecav.make(%(scenario)r, num_envs=int(batch), seed=0, **kw)
+env = safecav.make(%(scenario)r, num_envs=int(batch), seed=0, shield=shield, **kw)
 gen = torch.Generator().manual_seed(0)
 _, info = env.reset(seed=0)
 def act(info):
-    avail = info["available_actions"]
-    b, a, k = avail.shape
-    return torch.multinomial(avail.reshape(b * a, k).float(), 1, generator=gen).reshape(b, a)
+    allowed = info.get("safe_actions", info["available_actions"])
+    b, a, k = allowed.shape
+    empty = ~allowed.any(-1)
+    weights = allowed.reshape(b * a, k).float()
+    weights[:, 0] += empty.reshape(-1).float()  # multinomial refuses an all-zero row
+    choice = torch.multinomial(weights, 1, generator=gen).reshape(b, a)
+    return torch.where(empty, env.emergency_stop, choice)
 for _ in range(2):
     info = env.step(act(info))[5]
 setup = time.perf_counter() - t0
@@ -87,6 +91,7 @@ def run_arm(tree: Path, threads: int, mode: str, args: argparse.Namespace) -> di
     env = dict(os.environ, PYTHONPATH=str(tree))
     code = CHILD % {"scenario": SCENARIO}
     argv = [str(threads), mode, str(args.batch), str(args.window), str(args.warmup), "10"]
+    argv.append(args.shield)
     out = subprocess.run(
         [sys.executable, "-c", code, *argv],
         cwd=tree,
@@ -118,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=512, help="parallel episodes B")
     ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
     ap.add_argument("--rounds", type=int, default=3, help="rounds over all arms")
+    ap.add_argument(
+        "--shield", default="off", choices=("off", "mask"), help="shield of the timed step"
+    )
     ap.add_argument("--window", type=float, default=5.0, help="timed window per arm [s]")
     ap.add_argument("--warmup", type=float, default=1.0, help="warm-up per arm [s]")
     ap.add_argument(
@@ -178,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{utc_now()}; before = commit "
             f"{args.before_label or git_commit(args.before)}, after = commit {git_commit(HERE)}.",
             "",
-            f"`{SCENARIO}`, B = {args.batch}, random available actions (sampling timed too), "
+            f"`{SCENARIO}`, B = {args.batch}, shield {args.shield}, random available (with the "
+            "shield: safe) actions, sampling timed too, "
             f"{args.rounds} rounds; in each round every arm runs in a fresh process "
             f"({args.warmup:g} s warm-up, then a {args.window:g} s window), so that all arms "
             "see the same load. aten ops per step: every `aten::` event torch.profiler records "

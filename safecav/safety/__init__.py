@@ -22,10 +22,6 @@ from safecav.safety.config import SHIELD_MODES, SHIELD_PRESETS, ShieldConfig, sh
 from safecav.safety.qp import solve_interval_qp
 from safecav.safety.shield import Shield, ShieldResult, export_qps
 
-SHIELD_MODES = ("off", "mask", "filter")
-"""How an env applies the shield: not at all, as the safe set the policy chooses from (the
-paper), or also with the CBF-QP's corrected acceleration."""
-
 __all__ = [
     "SHIELD_MODES",
     "SHIELD_PRESETS",
