@@ -188,7 +188,7 @@ def test_state_where_selects_per_episode():
     env = safecav.make("highway", num_envs=4, seed=1)
     env.reset()
     a = env.state
-    b = env._spawn(a.episode + 3)
+    b = env.spawn(a.episode + 3)
     mask = torch.tensor([True, False, False, True])
     c = a.where(mask, b)
     for f in ("pos", "speed", "lane", "episode", "alive"):
@@ -219,7 +219,7 @@ def _assert_same(got, want, where: str) -> None:
 
 @pytest.mark.parametrize("channel", [{}, {"v2x_loss": 0.3, "v2x_latency": 0.2}])
 def test_settling_only_the_finished_lanes_equals_settling_every_lane(channel):
-    """`_settle` with room for C < B fresh episodes (the compiled step's) gives what the
+    """`settle` with room for C < B fresh episodes (the compiled step's) gives what the
     full-width settle gives wherever at most C lanes finished: the same next states,
     observations, safe sets, statistics and channel memory, bit for bit."""
     kw = {"num_envs": 6, "seed": 3, "shield": "mask", "invalid_action": "substitute"}
@@ -229,18 +229,19 @@ def test_settling_only_the_finished_lanes_equals_settling_every_lane(channel):
         env.step(_pattern_actions(env, t))
     st = env.state
     actions = torch.full((6, env.num_agents), env.emergency_stop)
-    new, reward, distances, dist_now, _, _ = env._advance(st, actions, env._lane_hash, None, None)
-    exits = env.no_exits(actions)
-    chan = env._channel_after()
+    advanced = env.steps.advance(st, actions, env.lanes.lane_hash, None, None)
+    new = advanced.state
+    exits = env.steps.no_exits(actions)
+    chan = env.channel_after_receipt()
     for finished in ([], [4], [1, 4]):
         done = torch.zeros(6, dtype=torch.bool)
         done[finished] = True
-        args = (st, new, done, distances, dist_now, reward, exits, env._stats, chan)
-        want = env._settle(*args)
-        _assert_same(env._settle(*args, capacity=2), want, f"finished {finished}")
+        args = (st, advanced, done, exits, env.stats, chan)
+        want = env.steps.settle(*args)
+        _assert_same(env.steps.settle(*args, capacity=2), want, f"finished {finished}")
         if finished:
             # the settled lanes did restart: their next state is a fresh episode's
-            post = want[0]
+            post = want.state
             assert torch.equal(post.episode[done], new.episode[done] + 1)
             assert torch.equal(post.step[done], torch.zeros(len(finished), dtype=torch.long))
             assert torch.equal(post.pos[~done], new.pos[~done])
@@ -281,7 +282,7 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         return run
 
     compiled._fused_fn = counted(compiled._fused_fn, "capped")
-    compiled._settle_lanes = counted(compiled._settle_lanes, "eager")
+    compiled.steps.settle_lanes = counted(compiled.steps.settle_lanes, "eager")
     eager.reset()
     compiled.reset()
     trajectory = []
@@ -359,7 +360,7 @@ def test_compiled_step_with_a_v2x_channel_matches_the_eager_step():
         oe, re, ce, _, _, info_e = eager.step(actions)
         oc, rc, cc, _, _, info_c = compiled.step(actions)
         _assert_step_close((oc, rc, cc), (oe, re, ce), t)
-        pe, pc = eager._chan_pre, compiled._chan_pre
+        pe, pc = eager.memory.before, compiled.memory.before
         for field in dataclasses.fields(pe):
             want, got = getattr(pe, field.name), getattr(pc, field.name)
             if want.is_floating_point():

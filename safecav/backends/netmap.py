@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from safecav.backends.network import STRAIGHT_TOLERANCE, SumoRoad
+from safecav.backends.usernet import read_network
 from safecav.config import ConfigError
 from safecav.sim.road import RoadMap
 
@@ -185,11 +186,9 @@ def _road_edges(chain: list[_Edge], frame: Frame, origin_s: float) -> SumoRoad:
 
 
 def _read(path: Path):
-    from safecav.backends.usernet import _read as read_net
-
     if not path.is_file():
         raise ConfigError(f"--net {path}: no such file (expected a SUMO FILE.net.xml)")
-    return read_net(path)
+    return read_network(path)
 
 
 def highway_map(path: str | Path, first_edges: list[str]) -> NetworkMap:

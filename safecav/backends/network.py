@@ -60,7 +60,7 @@ SUMO_MISSING = (
 def sumo_home() -> Path:
     """SUMO_HOME of the installed `eclipse-sumo` package (ConfigError without it)."""
     try:
-        import sumo
+        import sumo  # optional dependency (the `sumo` extra: eclipse-sumo)
     except ImportError:
         raise ConfigError(SUMO_MISSING) from None
     return Path(sumo.SUMO_HOME)

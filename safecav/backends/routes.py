@@ -19,38 +19,29 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import xml.etree.ElementTree as ET
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from safecav.backends.netmap import NetworkMap
+from safecav.backends.netmap import NetworkMap, highway_map, intersection_map
 from safecav.backends.sumo import (
     COMMANDED_LANE_CHANGE_MODE,
     COMMANDED_SPEED_MODE,
     SumoConfig,
     SumoEnv,
 )
-from safecav.config import ConfigError
-from safecav.scenarios import Scenario, Spawn, SpawnKeys
+from safecav.backends.usernet import Demand, check_demand_edges, read_demand
+from safecav.config import ConfigError, replace_checked
+from safecav.envs.batched import BatchedEnv
+from safecav.safety import ShieldConfig
+from safecav.safety import shield_preset as preset_config
+from safecav.scenarios import Intersection, Scenario, Spawn, SpawnKeys, build_scenario
 from safecav.sim.actions import KEEP_LANE_SPEED
+from safecav.sim.channel import NEVER, ChannelState
 from safecav.sim.collision import box_overlap
 from safecav.sim.road import RoadMap, SignalPlan
 from safecav.sim.state import ROLE_CAV, ROLE_UCV, WorldState
-
-SUMO_DEFAULT_TYPES = frozenset(
-    {
-        "DEFAULT_VEHTYPE",
-        "DEFAULT_PEDTYPE",
-        "DEFAULT_BIKETYPE",
-        "DEFAULT_CONTAINERTYPE",
-        "DEFAULT_TAXITYPE",
-        "DEFAULT_RAILTYPE",
-    }
-)
-"""vType ids SUMO knows without a definition in the routes file."""
 
 DEFAULT_SPEED_MODE = 31
 """SUMO's default speed mode (every safety check on) [bit field]: restored for a CAV that leaves
@@ -62,80 +53,6 @@ roads."""
 
 DEFAULT_UCV_SLOTS = 16
 """Default number of UCV slots (vehicles other than agents on the mapped roads at once) [-]."""
-
-_DEMAND_TAGS = ("vehicle", "trip", "flow")
-"""Elements of a routes file that depart vehicles (and carry a `type`)."""
-
-
-@dataclass(frozen=True)
-class Demand:
-    """What a routes file holds, as far as the SUMO backend needs it."""
-
-    path: Path
-    """The routes file."""
-    vtypes: tuple[str, ...]
-    """vType ids defined in it."""
-    cav_type: str
-    """vType id of the shielded agents."""
-    num_cav: int
-    """Vehicles, trips and flows of the CAV type (a flow counts once) [-]."""
-    cav_first_edges: tuple[str, ...]
-    """The edges the CAV type's vehicles, trips and flows depart from."""
-
-
-def read_demand(path: str | Path, cav_type: str) -> Demand:
-    """The routes file at `path` checked for `cav_type` (ConfigError naming what is wrong)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"--routes {path}: no such file (expected a SUMO FILE.rou.xml)")
-    try:
-        # The routes file is the user's own input; expat resolves no external entities.
-        root = ET.parse(path).getroot()
-    except ET.ParseError as err:
-        raise ConfigError(f"--routes {path}: not a readable SUMO routes file ({err})") from None
-    if root.tag != "routes":
-        raise ConfigError(
-            f"--routes {path}: the root element is <{root.tag}>, a SUMO routes file has <routes>"
-        )
-    vtypes = tuple(el.get("id", "") for el in root.iter("vType"))
-    dists = {el.get("id", "") for el in root.iter("vTypeDistribution")}
-    known = set(vtypes) | dists | SUMO_DEFAULT_TYPES
-    used: dict[str, int] = {}
-    named = {el.get("id"): (el.get("edges") or "").split() for el in root.iter("route")}
-    first: list[str] = []
-    for tag in _DEMAND_TAGS:
-        for el in root.iter(tag):
-            kind = el.get("type", "DEFAULT_VEHTYPE")
-            if kind == cav_type:
-                inline = el.find("route")
-                edges = (inline.get("edges") or "").split() if inline is not None else []
-                edges = edges or named.get(el.get("route"), []) or [el.get("from", "")]
-                if edges[0] and edges[0] not in first:
-                    first.append(edges[0])
-            if kind not in known:
-                raise ConfigError(
-                    f"--routes {path}: {tag} {el.get('id')!r} has type {kind!r}, which the file "
-                    f"does not define (vTypes there: {', '.join(vtypes) or 'none'})"
-                )
-            used[kind] = used.get(kind, 0) + 1
-    if cav_type not in known:
-        raise ConfigError(
-            f"--cav-type {cav_type!r}: no such vType in {path}; must be one of "
-            f"{', '.join(vtypes) or '(the file defines no vType)'}"
-        )
-    if used.get(cav_type, 0) == 0:
-        raise ConfigError(
-            f"--routes {path}: no vehicle, trip or flow of the CAV type {cav_type!r} "
-            f"(vehicles there by type: {', '.join(f'{k} {v}' for k, v in used.items()) or 'none'})"
-        )
-    return Demand(
-        path=path,
-        vtypes=vtypes,
-        cav_type=cav_type,
-        num_cav=used[cav_type],
-        cav_first_edges=tuple(first),
-    )
-
 
 PARKING_DISTANCE = 1000.0
 """How far beyond road 0's end the empty slots are parked [m]: off the map, out of every
@@ -220,15 +137,14 @@ def make_routes_core(
     invalid_action: str = "raise",
     lane: int = 0,
     **overrides: Any,
-):
+) -> BatchedEnv:
     """The `BatchedEnv` at B = 1 of scenario `name`'s rules on `road` with `ucv_slots` UCV slots
-    (arguments as `safecav.make`)."""
-    from safecav.config import replace_checked
-    from safecav.envs.batched import BatchedEnv
-    from safecav.safety import ShieldConfig
-    from safecav.safety import shield_preset as preset_config
-    from safecav.scenarios import build_scenario
+    (arguments as `safecav.make`).
 
+    A COPY OF `safecav.make` (safecav/__init__.py) with the scenario wrapped in a
+    `RoutesScenario`: the one place here that builds an env from a scenario object, to be
+    replaced by the env factory's `make(scenario_object, ...)`.
+    """
     shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
     shield_overrides = {k: v for k, v in overrides.items() if k in shield_keys}
     rest = {k: v for k, v in overrides.items() if k not in shield_keys}
@@ -249,12 +165,12 @@ def make_routes_core(
     )
 
 
-def _forget_slots(chan, slots: list[int], num_agents: int):
+def _forget_slots(
+    chan: ChannelState | None, slots: list[int], num_agents: int
+) -> ChannelState | None:
     """The channel memory `chan` with everything about the vehicles in `slots` forgotten (a new
     vehicle took them): no packet in flight reports them, no agent remembers them, and an agent
     slot's own memory and sender state start empty."""
-    from safecav.sim.channel import NEVER
-
     if chan is None or not slots:
         return chan
     cols = torch.tensor(slots, dtype=torch.long)
@@ -332,18 +248,15 @@ class RoutesEnv(SumoEnv):
         self._ids = [None] * self.num_vehicles
         self._slot_of, self._dims = {}, {}
         self._commanded, self._stopped = set(), set()
-        blank = core._spawn(torch.tensor([episode], device=self.device))
+        blank = core.spawn(torch.tensor([episode], device=self.device))
         blank.alive = torch.zeros_like(blank.alive)
         lib.simulationStep()  # inserts the vehicles that depart at time 0
         self._align_signal(float(blank.signal_offset[0]))
         core.state = blank
         self._starting = True
-        core.state = self._read_state(blank, blank.target_lane)
+        state = self._read_state(blank, blank.target_lane)
         self._starting = False
-        core.restart_channel()
-        core._stats = core._fresh_stats(1)
-        core._started = True
-        core._decision = None
+        core.start_from(state)
 
     def _take_slot(self, vid: str, edge: str) -> int:
         """A free slot for `vid` (an agent slot for the CAV type); ConfigError when the mapped
@@ -480,7 +393,8 @@ class RoutesEnv(SumoEnv):
         new.speed = torch.where(new.crashed, torch.zeros_like(new.speed), new.speed)
         if fresh and self.core.channel is not None and not self._starting:
             core = self.core
-            core._chan_post = _forget_slots(core._channel_after(), fresh, self.num_agents)
+            forgotten = _forget_slots(core.channel_after_receipt(), fresh, self.num_agents)
+            core.memory.after = forgotten
         return new
 
 
@@ -491,10 +405,6 @@ ROAD_KEYS = frozenset({"num_lanes", "lane_width", "road_length", "approach_lengt
 def user_road_map(name: str, network: str | Path, demand: Demand, **overrides: Any):
     """The road map of scenario `name`'s family in `network`, where the CAVs of `demand`
     drive (a `NetworkMap`; ConfigError when the network lacks what the shield needs)."""
-    from safecav.backends.netmap import highway_map, intersection_map
-    from safecav.safety import ShieldConfig
-    from safecav.scenarios import Intersection, build_scenario
-
     sized = sorted(ROAD_KEYS & set(overrides))
     if sized:
         raise ConfigError(
@@ -545,25 +455,6 @@ def make_routes(
     return RoutesEnv(core, network, mapped, demand, sumo)
 
 
-def _check_edges(demand: Demand, network: Path) -> None:
-    """ConfigError when the demand names an edge the network does not have (SUMO would stop
-    with its own error at the first episode)."""
-    from safecav.backends.usernet import _read
-
-    edges = {e.getID() for e in _read(network).getEdges()}
-    root = ET.parse(demand.path).getroot()
-    for el in root.iter():
-        names = (el.get("edges") or "").split() if el.tag == "route" else []
-        names += [el.get(k) for k in ("from", "to") if el.get(k)]
-        names += (el.get("via") or "").split()
-        missing = [e for e in names if e not in edges]
-        if missing:
-            raise ConfigError(
-                f"--routes {demand.path}: <{el.tag} id={el.get('id')!r}> names edge "
-                f"{missing[0]!r}, which the network --net {network} does not have"
-            )
-
-
 def check_routes_setup(
     name: str,
     network: str | Path,
@@ -578,7 +469,7 @@ def check_routes_setup(
     if not network.is_file():
         raise ConfigError(f"--net {network}: no such file (expected a SUMO FILE.net.xml)")
     demand = read_demand(routes, cav_type)
-    _check_edges(demand, network)
+    check_demand_edges(demand, network)
     user_road_map(name, network, demand, **overrides)
     if ucv_slots < 0:
         raise ConfigError(f"--ucv-slots must be at least 0, got {ucv_slots}")

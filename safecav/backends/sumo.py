@@ -47,6 +47,7 @@ from safecav.backends.network import (
     sumo_home,
 )
 from safecav.backends.signal import install_plan, sumo_signal
+from safecav.backends.usernet import map_network
 from safecav.config import ConfigError, require
 from safecav.envs.batched import BatchedEnv
 from safecav.sim.collision import box_overlap
@@ -96,7 +97,7 @@ class SumoConfig:
 
 def _libsumo():
     try:
-        import libsumo
+        import libsumo  # optional dependency (the `sumo` extra)
     except ImportError:
         raise ConfigError(SUMO_MISSING) from None
     return libsumo
@@ -152,8 +153,6 @@ class SumoEnv:
         elif roads is not None:
             self._roads = roads
         else:
-            from safecav.backends.usernet import map_network
-
             self._roads = map_network(network, self.road)
         self._ids = [f"v{i}" for i in range(self.num_vehicles)]
         self._folder: str | None = None  # this env's route files (removed by close)
@@ -203,52 +202,33 @@ class SumoEnv:
         core = self.core
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        st = core.state
-        requested = core._check_actions(actions, st)
-        actions, substituted = core._allowed_actions(requested, st)
-        core._stats["substitutions"] += substituted.sum(1)
-        core._shield_stats(st, actions)
-        u, fallback, result = None, None, None
-        if core.shield is not None:
-            result = core._current_decision(st)["shield"]
-            u = result.u if core.shield_mode == "filter" else None
-            fallback = result.fallback_u
-        throttle, brake, target = core._controls(st, actions, core._lane_hash, u, fallback)
-        self._command(st, throttle, brake, target)
+        plan = core.begin_step(actions)
+        st = plan.state
+        controls = core.drivers.controls(
+            st, plan.actions, core.lanes.lane_hash, plan.shield_u, plan.fallback_u
+        )
+        self._command(st, *controls)
         self._lib.simulationStep()
-        new = self._read_state(st, target)
-        new, reward, distances, dist_now, terminated, truncated = core.step_outcome(
-            st, new, actions
-        )
-        terminated, truncated = self._episode_end(new, terminated, truncated)
-        a = self.num_agents
-        if result is not None:
-            exits = core.shield.exits(result, actions, new.s[:, :a] - st.s[:, :a], new.speed[:, :a])
-        else:
-            exits = core.no_exits(substituted)
-        post, obs, _, avail, cost, stats, _, core._chan_next = core._settle_running(
-            st, new, distances, dist_now, reward, exits, core._stats, core._channel_after()
-        )
-        info: dict[str, Any] = {
-            "executed_actions": actions,
-            "substituted": substituted,
-            **core.exit_info(exits, st),
-        }
-        core._stats, core.state = stats, post
-        core.commit_channel()
-        if result is not None:
-            core.carry_sight(core._current_decision(st), terminated | truncated)
-        if bool((terminated | truncated)[0]):
+        advanced = core.steps.outcome(st, self._read_state(st, controls.target_lane), plan.actions)
+        new = advanced.state
+        terminated, truncated = self._episode_end(new, advanced.terminated, advanced.truncated)
+        exits = core.exit_check(plan, new)
+        chan = core.channel_after_receipt()
+        settled = core.steps.settle_running(st, advanced, exits, core.stats, chan)
+        info = core.step_info(plan, exits)
+        done = terminated | truncated
+        core.finish_step(plan, settled, done)
+        obs, avail = settled.obs, settled.available
+        if bool(done[0]):
             idx = torch.zeros(1, dtype=torch.long, device=self.device)
             info["final_index"] = idx
             info["final_state"] = new.select(idx)
-            info["final_obs"] = obs
-            info["episode"] = core._episode_metrics(idx, new, stats)
+            info["final_obs"] = settled.final_obs
+            info["episode"] = core.episode_stats.metrics(idx, new, settled.final_stats)
             self._start_episode(int(new.episode[0]) + 1)
-            obs = core.observe()
-            avail = None
-        info.update(core._action_info(obs, core.state, avail))
-        return obs, reward, cost, terminated, truncated, info
+            obs, avail = core.observe(), None
+        info.update(core.decide(obs, core.state, avail))
+        return obs, advanced.reward, settled.cost, terminated, truncated, info
 
     def close(self) -> None:
         """End this env's SUMO simulation (the env can be reset again afterwards)."""
@@ -300,7 +280,7 @@ class SumoEnv:
         ]
 
     def _sumo_seed(self, episode: int) -> int:
-        key = f"{self.core.seed}:{int(self.core._lane_index[0])}:{episode}".encode()
+        key = f"{self.core.seed}:{int(self.core.lanes.lane_index[0])}:{episode}".encode()
         return int.from_bytes(hashlib.sha256(key).digest()[:4], "little") % (2**31 - 1)
 
     def _launch(self, args: list[str]) -> None:
@@ -317,7 +297,7 @@ class SumoEnv:
     def _start_episode(self, episode: int) -> None:
         """Spawn episode `episode` of the core's lane, load it into SUMO, read it back."""
         core = self.core
-        spawn = core._spawn(torch.tensor([episode], device=self.device))
+        spawn = core.spawn(torch.tensor([episode], device=self.device))
         if self._folder is None:
             self._folder = tempfile.mkdtemp(prefix="safecav-sumo-run-")
         routes = Path(self._folder) / "episode.rou.xml"
@@ -338,12 +318,7 @@ class SumoEnv:
             elif role == ROLE_HAZV or not self.sumo.ucv_lane_changes:
                 lib.vehicle.setLaneChangeMode(vid, COMMANDED_LANE_CHANGE_MODE)
         self._align_signal(float(spawn.signal_offset[0]))
-        state = self._read_state(spawn, spawn.target_lane)
-        core.state = state
-        core.restart_channel()
-        core._stats = core._fresh_stats(1)
-        core._started = True
-        core._decision = None
+        core.start_from(self._read_state(spawn, spawn.target_lane))
 
     def _routes_xml(self, spawn: WorldState) -> str:
         """Vehicle types and vehicles of one spawn (front bumper positions on SUMO's lanes)."""

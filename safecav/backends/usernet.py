@@ -9,17 +9,23 @@ map does not describe (curves, other junction layouts, a road elsewhere or turne
 with an error naming the road that is missing; the scenario's `--set` keys (`num_lanes`,
 `lane_width`, `road_length`, ...) move the map onto a network of another size. With a user's
 demand (`--routes`) the map is read from the network instead, at any position and angle
-(`safecav.backends.netmap`, `safecav.backends.routes`).
+(`safecav.backends.netmap`, `safecav.backends.routes`); that demand is read and checked against
+the network here too (`read_demand`, `check_demand_edges`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from safecav.backends.network import STRAIGHT_TOLERANCE, SumoRoad
 from safecav.config import ConfigError
+from safecav.safety import ShieldConfig
+from safecav.scenarios import build_scenario
 from safecav.sim.road import RoadMap
 
 _GAP_TOLERANCE = 0.5
@@ -27,9 +33,11 @@ _GAP_TOLERANCE = 0.5
 and the map's [m] (netconvert rounds lane ends)."""
 
 
-def _read(path: Path):
+def read_network(path: Path):
+    """The SUMO network at `path` read by sumolib (ConfigError when it is missing or
+    unreadable)."""
     try:
-        import sumolib
+        import sumolib  # optional dependency (the `sumo` extra)
     except ImportError:
         raise ConfigError(
             '--net needs the sumolib package: pip install -c constraints.txt -e ".[sumo]"'
@@ -55,7 +63,7 @@ def map_network(path: str | os.PathLike, road: RoadMap) -> list[SumoRoad]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"--net {path}: no such file (expected a SUMO FILE.net.xml)")
-    net = _read(path)
+    net = read_network(path)
     found: list[list[tuple[float, float, str]]] = [[] for _ in range(road.num_roads)]
     for edge in net.getEdges():
         lanes = edge.getLanes()
@@ -128,13 +136,111 @@ def map_network(path: str | os.PathLike, road: RoadMap) -> list[SumoRoad]:
 
 def check_user_network(path: str, scenario: str, overrides: dict[str, Any]) -> Path:
     """`path` checked against the road map of `scenario` with `overrides` (ConfigError)."""
-    import dataclasses
-
-    from safecav.safety import ShieldConfig
-    from safecav.scenarios import build_scenario
-
     shield_keys = {f.name for f in dataclasses.fields(ShieldConfig)}
     rest = {k: v for k, v in overrides.items() if k not in shield_keys}
     scn, _ = build_scenario(scenario, extra_keys=shield_keys, **rest)
     map_network(path, scn.road_map())
     return Path(path)
+
+
+SUMO_DEFAULT_TYPES = frozenset(
+    {
+        "DEFAULT_VEHTYPE",
+        "DEFAULT_PEDTYPE",
+        "DEFAULT_BIKETYPE",
+        "DEFAULT_CONTAINERTYPE",
+        "DEFAULT_TAXITYPE",
+        "DEFAULT_RAILTYPE",
+    }
+)
+"""vType ids SUMO knows without a definition in the routes file."""
+
+_DEMAND_TAGS = ("vehicle", "trip", "flow")
+"""Elements of a routes file that depart vehicles (and carry a `type`)."""
+
+
+@dataclass(frozen=True)
+class Demand:
+    """What a routes file holds, as far as the SUMO backend needs it."""
+
+    path: Path
+    """The routes file."""
+    vtypes: tuple[str, ...]
+    """vType ids defined in it."""
+    cav_type: str
+    """vType id of the shielded agents."""
+    num_cav: int
+    """Vehicles, trips and flows of the CAV type (a flow counts once) [-]."""
+    cav_first_edges: tuple[str, ...]
+    """The edges the CAV type's vehicles, trips and flows depart from."""
+
+
+def read_demand(path: str | Path, cav_type: str) -> Demand:
+    """The routes file at `path` checked for `cav_type` (ConfigError naming what is wrong)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--routes {path}: no such file (expected a SUMO FILE.rou.xml)")
+    try:
+        # The routes file is the user's own input; expat resolves no external entities.
+        root = ET.parse(path).getroot()
+    except ET.ParseError as err:
+        raise ConfigError(f"--routes {path}: not a readable SUMO routes file ({err})") from None
+    if root.tag != "routes":
+        raise ConfigError(
+            f"--routes {path}: the root element is <{root.tag}>, a SUMO routes file has <routes>"
+        )
+    vtypes = tuple(el.get("id", "") for el in root.iter("vType"))
+    dists = {el.get("id", "") for el in root.iter("vTypeDistribution")}
+    known = set(vtypes) | dists | SUMO_DEFAULT_TYPES
+    used: dict[str, int] = {}
+    named = {el.get("id"): (el.get("edges") or "").split() for el in root.iter("route")}
+    first: list[str] = []
+    for tag in _DEMAND_TAGS:
+        for el in root.iter(tag):
+            kind = el.get("type", "DEFAULT_VEHTYPE")
+            if kind == cav_type:
+                inline = el.find("route")
+                edges = (inline.get("edges") or "").split() if inline is not None else []
+                edges = edges or named.get(el.get("route"), []) or [el.get("from", "")]
+                if edges[0] and edges[0] not in first:
+                    first.append(edges[0])
+            if kind not in known:
+                raise ConfigError(
+                    f"--routes {path}: {tag} {el.get('id')!r} has type {kind!r}, which the file "
+                    f"does not define (vTypes there: {', '.join(vtypes) or 'none'})"
+                )
+            used[kind] = used.get(kind, 0) + 1
+    if cav_type not in known:
+        raise ConfigError(
+            f"--cav-type {cav_type!r}: no such vType in {path}; must be one of "
+            f"{', '.join(vtypes) or '(the file defines no vType)'}"
+        )
+    if used.get(cav_type, 0) == 0:
+        raise ConfigError(
+            f"--routes {path}: no vehicle, trip or flow of the CAV type {cav_type!r} "
+            f"(vehicles there by type: {', '.join(f'{k} {v}' for k, v in used.items()) or 'none'})"
+        )
+    return Demand(
+        path=path,
+        vtypes=vtypes,
+        cav_type=cav_type,
+        num_cav=used[cav_type],
+        cav_first_edges=tuple(first),
+    )
+
+
+def check_demand_edges(demand: Demand, network: Path) -> None:
+    """ConfigError when the demand names an edge the network does not have (SUMO would stop
+    with its own error at the first episode)."""
+    edges = {e.getID() for e in read_network(network).getEdges()}
+    root = ET.parse(demand.path).getroot()
+    for el in root.iter():
+        names = (el.get("edges") or "").split() if el.tag == "route" else []
+        names += [el.get(k) for k in ("from", "to") if el.get(k)]
+        names += (el.get("via") or "").split()
+        missing = [e for e in names if e not in edges]
+        if missing:
+            raise ConfigError(
+                f"--routes {demand.path}: <{el.tag} id={el.get('id')!r}> names edge "
+                f"{missing[0]!r}, which the network --net {network} does not have"
+            )
