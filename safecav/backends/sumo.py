@@ -472,7 +472,7 @@ def make_sumo(
 ) -> SumoEnv:
     """A SUMO env of scenario `name` (arguments as `safecav.make`; `lane` is the batch lane
     of the embedded env whose episodes it plays)."""
-    import safecav
+    import safecav  # the package's make, until the env factory replaces it here (issue 29)
 
     core = safecav.make(
         name,

@@ -116,8 +116,12 @@ class BatchedEnv:
         self.spawner = Spawner(scenario, self.road, config.vehicle, self.lanes, self.device)
         self.drivers = Drivers(scenario, config, self.road, self.rules, self.lanes, self.device)
         self.signal_plan = self.drivers.signal_plan
+        self.shield_mode = shield
+        self.shield = None
+        if shield != "off":
+            self.shield = Shield(shield_config or ShieldConfig(), self)
         self.memory = Memory(
-            self.channel, self.num_agents, self.num_vehicles, self.lanes, self.device
+            self.channel, self.num_agents, self.num_vehicles, self.lanes, self.shield, self.device
         )
         self.episode_stats = EpisodeStats(
             self.num_agents,
@@ -144,11 +148,6 @@ class BatchedEnv:
         # The running statistics of every lane's current episode (`safecav.envs.stats`).
         self.stats: Stats = self.episode_stats.fresh(num_envs)
         self._started = False
-        self.shield_mode = shield
-        self.shield = None
-        if shield != "off":
-            self.shield = Shield(shield_config or ShieldConfig(), self)
-        self.memory.attach_shield(self.shield)
         self.memory.sight = self.memory.empty_sight(num_envs)
         self._decision: Decision | None = None  # the current state's (None: not computed)
         self.compiled = compile

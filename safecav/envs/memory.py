@@ -62,23 +62,21 @@ class Memory:
         num_agents: int,
         num_vehicles: int,
         lanes: EpisodeLanes,
+        shield: Any,
         device: torch.device,
     ):
-        """`channel`: the channel's settings, None without V2X communication."""
+        """`channel`: the channel's settings, None without V2X communication; `shield`: the
+        shield whose sight memory is kept (its `empty_sight`), None without one."""
         self.channel = channel
         self.num_agents = num_agents
         self.num_vehicles = num_vehicles
         self.lanes = lanes
+        self.shield = shield
         self.device = device
-        self.shield: Any = None  # set by `attach_shield` (its sight memory's layout)
         self.before: ChannelState | None = None
         self.after: ChannelState | None = None
         self.pending: ChannelPair | None = None
         self.sight: SightMemory | None = None
-
-    def attach_shield(self, shield: Any) -> None:
-        """The shield whose sight memory is kept (None: no shield)."""
-        self.shield = shield
 
     # --- channel --------------------------------------------------------------------------
     def empty_channel(
