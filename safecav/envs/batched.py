@@ -98,7 +98,6 @@ class BatchedEnv:
         self.scenario = scenario
         self.config = config
         self.num_envs = num_envs
-        self.comm = comm
         self.device = torch.device(device)
         self.road = scenario.road_map().to(self.device)
         self.num_agents = scenario.num_agents
@@ -116,20 +115,8 @@ class BatchedEnv:
         self.spawner = Spawner(scenario, self.road, config.vehicle, self.lanes, self.device)
         self.drivers = Drivers(scenario, config, self.road, self.rules, self.lanes, self.device)
         self.signal_plan = self.drivers.signal_plan
-        self.shield_mode = shield
-        self.shield = None
-        if shield != "off":
-            self.shield = Shield(shield_config or ShieldConfig(), self)
-        self.memory = Memory(
-            self.channel, self.num_agents, self.num_vehicles, self.lanes, self.shield, self.device
-        )
-        self.episode_stats = EpisodeStats(
-            self.num_agents,
-            self.num_vehicles,
-            scenario.pass_line(),
-            self.emergency_stop,
-            self.device,
-        )
+        a, n, pass_s = self.num_agents, self.num_vehicles, scenario.pass_line()
+        self.episode_stats = EpisodeStats(a, n, pass_s, self.emergency_stop, self.device)
         self.steps = StepFunctions(
             config,
             self.road,
@@ -139,16 +126,21 @@ class BatchedEnv:
             self.rules,
             self.drivers,
             self.spawner,
-            self.memory,
             self.episode_stats,
             self.lanes,
         )
+        self.shield_mode = shield
+        self.shield = None
+        if shield != "off":
+            self.shield = Shield(shield_config or ShieldConfig(), self)
+        self.memory = Memory(
+            self.channel, self.num_agents, self.num_vehicles, self.lanes, self.shield, self.device
+        )
         self.state: WorldState = self.spawn(torch.zeros_like(self.lanes.lane_index))
-        self.memory.before = self.memory.empty_channel(self.state.episode)
+        self.memory.restart(self.state.episode)
         # The running statistics of every lane's current episode (`safecav.envs.stats`).
         self.stats: Stats = self.episode_stats.fresh(num_envs)
         self._started = False
-        self.memory.sight = self.memory.empty_sight(num_envs)
         self._decision: Decision | None = None  # the current state's (None: not computed)
         self.compiled = compile
         # Compiled, a step spawns, senses and observes the next episodes of at most this many
@@ -184,6 +176,17 @@ class BatchedEnv:
                 # intersection's compiled shield 5x slower, and slower than eager.
                 self._solve_fn = compile_static(self.shield.solve, data_dependent=True)
                 self._exits_fn = compile_static(self.shield.exits)
+
+    @property
+    def comm(self) -> bool:
+        """Whether the agents share over V2X (and hear the roadside radar). It may be switched
+        on a live env (the channel's impairments stay as built), as tests/test_safety_shield.py
+        does; the step functions and the shield read it at every call."""
+        return self.steps.comm
+
+    @comm.setter
+    def comm(self, value: bool) -> None:
+        self.steps.comm = value
 
     @property
     def seed(self) -> int:

@@ -14,12 +14,12 @@ import torch
 
 from safecav.envs.actions import ActionRules, Decision
 from safecav.envs.drivers import Drivers
-from safecav.envs.memory import ChannelPair, Memory
+from safecav.envs.memory import ChannelPair
 from safecav.envs.spawn import EpisodeLanes, Spawner
 from safecav.envs.stats import EpisodeStats, Stats
 from safecav.safety.fallback import ExitCheck
 from safecav.safety.shield import ROW_KINDS
-from safecav.sim.channel import ChannelParams, ChannelState, Received, receive
+from safecav.sim.channel import ChannelParams, ChannelState, Received, empty_state, receive
 from safecav.sim.observation import lane_nodes, observe
 from safecav.sim.road import RoadMap
 from safecav.sim.sensing import Knowledge, knowledge, own_detection, radar_view
@@ -106,7 +106,6 @@ class StepFunctions:
         rules: ActionRules,
         drivers: Drivers,
         spawner: Spawner,
-        memory: Memory,
         episode_stats: EpisodeStats,
         lanes: EpisodeLanes,
     ):
@@ -120,7 +119,6 @@ class StepFunctions:
         self.rules = rules
         self.drivers = drivers
         self.spawner = spawner
-        self.memory = memory
         self.episode_stats = episode_stats
         self.lanes = lanes
         self.num_agents = rules.num_agents
@@ -367,8 +365,15 @@ class StepFunctions:
             assert chan is not None
             hashed = self.lanes.lane_hash
             idx = self.lanes.lane_index if lanes is None else lanes
-            pre_fresh = self.memory.empty_channel(fresh.episode, idx)
-            assert pre_fresh is not None
+            pre_fresh = empty_state(
+                self.channel,
+                fresh.episode.shape[0],
+                self.num_agents,
+                self.num_vehicles,
+                hashed[idx],
+                fresh.episode,
+                self.device,
+            )
             know, got, post = self.sense(
                 both, ChannelState.concat([chan, pre_fresh]), torch.cat([hashed, hashed[idx]])
             )
