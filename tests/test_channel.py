@@ -88,7 +88,7 @@ def _reference(env, states, loss: float):
     memory = {}  # (lane, agent, vehicle) -> (send step, source, s)
     out = []
     for t, st in enumerate(states):
-        keys = combine(combine(env._lane_hash, mix_key(st.episode)), mix_key(st.step))
+        keys = combine(combine(env.lanes.lane_hash, mix_key(st.episode)), mix_key(st.step))
         m = max(a * s_count, 3 * s_count * n)
         u = to_unit(hash_streams(keys, (71, 72, 73), torch.arange(m)))[:, 0]
         known = torch.zeros(b, a, n, dtype=torch.bool)
@@ -282,7 +282,7 @@ def test_a_shifted_sender_is_caught_by_own_sensing_and_ignored():
     kw = dict(num_envs=8, seed=SEED, shield="mask", v2x_fault="shifted-position")
     env = safecav.make("highway", **kw)
     seen = _rollout(env, 30)
-    flagged = env._channel_after().flagged[:, :, 0]  # receivers that flagged sender 0
+    flagged = env.channel_after_receipt().flagged[:, :, 0]  # receivers that flagged sender 0
     assert bool(flagged[:, 1:].any()), "nobody caught the faulty sender"
     from safecav.sim.features import VEH
 

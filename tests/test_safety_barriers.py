@@ -51,7 +51,7 @@ def _scene(placements: dict[int, tuple[float, int, float]], comm: bool = True):
 
 def _solve(env, config=CFG):
     shield = _shield_for(env, config)
-    obs = env._observe(env.state)
+    obs = env.observe(env.state)
     return shield, obs, shield.solve(obs, env.available_actions())
 
 

@@ -94,7 +94,7 @@ def test_exits_no_control_could_avoid_are_not_avoidable_and_count_once():
         broken = [kinds[k] for k in info["exit_kinds"][0, 0].nonzero().flatten().tolist()]
         assert broken == ["rear vehicle"], broken
     assert exits == 3 and avoidable == 0
-    stats = env._stats
+    stats = env.stats
     assert float(stats["safe_set_exits"][0]) == 3.0
     assert float(stats["exit_onsets"][0]) == 1.0  # one event, three steps
     assert float(stats["avoidable_exits"][0]) == 0.0

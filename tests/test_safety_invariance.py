@@ -38,8 +38,8 @@ def _snapshots(env, steps: int, every: int, seed: int):
     for t in range(steps):
         act = safe_random_actions(info, env, gen)
         if t % every == every - 1:
-            chan = None if env._chan_pre is None else env._chan_pre.clone()
-            snaps.append((env.state.clone(), chan, env._sight))
+            chan = None if env.memory.before is None else env.memory.before.clone()
+            snaps.append((env.state.clone(), chan, env.memory.sight))
         _, _, _, _, _, info = env.step(act)
     return snaps
 
@@ -59,10 +59,10 @@ def exits_of_safe_actions(env, snaps) -> tuple[int, int]:
         for k in range(k_all):
             env.state = snap.clone()
             if chan is not None:
-                env._chan_pre, env._chan_post = chan.clone(), None
-            env._sight = sight  # what the shield remembered at that state (never modified)
-            env._decision = None  # recompute the shield's verdict for this state
-            safe = env._current_decision(env.state)["shield"].safe[..., k]
+                env.memory.before, env.memory.after = chan.clone(), None
+            env.memory.sight = sight  # what the shield remembered at that state (never modified)
+            # the shield's verdict for this state, computed afresh
+            safe = env.decide(env.observe(), env.state)["shield"].safe[..., k]
             alive = env.state.alive[:, : env.num_agents]
             act = torch.full_like(safe, k, dtype=torch.long)
             _, _, _, _, _, info = env.step(act)
@@ -150,7 +150,7 @@ def phantom_misses(env, steps: int = 60) -> tuple[int, int]:
     misses = total = 0
     a = env.num_agents
     for _ in range(steps):
-        ph = phantoms(obs, shield._setting(), env._sight)
+        ph = phantoms(obs, shield._setting(), env.memory.sight)
         phantom_s = env.road.junction_entry_s[geo.lane_road] - ph.t  # [B, A, M]
         # Every vehicle before its junction entry that the agent does not know.
         s = env.state.s.unsqueeze(1)  # [B, 1, N]
@@ -232,7 +232,7 @@ def phantom_memory_jumps(env, steps: int = 60) -> tuple[int, int]:
     before = None
     for _ in range(steps):
         st = shield._setting()
-        ph = phantoms(obs, st, env._sight)
+        ph = phantoms(obs, st, env.memory.sight)
         if before is not None:
             travel, _ = phantom_motion(st.vehicle, before.speed, st.params.dt, st.substeps)
             live = (before.edge > 0.5 * NO_MEMORY) & ph.has

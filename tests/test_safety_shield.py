@@ -97,7 +97,7 @@ def test_dead_agents_are_left_alone():
     env = safecav.make("highway", num_envs=2, seed=0)
     env.reset()
     env.state.alive[:, 0] = False
-    obs = env._observe(env.state)
+    obs = env.observe(env.state)
     res = _shield_for(env, ShieldConfig()).solve(obs, env.available_actions())
     assert not bool(res.emergency[:, 0].any())
     assert bool(torch.isinf(res.h_min[:, 0]).all())
@@ -108,7 +108,7 @@ def test_features_of_unknown_vehicles_are_ignored():
     for name in ("highway", "intersection"):
         _, snaps, env = _rollout(name, 40, b=16, every=20)
         state = snaps[-1][0]
-        obs = env._observe(state)
+        obs = env.observe(state)
         avail = env.available_actions(state)
         shield = _shield_for(env, ShieldConfig())
         ref = shield.solve(obs, avail)
@@ -147,9 +147,9 @@ def test_without_communication_the_shield_is_more_conservative():
     for state, _ in snaps:
         avail = env.available_actions(state)
         env.comm = True
-        obs_c = env._observe(state)
+        obs_c = env.observe(state)
         env.comm = False
-        obs_n = env._observe(state)
+        obs_n = env.observe(state)
         n_comm += int(trusting.solve(obs_c, avail).safe.sum())
         n_nocomm += int(trusting_n.solve(obs_n, avail).safe.sum())
         safe_n = shield_n.solve(obs_n, avail).safe
@@ -166,7 +166,7 @@ def test_without_communication_the_shield_is_more_conservative():
     # The accelerations alone: with every vehicle's acceleration unknown the trusting shield is
     # never less safe, and without "last-shared" shared accelerations are not read at all.
     state = snaps[-1][0]
-    obs_c = env._observe(state)
+    obs_c = env.observe(state)
     hidden = dict(obs_c)
     veh = obs_c["vehicles"].clone()
     veh[..., VEH["accel_known"]] = 0.0
@@ -214,7 +214,7 @@ def _junction_scene(ego_dist: float, speed: float, comm: bool, cross=None):
 
 
 def _junction_result(env, **cfg):
-    obs = env._observe(env.state)
+    obs = env.observe(env.state)
     return _shield_for(env, ShieldConfig(**cfg)).solve(obs, env.available_actions())
 
 

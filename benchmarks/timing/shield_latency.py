@@ -115,8 +115,7 @@ def step_cost(
             ts = []
             for _ in range(repeats + 1):
                 env.state = state.clone()
-                env._decision = None
-                env._current_decision(env.state)
+                env.decide(env.observe(), env.state)  # the state's verdict, before the clock
                 t0 = time.perf_counter()
                 env.step(act)
                 ts.append(time.perf_counter() - t0)

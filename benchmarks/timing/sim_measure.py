@@ -10,9 +10,10 @@ import time
 from dataclasses import dataclass
 
 import torch
+from torch.profiler import ProfilerActivity, profile, record_function
 
 import safecav
-import safecav.envs.batched as batched
+import safecav.envs.step as step_module
 
 PARTS = ("observe", "knowledge", "physics", "controls", "spawn")
 """Parts of the step counted separately in the eager op breakdown."""
@@ -146,8 +147,6 @@ def count_ops(
     action sampling between steps is not counted. The count does not depend on the machine's
     load, so it is the figure to compare across runs.
     """
-    from torch.profiler import ProfilerActivity, profile, record_function
-
     env = make_env(scenario, batch, mode, seed, **overrides)
     patched: list[tuple[object, str, object]] = []
 
@@ -162,11 +161,11 @@ def count_ops(
         setattr(owner, name, labelled)
 
     if mode == "eager":
-        wrap(batched, "observe", "observe")
-        wrap(batched, "knowledge", "knowledge")
-        wrap(batched, "physics_step", "physics")
-        wrap(env, "_controls", "controls")
-        wrap(env, "_spawn", "spawn")
+        wrap(step_module, "observe", "observe")
+        wrap(step_module, "knowledge", "knowledge")
+        wrap(step_module, "physics_step", "physics")
+        wrap(env.drivers, "controls", "controls")
+        wrap(env.spawner, "spawn", "spawn")
     try:
         gen = torch.Generator().manual_seed(seed)
         _, info = env.reset(seed=seed)
@@ -179,8 +178,8 @@ def count_ops(
                     _, _, _, _, _, info = env.step(actions)
     finally:
         for owner, name, original in reversed(patched):
-            if owner is env:
-                delattr(env, name)
+            if owner is env.drivers or owner is env.spawner:
+                delattr(owner, name)  # the instance attribute set above; the method is back
             else:
                 setattr(owner, name, original)
     events = prof.events()

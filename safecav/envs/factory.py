@@ -16,7 +16,8 @@ from typing import Any
 import torch
 
 from safecav.config import ConfigError, replace_checked
-from safecav.envs.batched import INVALID_ACTION_MODES, BatchedEnv
+from safecav.envs.actions import INVALID_ACTION_MODES
+from safecav.envs.batched import BatchedEnv
 from safecav.safety import SHIELD_MODES, ShieldConfig, shield_preset
 from safecav.scenarios import Scenario, build_scenario
 from safecav.sim.world import WorldConfig

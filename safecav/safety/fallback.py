@@ -23,7 +23,6 @@ from safecav.safety.context import full_brake, full_throttle
 # The exit check moved to exits.py; these names stay importable from here for the callers that
 # import them from this module (envs/batched.py, benchmarks/shield_safety.py,
 # tests/test_safety_pull_out.py) until they import them from exits.py.
-from safecav.safety.exits import EXIT_TOL, ExitCheck, row_shortfalls, rows_of_group  # noqa: F401
 from safecav.sim.vehicle import VehicleParams
 
 

@@ -28,7 +28,6 @@ from safecav.safety.phantoms import SightMemory, empty_sight
 from safecav.safety.qp import solve_bounds
 from safecav.safety.relevant import Geometry, Setting, all_rows
 from safecav.scenarios import Scenario
-from safecav.sim.actions import make_action_table
 from safecav.sim.channel import ChannelParams
 from safecav.sim.features import EGO
 from safecav.sim.observation import ego_changing_lanes
@@ -117,15 +116,7 @@ class Shield:
             dt=dt,
             kappa=(n - 1) / (2 * n),
         )
-        # The env's action table (BatchedEnv builds it from the same WorldConfig fields).
-        self.actions = make_action_table(
-            world.k,
-            world.hold_band,
-            world.brake_band,
-            self.device,
-            floor_speed=world.lane_change_speed,
-            floor_accel=world.lane_change_accel,
-        )
+        self.actions = world.action_table(self.device)  # the env's, from the same config
         self.num_actions = self.actions.num_actions
         # Lane-change group of every action and of the emergency stop (index K): 0 keep lane,
         # 1 left, 2 right; an action's rows are its group's.

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import torch
 
 from safecav.config import require
+from safecav.sim.actions import ActionTable, make_action_table
 from safecav.sim.channel import FAULTS, LOSS_MODELS, ChannelParams
 from safecav.sim.collision import box_overlap
 from safecav.sim.control import ControlParams, pure_pursuit_steering
@@ -102,6 +103,18 @@ class WorldConfig:
     """Physical constants of all vehicles."""
     control: ControlParams = field(default_factory=ControlParams)
     """Gains of the low-level controllers."""
+
+    def action_table(self, device: torch.device | str = "cpu") -> ActionTable:
+        """The action set of this world: `k` throttle bands, the hold and brake bands and the
+        lane change's speed floor (the env's and the shield's, from one place)."""
+        return make_action_table(
+            self.k,
+            self.hold_band,
+            self.brake_band,
+            device,
+            floor_speed=self.lane_change_speed,
+            floor_accel=self.lane_change_accel,
+        )
 
     def validate(self) -> None:
         require(self.dt > 0, "dt", "must be positive [s]")
