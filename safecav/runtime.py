@@ -93,9 +93,9 @@ def set_threads(threads: int) -> int:
     default of every core unless a caller set it); returns the count in use.
 
     Results do not depend on it: training and the env give the same numbers bit for bit with
-    one thread or several (tests/test_train.py), so it only trades speed. On a machine whose
-    cores other processes keep busy, one thread per process is much faster than oversubscribed
-    ones (docs/benchmarks.md, "Determinism and threads under load").
+    one thread or several (tests/experiments/test_train.py), so it only trades speed. On a
+    machine whose cores other processes keep busy, one thread per process is much faster than
+    oversubscribed ones (docs/benchmarks.md, "Determinism and threads under load").
     """
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
         raise ValueError(

@@ -133,8 +133,8 @@ class TrainConfig:
     threads: int = 0
     """torch CPU threads (0: the process's current count, torch's default of every core unless
     the caller set it; config.json records the count used). Training gives the same result
-    bit for bit with any thread count (tests/test_train.py); 1 is faster when other processes
-    load the cores."""
+    bit for bit with any thread count (tests/experiments/test_train.py); 1 is faster when
+    other processes load the cores."""
     device: str = "cpu"
     """Torch device."""
     model: dict[str, Any] = field(default_factory=dict)

@@ -169,14 +169,9 @@ class BatchedEnv:
 
     @property
     def comm(self) -> bool:
-        """Whether the agents share over V2X (and hear the roadside radar). It may be switched
-        on a live env (the channel's impairments stay as built), as tests/test_safety_shield.py
-        does; the step functions and the shield read it at every call."""
+        """Whether the agents share over V2X (and hear the roadside radar); fixed when the env
+        is built, since the shield is built for it (`Shield(..., comm=)`)."""
         return self.steps.comm
-
-    @comm.setter
-    def comm(self, value: bool) -> None:
-        self.steps.comm = value
 
     @property
     def seed(self) -> int:

@@ -40,7 +40,7 @@ def transformer_block(
     query, the output projection and the feed-forward block only the newest one, which is all
     the encoder reads out (about 3x less work than the full layer). Written out with einsum,
     on the layer's own parameters, because torch.func.vmap (PerAgent) has no batching rule for
-    the fused attention kernels; tests/test_models_encoders.py checks both against `layer`.
+    the fused attention kernels; tests/models/test_models_encoders.py checks both against `layer`.
     """
     attn = layer.self_attn
     g, t, d = x.shape

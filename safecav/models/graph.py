@@ -25,7 +25,7 @@ The agents must be vehicle slots 0..A-1 (as in safecav.make). An agent that has 
 scene keeps a real ego node (ego_alive = 0); the trainer should mask its losses.
 
 models may import torch only (docs/design.md "Package layout"): the observation layout is
-restated here and tests/test_models_graph.py checks it against safecav.sim.features.
+restated here and tests/models/test_models_graph.py checks it against safecav.sim.features.
 """
 
 from __future__ import annotations

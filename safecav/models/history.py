@@ -227,7 +227,7 @@ def gather_windows(frames: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     indexing is an accumulating index_put, which torch's CPU kernel runs with atomic float
     adds across threads, in an order that depends on how the threads are scheduled. With two
     threads on a loaded machine the gradients then differed from run to run (42 of 300
-    repeats of the same backward; tests/test_models_history.py). The backward of gather is a
+    repeats of the same backward; tests/models/test_models_history.py). The backward of gather is a
     scatter-add whose order is fixed.
     """
     s, b, t = index.shape

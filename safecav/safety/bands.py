@@ -1,6 +1,7 @@
 """Admissible acceleration band of every action at every ego speed, in few tensor operations.
 
-Same result as `safecav.sim.actions.accel_band` (tests/test_safety_qp.py checks equality), but
+Same result as `safecav.sim.actions.accel_band` (tests/safety/test_safety_qp.py checks
+equality), but
 the powertrain's speed terms are computed once per ego instead of once per action and band end:
 the shield calls this for all [B, A, K+1] pairs every step, and accel_band's generality (eight
 powertrain evaluations and a dozen selections per call) was a third of the shield's time.

@@ -199,7 +199,7 @@ def block_slopes(
     tangent at the band's middle for a rear row (a convex square lies above its tangents).
     Both have the slope dt (2v + (lo + hi) dt) and err by at most c2 dt^2 (hi - lo)^2 /
     (8 a_max) (about 2 mm for the brake band), only on the safe side: every u the QP accepts
-    meets the exact condition (tests/test_safety_barriers.py). A linearisation at u_nom would
+    meets the exact condition (tests/safety/test_safety_barriers.py). A linearisation at u_nom would
     be tighter in the middle but could accept an unsafe u at the band's end.
     """
     k_term = max(p.kappa * p.dt * p.dt, TINY)

@@ -58,7 +58,7 @@ class ShieldConfig:
     has the shorter way), so without it a CAV that once stops before the junction waits there
     for the rest of the episode (the intersection's return falls by 60-80%, docs/benchmarks.md).
     A red-light runner that starts from standstill (`hazard_start="standstill"`) breaks it: 1
-    shielded random episode in 100 ended in a collision (tests/test_safety_red_runner.py).
+    shielded random episode in 100 ended in a collision (tests/safety/test_safety_red_runner.py).
     `shield_preset="strict"` does not trust."""
     cav_protocol: str = "responsibility"
     """How a connected vehicle's rows treat what it decides at the same moment as the ego

@@ -22,7 +22,7 @@ from safecav.safety.context import full_brake, full_throttle
 
 # The exit check moved to exits.py; these names stay importable from here for the callers that
 # import them from this module (envs/batched.py, benchmarks/shield_safety.py,
-# tests/test_safety_pull_out.py) until they import them from exits.py.
+# tests/safety/test_safety_pull_out.py) until they import them from exits.py.
 from safecav.sim.vehicle import VehicleParams
 
 

@@ -5,7 +5,8 @@ u. Its feasible set is the interval [max(lb, max_{g<0} h/g), min(ub, min_{g>0} h
 g = 0 need h >= 0), and the minimiser is u_nom clipped to it. This is hand-written because a
 general QP library (OSQP, Clarabel, DAQP through qpsolvers) solves one QP per call and none
 solves batches of scalar QPs in torch; the closed form is exact and costs a few tensor
-reductions for all [B, A, K] QPs at once. tests/test_safety_qp.py checks it against qpsolvers.
+reductions for all [B, A, K] QPs at once. tests/safety/test_safety_qp.py checks it against
+qpsolvers.
 """
 
 from __future__ import annotations

@@ -335,7 +335,7 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     Perfect channel: every linked vehicle knows the ego exactly, target lane included. Over an
     impaired channel, or without communication, the ego cannot tell what the other received,
     but it can tell what the other sees: own detection is symmetric (one sight line, one range,
-    the same occluders from either end; tests/test_sensing_collision.py), so a CAV the ego's
+    the same occluders from either end; tests/sim/test_sensing_collision.py), so a CAV the ego's
     own sensors detect now detects the ego now, exactly, and a CAV (known as one by sight, the
     `connected` feature) runs the same shield, which checks the ego as its front vehicle at
     full brake, the worst case of an unconnected one (a sender flagged for a wrong position
@@ -343,7 +343,7 @@ def follower_keeps(obs, st: Setting) -> torch.Tensor:
     would put a leader spawned in its follower's handover outside its own safe set, which the
     fallback cannot always leave safely). Target lanes travel by packet, which may be late,
     lost or not sent, so there neither side's lanes include its target lane; and a channel
-    that loses every packet is no communication, exactly (tests/test_channel.py).
+    that loses every packet is no communication, exactly (tests/sim/test_channel.py).
     """
     w, vp = st.road.lane_width, st.vehicle
     # Without communication nothing travels by packet: as over an impaired channel, neither

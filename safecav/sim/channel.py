@@ -105,7 +105,7 @@ class ChannelParams:
     """Bound on any vehicle's lateral speed, for the reach of stale knowledge [m/s]: the path
     tracker steers at most towards its look-ahead point, at least `lookahead_time` ahead, one
     lane away, so v |sin psi| <= lane_width / lookahead_time (the env sets it from its road;
-    `tests/test_channel.py` measures the simulator's peak)."""
+    `tests/sim/test_channel.py` measures the simulator's peak)."""
     progress_ratio: float = 1.0
     """Least share of its travel a vehicle progresses along its road [-]: turned by psi it
     progresses travel * cos(psi), and the path tracker turns it at most towards its look-ahead

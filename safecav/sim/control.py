@@ -19,7 +19,7 @@ class ControlParams:
     """Pure-pursuit look-ahead distance per unit speed [s]."""
     lookahead_min: float = 3.0
     """Shortest pure-pursuit look-ahead distance [m]: short enough that a car pulls out from
-    3 m behind a standing car (tests/test_safety_pull_out.py; with 8 m it needed more than
+    3 m behind a standing car (tests/safety/test_safety_pull_out.py; with 8 m it needed more than
     8 m)."""
     idm_accel: float = 1.5
     """IDM maximum acceleration a [m/s^2]."""

@@ -20,7 +20,7 @@ from safecav.envs.normalize import (
 from safecav.sim import features as sim_obs
 from safecav.sim.channel import UNKNOWN_AGE
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "observation.md"
 
 STEPS = 14

@@ -144,22 +144,25 @@ def test_without_communication_the_shield_is_more_conservative():
     trusting_n = _shield_for(env, trusting_config, comm=False)
     n_comm = n_nocomm = 0
     worse = total = 0
+    # The same state observed with and without communication: the observation functions'
+    # own flag (the env's comm, and its shield, are fixed when it is built).
+    observing = env.steps
     for state, _ in snaps:
         avail = env.available_actions(state)
-        env.comm = True
+        observing.comm = True
         obs_c = env.observe(state)
-        env.comm = False
+        observing.comm = False
         obs_n = env.observe(state)
         n_comm += int(trusting.solve(obs_c, avail).safe.sum())
         n_nocomm += int(trusting_n.solve(obs_n, avail).safe.sum())
         safe_n = shield_n.solve(obs_n, avail).safe
         # On the vehicles it does see, no-comm assumptions (worst-case accelerations, no
         # shared target lanes) must not accept what the comm knowledge rejects.
-        env.comm = True
+        observing.comm = True
         safe_r = shield.solve(_restricted(obs_c, obs_n), avail).safe
         worse += int((safe_n & ~safe_r).sum())
         total += int(safe_n.sum())
-    env.comm = True
+    observing.comm = True
     assert n_nocomm < 0.95 * n_comm
     # Only a lane change begun in the last step can escape the lateral-drift check.
     assert worse <= 0.01 * total, (worse, total)

@@ -299,7 +299,7 @@ def test_realised_step_meets_the_condition_against_unconnected_vehicles():
             h1 = gap - rows_k.half - dist
             h1_gap = gap - rows_k.half - p.buffer
             # Rows along the road (a pull-out's row measures its path instead,
-            # tests/test_safety_pull_out.py).
+            # tests/safety/test_safety_pull_out.py).
             along = (rows_k.gap - sign * (old.s.unsqueeze(1) - old.s[:, :a].unsqueeze(-1))).abs()
             mask = ok & rows_k.valid & (along < 1e-3)
             assert bool((h1 >= rhs - 0.01)[mask].all()), (block, float((rhs - h1)[mask].max()))

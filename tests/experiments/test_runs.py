@@ -82,7 +82,7 @@ def _busy(seconds: float) -> subprocess.Popen:
 def test_the_same_run_whatever_the_threads_and_the_load(tmp_path):
     # Two threads while another process loads the cores, twice, and one thread: the same
     # checkpoint bit for bit (the rollout's window gather was the load-dependent source; its
-    # gradient is now the serial one, tests/test_models_history.py).
+    # gradient is now the serial one, tests/models/test_models_history.py).
     load = _busy(120.0)
     try:
         for name, threads in (("a", 2), ("b", 2), ("one", 1)):
