@@ -256,7 +256,7 @@ def test_a_hidden_lane_brings_its_phantom_no_nearer_than_remembered():
 def test_an_env_that_drops_the_sight_memory_lets_phantoms_jump(monkeypatch):
     env = safecav.make("intersection", num_envs=32, seed=303, comm=False, shield="mask")
     monkeypatch.setattr(env, "carry_sight", lambda decision, done: None)
-    monkeypatch.setattr(env, "_sight", None)
+    monkeypatch.setattr(env.memory, "sight", None)
     jumps, followed = phantom_memory_jumps(env)
     assert jumps > 0, followed
 
