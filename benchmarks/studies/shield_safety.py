@@ -233,7 +233,7 @@ def exits_breakdown(args: argparse.Namespace) -> int:
         v_next = new.speed[:, :a]
         roles = old.role.unsqueeze(1).expand(-1, a, -1)
         for block, rows in zip(("front", "rear"), res.rows, strict=True):
-            short = row_shortfalls(rows, shield._group[act], res.speed, travel, v_next, p)
+            short = row_shortfalls(rows, shield.action_group[act], res.speed, travel, v_next, p)
             broke = (short > EXIT_TOL) & alive.unsqueeze(-1)
             key = f"{block}: any row"
             counts[key] = counts.get(key, 0) + int(broke.any(-1).sum())

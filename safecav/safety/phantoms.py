@@ -31,7 +31,7 @@ from safecav.safety.junction import (
     split_roles,
     waiting_at_red,
 )
-from safecav.sim.sensing import _segment_hits_boxes, hides_sight_line
+from safecav.sim.sensing import hides_sight_line, segment_hits_boxes
 from safecav.sim.vehicle import powertrain_accel
 
 
@@ -86,7 +86,7 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     margin = st.occluder_radius_factor * st.vehicle.width if st.vehicle_occlusion else 0.0
     if has_buildings:
         grow = torch.tensor([-margin, -margin, margin, margin], dtype=pos_e.dtype)
-        blocked = _segment_hits_boxes(p0, p1, road.buildings.to(pos_e.dtype) + grow)
+        blocked = segment_hits_boxes(p0, p1, road.buildings.to(pos_e.dtype) + grow)
     if st.vehicle_occlusion:
         occ = torch.stack([veh(obs, "x"), veh(obs, "y")], -1)[ib, ia] - p0.unsqueeze(1)
         line = (p1 - p0).unsqueeze(1)  # [Q, 1, 2]

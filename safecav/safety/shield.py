@@ -120,7 +120,7 @@ class Shield:
         self.num_actions = self.actions.num_actions
         # Lane-change group of every action and of the emergency stop (index K): 0 keep lane,
         # 1 left, 2 right; an action's rows are its group's.
-        self._group = torch.remainder(self.actions.lane_delta, 3)
+        self.action_group = torch.remainder(self.actions.lane_delta, 3)
         if config.phantom_speed is None:
             spawn_speed, spawn_s = scenario.spawn_bounds()
 
@@ -179,7 +179,7 @@ class Shield:
         exit_s = road.junction_entry_s + 2.0 * road.junction_half_size
         v_top = fastest_speed(vp, spawn_speed.to(exit_s.dtype), spawn_s.to(exit_s.dtype), exit_s)
         _, _, nominal = action_bands(self._bands, vp, v_top)  # [K+1, R]
-        keep = (self._group[: self.num_actions] == 0).unsqueeze(-1)
+        keep = (self.action_group[: self.num_actions] == 0).unsqueeze(-1)
         best = torch.where(keep, nominal[: self.num_actions], -torch.inf).amax(0)
         return best.clamp(min=0.0)
 
@@ -252,7 +252,14 @@ class Shield:
         v = obs["ego"][..., EGO["speed"]]  # [B, A]
         changing = ego_changing_lanes(obs, self.road.lane_width, self.world.lane_settled)
         qps = action_bounds(
-            front, rear, v, changing, self._bands, self.world.vehicle, self.params, self._group
+            front,
+            rear,
+            v,
+            changing,
+            self._bands,
+            self.world.vehicle,
+            self.params,
+            self.action_group,
         )
         sol = solve_bounds(qps.bounds, qps.lb, qps.ub, qps.u_nom, self.config.tol)
         return QPData(
@@ -360,7 +367,7 @@ class Shield:
         some control would have kept it, and the kinds of row broken (in the order of
         `exit_kind_labels`)."""
         front, rear = result.rows
-        group = self._group[actions]
+        group = self.action_group[actions]
         return exit_check(
             front,
             rear,
@@ -409,4 +416,6 @@ def export_qps(env_or_shield: Any, obs: dict[str, torch.Tensor] | None = None) -
         )
         if obs is None:
             obs = env.observe()
-    return qpsolvers_form(shield.qp_data(obs), shield._group, shield.params, shield.num_actions)
+    return qpsolvers_form(
+        shield.qp_data(obs), shield.action_group, shield.params, shield.num_actions
+    )

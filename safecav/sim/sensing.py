@@ -42,7 +42,7 @@ class Knowledge:
     own: torch.Tensor  # [B, A, N] bool, detected by the agent's own sensors
 
 
-def _segment_hits_boxes(p0: torch.Tensor, p1: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+def segment_hits_boxes(p0: torch.Tensor, p1: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     """Whether segments p0->p1 ([..., 2]) cross any axis-aligned box [Q, 4]; returns [...]."""
     d = (p1 - p0).unsqueeze(-2)  # [..., 1, 2]
     o = p0.unsqueeze(-2)
@@ -91,7 +91,7 @@ def own_detection(
     visible = (dist2 <= params.sensor_range**2) & alive.unsqueeze(1)
     if road.buildings is not None and road.buildings.numel() > 0:
         obs = pos[:, :a].unsqueeze(2).expand(-1, -1, n, -1)
-        visible = visible & ~_segment_hits_boxes(
+        visible = visible & ~segment_hits_boxes(
             obs, pos.unsqueeze(1).expand_as(obs), road.buildings
         )
     if params.vehicle_occlusion:

@@ -230,7 +230,7 @@ def _check_step(shield: Shield, obs) -> int:
     for block in ("front", "rear"):
         rows = data[block]
         terms = data["terms_" + block]
-        for k, g in enumerate(shield._group.tolist()):
+        for k, g in enumerate(shield.action_group.tolist()):
             rows_g = rows.map(lambda x, g=g: x[g] if x.shape[0] > 1 else x[0])  # [B, A, J]
             rhs = required(rows_g, terms.h_now[g] if terms.h_now.shape[0] > 1 else terms.h_now[0])
             rhs_gap = required(
@@ -273,7 +273,7 @@ def test_realised_step_meets_the_condition_against_unconnected_vehicles():
         fresh_lanes = torch.ones(env.num_envs, dtype=torch.bool)
         if "final_index" in info:
             fresh_lanes[info["final_index"]] = False  # those lanes were reset
-        grp = shield._group[act]  # [B, A]
+        grp = shield.action_group[act]  # [B, A]
         a = env.num_agents
         s_e, v_e = new.s[:, :a].unsqueeze(-1), new.speed[:, :a].unsqueeze(-1)  # [B, A, 1]
         s_o, v_o = new.s.unsqueeze(1), new.speed.unsqueeze(1)  # [B, 1, N]
