@@ -58,15 +58,7 @@ def run(
 ) -> dict[str, float]:
     """Random policy among the safe actions (`mask`: safe, nominal_safe or none: available)."""
     env = safecav.make(name, num_envs=batch, seed=seed, comm=comm)
-    shield = Shield(
-        config or ShieldConfig(),
-        env.scenario,
-        env.config,
-        mode="filter",
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
+    shield = Shield.of_env(env, config or ShieldConfig())
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
     per_lane = max(1, episodes // batch)

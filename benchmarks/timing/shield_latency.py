@@ -52,15 +52,7 @@ SCENARIO = "highway-hard"
 def states(scenario: str, batch: int, count: int, seed: int = 0):
     """`count` (env, obs, available) snapshots of a shielded random policy, 5 steps apart."""
     env = safecav.make(scenario, num_envs=batch, seed=seed)
-    shield = Shield(
-        ShieldConfig(),
-        env.scenario,
-        env.config,
-        mode="filter",
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
+    shield = Shield.of_env(env, ShieldConfig())
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
     out = []

@@ -183,6 +183,24 @@ class Shield:
         best = torch.where(keep, nominal[: self.num_actions], -torch.inf).amax(0)
         return best.clamp(min=0.0)
 
+    @classmethod
+    def of_env(
+        cls, env: Any, config: ShieldConfig | None = None, comm: bool | None = None
+    ) -> Shield:
+        """A shield of `config` (default ShieldConfig()) for the description of `env` (its
+        scenario, world config, V2X channel and device; `comm` overrides the env's): the env's
+        mode, "filter" (the verdict on the QP's u) for an env without a shield. Reads the env
+        once and keeps nothing of it."""
+        return cls(
+            config or ShieldConfig(),
+            env.scenario,
+            env.config,
+            mode="mask" if env.shield_mode == "mask" else "filter",
+            comm=env.comm if comm is None else comm,
+            channel=env.channel,
+            device=env.device,
+        )
+
     def _setting(self) -> Setting:
         """The row builders' setting (Python values only, so that a compiled shield reads no
         tensor to build it; a method so that tests can substitute it)."""
@@ -404,16 +422,8 @@ def export_qps(env_or_shield: Any, obs: dict[str, torch.Tensor] | None = None) -
             raise ValueError("export_qps(shield, obs): a Shield needs the observation")
     else:
         env = env_or_shield
-        shield = Shield(
-            ShieldConfig(),
-            env.scenario,
-            env.config,
-            # The mode only decides `ShieldResult.safe`, which the export does not use.
-            mode="mask",
-            comm=env.comm,
-            channel=env.channel,
-            device=env.device,
-        )
+        # The mode only decides `ShieldResult.safe`, which the export does not use.
+        shield = Shield.of_env(env)
         if obs is None:
             obs = env.observe()
     return qpsolvers_form(

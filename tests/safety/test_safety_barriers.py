@@ -13,20 +13,6 @@ from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, KEEP_LANE_SPEED, accel_
 CFG = ShieldConfig()
 
 
-def _shield_for(env, config: ShieldConfig) -> Shield:
-    """A shield built from `env`'s description. Its mode is the env's; an env without a shield
-    gets the verdict on the QP's u ("filter")."""
-    return Shield(
-        config,
-        env.scenario,
-        env.config,
-        mode="mask" if env.shield_mode == "mask" else "filter",
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
-
-
 def _scene(placements: dict[int, tuple[float, int, float]], comm: bool = True):
     """A 1-episode `highway` env whose vehicles stand as given: index -> (s, lane, speed).
 
@@ -50,7 +36,7 @@ def _scene(placements: dict[int, tuple[float, int, float]], comm: bool = True):
 
 
 def _solve(env, config=CFG):
-    shield = _shield_for(env, config)
+    shield = Shield.of_env(env, config)
     obs = env.observe(env.state)
     return shield, obs, shield.solve(obs, env.available_actions())
 
@@ -171,8 +157,8 @@ def test_simultaneous_decisions_leader_may_stop_this_step():
     # The leader (agent 1) drops its rear row of the follower by default: the follower's shield
     # keeps that barrier with the leader at its emergency stop (above). "worst-case" keeps it,
     # with the follower at full throttle.
-    resp = _shield_for(env, ShieldConfig()).qp_data(obs)["rear"]
-    worst = _shield_for(env, ShieldConfig(cav_protocol="worst-case")).qp_data(obs)["rear"]
+    resp = Shield.of_env(env, ShieldConfig()).qp_data(obs)["rear"]
+    worst = Shield.of_env(env, ShieldConfig(cav_protocol="worst-case")).qp_data(obs)["rear"]
     assert bool(worst.valid.expand(3, 1, env.num_agents, worst.pen.shape[-1])[0, 0, 1, 0])
     assert not bool(resp.valid.expand(3, 1, env.num_agents, resp.pen.shape[-1])[:, 0, 1, 0].any())
 
@@ -207,7 +193,7 @@ def test_accepted_controls_meet_the_exact_condition(name):
     """Every control the QP accepts keeps h(x_{t+1}) >= (1 - gamma dt) h(x_t) (both barriers)
     under the exact one-step prediction with the true (v + u dt)^2."""
     env = safecav.make(name, num_envs=32, seed=11)
-    shield = _shield_for(env, ShieldConfig())
+    shield = Shield.of_env(env, ShieldConfig())
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(2)
     checked = 0
@@ -254,7 +240,7 @@ def test_realised_step_meets_the_condition_against_unconnected_vehicles():
     from safecav.sim.state import ROLE_CAV
 
     env = safecav.make("highway", num_envs=64, seed=13)
-    shield = _shield_for(env, ShieldConfig())
+    shield = Shield.of_env(env, ShieldConfig())
     p = shield.params
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(3)

@@ -20,20 +20,6 @@ from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, KEEP_LANE_SPEED
 from safecav.sim.state import ROLE_UCV
 
 
-def _shield_for(env, config: ShieldConfig) -> Shield:
-    """A shield built from `env`'s description. Its mode is the env's; an env without a shield
-    gets the verdict on the QP's u ("filter")."""
-    return Shield(
-        config,
-        env.scenario,
-        env.config,
-        mode="mask" if env.shield_mode == "mask" else "filter",
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
-
-
 def _place(env, s, lane, speed):
     """Lane 0 of `env` with its vehicles at progress `s`, lanes `lane`, speeds `speed`."""
     st = env.state
@@ -57,8 +43,8 @@ def test_an_unconnected_car_behind_keeps_its_own_gap():
     env.reset()
     obs, _ = _place(env, [200, 500, 600, 192, 700], [0, 1, 2, 0, 1], [10, 25, 25, 20, 25])
     assert int(env.state.role[0, 3]) == ROLE_UCV
-    responsible = _shield_for(env, ShieldConfig())
-    worst = _shield_for(env, ShieldConfig(rear_vehicles="worst-case"))
+    responsible = Shield.of_env(env, ShieldConfig())
+    worst = Shield.of_env(env, ShieldConfig(rear_vehicles="worst-case"))
     assert not _rear_row_valid(responsible, obs, 0, 3)  # the follower's gap
     assert _rear_row_valid(worst, obs, 0, 3)
     # A lane change that cuts in front of it keeps the row: CAV 1 next to it, changing left

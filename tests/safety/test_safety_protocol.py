@@ -20,20 +20,6 @@ from safecav.sim.features import VEH
 SCENARIOS = ["intersection", "highway", "highway-hard"]
 
 
-def _shield_for(env, config: ShieldConfig) -> Shield:
-    """A shield built from `env`'s description. Its mode is the env's; an env without a shield
-    gets the verdict on the QP's u ("filter")."""
-    return Shield(
-        config,
-        env.scenario,
-        env.config,
-        mode="mask" if env.shield_mode == "mask" else "filter",
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
-
-
 def _snapshots(
     name: str, steps: int = 120, b: int = 24, seed: int = 11, every: int = 6, comm: bool = True
 ):
@@ -59,8 +45,8 @@ def unkept_drops(env, obs) -> tuple[int, int]:
     """(dropped rows that the other CAV does not keep in all its groups, dropped rows)."""
     a = env.num_agents
     # The protocol alone: unconnected vehicles behind keep their rows in both shields.
-    resp = _shield_for(env, ShieldConfig(rear_vehicles="worst-case")).qp_data(obs)
-    worst = _shield_for(env, ShieldConfig(cav_protocol="worst-case", rear_vehicles="worst-case"))
+    resp = Shield.of_env(env, ShieldConfig(rear_vehicles="worst-case")).qp_data(obs)
+    worst = Shield.of_env(env, ShieldConfig(cav_protocol="worst-case", rear_vehicles="worst-case"))
     worst = worst.qp_data(obs)
     front = _valid(resp["front"], a)  # [G, B, A, J]
     dropped = _valid(worst["rear"], a) & ~_valid(resp["rear"], a)

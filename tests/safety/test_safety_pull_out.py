@@ -95,15 +95,7 @@ def contact_errors(gaps: torch.Tensor) -> tuple[int, int, int]:
     st.heading = env.road.heading[st.road].clone()
     st.hazard_onset = torch.zeros(e)
     obs, _ = env.current()  # (the state was set by hand)
-    shield = safecav.safety.Shield(
-        safecav.safety.ShieldConfig(),
-        env.scenario,
-        env.config,
-        mode="mask" if env.shield_mode == "mask" else "filter",  # (qp_data ignores the mode)
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
+    shield = safecav.safety.Shield.of_env(env)  # (qp_data ignores the mode)
     front = shield.qp_data(obs)["front"]
     left = rows_of_group(front, torch.full((e, env.num_agents), 1))
     free = (left.gap - left.half)[:, 0, env.num_vehicles - 1]  # CAV 0's row of the HAZV

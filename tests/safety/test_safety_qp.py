@@ -17,24 +17,10 @@ qpsolvers = pytest.importorskip("qpsolvers")
 SOLVER = "daqp" if "daqp" in qpsolvers.available_solvers else "clarabel"
 
 
-def _shield_for(env, config: ShieldConfig) -> Shield:
-    """A shield built from `env`'s description. Its mode is the env's; an env without a shield
-    gets the verdict on the QP's u ("filter")."""
-    return Shield(
-        config,
-        env.scenario,
-        env.config,
-        mode="mask" if env.shield_mode == "mask" else "filter",
-        comm=env.comm,
-        channel=env.channel,
-        device=env.device,
-    )
-
-
 def _collect(name: str, steps: int = 120, every: int = 20, b: int = 32) -> dict[str, torch.Tensor]:
     """Exported QPs of states a random policy reaches in `name` (half shielded, half not)."""
     env = safecav.make(name, num_envs=b, seed=3)
-    shield = _shield_for(env, ShieldConfig())
+    shield = Shield.of_env(env, ShieldConfig())
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(5)
     parts: list[dict[str, torch.Tensor]] = []
@@ -174,7 +160,7 @@ def test_export_qps_on_env_shapes_and_conventions():
     unused = ~torch.isfinite(qp["h"])
     assert bool((qp["G"][..., 0][unused] == 0).all())
     assert bool((qp["lb"] <= qp["ub"]).all())
-    assert len(_shield_for(env, ShieldConfig()).row_labels()) == j
+    assert len(Shield.of_env(env, ShieldConfig()).row_labels()) == j
     u = qp["u"][qp["feasible"]]
     assert bool(torch.isfinite(u).all())
     assert bool(torch.isnan(qp["u"][~qp["feasible"]]).all())

@@ -12,27 +12,13 @@ from safecav.sim.actions import BRAKE, KEEP_LANE_SPEED
 from safecav.sim.features import VEH
 
 
-def _shield_for(env, config: ShieldConfig, comm: bool | None = None) -> Shield:
-    """A shield built from `env`'s description (`comm`: override the env's). Its mode is the
-    env's; an env without a shield gets the verdict on the QP's u ("filter")."""
-    return Shield(
-        config,
-        env.scenario,
-        env.config,
-        mode="mask" if env.shield_mode == "mask" else "filter",
-        comm=env.comm if comm is None else comm,
-        channel=env.channel,
-        device=env.device,
-    )
-
-
 def _rollout(name, steps, b=32, seed=0, comm=True, config=None, every=None):
     """Random policy among the shield's safe actions (emergency stop where none).
 
     Returns the finished episodes' collided flags and, every `every` steps, (state, result).
     """
     env = safecav.make(name, num_envs=b, seed=seed, comm=comm)
-    shield = _shield_for(env, config or ShieldConfig())
+    shield = Shield.of_env(env, config or ShieldConfig())
     obs, info = env.reset()
     gen = torch.Generator().manual_seed(seed)
     collided, snaps = [], []
@@ -69,8 +55,8 @@ def test_bad_config_raises_naming_the_field(field, value):
 def test_gamma_beyond_one_over_dt_is_rejected():
     env = safecav.make("highway", num_envs=1)
     with pytest.raises(ConfigError, match="gamma"):
-        _shield_for(env, ShieldConfig(gamma=11.0))
-    _shield_for(env, ShieldConfig(gamma=10.0))  # gamma * dt = 1: h(x_{t+1}) >= 0
+        Shield.of_env(env, ShieldConfig(gamma=11.0))
+    Shield.of_env(env, ShieldConfig(gamma=10.0))  # gamma * dt = 1: h(x_{t+1}) >= 0
 
 
 def test_result_shapes_and_algorithm_2():
@@ -78,7 +64,7 @@ def test_result_shapes_and_algorithm_2():
     obs, info = env.reset()
     avail = info["available_actions"]
     avail[0, 0] = False  # an agent with nothing available must stop
-    res = _shield_for(env, ShieldConfig()).solve(obs, avail)
+    res = Shield.of_env(env, ShieldConfig()).solve(obs, avail)
     assert isinstance(res, ShieldResult)
     b, a, k = avail.shape
     for name in ("feasible", "safe", "u", "binding", "u_nominal", "nominal_safe"):
@@ -98,7 +84,7 @@ def test_dead_agents_are_left_alone():
     env.reset()
     env.state.alive[:, 0] = False
     obs = env.observe(env.state)
-    res = _shield_for(env, ShieldConfig()).solve(obs, env.available_actions())
+    res = Shield.of_env(env, ShieldConfig()).solve(obs, env.available_actions())
     assert not bool(res.emergency[:, 0].any())
     assert bool(torch.isinf(res.h_min[:, 0]).all())
 
@@ -110,7 +96,7 @@ def test_features_of_unknown_vehicles_are_ignored():
         state = snaps[-1][0]
         obs = env.observe(state)
         avail = env.available_actions(state)
-        shield = _shield_for(env, ShieldConfig())
+        shield = Shield.of_env(env, ShieldConfig())
         ref = shield.solve(obs, avail)
         noisy = dict(obs)
         unknown = ~obs["known"]
@@ -137,11 +123,11 @@ def test_without_communication_the_shield_is_more_conservative():
     # Trusting last step's shared accelerations (the paper) is what makes comm accept more on
     # the highway; assuming the worst of connected vehicles too (they decide at the same
     # moment), comm only adds knowledge and rows there.
-    shield = _shield_for(env, ShieldConfig(cav_protocol="worst-case"))
-    trusting = _shield_for(env, trusting_config)
+    shield = Shield.of_env(env, ShieldConfig(cav_protocol="worst-case"))
+    trusting = Shield.of_env(env, trusting_config)
     # The same shields for the observations without communication.
-    shield_n = _shield_for(env, ShieldConfig(cav_protocol="worst-case"), comm=False)
-    trusting_n = _shield_for(env, trusting_config, comm=False)
+    shield_n = Shield.of_env(env, ShieldConfig(cav_protocol="worst-case"), comm=False)
+    trusting_n = Shield.of_env(env, trusting_config, comm=False)
     n_comm = n_nocomm = 0
     worse = total = 0
     # The same state observed with and without communication: the observation functions'
@@ -218,7 +204,7 @@ def _junction_scene(ego_dist: float, speed: float, comm: bool, cross=None):
 
 def _junction_result(env, **cfg):
     obs = env.observe(env.state)
-    return _shield_for(env, ShieldConfig(**cfg)).solve(obs, env.available_actions())
+    return Shield.of_env(env, ShieldConfig(**cfg)).solve(obs, env.available_actions())
 
 
 def _junction_safe(env, **cfg):
