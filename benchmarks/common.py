@@ -24,7 +24,7 @@ import torch
 
 import safecav
 from safecav.docsections import replace_section
-from safecav.experiments.harness.jobs import LocalExecutor, run_graph
+from safecav.experiments.harness.jobs import Job, LocalExecutor, read_result, run_graph
 from safecav.files import atomic_write_bytes
 from safecav.runtime import keep_freed_memory
 
@@ -203,12 +203,23 @@ def set_malloc(setting: str) -> str:
 
 
 # --- the job engine -------------------------------------------------------------------------
-def run_cells(jobs: list, root: Path | str, threads: int = 1, workers: int = 1) -> dict:
+def run_cells(
+    jobs: list[Job], root: Path | str, threads: int = 1, workers: int = 1, run: bool = True
+) -> dict[str, dict[str, Any]]:
     """Run the harness jobs `jobs` in the folder `root` (each job's result.json written last,
-    atomically, and reused by a later call) and return every job's result by id."""
+    atomically, and reused by a later call) and return every job's result by id; with
+    `run=False` only the results already finished there (a study's --write-only)."""
     root = Path(root)
+    if not run:
+        return {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
     root.mkdir(parents=True, exist_ok=True)
     return run_graph(jobs, root, LocalExecutor(root, jobs=workers, threads=threads))
+
+
+def call_job(job_id: str, folder: str, function: str, **args: Any) -> Job:
+    """A harness "call" job: `function` ("package.module:name") called with `args` (JSON
+    values) and `folder=` its folder; its result's "value" is what the function returns."""
+    return Job(job_id, "call", folder, {"function": function, "args": args})
 
 
 def eval_spec(

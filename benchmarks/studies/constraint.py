@@ -41,7 +41,7 @@ from benchmarks.common import (
 )
 from safecav.algo.config import method_config
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.harness.jobs import Job, read_result
+from safecav.experiments.harness.jobs import Job
 from safecav.experiments.overrides import parse_item
 from safecav.experiments.stats import mean_interval, wilson_interval
 from safecav.policies import make_policy
@@ -148,10 +148,7 @@ def records(arms: list[str], args, run: bool) -> list[dict]:
     root = Path(args.runs)
     pairs = {(arm, seed): arm_jobs(arm, seed, args) for arm in arms for seed in _seeds(args)}
     jobs = [job for pair in pairs.values() for job in pair]
-    if run:
-        results = run_cells(jobs, root, threads=args.threads)
-    else:
-        results = {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
+    results = run_cells(jobs, root, threads=args.threads, run=run)
     rescored = {(r["arm"], r["seed"]): r for r in read_jsonl(root / RESCORED)}
     out = []
     for (arm, seed), (train_job, test_job) in pairs.items():

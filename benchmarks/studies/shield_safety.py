@@ -28,7 +28,7 @@ from benchmarks.common import (
     write_section,
 )
 from safecav.experiments.evaluate import run_episodes
-from safecav.experiments.harness.jobs import Job, read_result
+from safecav.experiments.harness.jobs import Job
 from safecav.experiments.overrides import parse_item
 from safecav.experiments.stats import mean_text, rate_text
 from safecav.policies import make_policy
@@ -157,10 +157,7 @@ def grid(args: argparse.Namespace) -> int:
                         cells[job.id] = (job, spec, comm, preset, policy)
     root = Path(args.out)
     jobs = [c[0] for c in cells.values()]
-    if args.write_only:
-        results = {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
-    else:
-        results = run_cells(jobs, root)
+    results = run_cells(jobs, root, run=not args.write_only)
     for job_id, result in results.items():
         _, spec, comm, preset, policy = cells[job_id]
         r = {"scenario": spec, "comm": comm, "preset": preset, "policy": policy}

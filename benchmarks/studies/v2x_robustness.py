@@ -37,7 +37,7 @@ from benchmarks.common import (
     save_figure,
     write_section,
 )
-from safecav.experiments.harness.jobs import Job, read_result
+from safecav.experiments.harness.jobs import Job
 from safecav.experiments.stats import mean_text, rate_text
 from safecav.protocol import TEST_SEED_BASE
 
@@ -197,10 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                     cells[job.id] = (job, cell)
     root = Path(args.out)
     jobs = [job for job, _ in cells.values()]
-    if args.write_only:
-        results = {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
-    else:
-        results = run_cells(jobs, root)
+    results = run_cells(jobs, root, run=not args.write_only)
     for job_id, result in results.items():
         job, cell = cells[job_id]
         row = row_of(job, cell, result)

@@ -1,6 +1,8 @@
 """Jobs of the reproduction harness and the executors that run them.
 
-A job is one training run, one evaluation cell or one set of scenario snapshots. It has a
+A job is one training run, one evaluation cell, one set of scenario snapshots or one call of
+a named function (a benchmark study's own cell, e.g. one that counts what an evaluation does
+not, or one that drives another simulator). It has a
 deterministic id and folder (relative to the harness's --out) and writes `result.json` into
 that folder as its last act, atomically and never over an existing one: a job whose
 result.json exists is finished and is reused, a training job whose folder holds a run but no
@@ -18,6 +20,7 @@ Executors run the same job function `run_job`:
 from __future__ import annotations
 
 import concurrent.futures as cf
+import importlib
 import json
 import multiprocessing
 import os
@@ -52,6 +55,7 @@ RESULT_FILE = "result.json"
 LOG_FILE = "jobs.log"
 """One line per harness call ("call") and job event (start, done, reused, failed), in --out."""
 SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt")
+JOB_KINDS = ("train", "eval", "snapshot", "call")
 """Files of a training run that an evaluation or snapshot job on another node needs."""
 
 
@@ -62,7 +66,7 @@ class Job:
     id: str
     """Deterministic name, unique within the harness (e.g. train-highway-gt-ca2c-s0)."""
     kind: str
-    """"train", "eval" or "snapshot"."""
+    """"train", "eval", "snapshot" or "call" (`JOB_KINDS`)."""
     folder: str
     """Folder of the job's files, relative to the harness's output folder."""
     spec: dict[str, Any]
@@ -120,8 +124,10 @@ def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
         result = _evaluate(job, root)
     elif job.kind == "snapshot":
         result = _snapshot(job, root)
+    elif job.kind == "call":
+        result = _call(job, root)
     else:
-        raise ConfigError(f"job kind must be train, eval or snapshot, got {job.kind!r}")
+        raise ConfigError(f"job kind must be one of {', '.join(JOB_KINDS)}, got {job.kind!r}")
     result.update(
         id=job.id,
         kind=job.kind,
@@ -135,6 +141,8 @@ def run_job(job: Job, root: Path | str, threads: int) -> dict[str, Any]:
 
 
 def _train(job: Job, root: Path) -> dict[str, Any]:
+    """spec: {"config": TrainConfig fields} and optionally "max_seconds" (a wall-time budget
+    per call) or "stop_after_cycles" (a budget in cycles: the same whatever the load)."""
     cfg = TrainConfig(**job.spec["config"])
     run = root / job.folder
     # A half-finished run continues from its checkpoint; one stopped before its first
@@ -143,7 +151,14 @@ def _train(job: Job, root: Path) -> dict[str, Any]:
     if not resume and (run / CONFIG_FILE).exists():
         shutil.rmtree(run)
     cycles_before = _cycles_done(run)
-    trainer = train(cfg, run, resume=resume, progress=False)
+    trainer = train(
+        cfg,
+        run,
+        resume=resume,
+        progress=False,
+        stop_after_cycles=job.spec.get("stop_after_cycles"),
+        max_seconds=job.spec.get("max_seconds"),
+    )
     return {
         "steps": trainer.steps,
         "cycles": trainer.cycles,
@@ -197,6 +212,39 @@ def _evaluate(job: Job, root: Path) -> dict[str, Any]:
 def _snapshot(job: Job, root: Path) -> dict[str, Any]:
     files = scenario_snapshots(job.spec, root, root / job.folder)
     return {"files": files}
+
+
+def call_target(spec: dict[str, Any]):
+    """The function a "call" job names: spec["function"] is "package.module:name"."""
+    target = spec.get("function")
+    module_name, _, name = target.partition(":") if isinstance(target, str) else ("", "", "")
+    if not module_name or not name:
+        raise ConfigError(f'a call job\'s "function" must be "package.module:name", got {target!r}')
+    try:
+        fn = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f'call job: cannot find "function" {target!r} ({err})') from None
+    if not callable(fn):
+        raise ConfigError(f'call job: "function" {target!r} is not callable')
+    return fn
+
+
+def _call(job: Job, root: Path) -> dict[str, Any]:
+    """spec: {"function": "package.module:name", "args": {keyword: JSON value}}; the function
+    is called as fn(**args, folder=the job's folder) and returns a JSON-ready dict, kept as the
+    result's "value" (the function may also write files into its folder)."""
+    fn = call_target(job.spec)
+    args = job.spec.get("args", {})
+    if not isinstance(args, dict):
+        raise ConfigError(f'call job {job.id}: "args" must be a dict, got {type(args).__name__}')
+    folder = root / job.folder
+    folder.mkdir(parents=True, exist_ok=True)
+    value = fn(**args, folder=folder)
+    if not isinstance(value, dict):
+        raise ConfigError(
+            f"call job {job.id}: {job.spec['function']} returned {type(value).__name__}, not a dict"
+        )
+    return {"value": json.loads(json.dumps(value))}
 
 
 # --- executors --------------------------------------------------------------------------------

@@ -1,0 +1,106 @@
+"""The harness's job engine runs a benchmark study's own cells ("call" jobs): the named function
+once, its result kept, reused by a later call, and a bad spec named in a clear error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from safecav.config import ConfigError
+from safecav.experiments.harness.jobs import RESULT_FILE, Job, read_result, run_graph, run_job
+
+
+def count_calls(n: int, folder: Path) -> dict:
+    """A study cell: counts its calls in a file of its folder and returns a value of `n`."""
+    calls = folder / "calls"
+    calls.write_text(str(int(calls.read_text()) + 1 if calls.exists() else 1))
+    return {"square": n * n, "calls": int(calls.read_text())}
+
+
+def not_a_dict(folder: Path) -> list:
+    return [1, 2]
+
+
+class _InProcessExecutor:
+    """Runs each job in this process at once (the module's functions are then importable)."""
+
+    slots = 1
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.ran: list[str] = []
+        self.results: dict[str, dict] = {}
+
+    def submit(self, job: Job) -> str:
+        self.ran.append(job.id)
+        self.results[job.id] = run_job(job, self.root, threads=1)
+        return job.id
+
+    def wait(self, handles):
+        return handles
+
+    def result(self, handle: str) -> dict:
+        return self.results.pop(handle)
+
+    def close(self):
+        pass
+
+
+def _call(n: int, function: str = f"{__name__}:count_calls") -> Job:
+    return Job(f"cell-{n}", "call", f"cells/{n}", {"function": function, "args": {"n": n}})
+
+
+def test_a_call_job_runs_once_and_is_reused(tmp_path):
+    jobs = [_call(3), _call(4)]
+    first = _InProcessExecutor(tmp_path)
+    results = run_graph(jobs, tmp_path, first, echo=lambda _: None)
+    assert first.ran == ["cell-3", "cell-4"]
+    assert results["cell-3"]["value"] == {"square": 9, "calls": 1}
+    assert results["cell-4"]["value"]["square"] == 16
+    saved = json.loads((tmp_path / "cells/3" / RESULT_FILE).read_text())
+    assert saved["value"] == {"square": 9, "calls": 1} and saved["kind"] == "call"
+
+    again = _InProcessExecutor(tmp_path)
+    reused = run_graph(jobs, tmp_path, again, echo=lambda _: None)
+    assert again.ran == []  # nothing runs twice
+    assert reused["cell-3"]["value"] == {"square": 9, "calls": 1}
+    assert (tmp_path / "cells/3/calls").read_text() == "1"
+
+
+def test_a_call_job_with_other_args_is_not_silently_reused(tmp_path):
+    run_job(_call(3), tmp_path, threads=1)
+    changed = Job(
+        "cell-3", "call", "cells/3", {"function": _call(3).spec["function"], "args": {"n": 5}}
+    )
+    with pytest.raises(ConfigError, match=r"args\.n: 3 there, 5 now"):
+        read_result(tmp_path, changed)
+
+
+@pytest.mark.parametrize(
+    ("function", "message"),
+    [
+        ("count_calls", r'"function" must be "package\.module:name"'),
+        (None, r'"function" must be "package\.module:name"'),
+        ("no_such_module_xyz:f", r"cannot find \"function\" 'no_such_module_xyz:f'"),
+        (f"{__name__}:missing", r"cannot find \"function\""),
+        (f"{__name__}:__doc__", r"is not callable"),
+    ],
+)
+def test_a_bad_function_is_named(tmp_path, function, message):
+    with pytest.raises(ConfigError, match=message):
+        run_job(_call(1, function), tmp_path, threads=1)
+    assert not (tmp_path / "cells/1" / RESULT_FILE).exists()
+
+
+def test_a_function_that_returns_no_dict_is_an_error(tmp_path):
+    job = Job("bad", "call", "bad", {"function": f"{__name__}:not_a_dict", "args": {}})
+    with pytest.raises(ConfigError, match="returned list, not a dict"):
+        run_job(job, tmp_path, threads=1)
+    assert not (tmp_path / "bad" / RESULT_FILE).exists()
+
+
+def test_an_unknown_job_kind_lists_the_kinds(tmp_path):
+    with pytest.raises(ConfigError, match="train, eval, snapshot, call"):
+        run_job(Job("x", "fit", "x", {}), tmp_path, threads=1)
