@@ -15,18 +15,25 @@ per 1000 agent-steps: steps, onsets (an exit that did not continue one of the st
 the avoidable ones (some control of the ego would have kept the broken row) and the exits by
 row kind.
 
-Run: python -m benchmarks.studies.price_of_safety [--episodes 300] [--label after]; every finished
-cell goes to --jsonl (default benchmarks/results/price_of_safety.jsonl, keyed by label), so a
-run can be split over processes (disjoint --scenarios) and resumed; then the table and plot of
-docs/price_of_safety.md and the section "price_of_safety" of docs/benchmarks/price-of-safety.md
-are written
-from every cell of the file. The label `before` holds the figures of the version before the
-shield's liveness work (commit d409abf), measured by this script on that commit.
+Run: python -m benchmarks.studies.price_of_safety [--episodes 300] [--label after]
+     [--workers N] [--out DIR]; then the table and plot of docs/price_of_safety.md and the
+     section "price_of_safety" of docs/benchmarks/price-of-safety.md are written from every
+     cell of --jsonl.
+
+Every cell is a "call" job of the harness's job engine (safecav/experiments/harness/jobs.py;
+the function `cell`) in --out (default runs/price_of_safety), run by --workers processes: its
+result.json is written last and atomically, and a later call reuses it, so a run can be cut
+and continued. --jsonl (default benchmarks/results/price_of_safety.jsonl, the repository's
+record, keyed by label, scenario, comm, driver and mode) holds the cells measured before, which
+are not run again, and receives every new one (appended). The label `before` holds the figures
+of the version before the shield's liveness work (commit d409abf), measured by this script on
+that commit.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -39,11 +46,14 @@ from benchmarks.common import (
     RESULTS,
     ROOT,
     append_jsonl,
+    call_job,
     page,
     read_jsonl,
+    run_cells,
     save_figure,
     write_section,
 )
+from safecav.experiments.harness.jobs import Job
 from safecav.experiments.stats import mean_interval, wilson_interval
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
@@ -155,26 +165,64 @@ def run_cell(env, policy, episodes: int) -> dict:
     return out
 
 
-def _cell(scenario: str, comm: bool, driver: str, mode: str, args) -> dict:
+def cell(
+    scenario: str,
+    comm: bool,
+    driver: str,
+    mode: str,
+    seed: int,
+    episodes: int,
+    num_envs: int,
+    label: str,
+    folder: Path,
+) -> dict:
+    """One cell, run as a "call" job (`cell_job`; it writes nothing into `folder`): `episodes`
+    held-out episodes of `driver` on `scenario` in `mode`; returns the cell's jsonl record
+    ("seconds": the episodes' time, the env's construction not counted)."""
     env = safecav.make(
-        scenario,
-        num_envs=min(args.num_envs, args.episodes),
-        seed=args.seed,
-        comm=comm,
-        **MODES[mode],
+        scenario, num_envs=min(num_envs, episodes), seed=seed, comm=comm, **MODES[mode]
     )
     start = time.perf_counter()
-    result = run_cell(env, make_policy(driver, env, args.seed), args.episodes)
+    result = run_cell(env, make_policy(driver, env, seed), episodes)
     return {
-        "label": args.label,
+        "label": label,
         "scenario": scenario,
         "comm": comm,
         "driver": driver,
         "mode": mode,
-        "seed": args.seed,
+        "seed": seed,
         **result,
         "seconds": time.perf_counter() - start,
     }
+
+
+def cell_job(
+    label: str,
+    scenario: str,
+    comm: bool,
+    driver: str,
+    mode: str,
+    seed: int,
+    episodes: int,
+    num_envs: int,
+) -> Job:
+    """The job of one cell; its id and folder name the label (made a file name), scenario,
+    communication, driver, mode, episodes and seed."""
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "-", label).strip("-.") or "-"
+    folder = f"{slug}/{scenario}/comm-{'on' if comm else 'off'}/{driver}/{mode}-e{episodes}-s{seed}"
+    return call_job(
+        f"pos-{folder.replace('/', '-')}",
+        folder,
+        "benchmarks.studies.price_of_safety:cell",
+        scenario=scenario,
+        comm=comm,
+        driver=driver,
+        mode=mode,
+        seed=seed,
+        episodes=episodes,
+        num_envs=num_envs,
+        label=label,
+    )
 
 
 def _fmt_rate(r: dict) -> str:
@@ -363,7 +411,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--comm", nargs="+", default=["on", "off"], choices=["on", "off"])
     ap.add_argument("--drivers", nargs="+", default=list(DRIVERS), choices=DRIVERS)
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
-    ap.add_argument("--jsonl", default=str(JSONL))
+    ap.add_argument("--jsonl", default=str(JSONL), help="cells measured before; new ones appended")
+    ap.add_argument("--out", default=str(ROOT / "runs" / "price_of_safety"), help="job folder")
+    ap.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     ap.add_argument("--write-only", action="store_true", help="write the reports, run nothing")
     ap.add_argument("--no-write", action="store_true", help="run cells, write no report")
     args = ap.parse_args(argv)
@@ -372,26 +422,40 @@ def main(argv: list[str] | None = None) -> int:
     path = Path(args.jsonl)
     records = read_jsonl(path)
     have = {_key(r) for r in records}
-    todo = [] if args.write_only else args.scenarios
-    for scenario in todo:
+    jobs = []
+    for scenario in args.scenarios:
         for comm in (c == "on" for c in args.comm):
             for driver in args.drivers:
                 for mode in args.modes:
-                    key = (args.label, scenario, comm, driver, mode)
-                    if key in have:
-                        continue
-                    r = _cell(scenario, comm, driver, mode, args)
-                    records.append(r)
-                    append_jsonl(path, r)
-                    print(
-                        f"{args.label} {scenario} comm={'on' if comm else 'off'} {driver} "
-                        f"{mode}: free {r['collision_free_rate']:.3f} return "
-                        f"{r['mean_return']:.0f} standing {r['standing_share']:.3f} "
-                        f"exits {_opt(r.get('exit_steps_per_1000'))}/"
-                        f"{_opt(r.get('exit_onsets_per_1000'))} avoidable "
-                        f"{_opt(r.get('avoidable_steps_per_1000'))} ({r['seconds']:.0f} s)",
-                        flush=True,
-                    )
+                    if (args.label, scenario, comm, driver, mode) not in have:
+                        jobs.append(
+                            cell_job(
+                                args.label,
+                                scenario,
+                                comm,
+                                driver,
+                                mode,
+                                args.seed,
+                                args.episodes,
+                                args.num_envs,
+                            )
+                        )
+    results = run_cells(jobs, Path(args.out), workers=args.workers, run=not args.write_only)
+    for job in jobs:
+        if job.id not in results:
+            continue
+        r = results[job.id]["value"]
+        records.append(r)
+        append_jsonl(path, r)
+        print(
+            f"{r['label']} {r['scenario']} comm={'on' if r['comm'] else 'off'} {r['driver']} "
+            f"{r['mode']}: free {r['collision_free_rate']:.3f} return "
+            f"{r['mean_return']:.0f} standing {r['standing_share']:.3f} "
+            f"exits {_opt(r.get('exit_steps_per_1000'))}/"
+            f"{_opt(r.get('exit_onsets_per_1000'))} avoidable "
+            f"{_opt(r.get('avoidable_steps_per_1000'))} ({r['seconds']:.0f} s)",
+            flush=True,
+        )
     if not args.no_write and records:
         write_reports(records, args)
     return 0
