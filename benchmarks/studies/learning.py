@@ -2,11 +2,21 @@
 intersection against the shielded random, keep-lane and IDM-MOBIL drivers on the same
 held-out episodes, with learning curves and what each policy does (action shares).
 
-Run: python -m benchmarks.studies.learning [--minutes 30] [--episodes 500] [--jobs 2] [--reuse]
+Run: python -m benchmarks.studies.learning [--minutes 30] [--episodes 500] [--jobs 2]
 Each trained method is evaluated twice: greedily (the policy's most likely safe action, as
 `safecav evaluate` does) and sampled (its distribution over the safe set), since a greedy
-policy that has not learned state-dependence collapses onto one action. `--reuse` keeps the
-runs already trained in the runs folder (their note.txt) and only evaluates.
+policy that has not learned state-dependence collapses onto one action.
+
+Every (scenario, method) is a training job and every row of a scenario's table (a method
+greedy, a method sampled, a baseline) a call job of the harness's job engine
+(safecav/experiments/harness/jobs.py) in --runs: runs/learning/SCENARIO-METHOD and
+runs/learning/evals/SCENARIO-ROW-eEPISODES. Each writes its result.json last and atomically
+and a later call reuses it (other settings in the same --runs are an error), so only what is
+missing runs (`--reuse` is no longer needed and is ignored), and a finished run is evaluated
+as soon as it is done. A training run stopped half-way resumes from its last checkpoint, with
+its whole budget (--minutes or --cycles, per call) again. The training summary of the section
+(transitions, minutes, J^C, lambda, parameters, spread) is read from the training job's
+result and the run's metrics.csv.
 Writes the section "learning" of docs/benchmarks/learning.md and
 docs/figures/learning_<scenario>.png.
 """
@@ -15,22 +25,19 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
-import multiprocessing as mp
-import shutil
 import sys
-import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import torch
 
 import safecav
-from benchmarks.common import FIGURES, ROOT, page, save_figure, write_section
+from benchmarks.common import FIGURES, ROOT, call_job, page, run_cells, save_figure, write_section
 from safecav.algo.config import method_config
 from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.harness.jobs import Job
 from safecav.experiments.overrides import add_set_option
-from safecav.experiments.train import train
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT
@@ -42,8 +49,8 @@ METHODS = ("gt-ca2c", "fc-ca2c")
 BASELINES = ("random", "keep-lane", "idm-mobil")
 CHECKPOINT_EVERY = 25
 """Cycles between checkpoints; a --cycles budget ends on one."""
-NOTE_FILE = "learning_note.txt"
-"""A finished run's training summary, kept in its folder for `--reuse`."""
+EVALUATE = "benchmarks.studies.learning:evaluate_cell"
+"""The function of the evaluation call jobs."""
 
 
 def counting(policy, k: int, counts: torch.Tensor):
@@ -98,14 +105,29 @@ def _curves(run: Path, label: str, ax1, ax2) -> None:
     ax2.plot(steps, smooth("charts/collision_free_rate"), lw=1.2, label=label)
 
 
-def _tail(run: Path) -> tuple[float, float]:
-    """Mean J^C and lambda over the last quarter of a run's training cycles."""
+def _tail(run: Path) -> tuple[float, float, float]:
+    """Mean J^C and lambda over the last quarter of a run's training cycles, and the parameter
+    spread after its last cycle."""
     with (run / "metrics.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
     tail = rows[-max(1, len(rows) // 4) :]
     jc = sum(float(r["charts/cost_return"]) for r in tail) / len(tail)
     lam = sum(float(r["charts/lambda"]) for r in tail) / len(tail)
-    return jc, lam
+    return jc, lam, float(rows[-1]["consensus/param_spread"])
+
+
+def note(method: str, trained: dict, run: Path) -> str:
+    """The training summary of a finished run, from its training job's result and the run's
+    metrics.csv; the minutes are the last call's (a resumed run says from which cycle)."""
+    jc, lam, spread = _tail(run)
+    resumed = trained.get("resumed_from_cycle")
+    return (
+        f"{method}: {trained['steps']:,} transitions in {trained['seconds'] / 60:.1f} min"
+        + (f" (resumed at cycle {resumed})" if resumed else "")
+        + f", J^C {jc:.1f} m and lambda {lam:.2f} over the last quarter of training (zeta "
+        f"{trained['spec']['config']['zeta']:g} m), {trained['num_params']:,} parameters per "
+        f"agent, parameter spread at the end {spread:.2e}"
+    )
 
 
 def row(name: str, s: dict) -> str:
@@ -133,70 +155,80 @@ def shares(counts: torch.Tensor) -> dict[str, float]:
     }
 
 
-def _train_job(job: tuple) -> str:
-    """Train one (scenario, method) for `minutes` (or `cycles`) in its own process; returns
-    its note."""
-    scenario, method, num_envs, minutes_budget, runs, reuse, overrides, cycles = job
-    torch.set_num_threads(1)
-    run = Path(runs) / f"{scenario}-{method}"
-    if reuse and (run / NOTE_FILE).exists():
-        return (run / NOTE_FILE).read_text()
-    shutil.rmtree(run, ignore_errors=True)
+def evaluate_cell(
+    scenario: str,
+    episodes: int,
+    folder: Path,
+    policy: str | None = None,
+    run: str | None = None,
+    greedy: bool = True,
+) -> dict:
+    """One row of a scenario's table (a call job; `folder` is its own and stays empty): the
+    driver `policy`, or the trained run folder `run` greedily or sampled (`greedy`), with the
+    mask shield on the test episodes; its summary with speed, min gap, mean cost and action
+    shares."""
+    env = safecav.make(scenario, num_envs=min(episodes, 100), seed=EVAL_SEED, shield="mask")
+    policy_fn = make_policy(policy, env, 0, checkpoint=run, greedy=greedy)
+    counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
+    result = run_episodes(
+        env, counting(policy_fn, env.num_actions, counts), episodes, progress=False
+    )
+    summary = result.summary()
+    steps = result.metrics["length"].float()
+    summary["mean_speed"] = float((result.returns / steps).mean())
+    summary["mean_min_gap"] = float(result.metrics["min_gap"].mean())
+    summary["mean_distance"] = float(result.metrics["mean_cost"].mean())
+    summary["action_share"] = shares(counts)
+    return summary
+
+
+def train_job(scenario: str, method: str, args, overrides: dict) -> Job:
+    """The training job of (scenario, method) in the folder SCENARIO-METHOD of --runs, with the
+    wall-time budget --minutes, or --cycles."""
     cfg = method_config(
         method,
         scenario=scenario,
-        num_envs=num_envs,
+        num_envs=args.num_envs,
         total_steps=10**9,
         checkpoint_every=CHECKPOINT_EVERY,
         **overrides,
     )
-    t0 = time.perf_counter()
-    if cycles:  # a budget in transitions: the same for every run whatever the load
-        trainer = train(cfg, run, progress=False, stop_after_cycles=cycles)
-    else:
-        trainer = train(cfg, run, progress=False, max_seconds=minutes_budget * 60)
-    minutes = (time.perf_counter() - t0) / 60
-    jc, lam = _tail(run)
-    note = (
-        f"{method}: {trainer.steps:,} transitions in {minutes:.1f} min, J^C {jc:.1f} m "
-        f"and lambda {lam:.2f} over the last quarter of training (zeta {cfg.zeta:g} m), "
-        f"{trainer.num_params:,} parameters per agent, parameter spread at the end "
-        f"{trainer.agents.spread():.2e}"
+    # --cycles: a budget in transitions, the same for every run whatever the load
+    budget = (
+        {"stop_after_cycles": args.cycles} if args.cycles else {"max_seconds": args.minutes * 60}
     )
-    print(scenario, note, flush=True)
-    (run / NOTE_FILE).write_text(note)
-    return note
+    folder = f"{scenario}-{method}"
+    return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg), **budget})
 
 
-def _evaluate_job(job: tuple[str, list[str], int, str]) -> dict[str, dict]:
-    """Evaluate the trained methods and the baselines of one scenario on the test episodes."""
-    scenario, methods, episodes, runs = job
-    torch.set_num_threads(1)
-    n = min(episodes, 100)
-    results = {}
-    for name in (*methods, *(f"{m} (sampled)" for m in methods), *BASELINES):
-        env = safecav.make(scenario, num_envs=n, seed=EVAL_SEED, shield="mask")
-        if name in methods:
-            policy = make_policy(None, env, 0, checkpoint=Path(runs) / f"{scenario}-{name}")
-        elif name.endswith(" (sampled)"):
-            method = name.removesuffix(" (sampled)")
-            run = Path(runs) / f"{scenario}-{method}"
-            policy = make_policy(None, env, 0, checkpoint=run, greedy=False)
-        else:
-            policy = make_policy(name, env, 0)
-        counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
-        result = run_episodes(
-            env, counting(policy, env.num_actions, counts), episodes, progress=False
+def eval_jobs(scenario: str, trains: dict[str, Job], args) -> dict[str, Job]:
+    """The call job of every row of a scenario's table, by the row's name: each trained method
+    greedy, each sampled (both after its training job), then the baselines."""
+    root = Path(args.runs).resolve()
+    jobs: dict[str, Job] = {}
+
+    def add(name: str, slug: str, train: Job | None = None, **where) -> None:
+        cell = f"{scenario}-{slug}-e{args.episodes}"
+        job = call_job(
+            f"eval-{cell}",
+            f"evals/{cell}",
+            EVALUATE,
+            scenario=scenario,
+            episodes=args.episodes,
+            **where,
         )
-        summary = result.summary()
-        steps = result.metrics["length"].float()
-        summary["mean_speed"] = float((result.returns / steps).mean())
-        summary["mean_min_gap"] = float(result.metrics["min_gap"].mean())
-        summary["mean_distance"] = float(result.metrics["mean_cost"].mean())
-        summary["action_share"] = shares(counts)
-        results[name] = summary
-        print(scenario, name, summary, flush=True)
-    return results
+        if train is not None:
+            job = dataclasses.replace(job, deps=(train.id,), dep_folders=(train.folder,))
+        jobs[name] = job
+
+    for method, train in trains.items():
+        add(method, method, train, run=str(root / train.folder))
+    for method, train in trains.items():
+        run = str(root / train.folder)
+        add(f"{method} (sampled)", f"{method}-sampled", train, run=run, greedy=False)
+    for name in BASELINES:
+        add(name, name, policy=name)
+    return jobs
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -206,9 +238,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--scenarios", default="highway,intersection")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--runs", default=str(ROOT / "runs" / "learning"))
+    ap.add_argument(
+        "--runs", default=str(ROOT / "runs" / "learning"), help="the job engine's folder"
+    )
     ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--reuse", action="store_true", help="keep finished runs, only evaluate")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="deprecated and ignored: finished runs and rows in --runs are always reused",
+    )
     ap.add_argument(
         "--cycles", type=int, default=0, help="train this many cycles instead of --minutes"
     )
@@ -217,9 +255,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cycles % CHECKPOINT_EVERY:
         ap.error(f"--cycles must be a multiple of {CHECKPOINT_EVERY} (the checkpoint period)")
-    torch.set_num_threads(1)
+    if args.reuse:
+        print(
+            "--reuse is deprecated and ignored: the finished jobs in --runs are always reused",
+            file=sys.stderr,
+        )
     methods = args.methods.split(",")
     sets = dict(args.overrides)
+    scenarios = args.scenarios.split(",")
+    trains = {s: {m: train_job(s, m, args, sets) for m in methods} for s in scenarios}
+    evals = {s: eval_jobs(s, trains[s], args) for s in scenarios}
+    jobs = [j for s in scenarios for j in (*trains[s].values(), *evals[s].values())]
+    root = Path(args.runs)
+    results = run_cells(jobs, root, threads=1, workers=args.jobs)
     budget = f"--cycles {args.cycles}" if args.cycles else f"--minutes {args.minutes:g}"
     extra = "".join(f" --set {k}={json.dumps(v)}" for k, v in sets.items())
     parts = [
@@ -245,57 +293,20 @@ def main(argv: list[str] | None = None) -> int:
         "mean cost: mean over episodes of the per-step cost (distance to the closest vehicle), "
         "the undiscounted counterpart of J^C.",
     ]
-    scenarios = args.scenarios.split(",")
-    jobs = [(scenario, method) for scenario in scenarios for method in methods]
-    with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
-        trained = dict(
-            zip(
-                jobs,
-                pool.map(
-                    _train_job,
-                    [
-                        (
-                            s,
-                            m,
-                            args.num_envs,
-                            args.minutes,
-                            args.runs,
-                            args.reuse,
-                            sets,
-                            args.cycles,
-                        )
-                        for s, m in jobs
-                    ],
-                ),
-                strict=True,
-            )
-        )
-        evaluated = dict(
-            zip(
-                scenarios,
-                pool.map(
-                    _evaluate_job,
-                    [(s, methods, args.episodes, args.runs) for s in scenarios],
-                ),
-                strict=True,
-            )
-        )
     for scenario in scenarios:
-        runs = {m: Path(args.runs) / f"{scenario}-{m}" for m in methods}
-        notes = [trained[(scenario, m)] for m in methods]
+        runs = {m: root / job.folder for m, job in trains[scenario].items()}
+        notes = [note(m, results[job.id], runs[m]) for m, job in trains[scenario].items()]
         fig = FIGURES / f"learning_{scenario}.png"
         if not args.no_write:
             plot(runs, scenario, fig)
-        results = evaluated[scenario]
-        best_name = max(BASELINES, key=lambda k: results[k]["mean_return"])
-        best = results[best_name]["mean_return"]
-        gains = ", ".join(f"{m} {results[m]['mean_return'] / best - 1:+.1%}" for m in methods)
+        cells = {name: results[job.id]["value"] for name, job in evals[scenario].items()}
+        best_name = max(BASELINES, key=lambda k: cells[k]["mean_return"])
+        best = cells[best_name]["mean_return"]
+        gains = ", ".join(f"{m} {cells[m]['mean_return'] / best - 1:+.1%}" for m in methods)
         vs_fc = ""
-        if "gt-ca2c" in results and "fc-ca2c" in results:
-            vs_fc = (
-                f"; gt-ca2c over fc-ca2c "
-                f"{results['gt-ca2c']['mean_return'] / results['fc-ca2c']['mean_return'] - 1:+.1%}"
-            )
+        if "gt-ca2c" in cells and "fc-ca2c" in cells:
+            gain = cells["gt-ca2c"]["mean_return"] / cells["fc-ca2c"]["mean_return"] - 1
+            vs_fc = f"; gt-ca2c over fc-ca2c {gain:+.1%}"
         parts += [
             "",
             f"**{scenario}**: " + "; ".join(notes) + ". Return against the best baseline "
@@ -305,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
             "speed [m/s] | throttle | keep | brake | lane change | emergency | min gap [m] | "
             "mean cost [m] |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
-            *(row(k, v) for k, v in results.items()),
+            *(row(k, v) for k, v in cells.items()),
             "",
             f"![learning curve {scenario}](../figures/learning_{scenario}.png)",
         ]

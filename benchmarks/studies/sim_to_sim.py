@@ -6,11 +6,16 @@ safe-set exits per 1000 agent-steps and wall time, embedded beside SUMO; the SUM
 share of the embedded one. The embedded env runs `--num-envs` lanes at once; SUMO plays the same
 lanes' episodes one at a time (`--jobs` processes), so both see the same spawns.
 
-Run: python -m benchmarks.studies.sim_to_sim [--episodes 300] [--checkpoint RUN ...]; finished
-cells are appended to --jsonl (default benchmarks/results/sim_to_sim.jsonl) and reused, and the
-section "sim_to_sim" of docs/benchmarks/sim-to-sim.md is written from the file. The cells stay
-on a jsonl cache rather than the harness's job engine, whose evaluation jobs run the embedded
-simulator only.
+Run: python -m benchmarks.studies.sim_to_sim [--episodes 300] [--checkpoint RUN ...]
+[--out DIR]; writes the section "sim_to_sim" of docs/benchmarks/sim-to-sim.md.
+
+--jsonl (default benchmarks/results/sim_to_sim.jsonl) is the record of every cell measured:
+a cell already there is not run again. Every other cell is a call job of the harness's job
+engine (safecav/experiments/harness/jobs.py) in --out (default runs/sim_to_sim), running
+`measure_cell` in the embedded simulator or SUMO, one cell at a time: its result.json is
+written last and atomically and a later call reuses it, so a measurement stopped half-way
+keeps the cells it finished. Finished cells are appended to --jsonl, and the section is
+written from its records.
 """
 
 from __future__ import annotations
@@ -21,12 +26,24 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 import safecav
-from benchmarks.common import RESULTS, append_jsonl, page, read_jsonl, write_section
+from benchmarks.common import (
+    RESULTS,
+    ROOT,
+    append_jsonl,
+    call_job,
+    page,
+    read_jsonl,
+    run_cells,
+    write_section,
+)
 from safecav.algo.runs import read_config
 from safecav.backends.sumo import SumoConfig
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.evaluate_sumo import evaluate_sumo, jobs_for
+from safecav.experiments.harness.jobs import Job
 from safecav.experiments.stats import mean_text, rate_text
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
@@ -34,6 +51,8 @@ from safecav.scenarios import SCENARIO_NAMES
 
 JSONL = RESULTS / "sim_to_sim.jsonl"
 """Every cell measured, one JSON per line; the section is written from it."""
+MEASURE = "benchmarks.studies.sim_to_sim:measure_cell"
+"""The function of the cells' call jobs."""
 
 
 def _key(cell: dict) -> str:
@@ -78,10 +97,33 @@ def run_in(simulator: str, scenario: str, policy: str, checkpoint: str | None, c
     return evaluate_sumo(jobs, args.jobs)
 
 
-def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> dict:
-    checkpoint = trained_on(scenario, args.run_of) if policy == "gt-ca2c" else None
+def measure_cell(
+    scenario: str,
+    policy: str,
+    checkpoint: str | None,
+    comm: bool,
+    simulator: str,
+    episodes: int,
+    seed: int,
+    num_envs: int,
+    shield: str,
+    folder: Path,
+    jobs: int = 1,
+    ucv_model: str = "idm",
+) -> dict:
+    """One cell (a call job; `folder` is its own and stays empty): `policy`, or the trained
+    run `checkpoint`, in `simulator`; its record, the fields of --jsonl. `jobs` (SUMO
+    processes) and `ucv_model` are the SUMO cells' only."""
+    settings = argparse.Namespace(
+        episodes=episodes,
+        seed=seed,
+        num_envs=num_envs,
+        shield=shield,
+        jobs=jobs,
+        ucv_model=ucv_model,
+    )
     start = time.perf_counter()
-    result = run_in(simulator, scenario, policy, checkpoint, comm, args)
+    result = run_in(simulator, scenario, policy, checkpoint, comm, settings)
     wall = time.perf_counter() - start
     s = result.summary()
     return {
@@ -97,6 +139,25 @@ def run_cell(args, scenario: str, policy: str, comm: bool, simulator: str) -> di
         "exits": s["safe_set_exits_per_1000_steps"],
         "wall": wall,
     }
+
+
+def cell_job(want: dict, checkpoint: str | None, args) -> Job:
+    """The call job of the cell `want` (scenario, policy, comm, simulator, episodes: its key in
+    --jsonl) in the folder SCENARIO/POLICY/comm-on|off-SIMULATOR-eEPISODES of --out."""
+    cell = dict(
+        want,
+        checkpoint=checkpoint,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        shield=args.shield,
+    )
+    if want["simulator"] == "sumo":
+        cell.update(jobs=args.jobs, ucv_model=args.ucv_model)
+    comm = "on" if want["comm"] else "off"
+    folder = (
+        f"{want['scenario']}/{want['policy']}/comm-{comm}-{want['simulator']}-e{want['episodes']}"
+    )
+    return call_job(f"s2s-{folder.replace('/', '-')}", folder, MEASURE, **cell)
 
 
 def table(cells: list[dict]) -> str:
@@ -152,38 +213,41 @@ def main(argv: list[str] | None = None) -> int:
         default=str(JSONL),
         help="cells measured so far (kept in the repository: SUMO cells take hours)",
     )
+    ap.add_argument(
+        "--out",
+        default=str(ROOT / "runs" / "sim_to_sim"),
+        help="the job engine's folder of the cells not yet in --jsonl",
+    )
     ap.add_argument("--note", default="", help="load / machine note for the section")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument(
         "--write-only",
         action="store_true",
-        help="write the section from the cells already in --jsonl, run nothing",
+        help="write the section from the cells in --jsonl and those finished in --out "
+        "(appended to --jsonl), run nothing",
     )
     args = ap.parse_args(argv)
-    default_episodes = args.episodes
     policies = list(args.policies) + (["gt-ca2c"] if args.checkpoint else [])
-    args.run_of = {}
-    if args.checkpoint:
-        for item in args.checkpoint:
-            named, _, run = item.rpartition("=")
-            if named and named not in SCENARIO_NAMES:
-                ap.error(f"--checkpoint {item}: scenario one of {', '.join(SCENARIO_NAMES)}")
-            scenario = named or read_config(Path(run)).scenario
-            if scenario in args.run_of:
-                ap.error(f"--checkpoint: {args.run_of[scenario]} and {run} both train {scenario}")
-            args.run_of[scenario] = run
+    run_of: dict[str, str] = {}
+    for item in args.checkpoint:
+        named, _, run = item.rpartition("=")
+        if named and named not in SCENARIO_NAMES:
+            ap.error(f"--checkpoint {item}: scenario one of {', '.join(SCENARIO_NAMES)}")
+        scenario = named or read_config(Path(run)).scenario
+        if scenario in run_of:
+            ap.error(f"--checkpoint: {run_of[scenario]} and {run} both train {scenario}")
+        run_of[scenario] = run
     path = Path(args.jsonl)
-    done: dict[str, dict] = {}
-    for cell in read_jsonl(path):
-        done[_key(cell)] = cell
-    cells: list[dict] = []
-    missing: list[str] = []
+    done = {_key(cell): cell for cell in read_jsonl(path)}
+    grid: dict[str, Job | None] = {}  # every cell asked for, by key: None when in --jsonl
     for item in args.scenarios:
         scenario, _, count = item.partition(":")
-        args.episodes = int(count) if count else default_episodes
+        episodes = int(count) if count else args.episodes
         for policy in policies:
-            if policy == "gt-ca2c" and trained_on(scenario, args.run_of) is None:
+            run = trained_on(scenario, run_of) if policy == "gt-ca2c" else None
+            if policy == "gt-ca2c" and run is None:
                 continue  # a trained policy runs on its scenario and that one's variants
+            checkpoint = str(Path(run).resolve()) if run else None
             for comm in (c == "on" for c in args.comm):
                 for simulator in ("embedded", "sumo"):
                     want = {
@@ -191,19 +255,31 @@ def main(argv: list[str] | None = None) -> int:
                         "policy": policy,
                         "comm": comm,
                         "simulator": simulator,
-                        "episodes": args.episodes,
+                        "episodes": episodes,
                     }
-                    cell = done.get(_key(want))
-                    if cell is None and args.write_only:
-                        missing.append(_key(want))
-                        continue
-                    if cell is None:
-                        cell = run_cell(args, scenario, policy, comm, simulator)
-                        append_jsonl(path, cell)
-                    print(json.dumps(cell), flush=True)
-                    cells.append(cell)
+                    key = _key(want)
+                    grid[key] = None if key in done else cell_job(want, checkpoint, args)
+    jobs = [job for job in grid.values() if job is not None]
+    # the embedded cells run on the torch threads this process has (torch's default: every
+    # core, or OMP_NUM_THREADS)
+    results = run_cells(
+        jobs, Path(args.out), threads=torch.get_num_threads(), run=not args.write_only
+    )
+    cells: list[dict] = []
+    missing: list[str] = []
+    for key, job in grid.items():
+        if job is None:
+            cell = done[key]
+        elif job.id in results:
+            cell = results[job.id]["value"]
+            append_jsonl(path, cell)
+        else:
+            missing.append(key)
+            continue
+        print(json.dumps(cell), flush=True)
+        cells.append(cell)
     command = (
-        f"python -m benchmarks.studies.sim_to_sim --episodes {default_episodes} --seed {args.seed} "
+        f"python -m benchmarks.studies.sim_to_sim --episodes {args.episodes} --seed {args.seed} "
         f"--num-envs {args.num_envs} --jobs {args.jobs} --scenarios {' '.join(args.scenarios)} "
         f"--policies {' '.join(args.policies)} --shield {args.shield} "
         f"--ucv-model {args.ucv_model}"
@@ -218,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
             "commanded through TraCI. Random: uniform over the safe set; idm-mobil: the "
             "classical driver through the same shield"
             + (
-                f"; gt-ca2c: the runs {', '.join(args.run_of.values())} (greedy, each on its own "
+                f"; gt-ca2c: the runs {', '.join(run_of.values())} (greedy, each on its own "
                 "scenario and that one's variants: highway-hard and highway-normal test the "
                 "highway run with agents beyond its count on the mean of its agents' parameters)"
                 if args.checkpoint
