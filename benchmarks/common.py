@@ -1,6 +1,7 @@
 """What every benchmark shares: where its page and results live, the machine line of its
-section, atomic writes, its generated section, jsonl result caches, the allocator option, and
-the harness's job engine for studies declared as cells.
+section, atomic writes, its generated section, the jsonl records of measured cells, the
+allocator option, and the harness's job engine that runs a study's cells (`run_cells`,
+`call_job`, `eval_spec`).
 
 A page is a Markdown file under docs/benchmarks/; each script owns the text between
 `<!-- NAME:start -->` and `<!-- NAME:end -->` of its sections (safecav.docsections), the rest
@@ -143,9 +144,9 @@ def write_section(name: str, body: str, path: Path | str) -> Path:
     return write_atomic(path, replace_section(text, name, body))
 
 
-# --- jsonl result caches -------------------------------------------------------------------
+# --- jsonl result records ------------------------------------------------------------------
 def read_jsonl(path: Path | str) -> list[dict[str, Any]]:
-    """Every record of a jsonl cache, oldest first ([] without the file). A last line without
+    """Every record of a jsonl file, oldest first ([] without the file). A last line without
     its newline is a record whose append was cut off, and is left out."""
     path = Path(path)
     if not path.exists():
