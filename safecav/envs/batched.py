@@ -19,9 +19,11 @@ from typing import Any
 import torch
 
 from safecav.compiling import compile_static
+from safecav.envs import snapshot
 from safecav.envs.actions import INVALID_ACTION_MODES, ActionRules, Decision
 from safecav.envs.drivers import Drivers
 from safecav.envs.memory import Memory, channel_params
+from safecav.envs.snapshot import EnvSnapshot, env_signature
 from safecav.envs.spaces import action_spec, observation_spec
 from safecav.envs.spawn import EpisodeLanes, Spawner
 from safecav.envs.stats import EpisodeStats, Stats
@@ -231,6 +233,37 @@ class BatchedEnv:
         self.memory.load_state_dict(state, self.num_envs)
         self._started = True
         self._decision = None
+
+    def snapshot(self, lanes: torch.Tensor | None = None) -> EnvSnapshot:
+        """The full state of batch lanes `lanes` [L] (default: all), RNG keys and channel and
+        sight memory included: `restore` continues them bit-exact (`safecav.envs.snapshot`)."""
+        return snapshot.take(
+            self.state, self.stats, self.memory, self.lanes, env_signature(self), lanes
+        )
+
+    def restore(
+        self,
+        saved: EnvSnapshot,
+        lanes: torch.Tensor | None = None,
+        rows: torch.Tensor | None = None,
+    ) -> tuple[Obs, dict[str, Any]]:
+        """Continue batch lane `lanes[i]` from row `rows[i]` of the snapshot `saved` (defaults:
+        row i into lane i), in this env or another built with the same arguments and seed (any
+        batch size; rows may repeat, lanes may not); the other lanes go on unchanged. Returns
+        the observation and action info of the new current state."""
+        self.state, self.stats = snapshot.put(
+            saved,
+            self.state,
+            self.stats,
+            self.memory,
+            self.lanes,
+            env_signature(self),
+            lanes,
+            rows,
+        )
+        self._started = True
+        self._decision = None
+        return self.current()
 
     def current(self) -> tuple[Obs, dict[str, Any]]:
         """Observation and action info (available, safe actions) of the current state."""
