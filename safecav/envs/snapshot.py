@@ -51,7 +51,8 @@ class EnvSnapshot:
 
 def env_signature(env: Any) -> tuple[Any, ...]:
     """What two envs must share for a lane of one to continue in the other: scenario, world
-    config, sizes, communication and shield."""
+    config, sizes, communication and shield (not `invalid_action`, which only decides what
+    happens to an action outside the safe set)."""
     shield_config = None if env.shield is None else env.shield.config
     return (
         type(env.scenario).__name__,
@@ -62,8 +63,24 @@ def env_signature(env: Any) -> tuple[Any, ...]:
         env.comm,
         env.shield_mode,
         shield_config,
-        env.invalid_action,
         str(env.device),
+    )
+
+
+def replica(env: Any, num_envs: int, invalid_action: str | None = None) -> Any:
+    """An env built with the same arguments and seed as `env` but with `num_envs` lanes (and
+    `invalid_action` if given): any lane of `env` can be restored into any of its lanes."""
+    return type(env)(
+        env.scenario,
+        env.config,
+        num_envs=num_envs,
+        seed=env.seed,
+        comm=env.comm,
+        device=env.device,
+        shield=env.shield_mode,
+        shield_config=None if env.shield is None else env.shield.config,
+        invalid_action=env.invalid_action if invalid_action is None else invalid_action,
+        compile=env.compiled,
     )
 
 
@@ -121,7 +138,7 @@ def put(
             i for i, (a, b) in enumerate(zip(snapshot.signature, signature, strict=True)) if a != b
         ]
         names = ("scenario", "scenario config", "world config", "agents", "vehicles", "comm",
-                 "shield", "shield config", "invalid_action", "device")  # fmt: skip
+                 "shield", "shield config", "device")  # fmt: skip
         raise ValueError(
             "the snapshot was taken from an env built otherwise (it differs in "
             f"{', '.join(names[i] for i in differ)}); restore it into an env of the same "

@@ -17,6 +17,7 @@ from pathlib import Path
 from safecav.config import ConfigError
 from safecav.policies.base import Policy, PolicyFactory
 from safecav.policies.idm_mobil import idm_mobil_policy
+from safecav.policies.planner import planner_policy
 from safecav.policies.reference import aggressive_policy, keep_lane_policy, random_policy
 from safecav.policies.trained import trained_policy
 
@@ -25,6 +26,7 @@ POLICIES: dict[str, PolicyFactory] = {
     "keep-lane": keep_lane_policy,
     "aggressive": aggressive_policy,
     "idm-mobil": idm_mobil_policy,
+    "planner": planner_policy,
 }
 """Registered policy factories by name (the CLI's `--policy` choices)."""
 

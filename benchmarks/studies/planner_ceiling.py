@@ -1,0 +1,181 @@
+"""The planning ceiling: what the planner (safecav/policies/planner.py) reaches under the
+shield, at its default budget and at four times that budget, next to IDM-MOBIL, on the same
+held-out episodes.
+
+Run: python -m benchmarks.studies.planner_ceiling [--episodes 100] [--scenarios highway
+intersection]; every cell is a "call" job of the harness's job engine in --out (default
+runs/planner_ceiling: result.json written last and atomically, reused by a later call, so a
+run can be cut and continued), and the section "planner_ceiling" of docs/benchmarks/planner.md
+is written from the finished cells. The ceiling is tight when the 4x budget changes the
+planner's mean return by less than 2%.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+import safecav
+from benchmarks.common import (
+    ROOT,
+    call_job,
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    run_cells,
+    utc_now,
+    write_section,
+)
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.harness.jobs import Job
+from safecav.experiments.stats import mean_text, rate_text
+from safecav.policies import make_policy
+from safecav.policies.planner import PlannerBudget, planner_policy
+from safecav.protocol import TEST_SEED_BASE
+
+SEED = TEST_SEED_BASE + 21
+"""The test seed of the episodes (held out; no other study uses it)."""
+DEFAULT = PlannerBudget()
+BUDGETS: dict[str, PlannerBudget | None] = {
+    "idm-mobil": None,
+    "planner": DEFAULT,
+    "planner-4x": dataclasses.replace(
+        DEFAULT, candidates=2 * DEFAULT.candidates, horizon=2 * DEFAULT.horizon
+    ),
+}
+"""The rows: IDM-MOBIL, and the planner at its default budget and at 2x candidates x 2x
+horizon (4x the simulated steps per search)."""
+
+
+def budget_text(budget: PlannerBudget | None) -> str:
+    if budget is None:
+        return "-"
+    return (
+        f"{budget.candidates} candidates, horizon {budget.horizon}, hold {budget.hold}, "
+        f"replan every {budget.replan}"
+    )
+
+
+def cell(
+    scenario: str,
+    row: str,
+    budget: dict | None,
+    seed: int,
+    episodes: int,
+    num_envs: int,
+    folder: Path,
+) -> dict:
+    """One row on one scenario, as a "call" job: `episodes` test episodes (mask shield, comm
+    on); the summary of `safecav evaluate` plus the time per episode."""
+    env = safecav.make(scenario, num_envs=min(num_envs, episodes), seed=seed, shield="mask")
+    if budget is None:
+        policy = make_policy(row, env, seed)
+    else:
+        policy = planner_policy(env, seed, PlannerBudget(**budget))
+    start = time.perf_counter()
+    result = run_episodes(env, policy, episodes, progress=False)
+    seconds = time.perf_counter() - start
+    return {
+        **result.summary(),
+        "scenario": scenario,
+        "row": row,
+        "budget": budget,
+        "seconds": seconds,
+        "seconds_per_episode": seconds / episodes,
+    }
+
+
+def cell_job(scenario: str, row: str, episodes: int, num_envs: int) -> Job:
+    budget = BUDGETS[row]
+    folder = f"{scenario}/{row}-e{episodes}-b{num_envs}"
+    return call_job(
+        f"planner-{folder.replace('/', '-')}",
+        folder,
+        "benchmarks.studies.planner_ceiling:cell",
+        scenario=scenario,
+        row=row,
+        budget=None if budget is None else dataclasses.asdict(budget),
+        seed=SEED,
+        episodes=episodes,
+        num_envs=num_envs,
+    )
+
+
+def section(cells: list[dict], command: str, machine: str) -> str:
+    lines = [
+        f"Measured by `{command}` on {utc_now()}: the mask shield, communication on, test "
+        f"seed {SEED}; intervals 95% (Wilson for the collision-free rate, Student t for the "
+        "mean return); time: wall time per episode of the row's batch, one torch thread per "
+        f"cell. {machine}",
+        "",
+        "| scenario | policy | budget | episodes | collision-free | mean return | s / episode |",
+        "| --- | --- | --- | ---: | --- | --- | ---: |",
+    ]
+    by = {(c["scenario"], c["row"]): c for c in cells}
+    for c in cells:
+        lines.append(
+            f"| {c['scenario']} | {c['row']} | {budget_text(BUDGETS[c['row']])} | "
+            f"{c['episodes']} | {rate_text(c['collision_free_rate'], c['collision_free_ci'])} | "
+            f"{mean_text(c['mean_return'], c['return_ci'])} | {c['seconds_per_episode']:.2f} |"
+        )
+    notes = []
+    for scenario in dict.fromkeys(c["scenario"] for c in cells):
+        base, plan, big = (by.get((scenario, r)) for r in BUDGETS)
+        if plan and big:
+            change = 100.0 * (big["mean_return"] - plan["mean_return"]) / plan["mean_return"]
+            verdict = "tight" if abs(change) < 2.0 else "not tight"
+            notes.append(f"{scenario}: 4x budget {change:+.1f}% ({verdict})")
+        if plan and base:
+            gain = 100.0 * (plan["mean_return"] - base["mean_return"]) / base["mean_return"]
+            notes.append(f"{scenario}: planner {gain:+.1f}% over IDM-MOBIL")
+    if notes:
+        lines += ["", "Ceiling: " + "; ".join(notes) + "."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--num-envs", type=int, default=50, help="episodes run at once per cell")
+    ap.add_argument("--scenarios", nargs="+", default=["highway", "intersection"])
+    ap.add_argument("--rows", nargs="+", default=list(BUDGETS), choices=list(BUDGETS))
+    ap.add_argument("--out", default=str(ROOT / "runs" / "planner_ceiling"), help="job folder")
+    ap.add_argument("--workers", type=int, default=1, help="cells run at once")
+    ap.add_argument("--write-only", action="store_true", help="write from what is finished")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    for scenario in args.scenarios:
+        if scenario not in safecav.SCENARIO_NAMES:
+            ap.error(f"--scenarios: {scenario!r} is not one of {', '.join(safecav.SCENARIO_NAMES)}")
+    jobs = [
+        cell_job(scenario, row, args.episodes, args.num_envs)
+        for scenario in args.scenarios
+        for row in args.rows
+    ]
+    load_before = load_average()
+    results = run_cells(jobs, Path(args.out), workers=args.workers, run=not args.write_only)
+    cells = [results[j.id]["value"] for j in jobs if j.id in results]
+    for c in cells:
+        print(
+            f"{c['scenario']:13s} {c['row']:11s} {mean_text(c['mean_return'], c['return_ci'])} "
+            f"free {c['collision_free_rate']:.3f} {c['seconds_per_episode']:.2f} s/episode",
+            flush=True,
+        )
+    if cells and not args.no_write:
+        machine = machine_line(load_before, load_average())
+        write_section(
+            "planner_ceiling",
+            section(cells, command_line(None if argv is None else [sys.argv[0], *argv]), machine),
+            page("planner"),
+        )
+    print(f"{len(cells)} of {len(jobs)} cells finished ({os.cpu_count()} cores)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
