@@ -45,19 +45,19 @@ BUDGETS: dict[str, PlannerBudget | None] = {
     "idm-mobil": None,
     "planner": DEFAULT,
     "planner-4x": dataclasses.replace(
-        DEFAULT, candidates=2 * DEFAULT.candidates, horizon=2 * DEFAULT.horizon
+        DEFAULT, horizon=2 * DEFAULT.horizon, replan=DEFAULT.replan // 2
     ),
 }
-"""The rows: IDM-MOBIL, and the planner at its default budget and at 2x candidates x 2x
-horizon (4x the simulated steps per search)."""
+"""The rows: IDM-MOBIL, and the planner at its default budget and at twice the horizon
+searched twice as often (4x the simulated steps per decision)."""
 
 
 def budget_text(budget: PlannerBudget | None) -> str:
     if budget is None:
         return "-"
     return (
-        f"{budget.candidates} candidates, horizon {budget.horizon}, hold {budget.hold}, "
-        f"replan every {budget.replan}"
+        f"horizon {budget.horizon}, hold {budget.hold}, search every {budget.replan}, "
+        f"{budget.random_candidates} random joint candidates"
     )
 
 
@@ -73,10 +73,16 @@ def cell(
     """One row on one scenario, as a "call" job: `episodes` test episodes (mask shield, comm
     on); the summary of `safecav evaluate` plus the time per episode."""
     env = safecav.make(scenario, num_envs=min(num_envs, episodes), seed=seed, shield="mask")
+    search = {}
     if budget is None:
         policy = make_policy(row, env, seed)
     else:
-        policy = planner_policy(env, seed, PlannerBudget(**budget))
+        plan = PlannerBudget(**budget)
+        policy = planner_policy(env, seed, plan)
+        search = {
+            "candidates": plan.candidates(env.num_agents, env.num_actions),
+            "steps_per_decision": plan.steps_per_decision(env.num_agents, env.num_actions),
+        }
     start = time.perf_counter()
     result = run_episodes(env, policy, episodes, progress=False)
     seconds = time.perf_counter() - start
@@ -85,6 +91,7 @@ def cell(
         "scenario": scenario,
         "row": row,
         "budget": budget,
+        **search,
         "seconds": seconds,
         "seconds_per_episode": seconds / episodes,
     }
@@ -113,13 +120,15 @@ def section(cells: list[dict], command: str, machine: str) -> str:
         "mean return); time: wall time per episode of the row's batch, one torch thread per "
         f"cell. {machine}",
         "",
-        "| scenario | policy | budget | episodes | collision-free | mean return | s / episode |",
-        "| --- | --- | --- | ---: | --- | --- | ---: |",
+        "| scenario | policy | budget | candidates | simulated steps / decision | episodes | "
+        "collision-free | mean return | s / episode |",
+        "| --- | --- | --- | ---: | ---: | ---: | --- | --- | ---: |",
     ]
     by = {(c["scenario"], c["row"]): c for c in cells}
     for c in cells:
         lines.append(
             f"| {c['scenario']} | {c['row']} | {budget_text(BUDGETS[c['row']])} | "
+            f"{c.get('candidates', '-')} | {c.get('steps_per_decision', 0):.0f} | "
             f"{c['episodes']} | {rate_text(c['collision_free_rate'], c['collision_free_ci'])} | "
             f"{mean_text(c['mean_return'], c['return_ci'])} | {c['seconds_per_episode']:.2f} |"
         )

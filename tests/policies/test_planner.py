@@ -1,5 +1,5 @@
-"""The planner: a search whose candidate 0 is IDM-MOBIL, run on copies of the env's lanes,
-whose actions always lie in the safe set."""
+"""The planner: a search on copies of the env's lanes whose candidate 0 is IDM-MOBIL, whose
+model is the simulator itself, and whose actions always lie in the safe set."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import torch
 import safecav
 from safecav.config import ConfigError
 from safecav.policies import make_policy
-from safecav.policies.planner import PlannerBudget, planner_policy
+from safecav.policies.planner import IDM, Planner, PlannerBudget, planner_policy
 
-SMALL = PlannerBudget(candidates=3, horizon=6, hold=3, replan=2)
+SMALL = PlannerBudget(horizon=6, hold=3, replan=2, random_candidates=2)
 
 
 def _env(name: str = "highway", num_envs: int = 2, **kw):
@@ -19,18 +19,30 @@ def _env(name: str = "highway", num_envs: int = 2, **kw):
 
 
 @pytest.mark.parametrize("name", ["highway-hard", "intersection"])
-def test_one_candidate_is_idm_mobil(name):
-    """With one candidate there is nothing to choose: the planner drives IDM-MOBIL exactly."""
-    env, twin = _env(name), _env(name)
-    plan = planner_policy(env, 0, PlannerBudget(candidates=1, horizon=2, hold=1, replan=1))
-    idm = make_policy("idm-mobil", twin, 0)
+def test_candidate_zero_is_idm_mobil_and_its_imagined_return_is_the_simulators(name):
+    """The model is the simulator: the all-IDM candidate's imagined return is what IDM-MOBIL
+    gets in a copy of the env driven on its own (up to float rounding, the copies sit at other
+    places of a larger batch); and every single deviation is searched."""
+    env = _env(name)
+    planner = Planner(env, 0, PlannerBudget(horizon=15, hold=5, replan=5, random_candidates=1))
     obs, info = env.reset()
-    obs2, info2 = twin.reset()
-    for _ in range(12):
-        a = plan(obs, info)
-        assert torch.equal(a, idm(obs2, info2))
-        obs, *_, info = env.step(a)
-        obs2, *_, info2 = twin.step(a)
+    cand, possible = planner.candidates(info["safe_actions"])
+    a, k = env.num_agents, env.num_actions
+    assert cand.shape == (2, 1 + a * k + 1, a) and bool((cand[:, 0] == IDM).all())
+    deviations = cand[0, 1 : 1 + a * k]
+    assert bool(((deviations != IDM).sum(-1) == 1).all())  # one agent deviates in each
+    assert len({tuple(row.tolist()) for row in deviations}) == a * k  # all of them
+    assert bool(possible[:, 0].all())
+    imagined = planner.imagined_returns(cand)[:, 0]
+    copy = _env(name, invalid_action="substitute")
+    o, i = copy.restore(env.snapshot())
+    drive = make_policy("idm-mobil", copy, 0)
+    total, running = torch.zeros(2), torch.ones(2, dtype=torch.bool)
+    for _ in range(15):
+        o, r, _, term, trunc, i = copy.step(drive(o, i))
+        total += r.sum(-1) * running
+        running &= ~(term | trunc)
+    assert torch.allclose(imagined, total, rtol=1e-4)
 
 
 @pytest.mark.parametrize("name", safecav.SCENARIO_NAMES)
@@ -71,30 +83,18 @@ def test_the_planner_finds_better_than_idm_mobil_on_its_model():
     is hard to beat), the chosen candidate's imagined return is at least IDM-MOBIL's, and
     somewhere strictly above (the search has something to find)."""
     env = _env("highway", num_envs=4)
-    budget = PlannerBudget(candidates=6, horizon=20, hold=5, replan=5)
+    planner = Planner(env, 0, PlannerBudget(horizon=20, hold=5, replan=5, random_candidates=4))
     obs, info = env.reset()
-    drive_env = make_policy("idm-mobil", env, 0)
+    drive = make_policy("idm-mobil", env, 0)
     for _ in range(20):
-        obs, *_, info = env.step(drive_env(obs, info))
-    chosen = planner_policy(env, 0, budget)(obs, info)
-    idm = make_policy("idm-mobil", env, 0)(obs, info)
-
-    def imagined(first: torch.Tensor) -> torch.Tensor:
-        copy = _env("highway", num_envs=4, invalid_action="substitute")
-        o, i = copy.restore(env.snapshot())
-        drive = make_policy("idm-mobil", copy, 0)
-        total = torch.zeros(4)
-        running = torch.ones(4, dtype=torch.bool)
-        for t in range(budget.horizon):
-            a = first if t < budget.hold else drive(o, i)
-            o, r, _, term, trunc, i = copy.step(a)
-            total += r.sum(-1) * running
-            running &= ~(term | trunc)
-        return total
-
-    better, base = imagined(chosen), imagined(idm)
-    assert bool((better >= base - 1e-3).all())
-    assert bool((better > base + 1e-3).any())
+        obs, *_, info = env.step(drive(obs, info))
+    chosen = planner.search(info["safe_actions"])
+    cand = torch.full((4, planner.num_candidates, env.num_agents), IDM)
+    cand[:, 0] = chosen
+    scores = planner.imagined_returns(cand)
+    assert bool((scores[:, 0] >= scores[:, 1]).all())
+    assert bool((scores[:, 0] > scores[:, 1] + 1e-3).any())
+    assert bool((chosen != IDM).any())
 
 
 def test_the_planner_refuses_what_it_cannot_plan_on():
@@ -102,5 +102,5 @@ def test_the_planner_refuses_what_it_cannot_plan_on():
         planner_policy(object(), 0)
     with pytest.raises(ConfigError, match="replan: in"):
         planner_policy(_env(), 0, PlannerBudget(hold=2, replan=3))
-    with pytest.raises(ConfigError, match="candidates: at least 1"):
-        planner_policy(_env(), 0, PlannerBudget(candidates=0))
+    with pytest.raises(ConfigError, match="random_candidates: at least 0"):
+        planner_policy(_env(), 0, PlannerBudget(random_candidates=-1))
