@@ -21,19 +21,34 @@ and without the shield.
     python -m benchmarks.studies.shield_sweep          # full sweep, writes its page
     python -m benchmarks.studies.shield_sweep --quick  # smoke run, prints only
 
-Its page is docs/benchmarks/shield-sweep.md.
+Every (configuration, scenario) cell and every run of the defaults is a "call" job of the
+harness's job engine in --out (default runs/shield_sweep): its result.json is written last and
+atomically and a later call reuses it, so a sweep can be cut, continued or spread over
+--workers processes. Its page is docs/benchmarks/shield-sweep.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import time
+from pathlib import Path
 
 import torch
 
 import safecav
-from benchmarks.common import load_average, machine_line, page, utc_now, write_section
+from benchmarks.common import (
+    ROOT,
+    call_job,
+    load_average,
+    machine_line,
+    page,
+    run_cells,
+    utc_now,
+    write_section,
+)
+from safecav.experiments.harness.jobs import Job
 from safecav.safety import Shield, ShieldConfig
 
 SECTION = "shield_sweep"
@@ -100,6 +115,49 @@ def run(
     }
 
 
+def cell(
+    scenario: str,
+    config: dict | None,
+    episodes: int,
+    batch: int,
+    seed: int,
+    comm: bool,
+    mask: str,
+    folder: Path,
+) -> dict[str, float]:
+    """`run` as a "call" job (`config`: the ShieldConfig's fields, None: the defaults)."""
+    torch.set_num_threads(1)  # small ops on 2 shared cores: one intra-op thread is fastest
+    cfg = None if config is None else ShieldConfig(**config)
+    return run(scenario, cfg, episodes, batch, seed, comm=comm, mask=mask)
+
+
+def cell_job(
+    group: str,
+    scenario: str,
+    config: ShieldConfig | None,
+    episodes: int,
+    batch: int,
+    seed: int,
+    comm: bool = True,
+    mask: str = "safe",
+) -> Job:
+    """The job of one cell; `group` names it (a configuration's label or a variant's)."""
+    slug = re.sub(r"[^A-Za-z0-9.=]+", "-", group).strip("-")
+    folder = f"{slug}/{scenario}-e{episodes}-b{batch}-s{seed}"
+    return call_job(
+        f"sweep-{folder.replace('/', '-')}",
+        folder,
+        "benchmarks.studies.shield_sweep:cell",
+        scenario=scenario,
+        config=None if config is None else dataclasses.asdict(config),
+        episodes=episodes,
+        batch=batch,
+        seed=seed,
+        comm=comm,
+        mask=mask,
+    )
+
+
 def qualifies(rows: dict[str, dict[str, float]]) -> bool:
     return all(rows[s]["free"] >= GOALS[s] - 1e-12 for s in SCENARIOS)
 
@@ -150,6 +208,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="tiny run, prints only")
+    ap.add_argument("--out", default=str(ROOT / "runs" / "shield_sweep"), help="job folder")
+    ap.add_argument("--workers", type=int, default=1, help="cells run at once")
     args = ap.parse_args()
     torch.set_num_threads(1)  # small ops on 2 shared cores: one intra-op thread is fastest
     if args.quick:
@@ -157,11 +217,32 @@ def main() -> None:
     load0 = load_average()
     started = utc_now()
     grid = cells(ShieldConfig()) if not args.quick else [ShieldConfig()]
-    results = []
-    for cfg in grid:
-        rows = {s: run(s, cfg, args.episodes, args.batch, args.seed) for s in SCENARIOS}
-        results.append((label(cfg), rows))
-        print(table([results[-1]]).splitlines()[-1], flush=True)
+    final_seed = args.seed + 100
+    variants_of = {
+        "defaults": {},
+        "defaults, mask = nominal_safe": {"mask": "nominal_safe"},
+        "defaults, comm off": {"comm": False},
+        "no shield (random among available)": {"mask": "none"},
+    }
+    grid_jobs = {
+        (label(cfg), s): cell_job(label(cfg), s, cfg, args.episodes, args.batch, args.seed)
+        for cfg in grid
+        for s in SCENARIOS
+    }
+    final_jobs = {
+        (name, s): cell_job(name, s, None, args.final_episodes, args.batch, final_seed, **kw)
+        for name, kw in variants_of.items()
+        for s in SCENARIOS
+    }
+    done = run_cells(
+        [*grid_jobs.values(), *final_jobs.values()], Path(args.out), workers=args.workers
+    )
+    results = [
+        (label(cfg), {s: done[grid_jobs[label(cfg), s].id]["value"] for s in SCENARIOS})
+        for cfg in grid
+    ]
+    for row in results:
+        print(table([row]).splitlines()[-1], flush=True)
     good = [(n, r) for n, r in results if qualifies(r)]
     best_ret = {s: max(r[s]["return"] for _, r in results) for s in SCENARIOS}
 
@@ -174,21 +255,11 @@ def main() -> None:
     pool = spotless or good
     choice = max(pool, key=lambda nr: score(nr[1]))[0] if pool else None
     default = label(ShieldConfig())
-    final = {s: run(s, None, args.final_episodes, args.batch, args.seed + 100) for s in SCENARIOS}
-    variants = {
-        "defaults, mask = nominal_safe": {
-            s: run(s, None, args.final_episodes, args.batch, args.seed + 100, mask="nominal_safe")
-            for s in SCENARIOS
-        },
-        "defaults, comm off": {
-            s: run(s, None, args.final_episodes, args.batch, args.seed + 100, comm=False)
-            for s in SCENARIOS
-        },
-        "no shield (random among available)": {
-            s: run(s, None, args.final_episodes, args.batch, args.seed + 100, mask="none")
-            for s in SCENARIOS
-        },
+    by_variant = {
+        name: {s: done[final_jobs[name, s].id]["value"] for s in SCENARIOS} for name in variants_of
     }
+    final = by_variant.pop("defaults")
+    variants = by_variant
     load1 = load_average()
     body = "\n".join(
         [
@@ -209,7 +280,7 @@ def main() -> None:
             f"without any collision): {choice}. "
             f"Defaults in `ShieldConfig`: {default}.",
             "",
-            f"Defaults, {args.final_episodes} episodes per scenario (seed {args.seed + 100}):",
+            f"Defaults, {args.final_episodes} episodes per scenario (seed {final_seed}):",
             "",
             detail(final),
             "",
