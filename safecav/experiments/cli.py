@@ -84,6 +84,12 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--checkpoint", default=None, help="a trained policy: RUN_DIR or RUN_DIR/checkpoint.pt"
     )
+    ev.add_argument(
+        "--sample",
+        action="store_true",
+        help="a trained policy samples from its distribution over the safe set, draws seeded "
+        "by --seed (default: its most likely safe action)",
+    )
     ev.add_argument("--episodes", type=_positive_int, default=100)
     ev.add_argument(
         "--seed",

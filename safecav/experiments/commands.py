@@ -181,6 +181,7 @@ def _evaluate_sumo(args: argparse.Namespace, overrides: dict):
         seed=args.seed,
         policy=args.policy,
         checkpoint=args.checkpoint,
+        greedy=not args.sample,
         comm=not args.no_comm,
         shield=args.shield,
         shield_preset=args.shield_preset,
@@ -196,6 +197,11 @@ def evaluate_command(args: argparse.Namespace) -> int:
     _check_backend(args)
     if args.save and not args.checkpoint:
         raise ConfigError("--save writes into a run folder: it needs --checkpoint RUN")
+    if args.sample and not args.checkpoint:
+        raise ConfigError(
+            "--sample draws from a trained policy's distribution: it needs --checkpoint RUN "
+            f"(--policy {args.policy or 'random'} is a fixed driver)"
+        )
     from_run = _run_settings(
         args,
         {
@@ -218,6 +224,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     summary.update(
         policy=args.policy or "checkpoint",
         checkpoint=args.checkpoint,
+        greedy=not args.sample,
         scenario=args.scenario,
         shield=args.shield,
         shield_preset=args.shield_preset,
@@ -264,8 +271,10 @@ def evaluate_command(args: argparse.Namespace) -> int:
 def _driver(args: argparse.Namespace, env):
     """The policy of --checkpoint or --policy for `env`, and its name for the summary."""
     if args.checkpoint:
-        policy = make_policy(None, env, args.seed, checkpoint=args.checkpoint)
-        return policy, f"checkpoint {args.checkpoint}"
+        policy = make_policy(
+            None, env, args.seed, checkpoint=args.checkpoint, greedy=not args.sample
+        )
+        return policy, f"checkpoint {args.checkpoint}" + (" (sampled)" if args.sample else "")
     return make_policy(args.policy, env, args.seed), args.policy
 
 
@@ -275,7 +284,8 @@ def _save_evaluation(args: argparse.Namespace, summary: dict) -> Path:
     comm = "comm" if summary["comm"] else "nocomm"
     name = (
         f"{summary['scenario']}-shield-{summary['shield']}-{summary['shield_preset']}-{comm}-"
-        f"{summary['backend']}-seed{summary['seed']}-{summary['episodes']}ep.json"
+        f"{summary['backend']}-seed{summary['seed']}-{summary['episodes']}ep"
+        f"{'' if summary['greedy'] else '-sampled'}.json"
     )
     folder = Path(args.checkpoint) / EVALUATIONS_DIR
     folder.mkdir(exist_ok=True)

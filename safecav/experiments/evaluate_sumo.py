@@ -37,6 +37,8 @@ class SumoJob:
     """Registered policy name (None with `checkpoint`)."""
     checkpoint: str | None = None
     """Run folder of a trained policy."""
+    greedy: bool = True
+    """A trained policy's most likely safe action (False: sampled, draws seeded per lane)."""
     comm: bool = True
     """V2X on."""
     shield: str = "off"
@@ -68,7 +70,9 @@ def run_job(job: SumoJob) -> dict[str, torch.Tensor]:
     env = _make_env(job)
     try:
         name = None if job.checkpoint else job.policy
-        policy = make_policy(name, env, job.seed + job.lane, checkpoint=job.checkpoint)
+        policy = make_policy(
+            name, env, job.seed + job.lane, checkpoint=job.checkpoint, greedy=job.greedy
+        )
         result = run_episodes(env, policy, job.episodes, progress=False)
     finally:
         env.close()

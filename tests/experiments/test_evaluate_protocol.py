@@ -91,3 +91,30 @@ def test_reference_policies_share_the_test_episodes(capsys):
     s = json.loads(cap.out.strip().splitlines()[-1])
     assert code == 0 and s["seed"] == TEST_SEED_BASE and s["shield"] == "off"
     assert s["from_run"] == []
+
+
+def test_sample_draws_from_the_trained_policy_and_is_saved_apart(runs, capsys):
+    """--sample: the trained policy samples over the safe set (another behaviour than greedy,
+    the same for the same seed), says so, and its saved result does not replace the greedy one."""
+    run = ["--checkpoint", str(runs["fc-ca2c"])]
+
+    def summary(*argv):
+        code, cap = _evaluate(capsys, *run, *argv)
+        assert code == 0, cap.err
+        return json.loads(cap.out.strip().splitlines()[-1])
+
+    greedy, sampled = summary("--save"), summary("--save", "--sample")
+    assert greedy["greedy"] is True and sampled["greedy"] is False
+    assert sampled["saved_to"].endswith("-sampled.json")
+    assert sampled["saved_to"] != greedy["saved_to"]
+    assert sampled["mean_return"] != greedy["mean_return"]
+    code, cap = _evaluate(capsys, *run, "--save", "--sample")  # the same evaluation again
+    assert code == 2 and "already holds this evaluation" in cap.err
+    again = summary("--sample")  # the same draws for the same seed
+    assert again["mean_return"] == sampled["mean_return"]
+    assert again["collision_free_rate"] == sampled["collision_free_rate"]
+
+
+def test_sample_needs_a_trained_policy(capsys):
+    code, cap = _evaluate(capsys, "--scenario", "highway", "--policy", "idm-mobil", "--sample")
+    assert code == 2 and "--sample draws from a trained policy" in cap.err
