@@ -20,6 +20,7 @@ METHOD_COLORS = {
     "idm-mobil": "#7f7f7f",
     "random": "#bcbd22",
     "keep-lane": "#17becf",
+    "planner": "#d62728",
 }
 """Colour of every method and reference policy, the same in every chart."""
 

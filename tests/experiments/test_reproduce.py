@@ -256,6 +256,17 @@ def test_bad_input_names_the_field(local_run, tmp_path, capsys):
     assert "preset" in capsys.readouterr().err
 
 
+def test_the_planner_is_a_baseline_on_request():
+    """Not by default (its cost), and as every baseline's cells when asked for."""
+    default = {j.id for j in build_jobs(preset_config("quick"))}
+    assert not any("planner" in job_id for job_id in default)
+    cfg = preset_config("quick", baselines=["idm-mobil", "planner"])
+    planned = [j for j in build_jobs(cfg) if j.kind == "eval" and j.spec["policy"] == "planner"]
+    assert len(planned) == len(TEST_ROWS) and all(j.spec["shield"] == "mask" for j in planned)
+    with pytest.raises(ConfigError, match="baselines: a subset of .*planner, got \\['oracle'\\]"):
+        preset_config("quick", baselines=["oracle"])
+
+
 def test_train_overrides_reach_only_their_scenarios_runs():
     cfg = preset_config("quick", train_overrides={"highway": {"num_envs": 16, "lr": 1e-3}})
     configs = {j.id: j.spec["config"] for j in build_jobs(cfg) if j.kind == "train"}

@@ -22,7 +22,11 @@ from safecav.experiments.harness.jobs import Job
 from safecav.protocol import TEST_SEED_BASE
 
 BASELINES = ("idm-mobil", "random", "keep-lane")
-"""Reference drivers of Table II, all with the mask shield."""
+"""Reference drivers of Table II by default, all with the mask shield."""
+BASELINE_CHOICES = (*BASELINES, "planner")
+"""The reference drivers a harness may add: the planning ceiling too (safecav/policies/
+planner.py, about 30x IDM-MOBIL's time per episode, so it is asked for:
+`--set 'baselines=["idm-mobil","random","keep-lane","planner"]'`)."""
 TRAIN_SCENARIOS = ("intersection", "highway")
 """Scenarios the methods are trained on."""
 HARNESS_FILE = "reproduce.json"
@@ -71,7 +75,8 @@ class ReproduceConfig:
     methods: tuple[str, ...] = tuple(METHODS)
     """Methods to train (subset of gt-ca2c, fc-ca2c, gt-ca2c-noss)."""
     baselines: tuple[str, ...] = BASELINES
-    """Reference drivers (subset of idm-mobil, random, keep-lane)."""
+    """Reference drivers (a subset of BASELINE_CHOICES: idm-mobil, random, keep-lane,
+    planner)."""
     train_steps: int = 102_400
     """Environment transitions per training run [-]."""
     train_num_envs: int = 64
@@ -99,8 +104,8 @@ class ReproduceConfig:
         )
         bad = [m for m in self.methods if m not in METHODS]
         require(self.methods and not bad, "methods", f"a subset of {', '.join(METHODS)}")
-        bad = [b for b in self.baselines if b not in BASELINES]
-        require(not bad, "baselines", f"a subset of {', '.join(BASELINES)}, got {bad}")
+        bad = [b for b in self.baselines if b not in BASELINE_CHOICES]
+        require(not bad, "baselines", f"a subset of {', '.join(BASELINE_CHOICES)}, got {bad}")
         for name in ("train_steps", "train_num_envs", "test_episodes", "test_num_envs"):
             value = getattr(self, name)
             require(isinstance(value, int) and value >= 1, name, f"positive, got {value!r}")
