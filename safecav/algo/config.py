@@ -8,7 +8,7 @@ from typing import Any
 
 from safecav.config import ConfigError, replace_checked, require
 from safecav.models import ModelConfig
-from safecav.protocol import TEST_SEED_BASE
+from safecav.protocol import TEST_SEED_BASE, VALIDATION_SEED_BASE
 from safecav.safety import SHIELD_MODES, SHIELD_PRESETS
 from safecav.scenarios import scenario_names
 
@@ -130,6 +130,13 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     """Wall time [min] after which the next finished cycle is checkpointed, whatever
     `checkpoint_every` says, so that a crash loses at most a few minutes."""
+    validate_every: int = 0
+    """Training cycles between validations (0: none): the policy at a checkpoint drives
+    `validate_episodes` greedy episodes of the run's validation seed (safecav.protocol), a row
+    of validation.csv records them, and the best so far (highest collision-free rate, then
+    mean return) is kept as best.pt. Training itself is the same with or without."""
+    validate_episodes: int = 100
+    """Episodes of each validation [-]."""
     threads: int = 0
     """torch CPU threads (0: the process's current count, torch's default of every core unless
     the caller set it; config.json records the count used). Training gives the same result
@@ -199,17 +206,32 @@ class TrainConfig:
         )
         require(isinstance(self.dual_update, bool), "dual_update", "true or false")
         require(
-            0 <= self.seed < TEST_SEED_BASE,
+            isinstance(self.seed, int) and 0 <= self.seed < VALIDATION_SEED_BASE,
             "seed",
-            f"a training seed in [0, {TEST_SEED_BASE}) (seeds from {TEST_SEED_BASE} on are "
-            f"test seeds), got {self.seed}",
+            f"a training seed in [0, {VALIDATION_SEED_BASE}) (seeds from "
+            f"{VALIDATION_SEED_BASE} choose checkpoints, from {TEST_SEED_BASE} on are test "
+            "seeds), "
+            f"got {self.seed}",
+        )
+        require(
+            isinstance(self.validate_every, int) and self.validate_every >= 0,
+            "validate_every",
+            f"a number of cycles >= 0 (0: no validation), got {self.validate_every!r}",
+        )
+        require(
+            isinstance(self.validate_episodes, int) and self.validate_episodes >= 1,
+            "validate_episodes",
+            f"a positive number of episodes, got {self.validate_episodes!r}",
         )
         require(self.checkpoint_every >= 1, "checkpoint_every", "at least 1")
 
 
-RESULT_NEUTRAL_FIELDS = frozenset({"threads", "checkpoint_every", "checkpoint_minutes"})
-"""TrainConfig fields that change how a run is carried out (its speed, how often it is saved),
-never its result: a run may be resumed, and a harness result reused, when only they differ."""
+RESULT_NEUTRAL_FIELDS = frozenset(
+    {"threads", "checkpoint_every", "checkpoint_minutes", "validate_every", "validate_episodes"}
+)
+"""TrainConfig fields that change how a run is carried out (its speed, how often it is saved
+or validated), never its training: a run may be resumed, and a harness result reused, when
+only they differ."""
 
 _MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shield_preset"}
 """Arguments of safecav.make that the Trainer sets from TrainConfig fields (not from `env`)."""

@@ -5,6 +5,9 @@ Run folder:
   metrics.csv        one row per training cycle (step, cycle, `METRIC_KEYS`)
   tb/                TensorBoard event files, x-axis in environment steps
   checkpoint.pt      the latest checkpoint (written to a temp file, then renamed)
+  validation.csv     with `validate_every`: one row per validation (cycle, step, episodes,
+                     collision-free rate, mean return) on the run's validation seed
+  best.pt            the networks of the best validated checkpoint (`best_checkpoint`)
   evaluations/       `safecav evaluate --checkpoint RUN --save` results (one JSON each)
 
 Checkpoints are loaded with `torch.load(..., weights_only=True)` (tensors and plain containers
@@ -32,6 +35,8 @@ from safecav.models import PerAgent, build_model
 from safecav.protocol import TEST_SEED_BASE
 
 CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE = "config.json", "metrics.csv", "checkpoint.pt"
+VALIDATION_FILE, BEST_FILE = "validation.csv", "best.pt"
+VALIDATION_COLUMNS = ("cycle", "step", "episodes", "collision_free_rate", "mean_return")
 EVALUATIONS_DIR = "evaluations"
 
 CHECKPOINT_FORMAT = 1
@@ -152,13 +157,22 @@ def read_checkpoint(
 
 
 def checkpoint_path(where: Path | str) -> Path:
-    """The run folder of `where`, a run folder or the checkpoint.pt inside one."""
+    """The run folder of `where`, a run folder or the checkpoint.pt or best.pt inside one."""
     path = Path(where)
     if path.suffix == ".pt":
-        if path.name != CHECKPOINT_FILE:
-            raise ConfigError(f"{path}: a checkpoint must be a run folder's {CHECKPOINT_FILE}")
+        if path.name not in (CHECKPOINT_FILE, BEST_FILE):
+            raise ConfigError(
+                f"{path}: a checkpoint must be a run folder's {CHECKPOINT_FILE} or {BEST_FILE}"
+            )
         return path.parent
     return path
+
+
+def policy_file(where: Path | str) -> Path:
+    """The checkpoint file whose networks drive the policy of `where`: the file named, or a run
+    folder's checkpoint.pt."""
+    path = Path(where)
+    return path if path.suffix == ".pt" else path / CHECKPOINT_FILE
 
 
 def load_checkpoint(trainer: Trainer, path: Path) -> None:
@@ -178,12 +192,13 @@ def load_checkpoint(trainer: Trainer, path: Path) -> None:
 
 
 def load_policy(run_dir: Path | str, device: str = "cpu"):
-    """(TrainConfig, PerAgent, ModelConfig) of the trained agents in `run_dir`."""
-    run = checkpoint_path(run_dir)
-    if not (run / CONFIG_FILE).exists() or not (run / CHECKPOINT_FILE).exists():
-        raise ConfigError(f"{run} is not a run folder with {CONFIG_FILE} and {CHECKPOINT_FILE}")
+    """(TrainConfig, PerAgent, ModelConfig) of the trained agents in `run_dir` (a run folder:
+    its checkpoint.pt; or its checkpoint.pt or best.pt)."""
+    run, file = checkpoint_path(run_dir), policy_file(run_dir)
+    if not (run / CONFIG_FILE).exists() or not file.exists():
+        raise ConfigError(f"{run} is not a run folder with {CONFIG_FILE} and {file.name}")
     cfg = read_config(run)
-    state = read_checkpoint(run / CHECKPOINT_FILE, device, keys=POLICY_KEYS)
+    state = read_checkpoint(file, device, keys=POLICY_KEYS)
     mcfg = model_config(cfg, int(state["num_actions"]))
     agents = PerAgent(build_model(mcfg), int(state["num_agents"])).to(device)
     _load_agents(agents, state, run)
@@ -227,6 +242,46 @@ def rewrite_metrics(path: Path, up_to_cycle: int) -> None:
     writer.writerow(header)
     writer.writerows(keep)
     atomic_write_bytes(path, out.getvalue().encode("utf-8"))
+
+
+# --- validation ---------------------------------------------------------------------------------
+def read_validation(run: Path | str) -> list[dict[str, float]]:
+    """The rows of the run's validation.csv, oldest first ([] without one)."""
+    path = Path(run) / VALIDATION_FILE
+    if not path.exists():
+        return []
+    with path.open(newline="", encoding="utf-8") as f:
+        return [
+            {k: (int(v) if k in ("cycle", "step", "episodes") else float(v)) for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
+
+
+def best_row(rows: list[dict[str, float]]) -> dict[str, float] | None:
+    """The validation that chooses the checkpoint: the highest collision-free rate, then the
+    highest mean return, then the earliest."""
+    if not rows:
+        return None
+    return max(rows, key=lambda r: (r["collision_free_rate"], r["mean_return"], -r["cycle"]))
+
+
+def write_validation(run: Path, rows: list[dict[str, float]]) -> None:
+    """Write validation.csv with `rows`, atomically."""
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=VALIDATION_COLUMNS)
+    writer.writeheader()
+    writer.writerows({k: r[k] for k in VALIDATION_COLUMNS} for r in rows)
+    atomic_write_bytes(run / VALIDATION_FILE, out.getvalue().encode("utf-8"))
+
+
+def save_best(run: Path) -> None:
+    """Copy the networks of the run's checkpoint.pt (`POLICY_KEYS`, its cycle and format) to
+    best.pt, atomically."""
+    state = read_checkpoint(run / CHECKPOINT_FILE, keys=POLICY_KEYS)
+    kept = {k: state[k] for k in (*POLICY_KEYS, "cycles", "steps", "format") if k in state}
+    buf = io.BytesIO()
+    torch.save(kept, buf)
+    atomic_write_bytes(run / BEST_FILE, buf.getvalue())
 
 
 def write_config(run: Path, cfg: TrainConfig) -> None:

@@ -30,18 +30,29 @@ from safecav.algo.runs import (
     CONFIG_FILE,
     METRIC_KEYS,
     METRICS_FILE,
+    best_row,
     load_checkpoint,
     read_config,
+    read_validation,
     rewrite_metrics,
+    save_best,
     save_checkpoint,
     write_config,
+    write_validation,
 )
 from safecav.algo.trainer import Trainer
 from safecav.config import ConfigError
+from safecav.envs.factory import make
+from safecav.experiments.evaluate import run_episodes
+from safecav.policies import make_policy
+from safecav.protocol import validation_seed
 from safecav.runtime import set_threads
 
 PROGRESS_SECONDS = 30.0
 """Wall time [s] between plain-text progress lines when stdout is not a terminal."""
+VALIDATION_LANES = 100
+"""Parallel episodes of a validation (at most; fixed, so that its episodes do not depend on
+the run's B)."""
 
 
 class TrainingInterrupted(Exception):
@@ -97,6 +108,43 @@ def _resume_config(saved: TrainConfig, cfg: TrainConfig) -> None:
         raise ConfigError(f"--resume: the options differ from the run's {CONFIG_FILE}: {detail}")
 
 
+def validate(run: Path, cfg: TrainConfig, cycle: int, step: int) -> dict[str, float]:
+    """The greedy policy of the run's checkpoint.pt on `cfg.validate_episodes` episodes of its
+    validation seed (its own env: the training is untouched), recorded as the row of `cycle`
+    in validation.csv; best.pt becomes this checkpoint's networks when it is the best so far
+    (`best_row`), written before the row, so that a crash in between redoes this validation
+    on resume."""
+    env = make(
+        cfg.scenario,
+        num_envs=min(cfg.validate_episodes, VALIDATION_LANES),
+        seed=validation_seed(cfg.seed),
+        comm=cfg.comm,
+        device=cfg.device,
+        shield=cfg.shield,
+        shield_preset=cfg.shield_preset,
+        **cfg.env,
+    )
+    policy = make_policy(None, env, 0, checkpoint=run / CHECKPOINT_FILE)
+    summary = run_episodes(env, policy, cfg.validate_episodes, progress=False).summary()
+    row = {
+        "cycle": cycle,
+        "step": step,
+        "episodes": summary["episodes"],
+        "collision_free_rate": summary["collision_free_rate"],
+        "mean_return": summary["mean_return"],
+    }
+    rows = [r for r in read_validation(run) if r["cycle"] < cycle] + [row]
+    best = best_row(rows)
+    if best is not None and best["cycle"] == cycle:
+        save_best(run)
+    write_validation(run, rows)
+    return row
+
+
+def _validation_due(cfg: TrainConfig, cycles: int) -> bool:
+    return bool(cfg.validate_every) and cycles > 0 and cycles % cfg.validate_every == 0
+
+
 def _progress_line(cfg, trainer: Trainer, total_cycles: int, metrics, shown: dict) -> str:
     """One plain-text progress line; `shown` holds the latest finished episodes' figures."""
     episodes = "no episode finished yet"
@@ -150,6 +198,13 @@ def train(
     if resume:
         load_checkpoint(trainer, run / CHECKPOINT_FILE)
         rewrite_metrics(run / METRICS_FILE, trainer.cycles)
+        rows = read_validation(run)
+        if any(r["cycle"] > trainer.cycles for r in rows):
+            write_validation(run, [r for r in rows if r["cycle"] <= trainer.cycles])
+        if _validation_due(cfg, trainer.cycles) and not any(
+            r["cycle"] == trainer.cycles for r in rows
+        ):  # stopped between its checkpoint and its validation
+            validate(run, cfg, trainer.cycles, trainer.steps)
     write_config(run, cfg)
     writer = SummaryWriter(log_dir=str(run / "tb"), purge_step=trainer.steps)
     new_csv = not (run / METRICS_FILE).exists()
@@ -199,11 +254,18 @@ def train(
                 out_of_time = max_seconds is not None and now - started > max_seconds
                 stopping = out_of_time or stop.signum is not None
                 stopping |= stop_after_cycles is not None and done_here >= stop_after_cycles
-                due = trainer.cycles % cfg.checkpoint_every == 0
+                validating = _validation_due(cfg, trainer.cycles)
+                due = trainer.cycles % cfg.checkpoint_every == 0 or validating
                 due |= now - last_checkpoint >= 60.0 * cfg.checkpoint_minutes
                 if finished or stopping or due:
                     save_checkpoint(trainer, run / CHECKPOINT_FILE)
                     last_checkpoint = time.perf_counter()
+                if validating:
+                    row = validate(run, cfg, trainer.cycles, trainer.steps)
+                    writer.add_scalar("validation/return", row["mean_return"], trainer.steps)
+                    writer.add_scalar(
+                        "validation/collision_free_rate", row["collision_free_rate"], trainer.steps
+                    )
                 if stop.signum is not None:
                     raise TrainingInterrupted(run, trainer.cycles, trainer.steps, stop.signum)
                 if stopping:

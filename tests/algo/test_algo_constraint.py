@@ -10,7 +10,7 @@ from safecav.algo.returns import sample_in_support
 from safecav.algo.trainer import Trainer
 from safecav.config import ConfigError
 from safecav.models import build_model
-from safecav.protocol import TEST_SEED_BASE
+from safecav.protocol import TEST_SEED_BASE, VALIDATION_SEED_BASE
 from safecav.sim.features import EGO
 
 
@@ -166,7 +166,9 @@ def test_an_agent_that_left_gets_no_gradient_and_does_not_count_in_jc(monkeypatc
 def test_training_seeds_and_test_seeds_are_disjoint():
     with pytest.raises(ConfigError, match="test seed"):
         method_config("gt-ca2c", seed=TEST_SEED_BASE)
-    method_config("gt-ca2c", seed=TEST_SEED_BASE - 1).validate()
+    with pytest.raises(ConfigError, match="choose checkpoints"):  # validation seeds
+        method_config("gt-ca2c", seed=VALIDATION_SEED_BASE)
+    method_config("gt-ca2c", seed=VALIDATION_SEED_BASE - 1).validate()
 
 
 def test_fc_and_gt_see_the_same_history_with_parameter_budgets_within_two():
