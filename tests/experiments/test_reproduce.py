@@ -256,6 +256,21 @@ def test_bad_input_names_the_field(local_run, tmp_path, capsys):
     assert "preset" in capsys.readouterr().err
 
 
+def test_validation_chooses_the_tested_checkpoint_on_request():
+    """checkpoint="validation": every run validates a tenth of its cycles apart and the cells
+    of trained policies drive best.pt; by default the specs are as before (no such key)."""
+    default = build_jobs(preset_config("quick"))
+    assert all("checkpoint" not in j.spec for j in default if j.kind == "eval")
+    assert all(j.spec["config"]["validate_every"] == 0 for j in default if j.kind == "train")
+    graph = build_jobs(preset_config("quick", checkpoint="validation", validation_episodes=50))
+    trains = [j.spec["config"] for j in graph if j.kind == "train"]
+    assert all((c["validate_every"], c["validate_episodes"]) == (10, 50) for c in trains)
+    evals = [j.spec for j in graph if j.kind == "eval"]
+    assert all(s.get("checkpoint") == ("best.pt" if s["run"] else None) for s in evals)
+    with pytest.raises(ConfigError, match="checkpoint: one of last, validation"):
+        preset_config("quick", checkpoint="best")
+
+
 def test_the_planner_is_a_baseline_on_request():
     """Not by default (its cost), and as every baseline's cells when asked for."""
     default = {j.id for j in build_jobs(preset_config("quick"))}

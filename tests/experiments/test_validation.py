@@ -106,3 +106,30 @@ def test_best_pt_drives_evaluate_and_validation_seeds_are_protected(validated, c
         _cfg(validate_episodes=0).validate()
     with pytest.raises(ValueError, match="training seed"):
         validation_seed(VALIDATION_SEED_BASE)
+
+
+def test_a_harness_cell_drives_the_file_its_spec_names(validated, tmp_path):
+    """An eval job with "checkpoint": "best.pt" loads best.pt (a corrupt one is named)."""
+    import shutil
+
+    from safecav.experiments.harness.jobs import Job, run_job
+
+    root = tmp_path / "root"
+    shutil.copytree(validated, root / "runs" / "r")
+    spec = {
+        "policy": None,
+        "run": "runs/r",
+        "checkpoint": BEST_FILE,
+        "scenario": "highway",
+        "comm": True,
+        "shield": "mask",
+        "shield_preset": "safecav",
+        "seed": TEST_SEED_BASE,
+        "num_envs": 2,
+        "episodes": 2,
+        "env": {},
+    }
+    assert run_job(Job("e", "eval", "evals/e", spec), root, threads=1)["summary"]["episodes"] == 2
+    (root / "runs" / "r" / BEST_FILE).write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="best.pt: not a readable checkpoint"):
+        run_job(Job("f", "eval", "evals/f", spec), root, threads=1)

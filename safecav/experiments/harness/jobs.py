@@ -54,7 +54,7 @@ RESULT_FILE = "result.json"
 """Written last into a job's folder: its presence means the job is finished."""
 LOG_FILE = "jobs.log"
 """One line per harness call ("call") and job event (start, done, reused, failed), in --out."""
-SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt")
+SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt", "best.pt")
 JOB_KINDS = ("train", "eval", "snapshot", "call")
 """Files of a training run that an evaluation or snapshot job on another node needs."""
 
@@ -196,7 +196,10 @@ def _evaluate(job: Job, root: Path) -> dict[str, Any]:
         cfg = read_config(run)
         check_test_seed(run, cfg, spec["seed"])
         env = make_env(spec, shield=cfg.shield)
-        policy = make_policy(None, env, spec["seed"], checkpoint=run)
+        # "checkpoint": the run's file to drive (best.pt: chosen on validation seeds); a spec
+        # without it (all made before it existed) drives checkpoint.pt.
+        chosen = run / spec.get("checkpoint", CHECKPOINT_FILE)
+        policy = make_policy(None, env, spec["seed"], checkpoint=chosen)
     else:
         env = make_env(spec, shield=spec["shield"])
         policy = make_policy(spec["policy"], env, spec["seed"])

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from safecav.algo.config import METHODS, TrainConfig, method_config
+from safecav.algo.runs import BEST_FILE
 from safecav.config import ConfigError, replace_checked, require
 from safecav.experiments.harness.jobs import Job
 from safecav.protocol import TEST_SEED_BASE
@@ -30,6 +31,10 @@ planner.py, about 30x IDM-MOBIL's time per episode, so it is asked for:
 TRAIN_SCENARIOS = ("intersection", "highway")
 """Scenarios the methods are trained on."""
 HARNESS_FILE = "reproduce.json"
+CHECKPOINT_CHOICES = ("last", "validation")
+"""Which checkpoint of a run the test cells drive (`ReproduceConfig.checkpoint`)."""
+VALIDATIONS_PER_RUN = 10
+"""With checkpoint="validation": validations per training run, evenly spaced [-]."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,12 @@ class ReproduceConfig:
     """Test episodes per cell and training seed."""
     test_num_envs: int = 100
     """Parallel episodes of every test cell (the same for all, so the episodes match)."""
+    checkpoint: str = "last"
+    """Which checkpoint of a run Table II tests: "last" (the end of training) or "validation"
+    (best.pt: the run validates every tenth of its cycles on `validation_episodes` episodes
+    of its validation seed, safecav/protocol.py, and keeps the best)."""
+    validation_episodes: int = 100
+    """Episodes of each validation with checkpoint="validation"."""
     snapshot_episodes: int = 32
     """Test episodes searched for a success and a failure to draw."""
     env: dict[str, Any] = field(default_factory=dict)
@@ -110,12 +121,30 @@ class ReproduceConfig:
             value = getattr(self, name)
             require(isinstance(value, int) and value >= 1, name, f"positive, got {value!r}")
         require(self.snapshot_episodes >= 0, "snapshot_episodes", "at least 0")
+        require(
+            self.checkpoint in CHECKPOINT_CHOICES,
+            "checkpoint",
+            f"one of {', '.join(CHECKPOINT_CHOICES)}, got {self.checkpoint!r}",
+        )
+        require(
+            isinstance(self.validation_episodes, int) and self.validation_episodes >= 1,
+            "validation_episodes",
+            f"positive, got {self.validation_episodes!r}",
+        )
         require(0.0 < self.train_tail <= 1.0, "train_tail", "in (0, 1]")
         require(isinstance(self.env, dict), "env", "a dict of safecav.make overrides")
         _check_train_overrides(self.train_overrides)
 
 
-HARNESS_SET_KEYS = ("scenario", "method", "seed", "total_steps", "env")
+HARNESS_SET_KEYS = (
+    "scenario",
+    "method",
+    "seed",
+    "total_steps",
+    "env",
+    "validate_every",
+    "validate_episodes",
+)
 """TrainConfig fields the harness sets itself (train_overrides may not)."""
 
 
@@ -172,12 +201,21 @@ def train_job(cfg: ReproduceConfig, method: str, scenario: str, seed: int) -> Jo
             **cfg.train_overrides.get(scenario, {}),
         },
     )
+    if cfg.checkpoint == "validation":
+        cycles = -(-train_cfg.total_steps // (train_cfg.rollout_steps * train_cfg.num_envs))
+        train_cfg = dataclasses.replace(
+            train_cfg,
+            validate_every=max(1, cycles // VALIDATIONS_PER_RUN),
+            validate_episodes=cfg.validation_episodes,
+        )
     name = f"{scenario}-{method}-s{seed}"
     return Job(f"train-{name}", "train", f"runs/{name}", {"config": dataclasses.asdict(train_cfg)})
 
 
 def _eval_spec(cfg: ReproduceConfig, row: TestRow, policy: str, seed: int, run: str | None):
+    chosen = {"checkpoint": BEST_FILE} if run is not None and cfg.checkpoint == "validation" else {}
     return {
+        **chosen,
         "row": row.name,
         "policy": policy,
         "training_seed": seed,
