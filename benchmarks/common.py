@@ -217,6 +217,17 @@ def run_cells(
     return run_graph(jobs, root, LocalExecutor(root, jobs=workers, threads=threads))
 
 
+def record_results(
+    jobs: list[Job], results: dict[str, dict[str, Any]], path: Path | str
+) -> list[dict[str, Any]]:
+    """The values of the call jobs among `jobs` that `results` holds, in the order of `jobs`,
+    each appended to the jsonl record `path` (a study's cells not yet in its record)."""
+    new = [results[job.id]["value"] for job in jobs if job.id in results]
+    for record in new:
+        append_jsonl(path, record)
+    return new
+
+
 def call_job(job_id: str, folder: str, function: str, **args: Any) -> Job:
     """A harness "call" job: `function` ("package.module:name") called with `args` (JSON
     values) and `folder=` its folder; its result's "value" is what the function returns."""

@@ -45,10 +45,10 @@ from benchmarks.common import (
     FIGURES,
     RESULTS,
     ROOT,
-    append_jsonl,
     call_job,
     page,
     read_jsonl,
+    record_results,
     run_cells,
     save_figure,
     write_section,
@@ -441,12 +441,8 @@ def main(argv: list[str] | None = None) -> int:
                             )
                         )
     results = run_cells(jobs, Path(args.out), workers=args.workers, run=not args.write_only)
-    for job in jobs:
-        if job.id not in results:
-            continue
-        r = results[job.id]["value"]
+    for r in record_results(jobs, results, path):
         records.append(r)
-        append_jsonl(path, r)
         print(
             f"{r['label']} {r['scenario']} comm={'on' if r['comm'] else 'off'} {r['driver']} "
             f"{r['mode']}: free {r['collision_free_rate']:.3f} return "

@@ -26,10 +26,10 @@ import safecav
 from benchmarks.common import (
     RESULTS,
     ROOT,
-    append_jsonl,
     call_job,
     page,
     read_jsonl,
+    record_results,
     run_cells,
     write_section,
 )
@@ -170,12 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                             )
                         )
     results = run_cells(jobs, Path(args.out), workers=args.workers, run=not args.write_only)
-    for job in jobs:
-        if job.id not in results:
-            continue
-        r = results[job.id]["value"]
+    for r in record_results(jobs, results, path):
         records.append(r)
-        append_jsonl(path, r)
         print(
             f"{r['preset']} {r['hazard_start']} comm={'on' if r['comm'] else 'off'} "
             f"{r['driver']}: free {r['collision_free_rate']:.3f} return {r['mean_return']:.0f} "
