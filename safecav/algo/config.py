@@ -206,7 +206,7 @@ class TrainConfig:
         )
         require(isinstance(self.dual_update, bool), "dual_update", "true or false")
         require(
-            isinstance(self.seed, int) and 0 <= self.seed < VALIDATION_SEED_BASE,
+            0 <= self.seed < VALIDATION_SEED_BASE,
             "seed",
             f"a training seed in [0, {VALIDATION_SEED_BASE}) (seeds from "
             f"{VALIDATION_SEED_BASE} choose checkpoints, from {TEST_SEED_BASE} on are test "

@@ -59,6 +59,16 @@ def _run_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _sample_option(parser: argparse.ArgumentParser) -> None:
+    """--sample of a command that can drive a trained run."""
+    parser.add_argument(
+        "--sample",
+        action="store_true",
+        help="a trained policy samples from its distribution over the safe set, draws seeded "
+        "by --seed (default: its most likely safe action)",
+    )
+
+
 def _env_options(parser: argparse.ArgumentParser) -> None:
     """--set and --shield-preset, shared by every command that builds an env."""
     add_set_option(parser)
@@ -84,12 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--checkpoint", default=None, help="a trained policy: RUN_DIR or RUN_DIR/checkpoint.pt"
     )
-    ev.add_argument(
-        "--sample",
-        action="store_true",
-        help="a trained policy samples from its distribution over the safe set, draws seeded "
-        "by --seed (default: its most likely safe action)",
-    )
+    _sample_option(ev)
     ev.add_argument("--episodes", type=_positive_int, default=100)
     ev.add_argument(
         "--seed",
@@ -181,6 +186,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument(
         "--checkpoint", default=None, help="drive a trained policy: RUN_DIR or its checkpoint.pt"
     )
+    _sample_option(rd)
     _run_options(rd)
     rd.add_argument("--overwrite", action="store_true", help="replace an existing file")
     _env_options(rd)

@@ -197,11 +197,6 @@ def evaluate_command(args: argparse.Namespace) -> int:
     _check_backend(args)
     if args.save and not args.checkpoint:
         raise ConfigError("--save writes into a run folder: it needs --checkpoint RUN")
-    if args.sample and not args.checkpoint:
-        raise ConfigError(
-            "--sample draws from a trained policy's distribution: it needs --checkpoint RUN "
-            f"(--policy {args.policy or 'random'} is a fixed driver)"
-        )
     from_run = _run_settings(
         args,
         {
@@ -270,6 +265,11 @@ def evaluate_command(args: argparse.Namespace) -> int:
 
 def _driver(args: argparse.Namespace, env):
     """The policy of --checkpoint or --policy for `env`, and its name for the summary."""
+    if args.sample and not args.checkpoint:
+        raise ConfigError(
+            "--sample draws from a trained policy's distribution: it needs --checkpoint RUN "
+            f"(--policy {args.policy or 'the default'} is a fixed driver)"
+        )
     if args.checkpoint:
         policy = make_policy(
             None, env, args.seed, checkpoint=args.checkpoint, greedy=not args.sample
@@ -304,7 +304,7 @@ def render_command(args: argparse.Namespace) -> int:
     suffix = Path(out).suffix.lower()
     if suffix not in (".png", ".gif", ".mp4"):
         raise ConfigError(f"--out must end in .png, .gif or .mp4, got {out!r}")
-    if suffix == ".png" and (args.checkpoint or args.policy):
+    if suffix == ".png" and (args.checkpoint or args.policy or args.sample):
         raise ConfigError("--out FILE.png draws the initial scene: no policy drives it")
     _run_settings(
         args,
