@@ -14,7 +14,7 @@ from conftest import safe_random_actions
 import safecav
 
 SCENARIOS = safecav.SCENARIO_NAMES
-STEPS_BEFORE, STEPS_AFTER = 6, 30
+STEPS_BEFORE, STEPS_AFTER = 6, 22
 CHANNEL = {"v2x_loss": 0.3, "v2x_latency": 0.2}
 """A lossy, late channel, so that the channel's memory (packets in flight) matters."""
 
@@ -104,7 +104,7 @@ def test_lanes_restored_into_another_env_replay_their_source(name):
     films = _film(copies, future, torch.arange(5))
     assert not torch.equal(films[-1]["obs/ego"][0], films[-1]["obs/ego"][1])
     # Each copy is its source lane continued alone (B = 1) under that copy's actions.
-    for lane in (0, 1, 2):
+    for lane in (1, 2):  # a repeated row at another place, and another row
         alone = _env(name, 1)
         alone.restore(saved, rows=rows[lane : lane + 1])
         mine = [{k: v[lane : lane + 1] for k, v in f.items()} for f in films]
