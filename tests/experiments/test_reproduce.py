@@ -213,10 +213,13 @@ def test_a_result_from_before_a_new_neutral_training_field_is_reused(local_run, 
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='ray not installed (".[ray]")')
-def test_ray_executor_gives_the_local_tables(local_run, tmp_path):
+def test_ray_executor_gives_the_local_tables(local_run, tmp_path, monkeypatch):
     import ray
 
     cfg, out, report = local_run
+    # Ray starts its workers at niceness 15: beside the suite's other pytest worker they got a
+    # sliver of a core (196 s for this test on 2 workers, 18 s in one process).
+    monkeypatch.setenv("RAY_worker_niceness", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         remote = reproduce(cfg, tmp_path / "ray", ray="auto", threads=1, echo=lambda *_: None)
