@@ -25,7 +25,7 @@ from benchmarks.common import (
     call_job,
     command_line,
     load_average,
-    machine_line,
+    machine_info,
     page,
     run_cells,
     utc_now,
@@ -83,7 +83,7 @@ def cell(
             "candidates": plan.candidates(env.num_agents, env.num_actions),
             "steps_per_decision": plan.steps_per_decision(env.num_agents, env.num_actions),
         }
-    start = time.perf_counter()
+    load_before, start = load_average(), time.perf_counter()
     result = run_episodes(env, policy, episodes, progress=False)
     seconds = time.perf_counter() - start
     return {
@@ -94,6 +94,8 @@ def cell(
         **search,
         "seconds": seconds,
         "seconds_per_episode": seconds / episodes,
+        "finished": utc_now(),
+        "load": [load_before, load_average()],
     }
 
 
@@ -113,12 +115,24 @@ def cell_job(scenario: str, row: str, episodes: int, num_envs: int) -> Job:
     )
 
 
-def section(cells: list[dict], command: str, machine: str) -> str:
+def section(cells: list[dict], command: str) -> str:
+    info = machine_info()
+    versions = ", ".join(f"{k} {v}" for k, v in info.items() if k not in ("cpu", "cores"))
+    loads = [x for c in cells for x in c.get("load", [])]
+    load = (
+        f"1-minute load average {min(loads):.2f}-{max(loads):.2f} at the cells' starts and ends "
+        f"on {os.cpu_count()} cores (above zero, other processes shared the cores: the times "
+        "are then upper bounds)"
+        if loads
+        else "load not recorded for these cells"
+    )
+    finished = sorted(c["finished"] for c in cells if "finished" in c)
+    when = f", cells finished by {finished[-1]}" if finished else ""
     lines = [
-        f"Measured by `{command}` on {utc_now()}: the mask shield, communication on, test "
-        f"seed {SEED}; intervals 95% (Wilson for the collision-free rate, Student t for the "
-        "mean return); time: wall time per episode of the row's batch, one torch thread per "
-        f"cell. {machine}",
+        f"Measured by `{command}`{when}: the mask shield, communication on, test seed {SEED}; "
+        "intervals 95% (Wilson for the collision-free rate, Student t for the mean return); "
+        "time: wall time per episode of the row's batch, one torch thread per cell. Machine: "
+        f"{info['cpu']}, {info['cores']} cores; {versions}; {load}.",
         "",
         "| scenario | policy | budget | candidates | simulated steps / decision | episodes | "
         "collision-free | mean return | s / episode |",
@@ -128,7 +142,7 @@ def section(cells: list[dict], command: str, machine: str) -> str:
     for c in cells:
         lines.append(
             f"| {c['scenario']} | {c['row']} | {budget_text(BUDGETS[c['row']])} | "
-            f"{c.get('candidates', '-')} | {c.get('steps_per_decision', 0):.0f} | "
+            f"{c.get('candidates', '-')} | {c.get('steps_per_decision', 1):.0f} | "
             f"{c['episodes']} | {rate_text(c['collision_free_rate'], c['collision_free_ci'])} | "
             f"{mean_text(c['mean_return'], c['return_ci'])} | {c['seconds_per_episode']:.2f} |"
         )
@@ -139,6 +153,8 @@ def section(cells: list[dict], command: str, machine: str) -> str:
             change = 100.0 * (big["mean_return"] - plan["mean_return"]) / plan["mean_return"]
             verdict = "tight" if abs(change) < 2.0 else "not tight"
             notes.append(f"{scenario}: 4x budget {change:+.1f}% ({verdict})")
+        elif plan:
+            notes.append(f"{scenario}: 4x budget not measured yet")
         if plan and base:
             gain = 100.0 * (plan["mean_return"] - base["mean_return"]) / base["mean_return"]
             notes.append(f"{scenario}: planner {gain:+.1f}% over IDM-MOBIL")
@@ -166,7 +182,6 @@ def main(argv: list[str] | None = None) -> int:
         for scenario in args.scenarios
         for row in args.rows
     ]
-    load_before = load_average()
     results = run_cells(jobs, Path(args.out), workers=args.workers, run=not args.write_only)
     cells = [results[j.id]["value"] for j in jobs if j.id in results]
     for c in cells:
@@ -176,12 +191,10 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     if cells and not args.no_write:
-        machine = machine_line(load_before, load_average())
-        write_section(
-            "planner_ceiling",
-            section(cells, command_line(None if argv is None else [sys.argv[0], *argv]), machine),
-            page("planner"),
-        )
+        # The command that measures the cells (a --write-only call only rewrites the section).
+        command = command_line(None if argv is None else [sys.argv[0], *argv])
+        command = command.replace(" --write-only", "")
+        write_section("planner_ceiling", section(cells, command), page("planner"))
     print(f"{len(cells)} of {len(jobs)} cells finished ({os.cpu_count()} cores)")
     return 0
 
