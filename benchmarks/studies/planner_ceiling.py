@@ -94,6 +94,7 @@ def cell(
         **search,
         "seconds": seconds,
         "seconds_per_episode": seconds / episodes,
+        "returns": [round(float(r), 3) for r in result.returns],  # per episode, for pairing
         "finished": utc_now(),
         "load": [load_before, load_average()],
     }
