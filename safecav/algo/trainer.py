@@ -84,6 +84,21 @@ from safecav.runtime import set_threads
 from safecav.sim.features import EGO
 
 
+def run_env(cfg: TrainConfig, num_envs: int, seed: int):
+    """An env of the run `cfg` (its scenario, comm, shield and settings) with `num_envs`
+    lanes of episode seed `seed`: its training env, or the env that validates it."""
+    return make(
+        cfg.scenario,
+        num_envs=num_envs,
+        seed=seed,
+        comm=cfg.comm,
+        device=cfg.device,
+        shield=cfg.shield,
+        shield_preset=cfg.shield_preset,
+        **cfg.env,
+    )
+
+
 class Trainer:
     """State of one CMAA2C run; `cycle()` runs one rollout and one training update."""
 
@@ -92,16 +107,7 @@ class Trainer:
         self.cfg = cfg
         set_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.env = make(
-            cfg.scenario,
-            num_envs=cfg.num_envs,
-            seed=cfg.seed,
-            comm=cfg.comm,
-            device=cfg.device,
-            shield=cfg.shield,
-            shield_preset=cfg.shield_preset,
-            **cfg.env,
-        )
+        self.env = run_env(cfg, cfg.num_envs, cfg.seed)
         a = self.env.num_agents
         self.model_cfg = model_config(cfg, self.env.num_actions)
         self.agents = PerAgent(build_model(self.model_cfg), a).to(cfg.device)

@@ -152,11 +152,12 @@ def put(
     device = state.pos.device
     batch = state.batch_size
     rows = _lanes(rows, snapshot.num_lanes, "rows", device)
-    index = _lanes(index, batch, "lanes", device) if index is not None else None
-    if index is None:
+    if index is None:  # row i into lane i
         if rows.numel() > batch:
             raise ValueError(f"{rows.numel()} snapshot rows do not fit into {batch} lanes")
         index = torch.arange(rows.numel(), device=device)
+    else:
+        index = _lanes(index, batch, "lanes", device)
     if index.numel() != rows.numel():
         raise ValueError(
             f"lanes ({index.numel()}) and rows ({rows.numel()}) must have the same length"

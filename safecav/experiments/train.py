@@ -40,9 +40,8 @@ from safecav.algo.runs import (
     write_config,
     write_validation,
 )
-from safecav.algo.trainer import Trainer
+from safecav.algo.trainer import Trainer, run_env
 from safecav.config import ConfigError
-from safecav.envs.factory import make
 from safecav.experiments.evaluate import run_episodes
 from safecav.policies import make_policy
 from safecav.protocol import validation_seed
@@ -114,16 +113,7 @@ def validate(run: Path, cfg: TrainConfig, cycle: int, step: int) -> dict[str, fl
     in validation.csv; best.pt becomes this checkpoint's networks when it is the best so far
     (`best_row`), written before the row, so that a crash in between redoes this validation
     on resume."""
-    env = make(
-        cfg.scenario,
-        num_envs=min(cfg.validate_episodes, VALIDATION_LANES),
-        seed=validation_seed(cfg.seed),
-        comm=cfg.comm,
-        device=cfg.device,
-        shield=cfg.shield,
-        shield_preset=cfg.shield_preset,
-        **cfg.env,
-    )
+    env = run_env(cfg, min(cfg.validate_episodes, VALIDATION_LANES), validation_seed(cfg.seed))
     policy = make_policy(None, env, 0, checkpoint=run / CHECKPOINT_FILE)
     summary = run_episodes(env, policy, cfg.validate_episodes, progress=False).summary()
     row = {

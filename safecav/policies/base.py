@@ -15,4 +15,11 @@ Policy = Callable[[dict[str, torch.Tensor], dict[str, Any]], torch.Tensor]
 PolicyFactory = Callable[[Any, int], Policy]
 """(env, seed) -> Policy: a policy for `env`, its own random draws seeded by `seed`."""
 
-__all__ = ["Policy", "PolicyFactory"]
+
+def safe_set(info: dict[str, Any]) -> torch.Tensor:
+    """The actions a policy may pick, [B, A, K] bool: the shield's safe set, or the available
+    actions without a shield."""
+    return info["safe_actions"] if "safe_actions" in info else info["available_actions"]
+
+
+__all__ = ["Policy", "PolicyFactory", "safe_set"]

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 
 from safecav.config import require
+from safecav.policies.base import safe_set
 from safecav.sim.actions import (
     BRAKE,
     CHANGE_LANE_LEFT,
@@ -162,7 +163,7 @@ def idm_mobil_policy(env, seed: int = 0, params: IDMMobilParams | None = None):
         old_foll_now = idm_acceleration(p, foll_v[..., :1], v3[..., :1], foll_gap[..., :1])
         old_term = torch.where(has_foll[..., :1], old_foll_after - old_foll_now, 0.0)
         gain = acc - acc[..., :1] + p.politeness * (foll_after - foll_now + old_term)
-        safe = info["safe_actions"] if "safe_actions" in info else info["available_actions"]
+        safe = safe_set(info)
         safe = safe & info["available_actions"]
         side_ok = (foll_after >= -p.max_braking_imposed) & (gain >= p.min_gain)
         side_ok = side_ok & torch.stack(

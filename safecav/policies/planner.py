@@ -33,7 +33,7 @@ import torch
 
 from safecav.config import ConfigError, require
 from safecav.envs.snapshot import replica
-from safecav.policies.base import Policy
+from safecav.policies.base import Policy, safe_set
 from safecav.policies.idm_mobil import idm_mobil_policy
 from safecav.sim.actions import KEEP_LANE_SPEED
 
@@ -150,7 +150,7 @@ class Planner:
 
     def __call__(self, obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:
         env = self.env
-        safe = info["safe_actions"] if "safe_actions" in info else info["available_actions"]
+        safe = safe_set(info)
         if self.held is None or self.age >= self.budget.replan:
             self.held, self.age = self.search(safe), 0
         self.age += 1

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from safecav.policies.base import Policy
+from safecav.policies.base import Policy, safe_set
 from safecav.sim.actions import (
     BRAKE,
     CHANGE_LANE_LEFT,
@@ -17,11 +17,6 @@ from safecav.sim.actions import (
     FIRST_THROTTLE,
     KEEP_LANE_SPEED,
 )
-
-
-def _safe_set(info: dict[str, Any]) -> torch.Tensor:
-    """The actions a policy may pick: the shield's safe set, or the available ones without it."""
-    return info["safe_actions"] if "safe_actions" in info else info["available_actions"]
 
 
 def keep_lane_policy(env, seed: int = 0) -> Policy:
@@ -41,7 +36,7 @@ def keep_lane_policy(env, seed: int = 0) -> Policy:
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
         if env.shield is None:
             return torch.full(shape, KEEP_LANE_SPEED, dtype=torch.long, device=device)
-        safe = _safe_set(info)
+        safe = safe_set(info)
         choice = torch.where(safe, preference, torch.zeros_like(preference)).argmax(-1)
         return torch.where(safe.any(-1), choice, env.emergency_stop)
 
@@ -64,7 +59,7 @@ def random_policy(env, seed: int) -> Policy:
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
         if "available_actions" not in info:
             raise ValueError("random_policy needs info['available_actions'] ([B, A, K] bool)")
-        safe = _safe_set(info)  # [B, A, K]
+        safe = safe_set(info)  # [B, A, K]
         if tuple(safe.shape) != (b, a, k):
             raise ValueError(
                 f"info['safe_actions'] must have shape [B, A, K] = [{b}, {a}, {k}], "
@@ -97,7 +92,7 @@ def aggressive_policy(env, seed: int) -> Policy:
     preference[[CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT]] = 4.0
 
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
-        safe = _safe_set(info)
+        safe = safe_set(info)
         # Noise below 1 only breaks ties within a preference level.
         noise = torch.rand(safe.shape, generator=gen, device=env.device)
         score = torch.where(safe, preference + 0.9 * noise, -1.0)

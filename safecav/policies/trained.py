@@ -17,7 +17,7 @@ from safecav.models import (
     graph_config,
     masked_distribution,
 )
-from safecav.policies.base import Policy
+from safecav.policies.base import Policy, safe_set
 
 
 def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0) -> Policy:
@@ -51,7 +51,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
             frame = encoder_input(mcfg, build_graph(obs, graph_cfg[0]))
             tokens.push({"tok": agents.call("encoder.encode_frames", frame)}, reset)
             logits, _, _ = agents.call("from_tokens", tokens.window()["tok"])
-        safe = info.get("safe_actions", info["available_actions"])
+        safe = safe_set(info)
         emergency = ~safe.any(-1)
         if greedy:
             masked = torch.where(safe, logits, torch.full_like(logits, -torch.inf))
