@@ -29,8 +29,12 @@ class Rollout:
     """[S, B] bool, it ended by the horizon."""
     present: torch.Tensor
     """[S, B, A] bool, the agent's vehicle was in the scene when it decided."""
+    decided: torch.Tensor
+    """[S, B, A] bool, the action was decided at step s (not held from an earlier step)."""
     frames: list[Graph] = field(default_factory=list)
     """The graphs of the T-1 context frames and of steps 0..S-1 [B, A, ...] each."""
+    epsilon: float = 0.0
+    """The exploration epsilon the actions were drawn with."""
 
     @classmethod
     def empty(cls, steps: int, num_envs: int, num_agents: int, num_actions: int, device) -> Rollout:
@@ -43,6 +47,7 @@ class Rollout:
             dones=torch.empty(shape[:2], dtype=torch.bool, device=device),
             truncated=torch.empty(shape[:2], dtype=torch.bool, device=device),
             present=torch.empty(shape, dtype=torch.bool, device=device),
+            decided=torch.empty(shape, dtype=torch.bool, device=device),
         )
 
     def record(
@@ -55,6 +60,7 @@ class Rollout:
         done: torch.Tensor,
         truncated: torch.Tensor,
         present: torch.Tensor,
+        decided: torch.Tensor,
     ) -> None:
         """Store decision `step` of every lane and agent."""
         self.actions[step] = action
@@ -64,6 +70,7 @@ class Rollout:
         self.dones[step] = done
         self.truncated[step] = truncated
         self.present[step] = present
+        self.decided[step] = decided
 
 
 __all__ = ["Rollout"]

@@ -37,6 +37,16 @@ DUAL_LR_COLLISION = 1.0
 order 0.1 (not metres), so 0.01 would need thousands of cycles to bind."""
 
 
+UPDATES = ("a2c", "ppo")
+"""Policy updates: "a2c" one step per cycle on n-step returns (the paper's CMAA2C), "ppo" the
+clipped surrogate on GAE advantages over several epochs of minibatches (gt-cppo)."""
+
+DUAL_SCALINGS = ("paper", "normalised")
+"""How the dual term enters the advantage: "paper" A^R + lambda w A^C (w the constraint form's
+weight, 10 for the mean distance), "normalised" (A^R + lambda A^C) / (1 + lambda) with both
+advantages standardised first, so that lambda trades the two at any scale and never swamps the
+reward (OmniSafe's PPO-Lagrangian)."""
+
 CONSTRAINT_FORMS = ("mean", "paper", "collision")
 """Forms of J^C (see the module doc): distance lower bounds ("mean", "paper") or the
 collision-probability upper bound ("collision")."""
@@ -52,8 +62,24 @@ METHODS: dict[str, dict[str, Any]] = {
         "gamma_c": GAMMA_C_COLLISION,
         "dual_lr": DUAL_LR_COLLISION,
     },
+    "gt-cppo": {
+        "encoder": "gt",
+        "shield": "mask",
+        "update": "ppo",
+        "rollout_steps": 32,
+        "value_norm": True,
+        "agent_id": True,
+        "central_critic": True,
+        "dual_scaling": "normalised",
+        "epsilon_start": 0.05,
+        "epsilon_end": 0.0,
+        "epsilon_decay": 0.25,
+    },
 }
-"""The paper's methods, each a preset of TrainConfig, not a code path of its own."""
+"""The methods, each a preset of TrainConfig, not a code path of its own: the paper's three and
+gt-cppo, the improved learner (same encoder, shield, constraint and consensus; a PPO update,
+value normalisation, agent roles, a centralised critic, a normalised dual term and exploration
+that ends; docs/benchmarks/ablation.md measures each)."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +89,7 @@ class TrainConfig:
     scenario: str = "highway"
     """Scenario to train on (one of safecav.SCENARIO_NAMES)."""
     method: str = "gt-ca2c"
-    """Method preset (gt-ca2c, fc-ca2c, gt-ca2c-noss); sets encoder and shield."""
+    """Method preset (gt-ca2c, fc-ca2c, gt-ca2c-noss, gt-cppo); sets encoder and shield."""
     encoder: str = "gt"
     """Encoder kind: "gt" GCN-Transformer or "fc" fully connected."""
     shield: str = "mask"
@@ -108,6 +134,30 @@ class TrainConfig:
     """Epsilon at the end of the decay."""
     epsilon_decay: float = 0.5
     """Fraction of total_steps over which epsilon decays linearly."""
+    update: str = "a2c"
+    """Policy update (one of UPDATES): "a2c" the paper's, "ppo" clipped surrogate with GAE."""
+    ppo_epochs: int = 4
+    """update="ppo": passes over each cycle's rollout."""
+    minibatches: int = 4
+    """update="ppo": minibatches per pass, split over the parallel episodes (a multiple of
+    nothing: num_envs is divided as evenly as it goes). Each is one consensus step."""
+    clip_ratio: float = 0.2
+    """update="ppo": the surrogate's clip of the probability ratio, 1 +- clip_ratio."""
+    gae_lambda: float = 0.95
+    """update="ppo": lambda of the generalised advantage estimates of reward and cost."""
+    value_norm: bool = False
+    """Whether the critics learn standardised return targets (safecav/algo/value_norm.py)."""
+    agent_id: bool = False
+    """Whether the heads see a one-hot of the agent's index (ModelConfig.agent_ids)."""
+    central_critic: bool = False
+    """Whether the critics see the team's mean embedding (ModelConfig.central_critic)."""
+    dual_scaling: str = "paper"
+    """How lambda weighs the cost advantage (one of DUAL_SCALINGS)."""
+    hold: int = 1
+    """Simulator steps each decision is held for (1: a decision every step, the paper's). The
+    shield still checks every step: a held action that is no longer safe is decided anew
+    (safecav/algo/hold.py). Only decisions enter the policy loss; the trained policy holds
+    its decisions the same way when it is evaluated."""
     value_coef: float = 0.5
     """Weight of the critic and cost-critic losses in each agent's loss."""
     entropy_coef: float = 0.01
@@ -206,6 +256,30 @@ class TrainConfig:
         )
         require(isinstance(self.dual_update, bool), "dual_update", "true or false")
         require(
+            self.update in UPDATES, "update", f"one of {', '.join(UPDATES)}, got {self.update!r}"
+        )
+        require(
+            self.dual_scaling in DUAL_SCALINGS,
+            "dual_scaling",
+            f"one of {', '.join(DUAL_SCALINGS)}, got {self.dual_scaling!r}",
+        )
+        for name in ("value_norm", "agent_id", "central_critic"):
+            require(isinstance(getattr(self, name), bool), name, "true or false")
+        for name in ("ppo_epochs", "minibatches", "hold"):
+            value = getattr(self, name)
+            require(
+                isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                name,
+                f"a positive integer, got {value!r}",
+            )
+        require(
+            self.minibatches <= self.num_envs,
+            "minibatches",
+            f"at most num_envs={self.num_envs} (each holds whole episodes), got {self.minibatches}",
+        )
+        require(0.0 < self.clip_ratio < 1.0, "clip_ratio", f"in (0, 1), got {self.clip_ratio!r}")
+        require(0.0 <= self.gae_lambda <= 1.0, "gae_lambda", f"in [0, 1], got {self.gae_lambda!r}")
+        require(
             0 <= self.seed < VALIDATION_SEED_BASE,
             "seed",
             f"a training seed in [0, {VALIDATION_SEED_BASE}) (seeds from "
@@ -244,8 +318,9 @@ def method_config(method: str, **overrides: Any) -> TrainConfig:
     return replace_checked(TrainConfig(method=method, **METHODS[method]), **overrides)
 
 
-def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
-    """The ModelConfig of a run of `cfg` on an env with `num_actions` actions."""
+def model_config(cfg: TrainConfig, num_actions: int, num_agents: int) -> ModelConfig:
+    """The ModelConfig of a run of `cfg` on an env with `num_actions` actions and
+    `num_agents` CAVs (the role one-hot's width with agent_id)."""
     base = ModelConfig(
         kind=cfg.encoder,
         num_frames=cfg.num_frames,
@@ -253,5 +328,7 @@ def model_config(cfg: TrainConfig, num_actions: int) -> ModelConfig:
         max_vehicles=cfg.max_vehicles,
         max_map_nodes=cfg.max_map_nodes,
         fc_frames=0,  # FC sees all num_frames, the window GT sees (fair ablation)
+        agent_ids=num_agents if cfg.agent_id else 0,
+        central_critic=cfg.central_critic,
     )
     return replace_checked(base, **cfg.model).validate()

@@ -53,3 +53,32 @@ class DualVariable:
     def load_state_dict(self, state: dict) -> None:
         self.value = state["value"].clone()
         self.updates = int(state["updates"])
+
+
+def lagrangian_advantage(
+    reward_adv: torch.Tensor,
+    cost_adv: torch.Tensor,
+    lam: torch.Tensor,
+    weight: float,
+    valid: torch.Tensor,
+    scaling: str,
+) -> torch.Tensor:
+    """The advantage the policy ascends, standardised over the `valid` decisions.
+
+    reward_adv, cost_adv [S, B, A]; lam [A] >= 0; weight the constraint's signed weight of the
+    cost term (positive for a lower bound, negative for an upper one; its size the constraint
+    form's scale). "paper": A^R + lambda weight A^C. "normalised": both advantages standardised
+    first, then (A^R + lambda sign(weight) A^C) / (1 + lambda), a convex combination whatever
+    lambda grows to.
+    """
+
+    def standardised(x: torch.Tensor) -> torch.Tensor:
+        mean = x[valid].mean() if valid.any() else x.mean()
+        std = x[valid].std() if valid.sum() > 1 else x.new_tensor(1.0)
+        return (x - mean) / (std + 1e-8)
+
+    if scaling == "paper":
+        return standardised(reward_adv + lam * weight * cost_adv)
+    sign = 1.0 if weight >= 0 else -1.0
+    mixed = (standardised(reward_adv) + lam * sign * standardised(cost_adv)) / (1.0 + lam)
+    return standardised(mixed)

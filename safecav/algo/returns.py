@@ -1,5 +1,6 @@
-"""Returns and action sampling of a CMAA2C cycle: n-step returns cut at episode ends, and an
-inverse-CDF draw that never leaves the safe set."""
+"""Returns and action sampling of a training cycle: n-step returns (CMAA2C) and generalised
+advantage estimates (the PPO update), both cut at episode ends, and an inverse-CDF draw that
+never leaves the safe set."""
 
 from __future__ import annotations
 
@@ -27,6 +28,36 @@ def n_step_returns(
         ret = rewards[s] + gamma * torch.where(cut, tail, ret)
         out[s] = ret
     return out
+
+
+def gae(
+    rewards: torch.Tensor,  # [S, B, A]
+    dones: torch.Tensor,  # [S, B] bool, episode ended after step s
+    truncated: torch.Tensor,  # [S, B] bool, ended by the horizon
+    values: torch.Tensor,  # [S, B, A] value of each step's state
+    bootstrap: torch.Tensor,  # [B, A] value of the state after the last step
+    gamma: float,
+    lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimates (Schulman et al. 2016) and their value targets
+    (advantage + value), each [S, B, A], cut at episode ends as `n_step_returns` is.
+
+    delta_s = r_s + gamma V_{s+1} - V_s and A_s = delta_s + gamma lam A_{s+1}, where V_{s+1} is
+    0 after a terminated episode and the value of its last state after a truncated one (the
+    same approximation as `n_step_returns`); lam = 1 gives the n-step returns minus V, lam = 0
+    the one-step TD errors.
+    """
+    advantages = torch.empty_like(rewards)
+    next_value, next_adv = bootstrap, torch.zeros_like(bootstrap)
+    for s in range(rewards.shape[0] - 1, -1, -1):  # over the steps of a cycle
+        cut = dones[s].unsqueeze(-1)
+        tail = torch.where(truncated[s].unsqueeze(-1), values[s], torch.zeros_like(next_value))
+        following = torch.where(cut, tail, next_value)
+        delta = rewards[s] + gamma * following - values[s]
+        next_adv = delta + gamma * lam * torch.where(cut, torch.zeros_like(next_adv), next_adv)
+        advantages[s] = next_adv
+        next_value = values[s]
+    return advantages, advantages + values
 
 
 def sample_in_support(

@@ -92,6 +92,11 @@ def save_checkpoint(trainer: Trainer, path: Path) -> None:
         "optimizer": trainer.optimizer.state_dict(),
         "tracker": trainer.tracker.state_dict(),
         "dual": trainer.dual.state_dict(),
+        "hold": trainer.hold.state_dict(),
+        "value_norms": {
+            "reward": trainer.reward_norm.state_dict(),
+            "cost": trainer.cost_norm.state_dict(),
+        },
         "gen": trainer.gen.get_state(),
         "torch_rng": torch.get_rng_state(),
         "env": env.state_dict(),
@@ -182,6 +187,11 @@ def load_checkpoint(trainer: Trainer, path: Path) -> None:
     trainer.optimizer.load_state_dict(state["optimizer"])
     trainer.tracker.load_state_dict(state["tracker"])
     trainer.dual.load_state_dict(state["dual"])
+    if "hold" in state:  # checkpoints from before held decisions have none (all decide)
+        trainer.hold.load_state_dict(state["hold"])
+    if trainer.cfg.value_norm:  # checkpoints from before value normalisation have no entry
+        trainer.reward_norm.load_state_dict(state["value_norms"]["reward"])
+        trainer.cost_norm.load_state_dict(state["value_norms"]["cost"])
     trainer.gen.set_state(state["gen"])
     torch.set_rng_state(state["torch_rng"])
     trainer.env.load_state_dict(state["env"])
@@ -199,7 +209,7 @@ def load_policy(run_dir: Path | str, device: str = "cpu"):
         raise ConfigError(f"{run} is not a run folder with {CONFIG_FILE} and {file.name}")
     cfg = read_config(run)
     state = read_checkpoint(file, device, keys=POLICY_KEYS)
-    mcfg = model_config(cfg, int(state["num_actions"]))
+    mcfg = model_config(cfg, int(state["num_actions"]), int(state["num_agents"]))
     agents = PerAgent(build_model(mcfg), int(state["num_agents"])).to(device)
     _load_agents(agents, state, run)
     agents.eval()

@@ -62,13 +62,16 @@ import torch
 from safecav.algo.buffer import Rollout
 from safecav.algo.config import TrainConfig, model_config
 from safecav.algo.consensus import GradientTracker, uniform_weights
-from safecav.algo.dual import DualVariable
-from safecav.algo.returns import n_step_returns, sample_in_support
+from safecav.algo.dual import DualVariable, lagrangian_advantage
+from safecav.algo.hold import DecisionHold
+from safecav.algo.returns import gae, n_step_returns, sample_in_support
+from safecav.algo.value_norm import IdentityNorm, ValueNorm
 from safecav.compiling import compile_static
 from safecav.envs.factory import make
 from safecav.models import (
     GraphHistory,
     PerAgent,
+    agent_outputs,
     build_graph,
     build_model,
     encoder_input,
@@ -109,7 +112,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.env = run_env(cfg, cfg.num_envs, cfg.seed)
         a = self.env.num_agents
-        self.model_cfg = model_config(cfg, self.env.num_actions)
+        self.model_cfg = model_config(cfg, self.env.num_actions, a)
         self.agents = PerAgent(build_model(self.model_cfg), a).to(cfg.device)
         self.optimizer = (
             torch.optim.Adam(list(self.agents.stacked), lr=cfg.lr)
@@ -121,6 +124,9 @@ class Trainer:
             uniform_weights(a, cfg.consensus_self_weight), self.num_params
         )
         self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.upper_bound)
+        self.hold = DecisionHold(cfg.hold, cfg.num_envs, a, cfg.device)
+        self.reward_norm = ValueNorm() if cfg.value_norm else IdentityNorm()
+        self.cost_norm = ValueNorm() if cfg.value_norm else IdentityNorm()
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
         self.tokens = FrameStack(cfg.num_frames, frame_dim=2)
         self._frame_tokens = self._tokens_of
@@ -174,7 +180,7 @@ class Trainer:
     def _draw(self, tokens: torch.Tensor, safe: torch.Tensor, epsilon, u: torch.Tensor):
         """(actions [B, A] drawn by `u` from the policy over the safe set, whether every logit
         is finite); one graph when compiled (no Categorical: its checks are data-dependent)."""
-        logits, _, _ = self.agents.call("from_tokens", tokens)
+        logits, _, _ = agent_outputs(self.agents, tokens)
         probs = torch.softmax(masked_log_probs(logits, safe, epsilon), dim=-1)
         return sample_in_support(probs, safe, u), logits.isfinite().all()
 
@@ -203,13 +209,13 @@ class Trainer:
         context = [Graph(*(x[:, :, i] for x in start)) for i in range(c.num_frames - 1)]
         frames = list(context) + [Graph(*(x[:, :, -1] for x in start))]
         rollout = Rollout.empty(s_len, b, a, env.num_actions, c.device)
-        rollout.frames = frames
+        rollout.frames, rollout.epsilon = frames, eps
         episodes: list[dict[str, torch.Tensor]] = []
         interventions = 0.0
         for s in range(s_len):
             safe = self.info["safe_actions"]
             emergency = self.info.get("emergency", ~safe.any(-1))
-            action = self.act(safe, emergency, eps)
+            action, decided = self.hold.apply(self.act(safe, emergency, eps), safe, emergency)
             present = self.obs["ego"][..., EGO["alive"]] > 0.5  # [B, A] in the scene
             obs, reward, cost, term, trunc, info = env.step(action)
             if c.upper_bound:
@@ -218,8 +224,17 @@ class Trainer:
             if "shield" in self.info:
                 interventions += float((self.info["available_actions"] & ~safe).sum())
             rollout.record(
-                s, action, safe & ~emergency.unsqueeze(-1), reward, cost, done, trunc, present
+                s,
+                action,
+                safe & ~emergency.unsqueeze(-1),
+                reward,
+                cost,
+                done,
+                trunc,
+                present,
+                decided,
             )
+            self.hold.restart(done)
             if "episode" in info:
                 episodes.append(info["episode"])
             self.obs, self.info = obs, info
@@ -237,67 +252,159 @@ class Trainer:
         return metrics
 
     def _update(self, rollout: Rollout) -> dict[str, float]:
-        """Losses, gradient tracking then the consensus step, dual step; metrics of the update.
+        """Targets, then the policy update (a2c: one step; ppo: epochs of minibatches, each a
+        gradient-tracking and consensus step), then the dual step; metrics of the update.
 
         Agents whose vehicle had left the scene when they decided (`rollout.present` False)
         are masked out of every loss and of J^C.
         """
         c = self.cfg
-        frames, actions, safes = rollout.frames, rollout.actions, rollout.safe
-        rewards, costs, present = rollout.rewards, rollout.costs, rollout.present
-        dones, truncs = rollout.dones, rollout.truncated
-        s_len, b, a = actions.shape
-        t = c.num_frames
+        s_len, b, a = rollout.actions.shape
         # Step s's window = frames[s .. s + T - 1], cut where the episode before step s ended.
-        step_resets = torch.zeros(s_len, b, dtype=torch.bool, device=actions.device)
-        step_resets[1:] = dones[:-1]
-        index = window_index(step_resets, t)  # [S, B, T]
-        stacked = Graph(*(torch.stack(parts) for parts in zip(*frames, strict=True)))  # [L, B, A..]
-        tokens = self.agents.call(
-            "encoder.encode_frames", self._input(stacked), agent_dim=2
-        )  # [L, B, A, D]
-        windows = gather_windows(tokens, index)  # [S, B, A, T, D]
-        flat = windows.reshape(s_len * b, a, t, -1)
-        logits, values, cost_values = self.agents.call("from_tokens", flat)
-        logits = logits.view(s_len, b, a, -1)
-        values, cost_values = values.view(s_len, b, a), cost_values.view(s_len, b, a)
+        step_resets = torch.zeros(s_len, b, dtype=torch.bool, device=rollout.actions.device)
+        step_resets[1:] = rollout.dones[:-1]
+        index = window_index(step_resets, c.num_frames)  # [S, B, T]
+        frames = Graph(*(torch.stack(parts) for parts in zip(*rollout.frames, strict=True)))
+        every = torch.arange(b, device=index.device)
+        if c.update == "a2c":
+            outputs = self._outputs(frames, index, every)
+            targets = self._targets(rollout, outputs)
+            losses = self._losses(rollout, outputs, targets, every, old_log_probs=None)
+            self._apply(losses["total"])
+        else:
+            with torch.no_grad():
+                outputs = self._outputs(frames, index, every)
+                targets = self._targets(rollout, outputs)
+                old = self._policy(outputs[0], rollout.safe, rollout.epsilon)
+                old = old.log_prob(rollout.actions.clamp(max=outputs[0].shape[-1] - 1))
+            per = -(-b // c.minibatches)
+            for _ in range(c.ppo_epochs):
+                order = torch.randperm(b, generator=self.gen, device=c.device)
+                for lanes in order.split(per):
+                    mb = self._outputs(frames, index, lanes)
+                    losses = self._losses(rollout, mb, targets, lanes, old_log_probs=old[:, lanes])
+                    self._apply(losses["total"])
+        measured = targets["measured"]
+        lam = self.dual.update(measured) if c.dual_update else self.dual.value
+        metrics = {k: float(v.mean().detach()) for k, v in losses.items() if k != "total"}
+        return {
+            **metrics,
+            "charts/cost_return": float(measured.mean()),
+            "charts/constraint_violation": float(
+                self.dual.shortfall(measured).clamp(min=0.0).mean()
+            ),
+            "charts/lambda": float(lam.mean()),
+            "charts/step_reward": float(rollout.rewards.mean()),
+            "charts/step_cost": float(rollout.costs[rollout.present].mean())
+            if rollout.present.any()
+            else float("nan"),
+            "consensus/param_spread": self.agents.spread(),
+        }
+
+    def _outputs(self, frames: Graph, index: torch.Tensor, lanes: torch.Tensor):
+        """(logits [S, b, A, K], V [S, b, A], V^C [S, b, A]) of the rollout's decisions in
+        `lanes` [b], from frames [L, B, A, ...] and windows `index` [S, B, T]."""
+        picked = Graph(*(x.index_select(1, lanes) for x in frames))
+        tokens = self.agents.call("encoder.encode_frames", self._input(picked), agent_dim=2)
+        windows = gather_windows(tokens, index.index_select(1, lanes))  # [S, b, A, T, D]
+        s_len, b, a = windows.shape[:3]
+        logits, values, cost_values = agent_outputs(
+            self.agents, windows.reshape(s_len * b, a, *windows.shape[3:])
+        )
+        return logits.view(s_len, b, a, -1), values.view(s_len, b, a), cost_values.view(s_len, b, a)
+
+    def _targets(self, rollout: Rollout, outputs) -> dict[str, torch.Tensor]:
+        """Advantages and critic targets of the rollout (no gradient), J^C per agent."""
+        c = self.cfg
+        _, values, cost_values = outputs
         mean_form = c.constraint_form == "mean"
-        upper = c.upper_bound
         # J^C per unit of the discounted cost sum: 1 - gamma_c for the normalised mean [m].
         cost_norm = (1.0 - c.gamma_c) if mean_form else 1.0
         cost_weight = cost_norm / (1.0 - c.gamma_r) if mean_form else 1.0
-        cost_scale = 1.0 if upper else c.cost_scale
+        cost_scale = 1.0 if c.upper_bound else c.cost_scale
         # the sign of the constraint's term: lower bounds reward more J^C, upper bounds less
-        cost_weight = -cost_weight if upper else cost_weight
-        here = present.to(values.dtype)  # [S, B, A]
-        n_here = here.sum((0, 1)).clamp(min=1.0)  # per agent
+        cost_weight = -cost_weight if c.upper_bound else cost_weight
+        here = rollout.present.to(values.dtype)  # [S, B, A]
         with torch.no_grad():
-            _, boot_v, boot_c = self.agents.call("from_tokens", self.tokens.window()["tok"])
-            ret_r = n_step_returns(
-                rewards * c.reward_scale, dones, truncs, values.detach(), boot_v, c.gamma_r
-            )
-            ret_c = n_step_returns(
-                costs * cost_scale, dones, truncs, cost_values.detach(), boot_c, c.gamma_c
-            )
-            lam = self.dual.value.to(actions.device)  # [A]
-            # ascend J^R + lam (J^C - zeta) (lower bound) or J^R - lam (J^C - zeta) (upper)
-            adv = (ret_r - values) + lam * cost_weight * (ret_c - cost_values)
-            valid = safes.any(-1) & present  # emergency stops are not the policy's choice
-            mean = adv[valid].mean() if valid.any() else adv.mean()
-            std = adv[valid].std() if valid.sum() > 1 else adv.new_tensor(1.0)
-            adv = (adv - mean) / (std + 1e-8)
-        dist = masked_distribution(logits, safes, 0.0)
+            _, boot_v, boot_c = agent_outputs(self.agents, self.tokens.window()["tok"])
+            v = self.reward_norm.denormalize(values.detach())
+            vc = self.cost_norm.denormalize(cost_values.detach())
+            boot_v = self.reward_norm.denormalize(boot_v)
+            boot_c = self.cost_norm.denormalize(boot_c)
+            ends = (rollout.dones, rollout.truncated)
+            rewards, costs = rollout.rewards * c.reward_scale, rollout.costs * cost_scale
+            if c.update == "a2c":
+                ret_r = n_step_returns(rewards, *ends, v, boot_v, c.gamma_r)
+                ret_c = n_step_returns(costs, *ends, vc, boot_c, c.gamma_c)
+                adv_r, adv_c = ret_r - v, ret_c - vc
+            else:
+                adv_r, ret_r = gae(rewards, *ends, v, boot_v, c.gamma_r, c.gae_lambda)
+                adv_c, ret_c = gae(costs, *ends, vc, boot_c, c.gamma_c, c.gae_lambda)
+            # the policy's own choices: not emergency stops, not the steps of a held decision
+            valid = rollout.safe.any(-1) & rollout.present & rollout.decided
+            lam = self.dual.value.to(values.device)  # [A]
+            adv = lagrangian_advantage(adv_r, adv_c, lam, cost_weight, valid, c.dual_scaling)
+            n_here = here.sum((0, 1)).clamp(min=1.0)  # per agent
+            measured = cost_norm * ((ret_c / cost_scale) * here).sum((0, 1)) / n_here  # [A]
+            self.reward_norm.update(ret_r[rollout.present])
+            self.cost_norm.update(ret_c[rollout.present])
+            return {
+                "advantage": adv,
+                "reward_target": self.reward_norm.normalize(ret_r),
+                "cost_target": self.cost_norm.normalize(ret_c),
+                "valid": valid,
+                "measured": measured,
+            }
+
+    def _policy(self, logits, safe, epsilon: float):
+        """The policy over the safe set that the update moves: under ppo the behaviour policy
+        itself (its epsilon mixture), so that the ratio starts at 1; the paper's a2c ascends
+        the policy without the mixture (no importance correction)."""
+        return masked_distribution(logits, safe, epsilon if self.cfg.update == "ppo" else 0.0)
+
+    def _losses(self, rollout, outputs, targets, lanes, old_log_probs) -> dict[str, torch.Tensor]:
+        """Per-agent losses [A] over the decisions of `lanes`; `total` is what is descended."""
+        c = self.cfg
+        logits, values, cost_values = outputs
+        pick = {k: v.index_select(1, lanes) for k, v in targets.items() if k != "measured"}
+        here = rollout.present.index_select(1, lanes).to(values.dtype)
+        safe, actions = rollout.safe.index_select(1, lanes), rollout.actions.index_select(1, lanes)
+        dist = self._policy(logits, safe, rollout.epsilon)
         logp = dist.log_prob(actions.clamp(max=logits.shape[-1] - 1))
-        w = valid.to(logp.dtype)
+        w = pick["valid"].to(logp.dtype)
         n_valid = w.sum((0, 1)).clamp(min=1.0)  # per agent
-        actor = -((logp * adv * w).sum((0, 1)) / n_valid)  # [A]
+        n_here = here.sum((0, 1)).clamp(min=1.0)
+        adv = pick["advantage"]
+        out = {}
+        if old_log_probs is None:
+            actor = -((logp * adv * w).sum((0, 1)) / n_valid)  # [A]
+        else:
+            ratio = (logp - old_log_probs).exp()
+            clipped = ratio.clamp(1.0 - c.clip_ratio, 1.0 + c.clip_ratio)
+            surrogate = torch.minimum(ratio * adv, clipped * adv)
+            actor = -((surrogate * w).sum((0, 1)) / n_valid)
+            out["losses/clip_fraction"] = (
+                (((ratio - 1.0).abs() > c.clip_ratio) * w).sum((0, 1)) / n_valid
+            ).detach()
         entropy = (dist.entropy() * w).sum((0, 1)) / n_valid
-        critic = (((ret_r - values) ** 2) * here).sum((0, 1)) / n_here
-        cost_critic = (((ret_c - cost_values) ** 2) * here).sum((0, 1)) / n_here
-        loss = actor - c.entropy_coef * entropy + c.value_coef * (critic + cost_critic)
+        critic = (((pick["reward_target"] - values) ** 2) * here).sum((0, 1)) / n_here
+        cost_critic = (((pick["cost_target"] - cost_values) ** 2) * here).sum((0, 1)) / n_here
+        total = actor - c.entropy_coef * entropy + c.value_coef * (critic + cost_critic)
+        return {
+            "total": total,
+            "losses/actor": actor,
+            "losses/critic": critic,
+            "losses/cost_critic": cost_critic,
+            "losses/entropy": entropy,
+            **out,
+        }
+
+    def _apply(self, loss: torch.Tensor) -> None:
+        """Gradient tracking, then the consensus step, then the optimizer's step:
+        vartheta <- W vartheta + g - g_old; theta <- W theta - sigma vartheta."""
+        c, a = self.cfg, self.env.num_agents
         grads = torch.autograd.grad(loss.sum(), list(self.agents.stacked))
         new_grad = torch.cat([g.reshape(a, -1) for g in grads], dim=1)  # [A, P]
-        # Track, then step: vartheta <- W vartheta + g - g_old; theta <- W theta - sigma vartheta.
         tracked = self.tracker.track(new_grad.detach()).to(new_grad)
         self.agents.mix_(self.tracker.weights.to(new_grad))
         if c.optimizer == "adam":
@@ -319,24 +426,6 @@ class Trainer:
                 f"agents {bad} have non-finite parameters after cycle {self.cycles} "
                 f"(optimizer={c.optimizer!r}, lr={c.lr}): the step size is too large"
             )
-        # Dual step from each agent's measured J^C_i over the states where it was in the scene.
-        measured = cost_norm * ((ret_c / cost_scale) * here).sum((0, 1)) / n_here  # [A]
-        if c.dual_update:
-            lam = self.dual.update(measured)
-        return {
-            "losses/actor": float(actor.mean().detach()),
-            "losses/critic": float(critic.mean().detach()),
-            "losses/cost_critic": float(cost_critic.mean().detach()),
-            "losses/entropy": float(entropy.mean().detach()),
-            "charts/cost_return": float(measured.mean()),
-            "charts/constraint_violation": float(
-                self.dual.shortfall(measured).clamp(min=0.0).mean()
-            ),
-            "charts/lambda": float(lam.mean()),
-            "charts/step_reward": float(rewards.mean()),
-            "charts/step_cost": float(costs[present].mean()) if present.any() else float("nan"),
-            "consensus/param_spread": self.agents.spread(),
-        }
 
     @staticmethod
     def _collision_cost(info: dict[str, Any], b: int, a: int) -> torch.Tensor:

@@ -26,6 +26,9 @@ from safecav.models.graph import (
 )
 from safecav.models.heads import (
     ActorCriticCost,
+    agent_heads,
+    agent_outputs,
+    agent_roles,
     build_model,
     masked_distribution,
     masked_log_probs,
@@ -49,6 +52,9 @@ __all__ = [
     "ModelConfig",
     "ObsHistory",
     "PerAgent",
+    "agent_heads",
+    "agent_outputs",
+    "agent_roles",
     "build_graph",
     "build_model",
     "drop_padding",

@@ -80,6 +80,12 @@ class PerAgent(nn.Module):
             for p in _Dispatch(model).parameters()
         )
 
+    @property
+    def model(self) -> nn.Module:
+        """The stacked model's architecture (its parameters are placeholders on "meta": read
+        its attributes, never run it)."""
+        return self._template.model
+
     def agent_parameters(self, num_agents: int) -> dict[str, torch.Tensor]:
         """Parameters for `num_agents` agents, name -> [num_agents, ...] (mean beyond A)."""
         out = {}

@@ -48,6 +48,13 @@ class ModelConfig:
     defaults about 1.5x the GCN-Transformer's parameters, see docs/benchmarks.md)."""
     head_hidden: int = 64
     """Hidden width of the actor, critic and cost-critic MLPs."""
+    agent_ids: int = 0
+    """Width R of the agent-role one-hot the heads see beside the embedding (0: none). Under
+    consensus every agent's parameters are pulled onto one network, which without a role
+    feature can only drive every agent alike; `agent_roles` builds the input."""
+    central_critic: bool = False
+    """Whether the critics also see the mean embedding of every agent of the episode (a
+    centralised critic for a team reward; the actor still sees only its own agent)."""
 
     def validate(self) -> ModelConfig:
         """Raise ConfigError naming the first bad field; return self when all are valid."""
@@ -98,6 +105,18 @@ class ModelConfig:
             and all(isinstance(h, int) and h >= 1 for h in self.fc_hidden),
             "fc_hidden",
             f"must be a non-empty tuple of positive integers, got {self.fc_hidden!r}",
+        )
+        require(
+            isinstance(self.agent_ids, int)
+            and not isinstance(self.agent_ids, bool)
+            and self.agent_ids >= 0,
+            "agent_ids",
+            f"must be an integer >= 0 (0: no role feature), got {self.agent_ids!r}",
+        )
+        require(
+            isinstance(self.central_critic, bool),
+            "central_critic",
+            f"must be true or false, got {self.central_critic!r}",
         )
         return self
 

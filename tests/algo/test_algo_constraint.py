@@ -175,7 +175,7 @@ def test_fc_and_gt_see_the_same_history_with_parameter_budgets_within_two():
     counts = {}
     for method in ("gt-ca2c", "fc-ca2c"):
         cfg = method_config(method)
-        mcfg = model_config(cfg, 7)
+        mcfg = model_config(cfg, 7, 3)
         if mcfg.kind == "fc":
             assert mcfg.fc_window == mcfg.num_frames == cfg.num_frames
         counts[method] = sum(p.numel() for p in build_model(mcfg).parameters())

@@ -11,13 +11,16 @@ from safecav.algo.config import method_config
 from safecav.experiments.cli import main
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.train import train
+from safecav.models import agent_heads
 from safecav.policies import trained_policy
 
 
-def _cfg(**kw):
+def _cfg(method="gt-ca2c", **kw):
     base = dict(scenario="highway", num_envs=8, total_steps=8 * 16 * 4, checkpoint_every=1)
+    if method == "gt-cppo":  # 4 cycles of 16 steps too, in 2 minibatches
+        base.update(rollout_steps=16, minibatches=2)
     base.update(kw)
-    return method_config("gt-ca2c", **base)
+    return method_config(method, **base)
 
 
 def _rows(run):
@@ -41,11 +44,12 @@ def test_run_folder_and_refusal_to_overwrite(tmp_path):
     assert int(state["cycles"]) == 2
 
 
-def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(tmp_path):
-    whole = train(_cfg(), tmp_path / "whole", progress=False)
-    train(_cfg(), tmp_path / "split", progress=False, stop_after_cycles=2)
+@pytest.mark.parametrize("method", ["gt-ca2c", "gt-cppo"])
+def test_killed_and_resumed_run_ends_where_an_uninterrupted_one_does(tmp_path, method):
+    whole = train(_cfg(method), tmp_path / "whole", progress=False)
+    train(_cfg(method), tmp_path / "split", progress=False, stop_after_cycles=2)
     assert len(_rows(tmp_path / "split")) == 2
-    resumed = train(_cfg(), tmp_path / "split", resume=True, progress=False)
+    resumed = train(_cfg(method), tmp_path / "split", resume=True, progress=False)
     assert resumed.cycles == whole.cycles == 4
     for a, b in zip(whole.agents.stacked, resumed.agents.stacked, strict=True):
         assert torch.equal(a, b)
@@ -140,7 +144,7 @@ def test_short_training_improves_return_on_highway(tmp_path):
     assert after["mean_return"] > before["mean_return"] * 1.05, (before, after)
 
 
-@pytest.mark.parametrize("method", ["gt-ca2c", "fc-ca2c"])
+@pytest.mark.parametrize("method", ["gt-ca2c", "fc-ca2c", "gt-cppo"])
 def test_the_trained_policy_acts_as_the_model_on_whole_windows(tmp_path, method):
     """trained_policy encodes each frame once and reuses its token; its greedy actions must be
     those of the saved model run on each step's whole window of graphs, across resets."""
@@ -148,7 +152,7 @@ def test_the_trained_policy_acts_as_the_model_on_whole_windows(tmp_path, method)
     from safecav.models import GraphHistory
 
     run = tmp_path / "run"
-    cfg = method_config(method, scenario="highway", num_envs=8, total_steps=8 * 16 * 2)
+    cfg = _cfg(method, total_steps=8 * 16 * 2, checkpoint_every=50)
     train(cfg, run, progress=False)
     _, agents, mcfg = load_policy(run)
     env = safecav.make("highway", num_envs=6, seed=1_000_000)
@@ -161,7 +165,7 @@ def test_the_trained_policy_acts_as_the_model_on_whole_windows(tmp_path, method)
     for step in range(60):
         history.push(obs, reset)
         with torch.no_grad():
-            logits, _, _ = agents(history.window())
+            logits, _, _ = agent_heads(agents, agents.call("encoder", history.window()))
         safe = info["safe_actions"]
         expected = torch.where(safe, logits, torch.full_like(logits, -torch.inf)).argmax(-1)
         expected = torch.where(~safe.any(-1), env.emergency_stop, expected)
@@ -190,7 +194,7 @@ def test_a_checkpoint_with_graphs_at_the_models_slot_counts_resumes_exactly(tmp_
     train(_cfg(), tmp_path / "split", progress=False, stop_after_cycles=2)
     path = tmp_path / "split" / "checkpoint.pt"
     state = torch.load(path, weights_only=True)
-    full = model_config(_cfg(), int(state["num_actions"]))
+    full = model_config(_cfg(), int(state["num_actions"]), int(state["num_agents"]))
     n = int(state["graphs"]["ring"]["x"].shape[-2])
     assert n < full.num_nodes
     slots = torch.tensor([*range(5), *(full.max_vehicles + i for i in range(n - 5))])
@@ -212,3 +216,32 @@ def test_a_checkpoint_with_graphs_at_the_models_slot_counts_resumes_exactly(tmp_
     for a, b in zip(whole.agents.stacked, resumed.agents.stacked, strict=True):
         assert torch.equal(a, b)
     assert _rows(tmp_path / "whole") == _rows(tmp_path / "split")
+
+
+def test_a_policy_trained_with_held_decisions_holds_them_when_it_is_tested(tmp_path):
+    run = tmp_path / "held"
+    train(_cfg("gt-cppo", hold=3, total_steps=8 * 16), run, progress=False)
+    env = safecav.make("highway", num_envs=4, seed=1_000_000)
+    policy = trained_policy(run, env, greedy=False)  # sampled: decisions that differ
+    obs, info = env.reset()
+    since = torch.zeros(4, env.num_agents, dtype=torch.long)  # steps since the last decision
+    previous = None
+    changes = 0
+    for _ in range(40):
+        action = policy(obs, info)
+        if previous is not None:
+            safe = info["safe_actions"]
+            k = safe.shape[-1]
+            kept_safe = safe.gather(-1, previous.clamp(max=k - 1).unsqueeze(-1)).squeeze(-1)
+            due = (since >= 3) | ~kept_safe | (previous >= k)
+            assert bool((action == previous)[~due].all())
+            changes += int((action != previous).sum())
+            since = torch.where(due, 1, since + 1)  # a decision exactly where one was due
+        else:
+            since[:] = 1
+        previous = action
+        obs, _, _, _, _, info = env.step(action)
+        if "final_index" in info:
+            since[info["final_index"]] = 3  # a new episode decides at once
+            previous[info["final_index"]] = env.emergency_stop
+    assert changes > 0

@@ -1,0 +1,184 @@
+"""The improved learner, choice by choice: gt-cppo (safecav/algo/config.py) against the
+paper's gt-ca2c and against gt-cppo with one of its choices taken back, each row trained on the
+same budget of transitions with 3 seeds and tested on the same held-out episodes, beside
+IDM-MOBIL and the planner's figure where the planning-ceiling study has one.
+
+Run: python -m benchmarks.studies.ablation [--steps 300000] [--seeds 3] [--episodes 100]
+[--scenarios highway] [--rows all] [--jobs 2]. Every (scenario, row, seed) is a training job
+and every test a call job of the harness's job engine in --runs (default runs/ablation), so a
+cut run continues where it stopped. A row's figure is the mean over seeds of each seed's mean
+test return, with a Student t interval over the seeds (3 seeds: wide; the per-seed figures are
+in the table), and the collision-free rate of all its test episodes together.
+Writes the section "ablation_SCENARIO" of docs/benchmarks/ablation.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from benchmarks.common import (
+    ROOT,
+    call_job,
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    run_cells,
+    utc_now,
+    write_section,
+)
+from benchmarks.studies.learning import EVAL_SEED
+from safecav.algo.config import method_config
+from safecav.experiments.harness.jobs import Job
+from safecav.experiments.stats import mean_interval
+
+EVALUATE = "benchmarks.studies.learning:evaluate_cell"
+"""The test of one row and seed (greedy or sampled) or of a baseline."""
+
+ROWS: dict[str, tuple[str, dict[str, Any]]] = {
+    "gt-ca2c (the paper's)": ("gt-ca2c", {}),
+    "gt-cppo": ("gt-cppo", {}),
+    "gt-cppo, a2c update": ("gt-cppo", {"update": "a2c", "rollout_steps": 16}),
+    "gt-cppo, no value normalisation": ("gt-cppo", {"value_norm": False}),
+    "gt-cppo, no agent id": ("gt-cppo", {"agent_id": False}),
+    "gt-cppo, no centralised critic": ("gt-cppo", {"central_critic": False}),
+    "gt-cppo, the paper's dual term": ("gt-cppo", {"dual_scaling": "paper"}),
+    "gt-cppo, epsilon 0.2 held": ("gt-cppo", {"epsilon_start": 0.2, "epsilon_end": 0.2}),
+    "gt-cppo, decisions held 4 steps": ("gt-cppo", {"hold": 4}),
+}
+"""Each row: (method preset, TrainConfig overrides); a gt-cppo row without one choice."""
+
+SLUGS = {name: str(i) for i, name in enumerate(ROWS)}
+"""Folder names of the rows (their position in ROWS)."""
+
+
+def train_job(scenario: str, row: str, seed: int, args) -> Job:
+    method, overrides = ROWS[row]
+    cfg = method_config(
+        method,
+        scenario=scenario,
+        seed=seed,
+        num_envs=args.num_envs,
+        total_steps=args.steps,
+        threads=1,
+        **overrides,
+    )
+    folder = f"{scenario}-r{SLUGS[row]}-s{seed}"
+    return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg)})
+
+
+def test_job(scenario: str, name: str, args, train: Job | None = None, **where: Any) -> Job:
+    cell = f"{scenario}-{name}-e{args.episodes}"
+    job = call_job(
+        f"eval-{cell}",
+        f"evals/{cell}",
+        EVALUATE,
+        scenario=scenario,
+        episodes=args.episodes,
+        **where,
+    )
+    if train is not None:
+        job = dataclasses.replace(job, deps=(train.id,), dep_folders=(train.folder,))
+    return job
+
+
+def seeds_text(values: list[float]) -> str:
+    mean = sum(values) / len(values)
+    if len(values) < 2:
+        return f"{mean:.0f}"
+    _, lo, hi = mean_interval(torch.tensor(values))
+    return f"{mean:.0f} ({lo:.0f}-{hi:.0f})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=300_000, help="transitions per training run")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=100, help="test episodes per run")
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--scenarios", default="highway")
+    ap.add_argument("--rows", default="all", help="comma-separated row numbers (0-based)")
+    ap.add_argument("--runs", default=str(ROOT / "runs" / "ablation"))
+    ap.add_argument("--jobs", type=int, default=2, help="parallel processes, one thread each")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    names = list(ROWS)
+    if args.rows != "all":
+        try:
+            names = [names[int(i)] for i in args.rows.split(",")]
+        except (ValueError, IndexError):
+            ap.error(f"--rows: numbers in 0..{len(ROWS) - 1} or 'all', got {args.rows!r}")
+    scenarios = args.scenarios.split(",")
+    load_before, started = load_average(), utc_now()
+    trains = {
+        (s, r, k): train_job(s, r, k, args)
+        for s in scenarios
+        for r in names
+        for k in range(args.seeds)
+    }
+    root = Path(args.runs).resolve()
+    tests: dict[tuple, Job] = {}
+    for (s, r, k), train in trains.items():
+        run = str(root / train.folder)
+        slug = f"r{SLUGS[r]}-s{k}"
+        tests[(s, r, k, "greedy")] = test_job(s, slug, args, train, run=run)
+        tests[(s, r, k, "sampled")] = test_job(
+            s, f"{slug}-sampled", args, train, run=run, greedy=False
+        )
+    for s in scenarios:
+        tests[(s, "idm-mobil")] = test_job(s, "idm-mobil", args, policy="idm-mobil")
+    results = run_cells([*trains.values(), *tests.values()], root, threads=1, workers=args.jobs)
+    for s in scenarios:
+        idm = results[tests[(s, "idm-mobil")].id]["value"]
+        parts = [
+            f"## Ablation of gt-cppo on {s}",
+            "",
+            f"Measured by `{command_line(argv)}`, {started} to {utc_now()}: every row trained "
+            f"{args.steps:,} transitions (B = {args.num_envs}) for each of {args.seeds} seeds "
+            f"(0..{args.seeds - 1}), one torch thread per run, {args.jobs} runs at a time; each "
+            f"seed's policy tested with the mask shield on the same {args.episodes} held-out "
+            f"episodes (test seed {EVAL_SEED}), greedily and sampled. Return: mean over seeds of "
+            "each seed's mean return (95% t interval over the seeds); per seed in the last "
+            "column. Collision-free: all test episodes of the row. "
+            + machine_line(load_before, load_average()),
+            "",
+            f"IDM-MOBIL on the same episodes: return {idm['mean_return']:.0f}, collision-free "
+            f"{idm['collision_free_rate']:.3f}.",
+            "",
+            "| row | greedy return | sampled return | vs IDM-MOBIL (best of the two) | "
+            "collision-free (greedy, sampled) | minutes per run | greedy per seed |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+        ]
+        for r in names:
+            seeds = range(args.seeds)
+            greedy = [results[tests[(s, r, k, "greedy")].id]["value"] for k in seeds]
+            sampled = [results[tests[(s, r, k, "sampled")].id]["value"] for k in seeds]
+            g = [x["mean_return"] for x in greedy]
+            p = [x["mean_return"] for x in sampled]
+            best = max(sum(g), sum(p)) / len(g)
+            free = [
+                sum(x["collision_free_rate"] for x in side) / len(side)
+                for side in (greedy, sampled)
+            ]
+            minutes = [results[trains[(s, r, k)].id]["seconds"] / 60 for k in seeds]
+            parts.append(
+                f"| {r} | {seeds_text(g)} | {seeds_text(p)} | "
+                f"{best / idm['mean_return'] - 1:+.1%} | {free[0]:.3f}, {free[1]:.3f} | "
+                f"{sum(minutes) / len(minutes):.1f} | {', '.join(f'{x:.0f}' for x in g)} |"
+            )
+        body = "\n".join(parts)
+        print(body)
+        if not args.no_write and not math.isnan(idm["mean_return"]):
+            write_section(f"ablation_{s}", body, page("ablation"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
