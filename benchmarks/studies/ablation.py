@@ -3,7 +3,7 @@ paper's gt-ca2c and against gt-cppo with one of its choices taken back, each row
 same budget of transitions with 3 seeds and tested on the same held-out episodes, beside
 IDM-MOBIL and the planner's figure where the planning-ceiling study has one.
 
-Run: python -m benchmarks.studies.ablation [--steps 300000] [--seeds 3] [--episodes 100]
+Run: python -m benchmarks.studies.ablation [--steps 150000] [--seeds 3] [--episodes 100]
 [--scenarios highway] [--rows all] [--jobs 2]. Every (scenario, row, seed) is a training job
 and every test a call job of the harness's job engine in --runs (default runs/ablation), so a
 cut run continues where it stopped. A row's figure is the mean over seeds of each seed's mean
@@ -51,7 +51,8 @@ ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "gt-cppo, no centralised critic": ("gt-cppo", {"central_critic": False}),
     "gt-cppo, the paper's dual term": ("gt-cppo", {"dual_scaling": "paper"}),
     "gt-cppo, epsilon 0.2 held": ("gt-cppo", {"epsilon_start": 0.2, "epsilon_end": 0.2}),
-    "gt-cppo, decisions held 4 steps": ("gt-cppo", {"hold": 4}),
+    "gt-cppo, a decision every step": ("gt-cppo", {"hold": 1}),
+    "fc-cppo (the FC encoder)": ("fc-cppo", {}),
 }
 """Each row: (method preset, TrainConfig overrides); a gt-cppo row without one choice."""
 
@@ -99,7 +100,7 @@ def seeds_text(values: list[float]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=300_000, help="transitions per training run")
+    ap.add_argument("--steps", type=int, default=150_000, help="transitions per training run")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=100, help="test episodes per run")
     ap.add_argument("--num-envs", type=int, default=64)

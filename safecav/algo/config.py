@@ -67,6 +67,7 @@ METHODS: dict[str, dict[str, Any]] = {
         "shield": "mask",
         "update": "ppo",
         "rollout_steps": 32,
+        "hold": 4,
         "value_norm": True,
         "agent_id": True,
         "central_critic": True,
@@ -76,10 +77,15 @@ METHODS: dict[str, dict[str, Any]] = {
         "epsilon_decay": 0.25,
     },
 }
+METHODS["fc-cppo"] = {**METHODS["gt-cppo"], "encoder": "fc"}
+
+PAPER_METHODS = ("gt-ca2c", "fc-ca2c", "gt-ca2c-noss")
+"""The methods of the paper's tables (the harness's default rows)."""
 """The methods, each a preset of TrainConfig, not a code path of its own: the paper's three and
 gt-cppo, the improved learner (same encoder, shield, constraint and consensus; a PPO update,
 value normalisation, agent roles, a centralised critic, a normalised dual term and exploration
-that ends; docs/benchmarks/ablation.md measures each)."""
+that ends; docs/benchmarks/ablation.md measures each), and fc-cppo, the same learner on the FC
+encoder."""
 
 
 @dataclass(frozen=True)

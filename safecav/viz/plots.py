@@ -17,6 +17,8 @@ METHOD_COLORS = {
     "gt-ca2c": "#1f77b4",
     "fc-ca2c": "#ff7f0e",
     "gt-ca2c-noss": "#9467bd",
+    "gt-cppo": "#2ca02c",
+    "fc-cppo": "#8c564b",
     "idm-mobil": "#7f7f7f",
     "random": "#bcbd22",
     "keep-lane": "#17becf",

@@ -16,7 +16,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from safecav.algo.config import METHODS, TrainConfig, method_config
+from safecav.algo.config import METHODS, PAPER_METHODS, TrainConfig, method_config
 from safecav.algo.runs import BEST_FILE
 from safecav.config import ConfigError, replace_checked, require
 from safecav.experiments.harness.jobs import Job
@@ -77,8 +77,9 @@ class ReproduceConfig:
     """Name of the preset the sizes came from (quick or paper)."""
     seeds: int = 1
     """Training seeds per (method, scenario): 0 .. seeds-1."""
-    methods: tuple[str, ...] = tuple(METHODS)
-    """Methods to train (subset of gt-ca2c, fc-ca2c, gt-ca2c-noss)."""
+    methods: tuple[str, ...] = PAPER_METHODS
+    """Methods to train (a subset of safecav.algo.config.METHODS; the paper's three by
+    default, the paper preset adds gt-cppo)."""
     baselines: tuple[str, ...] = BASELINES
     """Reference drivers (a subset of BASELINE_CHOICES: idm-mobil, random, keep-lane,
     planner)."""
@@ -174,7 +175,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"seeds": 1, "train_steps": 102_400, "test_episodes": 100, "test_num_envs": 100},
     # The full protocol: 3 seeds, 500 test episodes per training seed; the training budget is
     # sized from measured throughput to fit 8 hours on a 2-core CPU (docs/results.md).
-    "paper": {"seeds": 3, "train_steps": 1_500_000, "test_episodes": 500, "test_num_envs": 250},
+    # gt-cppo, the improved learner, beside the paper's methods.
+    "paper": {
+        "seeds": 3,
+        "train_steps": 1_500_000,
+        "test_episodes": 500,
+        "test_num_envs": 250,
+        "methods": (*PAPER_METHODS, "gt-cppo"),
+    },
 }
 
 

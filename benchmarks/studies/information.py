@@ -1,0 +1,148 @@
+"""Information that matters: the GCN-Transformer against the FC encoder, both trained by
+gt-cppo's learner, in the test cells where what an agent knows should decide how it drives:
+more vehicles than in training, and the hazard ahead known only through V2X (on-board sight
+cut to 25 m, so that a follower learns of the braking car only from the CAVs ahead), with and
+without communication.
+
+Run: python -m benchmarks.studies.information [--steps 150000] [--seeds 3] [--episodes 100]
+[--jobs 2]. The training runs are the ablation study's rows "gt-cppo" and "fc-cppo" in the
+same --runs (default runs/ablation, reused when they are finished), trained on highway with
+communication; every test is a call job. Writes the section "information" of
+docs/benchmarks/ablation.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import safecav
+from benchmarks.common import (
+    ROOT,
+    call_job,
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    run_cells,
+    utc_now,
+    write_section,
+)
+from benchmarks.studies import ablation
+from benchmarks.studies.learning import EVAL_SEED
+from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.stats import mean_interval
+from safecav.policies import make_policy
+
+SIGHT = 25.0
+"""On-board detection range of the V2X cells [m] (the radio's range stays 100 m)."""
+
+CELLS: dict[str, tuple[str, bool, dict[str, Any]]] = {
+    "highway, as trained": ("highway", True, {}),
+    "highway-hard: 5 CAVs, denser traffic": ("highway-hard", True, {}),
+    f"highway, sight {SIGHT:g} m: the hazard via V2X": ("highway", True, {"sensor_range": SIGHT}),
+    f"highway, sight {SIGHT:g} m, no V2X": ("highway", False, {"sensor_range": SIGHT}),
+    f"highway-hard, sight {SIGHT:g} m: via V2X": ("highway-hard", True, {"sensor_range": SIGHT}),
+}
+"""Test cells: (scenario, communication, safecav.make overrides)."""
+
+ENCODERS = {"GT": "gt-cppo", "FC": "fc-cppo (the FC encoder)"}
+"""The two encoders, by the ablation row that trained them."""
+
+EVALUATE = "benchmarks.studies.information:evaluate_cell"
+
+
+def evaluate_cell(
+    scenario: str,
+    comm: bool,
+    env: dict[str, Any],
+    episodes: int,
+    folder: Path,
+    run: str | None = None,
+    policy: str | None = None,
+) -> dict:
+    """The trained run `run` (greedy) or the driver `policy` on the cell's test episodes, with
+    the mask shield; its summary."""
+    test_env = safecav.make(
+        scenario, num_envs=min(episodes, 100), seed=EVAL_SEED, shield="mask", comm=comm, **env
+    )
+    act = make_policy(policy, test_env, 0, checkpoint=run)
+    return run_episodes(test_env, act, episodes, progress=False).summary()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=150_000, help="transitions per training run")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--runs", default=str(ROOT / "runs" / "ablation"))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    load_before, started = load_average(), utc_now()
+    root = Path(args.runs).resolve()
+    trains = {
+        (enc, k): ablation.train_job("highway", row, k, args)
+        for enc, row in ENCODERS.items()
+        for k in range(args.seeds)
+    }
+    tests = {}
+    for c, (cell, (scenario, comm, env)) in enumerate(CELLS.items()):
+        where = dict(scenario=scenario, comm=comm, env=env, episodes=args.episodes)
+        for (enc, k), train in trains.items():
+            slug = f"info{c}-{enc}-s{k}-e{args.episodes}"
+            run = str(root / train.folder)
+            job = call_job(f"eval-{slug}", f"evals/{slug}", EVALUATE, run=run, **where)
+            tests[(cell, enc, k)] = dataclasses.replace(
+                job, deps=(train.id,), dep_folders=(train.folder,)
+            )
+        slug = f"info{c}-idm-mobil-e{args.episodes}"
+        tests[(cell, "IDM-MOBIL")] = call_job(
+            f"eval-{slug}", f"evals/{slug}", EVALUATE, policy="idm-mobil", **where
+        )
+    results = run_cells([*trains.values(), *tests.values()], root, threads=1, workers=args.jobs)
+    parts = [
+        "## Information that matters: GT against FC",
+        "",
+        f"Measured by `{command_line(argv)}`, {started} to {utc_now()}: gt-cppo and fc-cppo "
+        f"(the same learner on the GCN-Transformer and on the FC encoder), each trained on "
+        f"highway with communication for {args.steps:,} transitions, {args.seeds} seeds (the "
+        "ablation's runs), tested greedily with the mask shield on the same "
+        f"{args.episodes} held-out episodes of each cell (test seed {EVAL_SEED}). Return: "
+        "mean over seeds of each seed's mean return, 95% t interval over the seeds. "
+        + machine_line(load_before, load_average()),
+        "",
+        "| cell | GT return | FC return | GT over FC | intervals apart | IDM-MOBIL | "
+        "collision-free (GT, FC) |",
+        "| --- | ---: | ---: | ---: | --- | ---: | ---: |",
+    ]
+    for cell in CELLS:
+        stats = {}
+        for enc in ENCODERS:
+            cells = [results[tests[(cell, enc, k)].id]["value"] for k in range(args.seeds)]
+            returns = torch.tensor([x["mean_return"] for x in cells])
+            free = sum(x["collision_free_rate"] for x in cells) / len(cells)
+            stats[enc] = (*mean_interval(returns), free)
+        gt, fc = stats["GT"], stats["FC"]
+        apart = "yes" if gt[1] > fc[2] or fc[1] > gt[2] else "no"
+        idm = results[tests[(cell, "IDM-MOBIL")].id]["value"]["mean_return"]
+        parts.append(
+            f"| {cell} | {gt[0]:.0f} ({gt[1]:.0f}-{gt[2]:.0f}) | {fc[0]:.0f} ({fc[1]:.0f}-"
+            f"{fc[2]:.0f}) | {gt[0] / fc[0] - 1:+.1%} | {apart} | {idm:.0f} | "
+            f"{gt[3]:.3f}, {fc[3]:.3f} |"
+        )
+    body = "\n".join(parts)
+    print(body)
+    if not args.no_write:
+        write_section("information", body, page("ablation"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
