@@ -265,15 +265,14 @@ class Trainer:
         step_resets[1:] = rollout.dones[:-1]
         index = window_index(step_resets, c.num_frames)  # [S, B, T]
         frames = Graph(*(torch.stack(parts) for parts in zip(*rollout.frames, strict=True)))
-        every = torch.arange(b, device=index.device)
         if c.update == "a2c":
-            outputs = self._outputs(frames, index, every)
+            outputs = self._outputs(frames, index)
             targets = self._targets(rollout, outputs)
-            losses = self._losses(rollout, outputs, targets, every, old_log_probs=None)
+            losses = self._losses(rollout, outputs, targets, old_log_probs=None)
             self._apply(losses["total"])
         else:
             with torch.no_grad():
-                outputs = self._outputs(frames, index, every)
+                outputs = self._outputs(frames, index)
                 targets = self._targets(rollout, outputs)
                 old = self._policy(outputs[0], rollout.safe, rollout.epsilon)
                 old = old.log_prob(rollout.actions.clamp(max=outputs[0].shape[-1] - 1))
@@ -282,7 +281,7 @@ class Trainer:
                 order = torch.randperm(b, generator=self.gen, device=c.device)
                 for lanes in order.split(per):
                     mb = self._outputs(frames, index, lanes)
-                    losses = self._losses(rollout, mb, targets, lanes, old_log_probs=old[:, lanes])
+                    losses = self._losses(rollout, mb, targets, old[:, lanes], lanes)
                     self._apply(losses["total"])
         measured = targets["measured"]
         lam = self.dual.update(measured) if c.dual_update else self.dual.value
@@ -301,12 +300,14 @@ class Trainer:
             "consensus/param_spread": self.agents.spread(),
         }
 
-    def _outputs(self, frames: Graph, index: torch.Tensor, lanes: torch.Tensor):
+    def _outputs(self, frames: Graph, index: torch.Tensor, lanes: torch.Tensor | None = None):
         """(logits [S, b, A, K], V [S, b, A], V^C [S, b, A]) of the rollout's decisions in
-        `lanes` [b], from frames [L, B, A, ...] and windows `index` [S, B, T]."""
-        picked = Graph(*(x.index_select(1, lanes) for x in frames))
-        tokens = self.agents.call("encoder.encode_frames", self._input(picked), agent_dim=2)
-        windows = gather_windows(tokens, index.index_select(1, lanes))  # [S, b, A, T, D]
+        `lanes` [b] (None: every lane), from frames [L, B, A, ...] and windows `index` [S, B, T]."""
+        if lanes is not None:
+            frames = Graph(*(x.index_select(1, lanes) for x in frames))
+            index = index.index_select(1, lanes)
+        tokens = self.agents.call("encoder.encode_frames", self._input(frames), agent_dim=2)
+        windows = gather_windows(tokens, index)  # [S, b, A, T, D]
         s_len, b, a = windows.shape[:3]
         logits, values, cost_values = agent_outputs(
             self.agents, windows.reshape(s_len * b, a, *windows.shape[3:])
@@ -362,19 +363,26 @@ class Trainer:
         the policy without the mixture (no importance correction)."""
         return masked_distribution(logits, safe, epsilon if self.cfg.update == "ppo" else 0.0)
 
-    def _losses(self, rollout, outputs, targets, lanes, old_log_probs) -> dict[str, torch.Tensor]:
-        """Per-agent losses [A] over the decisions of `lanes`; `total` is what is descended."""
+    def _losses(
+        self, rollout, outputs, targets, old_log_probs=None, lanes=None
+    ) -> dict[str, torch.Tensor]:
+        """Per-agent losses [A] over the decisions of `lanes` (None: every lane); the clipped
+        surrogate where `old_log_probs` are given, else the policy gradient. `total` is what
+        is descended."""
         c = self.cfg
         logits, values, cost_values = outputs
-        pick = {k: v.index_select(1, lanes) for k, v in targets.items() if k != "measured"}
-        here = rollout.present.index_select(1, lanes).to(values.dtype)
-        safe, actions = rollout.safe.index_select(1, lanes), rollout.actions.index_select(1, lanes)
+
+        def pick(x: torch.Tensor) -> torch.Tensor:
+            return x if lanes is None else x.index_select(1, lanes)
+
+        here = pick(rollout.present).to(values.dtype)
+        safe, actions = pick(rollout.safe), pick(rollout.actions)
         dist = self._policy(logits, safe, rollout.epsilon)
         logp = dist.log_prob(actions.clamp(max=logits.shape[-1] - 1))
-        w = pick["valid"].to(logp.dtype)
+        w = pick(targets["valid"]).to(logp.dtype)
         n_valid = w.sum((0, 1)).clamp(min=1.0)  # per agent
         n_here = here.sum((0, 1)).clamp(min=1.0)
-        adv = pick["advantage"]
+        adv = pick(targets["advantage"])
         out = {}
         if old_log_probs is None:
             actor = -((logp * adv * w).sum((0, 1)) / n_valid)  # [A]
@@ -387,8 +395,9 @@ class Trainer:
                 (((ratio - 1.0).abs() > c.clip_ratio) * w).sum((0, 1)) / n_valid
             ).detach()
         entropy = (dist.entropy() * w).sum((0, 1)) / n_valid
-        critic = (((pick["reward_target"] - values) ** 2) * here).sum((0, 1)) / n_here
-        cost_critic = (((pick["cost_target"] - cost_values) ** 2) * here).sum((0, 1)) / n_here
+        critic = (((pick(targets["reward_target"]) - values) ** 2) * here).sum((0, 1)) / n_here
+        cost_critic = (((pick(targets["cost_target"]) - cost_values) ** 2) * here).sum((0, 1))
+        cost_critic = cost_critic / n_here
         total = actor - c.entropy_coef * entropy + c.value_coef * (critic + cost_critic)
         return {
             "total": total,

@@ -163,14 +163,13 @@ def test_a_ppo_update_raises_the_probability_of_its_better_actions():
                 p.copy_(v)
             trainer.reward_norm.__init__()  # the targets as the update saw them
             trainer.cost_norm.__init__()
-            b = rollout.actions.shape[1]
             steps = torch.zeros_like(rollout.dones)
             steps[1:] = rollout.dones[:-1]
             from safecav.models import Graph, window_index
 
             index = window_index(steps, trainer.cfg.num_frames)
             frames = Graph(*(torch.stack(x) for x in zip(*rollout.frames, strict=True)))
-            outputs = trainer._outputs(frames, index, torch.arange(b))
+            outputs = trainer._outputs(frames, index)
             dist = trainer._policy(outputs[0], rollout.safe, rollout.epsilon)
             return dist.log_prob(rollout.actions.clamp(max=6)), outputs
 

@@ -320,14 +320,48 @@ def test_a_folder_from_before_a_new_harness_key_is_continued(local_run, tmp_path
         reproduce(other, copy, jobs=1, threads=1, echo=lambda *_: None)
 
 
+def test_sampled_rows_sample_the_trained_policy(local_run, tmp_path):
+    """sampled=true adds a "(sampled)" row per method to Table II, from the same runs (none is
+    retrained) driven by sampling over the safe set; the greedy rows stay as they were."""
+    import shutil
+
+    cfg, out, report = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    saved = json.loads((copy / "reproduce.json").read_text())
+    saved["sampled"] = True
+    (copy / "reproduce.json").write_text(json.dumps(saved))
+    sampled_cfg = preset_config("quick", **{**TINY, "sampled": True})
+    again = reproduce(sampled_cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    started = _started(copy)[-1]
+    assert started and all(job.startswith("eval-") and "-sampled-" in job for job in started)
+    cells = {(c["row"], c["policy"]): c for c in again["table2"]}
+    for c in report["table2"]:
+        assert cells[c["row"], c["policy"]] == c
+    for method in cfg.methods:
+        assert (TEST_ROWS[0].name, f"{method} (sampled)") in cells
+    differ = [
+        (row, m)
+        for (row, m) in cells
+        if m.endswith("(sampled)")
+        and cells[row, m]["mean_return"] != cells[row, m.removesuffix(" (sampled)")]["mean_return"]
+    ]
+    assert differ  # sampling is not the greedy policy
+
+
 def test_paper_preset_follows_the_protocol():
     cfg = preset_config("paper")
     graph = build_jobs(cfg)
     assert len({j.id for j in graph}) == len(graph) and len({j.folder for j in graph}) == len(graph)
     trains = [j for j in graph if j.kind == "train"]
-    assert len(trains) == 3 * 2 * cfg.seeds and cfg.seeds == 3
+    assert "gt-cppo" in cfg.methods and cfg.seeds == 3
+    assert len(trains) == len(cfg.methods) * 2 * cfg.seeds
+    assert all(j.spec["config"]["validate_every"] > 0 for j in trains)
     evals = [j for j in graph if j.kind == "eval"]
     assert all(j.spec["episodes"] >= 500 for j in evals)
+    learned = [j.spec for j in evals if j.spec["run"]]
+    assert all(s["checkpoint"] == "best.pt" for s in learned)
+    assert {s.get("greedy", True) for s in learned} == {True, False}
     assert build_jobs(cfg) == graph  # deterministic ids, folders and specs
 
 

@@ -199,7 +199,8 @@ def _evaluate(job: Job, root: Path) -> dict[str, Any]:
         # "checkpoint": the run's file to drive (best.pt: chosen on validation seeds); a spec
         # without it (all made before it existed) drives checkpoint.pt.
         chosen = run / spec.get("checkpoint", CHECKPOINT_FILE)
-        policy = make_policy(None, env, spec["seed"], checkpoint=chosen)
+        greedy = spec.get("greedy", True)  # False: the "(sampled)" row of the method
+        policy = make_policy(None, env, spec["seed"], checkpoint=chosen, greedy=greedy)
     else:
         env = make_env(spec, shield=spec["shield"])
         policy = make_policy(spec["policy"], env, spec["seed"])

@@ -102,6 +102,9 @@ class ReproduceConfig:
     of its validation seed, safecav/protocol.py, and keeps the best)."""
     validation_episodes: int = 100
     """Episodes of each validation with checkpoint="validation"."""
+    sampled: bool = False
+    """Whether Table II also tests every trained method sampling from its distribution over
+    the safe set (rows "METHOD (sampled)"), beside the greedy policy of every row."""
     snapshot_episodes: int = 32
     """Test episodes searched for a success and a failure to draw."""
     env: dict[str, Any] = field(default_factory=dict)
@@ -133,6 +136,7 @@ class ReproduceConfig:
             f"positive, got {self.validation_episodes!r}",
         )
         require(0.0 < self.train_tail <= 1.0, "train_tail", "in (0, 1]")
+        require(isinstance(self.sampled, bool), "sampled", f"true or false, got {self.sampled!r}")
         require(isinstance(self.env, dict), "env", "a dict of safecav.make overrides")
         _check_train_overrides(self.train_overrides)
 
@@ -175,13 +179,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"seeds": 1, "train_steps": 102_400, "test_episodes": 100, "test_num_envs": 100},
     # The full protocol: 3 seeds, 500 test episodes per training seed; the training budget is
     # sized from measured throughput to fit 8 hours on a 2-core CPU (docs/results.md).
-    # gt-cppo, the improved learner, beside the paper's methods.
+    # gt-cppo, the improved learner, beside the paper's methods; each method tested greedy and
+    # sampled, at the checkpoint chosen on validation seeds (docs/design.md, "Test protocol").
     "paper": {
         "seeds": 3,
         "train_steps": 1_500_000,
         "test_episodes": 500,
         "test_num_envs": 250,
         "methods": (*PAPER_METHODS, "gt-cppo"),
+        "sampled": True,
+        "checkpoint": "validation",
     },
 }
 
@@ -220,6 +227,17 @@ def train_job(cfg: ReproduceConfig, method: str, scenario: str, seed: int) -> Jo
     return Job(f"train-{name}", "train", f"runs/{name}", {"config": dataclasses.asdict(train_cfg)})
 
 
+def sampled_name(method: str) -> str:
+    """The Table II row of `method` sampling from its policy instead of acting greedily."""
+    return f"{method} (sampled)"
+
+
+def table_policies(cfg: ReproduceConfig) -> list[str]:
+    """The policies of Table II in order: each method (and its sampled row), the baselines."""
+    methods = [n for m in cfg.methods for n in ((m, sampled_name(m)) if cfg.sampled else (m,))]
+    return [*methods, *cfg.baselines]
+
+
 def _eval_spec(cfg: ReproduceConfig, row: TestRow, policy: str, seed: int, run: str | None):
     chosen = {"checkpoint": BEST_FILE} if run is not None and cfg.checkpoint == "validation" else {}
     return {
@@ -254,18 +272,21 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
                 if row.shield_preset != "safecav" and METHODS[method]["shield"] == "off":
                     continue  # no shield, so no shield preset to compare
                 run = runs[method, row.model, seed]
-                spec = _eval_spec(cfg, row, method, seed, run.folder)
-                folder = f"evals/{row.name}/{method}-s{seed}"
-                jobs.append(
-                    Job(
-                        f"eval-{row.name}-{method}-s{seed}",
-                        "eval",
-                        folder,
-                        spec,
-                        (run.id,),
-                        (run.folder,),
+                for name in (method, sampled_name(method)) if cfg.sampled else (method,):
+                    spec = _eval_spec(cfg, row, name, seed, run.folder)
+                    if name != method:
+                        spec["greedy"] = False
+                    slug = name.replace(" (sampled)", "-sampled")
+                    jobs.append(
+                        Job(
+                            f"eval-{row.name}-{slug}-s{seed}",
+                            "eval",
+                            f"evals/{row.name}/{slug}-s{seed}",
+                            spec,
+                            (run.id,),
+                            (run.folder,),
+                        )
                     )
-                )
             for policy in cfg.baselines:
                 spec = _eval_spec(cfg, row, policy, seed, None)
                 folder = f"evals/{row.name}/{policy}-t{seed}"

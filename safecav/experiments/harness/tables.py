@@ -20,7 +20,13 @@ import torch
 from safecav.algo.runs import METRICS_FILE
 from safecav.experiments.harness.figures import make_figures
 from safecav.experiments.harness.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
-from safecav.experiments.harness.protocol import TEST_ROWS, build_jobs, harness_dict, preset_config
+from safecav.experiments.harness.protocol import (
+    TEST_ROWS,
+    build_jobs,
+    harness_dict,
+    preset_config,
+    table_policies,
+)
 from safecav.experiments.stats import mean_interval, mean_text, rate_text, wilson_interval
 from safecav.files import atomic_write_bytes
 
@@ -105,7 +111,7 @@ def table1(cfg, graph, root: Path) -> list[dict[str, Any]]:
 def table2(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """Test results per (row, policy), pooled over training seeds (same test episodes)."""
     evals = [j for j in graph if j.kind == "eval"]
-    policies = [*cfg.methods, *cfg.baselines]
+    policies = table_policies(cfg)
     out = []
     for row in TEST_ROWS:
         for policy in policies:
