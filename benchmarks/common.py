@@ -10,6 +10,7 @@ of the page is written by hand.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -226,6 +227,11 @@ def record_results(
     for record in new:
         append_jsonl(path, record)
     return new
+
+
+def after(job: Job, train: Job) -> Job:
+    """`job` run once the training job `train` is finished, with its folder."""
+    return dataclasses.replace(job, deps=(train.id,), dep_folders=(train.folder,))
 
 
 def call_job(job_id: str, folder: str, function: str, **args: Any) -> Job:

@@ -25,7 +25,6 @@ import torch
 
 from benchmarks.common import (
     ROOT,
-    call_job,
     command_line,
     load_average,
     machine_line,
@@ -34,13 +33,10 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
-from benchmarks.studies.learning import EVAL_SEED
+from benchmarks.studies.learning import EVAL_SEED, eval_job
 from safecav.algo.config import method_config
 from safecav.experiments.harness.jobs import Job
 from safecav.experiments.stats import mean_interval
-
-EVALUATE = "benchmarks.studies.learning:evaluate_cell"
-"""The test of one row and seed (greedy or sampled) or of a baseline."""
 
 ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "gt-ca2c (the paper's)": ("gt-ca2c", {}),
@@ -73,21 +69,6 @@ def train_job(scenario: str, row: str, seed: int, args) -> Job:
     )
     folder = f"{scenario}-r{SLUGS[row]}-s{seed}"
     return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg)})
-
-
-def test_job(scenario: str, name: str, args, train: Job | None = None, **where: Any) -> Job:
-    cell = f"{scenario}-{name}-e{args.episodes}"
-    job = call_job(
-        f"eval-{cell}",
-        f"evals/{cell}",
-        EVALUATE,
-        scenario=scenario,
-        episodes=args.episodes,
-        **where,
-    )
-    if train is not None:
-        job = dataclasses.replace(job, deps=(train.id,), dep_folders=(train.folder,))
-    return job
 
 
 def seeds_text(values: list[float]) -> str:
@@ -129,12 +110,13 @@ def main(argv: list[str] | None = None) -> int:
     for (s, r, k), train in trains.items():
         run = str(root / train.folder)
         slug = f"r{SLUGS[r]}-s{k}"
-        tests[(s, r, k, "greedy")] = test_job(s, slug, args, train, run=run)
-        tests[(s, r, k, "sampled")] = test_job(
-            s, f"{slug}-sampled", args, train, run=run, greedy=False
+        tests[(s, r, k, "greedy")] = eval_job(s, slug, args.episodes, train, run=run)
+        sampled = f"{slug}-sampled"
+        tests[(s, r, k, "sampled")] = eval_job(
+            s, sampled, args.episodes, train, run=run, greedy=False
         )
     for s in scenarios:
-        tests[(s, "idm-mobil")] = test_job(s, "idm-mobil", args, policy="idm-mobil")
+        tests[(s, "idm-mobil")] = eval_job(s, "idm-mobil", args.episodes, policy="idm-mobil")
     results = run_cells([*trains.values(), *tests.values()], root, threads=1, workers=args.jobs)
     for s in scenarios:
         idm = results[tests[(s, "idm-mobil")].id]["value"]

@@ -14,7 +14,6 @@ docs/benchmarks/ablation.md.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import torch
 import safecav
 from benchmarks.common import (
     ROOT,
+    after,
     call_job,
     command_line,
     load_average,
@@ -99,9 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             slug = f"info{c}-{enc}-s{k}-e{args.episodes}"
             run = str(root / train.folder)
             job = call_job(f"eval-{slug}", f"evals/{slug}", EVALUATE, run=run, **where)
-            tests[(cell, enc, k)] = dataclasses.replace(
-                job, deps=(train.id,), dep_folders=(train.folder,)
-            )
+            tests[(cell, enc, k)] = after(job, train)
         slug = f"info{c}-idm-mobil-e{args.episodes}"
         tests[(cell, "IDM-MOBIL")] = call_job(
             f"eval-{slug}", f"evals/{slug}", EVALUATE, policy="idm-mobil", **where

@@ -29,11 +29,21 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
 import safecav
-from benchmarks.common import FIGURES, ROOT, call_job, page, run_cells, save_figure, write_section
+from benchmarks.common import (
+    FIGURES,
+    ROOT,
+    after,
+    call_job,
+    page,
+    run_cells,
+    save_figure,
+    write_section,
+)
 from safecav.algo.config import method_config
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.jobs import Job
@@ -201,6 +211,18 @@ def train_job(scenario: str, method: str, args, overrides: dict) -> Job:
     return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg), **budget})
 
 
+def eval_job(
+    scenario: str, slug: str, episodes: int, train: Job | None = None, **where: Any
+) -> Job:
+    """The call job testing `where` (a run or a policy, `evaluate_cell`'s arguments) on
+    `episodes` test episodes of `scenario`, after the training job `train` if there is one."""
+    cell = f"{scenario}-{slug}-e{episodes}"
+    job = call_job(
+        f"eval-{cell}", f"evals/{cell}", EVALUATE, scenario=scenario, episodes=episodes, **where
+    )
+    return job if train is None else after(job, train)
+
+
 def eval_jobs(scenario: str, trains: dict[str, Job], args) -> dict[str, Job]:
     """The call job of every row of a scenario's table, by the row's name: each trained method
     greedy, each sampled (both after its training job), then the baselines."""
@@ -208,18 +230,7 @@ def eval_jobs(scenario: str, trains: dict[str, Job], args) -> dict[str, Job]:
     jobs: dict[str, Job] = {}
 
     def add(name: str, slug: str, train: Job | None = None, **where) -> None:
-        cell = f"{scenario}-{slug}-e{args.episodes}"
-        job = call_job(
-            f"eval-{cell}",
-            f"evals/{cell}",
-            EVALUATE,
-            scenario=scenario,
-            episodes=args.episodes,
-            **where,
-        )
-        if train is not None:
-            job = dataclasses.replace(job, deps=(train.id,), dep_folders=(train.folder,))
-        jobs[name] = job
+        jobs[name] = eval_job(scenario, slug, args.episodes, train, **where)
 
     for method, train in trains.items():
         add(method, method, train, run=str(root / train.folder))

@@ -140,10 +140,8 @@ def _ppo(**kw):
     return method_config("gt-cppo", **{**base, **kw})
 
 
-def test_a_ppo_update_raises_the_probability_of_its_better_actions():
-    """The clipped surrogate ascends: on the batch it was computed from, the actions with a
-    positive advantage become more likely and the others less (a policy-improvement step)."""
-    trainer = Trainer(_ppo(lr=1e-3, ppo_epochs=4))
+def _cycle_rollout(trainer):
+    """Run one training cycle; the rollout its update was given."""
     seen = {}
     update = trainer._update
 
@@ -152,9 +150,16 @@ def test_a_ppo_update_raises_the_probability_of_its_better_actions():
         return update(rollout)
 
     trainer._update = spy
-    before = [p.detach().clone() for p in trainer.agents.stacked]
     trainer.cycle()
-    rollout = seen["rollout"]
+    return seen["rollout"]
+
+
+def test_a_ppo_update_raises_the_probability_of_its_better_actions():
+    """The clipped surrogate ascends: on the batch it was computed from, the actions with a
+    positive advantage become more likely and the others less (a policy-improvement step)."""
+    trainer = Trainer(_ppo(lr=1e-3, ppo_epochs=4))
+    before = [p.detach().clone() for p in trainer.agents.stacked]
+    rollout = _cycle_rollout(trainer)
     after = [p.detach().clone() for p in trainer.agents.stacked]
 
     def log_probs(params):
@@ -225,17 +230,7 @@ def test_an_emergency_stop_is_never_held():
 
 
 def test_held_decisions_execute_only_verified_actions_and_only_decisions_are_learned():
-    trainer = Trainer(_ppo(hold=4, rollout_steps=24))
-    seen = {}
-    update = trainer._update
-
-    def spy(rollout):
-        seen["rollout"] = rollout
-        return update(rollout)
-
-    trainer._update = spy
-    trainer.cycle()
-    r = seen["rollout"]
+    r = _cycle_rollout(Trainer(_ppo(hold=4, rollout_steps=24)))
     k = r.safe.shape[-1]
     executed = r.actions < k
     # every executed action was in the step's safe set (an emergency stop has an empty one)
