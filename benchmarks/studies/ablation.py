@@ -71,6 +71,12 @@ def train_job(scenario: str, row: str, seed: int, args) -> Job:
     return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg)})
 
 
+def gap_share(value: float, idm: dict, ceiling: dict) -> float:
+    """(value - IDM-MOBIL) / (planner - IDM-MOBIL): 1 at the ceiling, 0 at IDM-MOBIL."""
+    room = ceiling["mean_return"] - idm["mean_return"]
+    return (value - idm["mean_return"]) / room if room > 0 else float("nan")
+
+
 def seeds_text(values: list[float]) -> str:
     mean = sum(values) / len(values)
     if len(values) < 2:
@@ -89,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", default="all", help="comma-separated row numbers (0-based)")
     ap.add_argument("--runs", default=str(ROOT / "runs" / "ablation"))
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes, one thread each")
+    ap.add_argument(
+        "--planner",
+        action="store_true",
+        help="test the planning ceiling on the same episodes too (about 12 s per episode)",
+    )
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     names = list(ROWS)
@@ -117,9 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     for s in scenarios:
         tests[(s, "idm-mobil")] = eval_job(s, "idm-mobil", args.episodes, policy="idm-mobil")
+        if args.planner:
+            tests[(s, "planner")] = eval_job(s, "planner", args.episodes, policy="planner")
     results = run_cells([*trains.values(), *tests.values()], root, threads=1, workers=args.jobs)
     for s in scenarios:
         idm = results[tests[(s, "idm-mobil")].id]["value"]
+        ceiling = results[tests[(s, "planner")].id]["value"] if args.planner else None
         parts = [
             f"## Ablation of gt-cppo on {s}",
             "",
@@ -133,11 +147,22 @@ def main(argv: list[str] | None = None) -> int:
             + machine_line(load_before, load_average()),
             "",
             f"IDM-MOBIL on the same episodes: return {idm['mean_return']:.0f}, collision-free "
-            f"{idm['collision_free_rate']:.3f}.",
+            f"{idm['collision_free_rate']:.3f}"
+            + (
+                f"; the planning ceiling (safecav/policies/planner.py at its default budget): "
+                f"{ceiling['mean_return']:.0f}, collision-free "
+                f"{ceiling['collision_free_rate']:.3f}. Share of the gap: (row - IDM-MOBIL) / "
+                "(planner - IDM-MOBIL), of the better of greedy and sampled."
+                if ceiling
+                else "."
+            ),
             "",
             "| row | greedy return | sampled return | vs IDM-MOBIL (best of the two) | "
-            "collision-free (greedy, sampled) | minutes per run | greedy per seed |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+            + ("share of the gap | " if ceiling else "")
+            + "collision-free (greedy, sampled) | minutes per run | greedy per seed |",
+            "| --- | ---: | ---: | ---: | "
+            + ("---: | " if ceiling else "")
+            + "---: | ---: | --- |",
         ]
         for r in names:
             seeds = range(args.seeds)
@@ -153,7 +178,9 @@ def main(argv: list[str] | None = None) -> int:
             minutes = [results[trains[(s, r, k)].id]["seconds"] / 60 for k in seeds]
             parts.append(
                 f"| {r} | {seeds_text(g)} | {seeds_text(p)} | "
-                f"{best / idm['mean_return'] - 1:+.1%} | {free[0]:.3f}, {free[1]:.3f} | "
+                f"{best / idm['mean_return'] - 1:+.1%} | "
+                + (f"{gap_share(best, idm, ceiling):.0%} | " if ceiling else "")
+                + f"{free[0]:.3f}, {free[1]:.3f} | "
                 f"{sum(minutes) / len(minutes):.1f} | {', '.join(f'{x:.0f}' for x in g)} |"
             )
         body = "\n".join(parts)

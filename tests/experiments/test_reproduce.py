@@ -267,7 +267,12 @@ def test_validation_chooses_the_tested_checkpoint_on_request():
     assert all(j.spec["config"]["validate_every"] == 0 for j in default if j.kind == "train")
     graph = build_jobs(preset_config("quick", checkpoint="validation", validation_episodes=50))
     trains = [j.spec["config"] for j in graph if j.kind == "train"]
-    assert all((c["validate_every"], c["validate_episodes"]) == (10, 50) for c in trains)
+    cycles = [c["total_steps"] // (c["rollout_steps"] * c["num_envs"]) for c in trains]
+    assert all(
+        (c["validate_every"], c["validate_episodes"]) == (n // 10, 50)
+        for c, n in zip(trains, cycles, strict=True)
+    )
+    assert {n // 10 for n in cycles} == {10, 5}  # 100 cycles of 16 steps, 50 of 32 (gt-cppo)
     evals = [j.spec for j in graph if j.kind == "eval"]
     assert all(s.get("checkpoint") == ("best.pt" if s["run"] else None) for s in evals)
     with pytest.raises(ConfigError, match="checkpoint: one of last, validation"):

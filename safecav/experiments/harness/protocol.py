@@ -78,8 +78,8 @@ class ReproduceConfig:
     seeds: int = 1
     """Training seeds per (method, scenario): 0 .. seeds-1."""
     methods: tuple[str, ...] = PAPER_METHODS
-    """Methods to train (a subset of safecav.algo.config.METHODS; the paper's three by
-    default, the paper preset adds gt-cppo)."""
+    """Methods to train (a subset of safecav.algo.config.METHODS; the presets train the
+    paper's three and gt-cppo)."""
     baselines: tuple[str, ...] = BASELINES
     """Reference drivers (a subset of BASELINE_CHOICES: idm-mobil, random, keep-lane,
     planner)."""
@@ -174,13 +174,19 @@ def _check_train_overrides(overrides: Any) -> None:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # Within 20 minutes on a 2-core CPU: 1 seed, 100 cycles of 1,024 transitions per run,
-    # 100 test episodes per cell (docs/results.md has the measured time).
-    "quick": {"seeds": 1, "train_steps": 102_400, "test_episodes": 100, "test_num_envs": 100},
-    # The full protocol: 3 seeds, 500 test episodes per training seed; the training budget is
-    # sized from measured throughput to fit 8 hours on a 2-core CPU (docs/results.md).
-    # gt-cppo, the improved learner, beside the paper's methods; each method tested greedy and
-    # sampled, at the checkpoint chosen on validation seeds (docs/design.md, "Test protocol").
+    # 1 seed, 102,400 transitions per run, 100 test episodes per cell, the paper's methods and
+    # gt-cppo, the improved learner (docs/results.md has the measured time).
+    "quick": {
+        "seeds": 1,
+        "train_steps": 102_400,
+        "test_episodes": 100,
+        "test_num_envs": 100,
+        "methods": (*PAPER_METHODS, "gt-cppo"),
+    },
+    # The full protocol: 3 seeds, 500 test episodes per training seed, each method tested
+    # greedy and sampled at the checkpoint chosen on validation seeds (docs/design.md, "The
+    # reproduction harness"); the budget was sized to fit 8 hours on a 2-core CPU with the
+    # paper's three methods (docs/results.md).
     "paper": {
         "seeds": 3,
         "train_steps": 1_500_000,
