@@ -36,6 +36,13 @@ newest gradient of agent i's loss (at the parameters that collected this cycle's
 so the first cycle already steps along g (vartheta starts from 0, g(previous) = 0) and the
 agents' mean of vartheta equals the mean of their latest gradients after every cycle.
 
+gt-cppo (docs/design.md, "gt-cppo") is this loop with other settings, not another loop:
+update="ppo" replaces the one policy-gradient step by the clipped surrogate on GAE advantages,
+over ppo_epochs passes of minibatches of whole episodes, each minibatch one track-then-step
+(`_apply`); value_norm, agent_id, central_critic, dual_scaling and hold change the targets,
+the heads' inputs, the advantage and which steps are decisions (`_targets`, `_losses`,
+safecav/algo/hold.py).
+
 Deviations, each for a stated reason:
 - The whole per-agent network (shared encoder and all three heads) is the consensus variable
   theta_i: the critics sit on the same encoder as the actor, so their gradients cannot be kept
