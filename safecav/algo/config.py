@@ -279,7 +279,7 @@ class TrainConfig:
                 f"a positive integer, got {value!r}",
             )
         require(
-            self.minibatches <= self.num_envs,
+            self.update != "ppo" or self.minibatches <= self.num_envs,
             "minibatches",
             f"at most num_envs={self.num_envs} (each holds whole episodes), got {self.minibatches}",
         )

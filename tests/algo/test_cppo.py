@@ -133,6 +133,7 @@ def test_bad_ppo_settings_name_the_field():
             method_config("gt-cppo", **{key: value}).validate()
     with pytest.raises(ConfigError, match="minibatches"):
         method_config("gt-cppo", num_envs=4, minibatches=8).validate()
+    method_config("gt-ca2c", num_envs=2).validate()  # the a2c update has no minibatches
 
 
 def _ppo(**kw):
