@@ -9,7 +9,8 @@ and every test a call job of the harness's job engine in --runs (default runs/ab
 cut run continues where it stopped. A row's figure is the mean over seeds of each seed's mean
 test return, with a Student t interval over the seeds (3 seeds: wide; the per-seed figures are
 in the table), and the collision-free rate of all its test episodes together.
-Writes the section "ablation_SCENARIO" of docs/benchmarks/ablation.md.
+Writes the section "ablation_SCENARIO_STEPSk" of docs/benchmarks/ablation.md (STEPS the budget
+in thousands of transitions).
 """
 
 from __future__ import annotations
@@ -186,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         body = "\n".join(parts)
         print(body)
         if not args.no_write and not math.isnan(idm["mean_return"]):
-            write_section(f"ablation_{s}", body, page("ablation"))
+            write_section(f"ablation_{s}_{args.steps // 1000}k", body, page("ablation"))
     return 0
 
 
