@@ -95,6 +95,23 @@ def machine_line(load_before: float, load_after: float, packages: Iterable[str] 
     )
 
 
+def jobs_span(results: dict[str, dict[str, Any]]) -> str:
+    """When the jobs of `results` ran: from the first one's start to the last one's end (UTC),
+    whichever call of the study ran them (a call that reuses finished jobs runs none)."""
+    import calendar
+
+    timed = [r for r in results.values() if "finished" in r]
+    ends = [calendar.timegm(time.strptime(r["finished"], "%Y-%m-%dT%H:%M:%SZ")) for r in timed]
+    starts = [end - r["seconds"] for end, r in zip(ends, timed, strict=True)]
+    if not ends:
+        return "when: not recorded"
+
+    def fmt(t: float) -> str:
+        return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t))
+
+    return f"the jobs ran from {fmt(min(starts))} to {fmt(max(ends))}"
+
+
 def command_line(argv: list[str] | None = None, elide: tuple[str, ...] = ("--note",)) -> str:
     """How this benchmark was run, for its section: `OMP_NUM_THREADS` when set, `python -m
     MODULE` and the arguments (the values of `elide` shortened to "...", the section has them).

@@ -27,11 +27,11 @@ import torch
 from benchmarks.common import (
     ROOT,
     command_line,
+    jobs_span,
     load_average,
     machine_line,
     page,
     run_cells,
-    utc_now,
     write_section,
 )
 from benchmarks.studies.learning import EVAL_SEED, eval_job
@@ -101,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="test the planning ceiling on the same episodes too (about 12 s per episode)",
     )
+    ap.add_argument("--note", default="", help="a sentence for the section (e.g. the load)")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     names = list(ROWS)
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, IndexError):
             ap.error(f"--rows: numbers in 0..{len(ROWS) - 1} or 'all', got {args.rows!r}")
     scenarios = args.scenarios.split(",")
-    load_before, started = load_average(), utc_now()
+    load_before = load_average()
     trains = {
         (s, r, k): train_job(s, r, k, args)
         for s in scenarios
@@ -138,14 +139,15 @@ def main(argv: list[str] | None = None) -> int:
         parts = [
             f"## Ablation of gt-cppo on {s}",
             "",
-            f"Measured by `{command_line(argv)}`, {started} to {utc_now()}: every row trained "
+            f"Measured by `{command_line(argv)}`, {jobs_span(results)}: every row trained "
             f"{args.steps:,} transitions (B = {args.num_envs}) for each of {args.seeds} seeds "
             f"(0..{args.seeds - 1}), one torch thread per run, {args.jobs} runs at a time; each "
             f"seed's policy tested with the mask shield on the same {args.episodes} held-out "
             f"episodes (test seed {EVAL_SEED}), greedily and sampled. Return: mean over seeds of "
             "each seed's mean return (95% t interval over the seeds); per seed in the last "
             "column. Collision-free: all test episodes of the row. "
-            + machine_line(load_before, load_average()),
+            + machine_line(load_before, load_average())
+            + (f" {args.note}" if args.note else ""),
             "",
             f"IDM-MOBIL on the same episodes: return {idm['mean_return']:.0f}, collision-free "
             f"{idm['collision_free_rate']:.3f}"

@@ -26,11 +26,11 @@ from benchmarks.common import (
     after,
     call_job,
     command_line,
+    jobs_span,
     load_average,
     machine_line,
     page,
     run_cells,
-    utc_now,
     write_section,
 )
 from benchmarks.studies import ablation
@@ -83,9 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--runs", default=str(ROOT / "runs" / "ablation"))
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--note", default="", help="a sentence for the section (e.g. the load)")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    load_before, started = load_average(), utc_now()
+    load_before = load_average()
     root = Path(args.runs).resolve()
     trains = {
         (enc, k): ablation.train_job("highway", row, k, args)
@@ -108,13 +109,14 @@ def main(argv: list[str] | None = None) -> int:
     parts = [
         "## Information that matters: GT against FC",
         "",
-        f"Measured by `{command_line(argv)}`, {started} to {utc_now()}: gt-cppo and fc-cppo "
+        f"Measured by `{command_line(argv)}`, {jobs_span(results)}: gt-cppo and fc-cppo "
         f"(the same learner on the GCN-Transformer and on the FC encoder), each trained on "
         f"highway with communication for {args.steps:,} transitions, {args.seeds} seeds (the "
         "ablation's runs), tested greedily with the mask shield on the same "
         f"{args.episodes} held-out episodes of each cell (test seed {EVAL_SEED}). Return: "
         "mean over seeds of each seed's mean return, 95% t interval over the seeds. "
-        + machine_line(load_before, load_average()),
+        + machine_line(load_before, load_average())
+        + (f" {args.note}" if args.note else ""),
         "",
         "| cell | GT return | FC return | GT over FC | intervals apart | IDM-MOBIL | "
         "collision-free (GT, FC) |",
