@@ -30,7 +30,7 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
-from safecav.algo.config import method_config
+from safecav.algo.config import METHODS, method_config
 from safecav.algo.trainer import Trainer
 
 
@@ -83,9 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         ap.error(f"--modes: {bad} not allowed; use eager and/or compiled")
     methods = args.methods.split(",")
-    bad = sorted(set(methods) - {"gt-ca2c", "fc-ca2c", "gt-ca2c-noss"})
+    bad = sorted(set(methods) - set(METHODS))
     if bad:
-        ap.error(f"--methods: {bad} not allowed; use gt-ca2c, fc-ca2c and/or gt-ca2c-noss")
+        ap.error(f"--methods: {bad} not allowed; use any of {', '.join(METHODS)}")
     load0 = load_average()
     rows = []
     for method in methods:
