@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         idm = results[tests[(s, "idm-mobil")].id]["value"]
         ceiling = results[tests[(s, "planner")].id]["value"] if args.planner else None
         parts = [
-            f"## Ablation of gt-cppo on {s}",
+            f"## Ablation of gt-cppo on {s}, {args.steps:,} transitions per run",
             "",
             f"Measured by `{command_line(argv)}`, {jobs_span(results)}: every row trained "
             f"{args.steps:,} transitions (B = {args.num_envs}) for each of {args.seeds} seeds "
