@@ -10,6 +10,7 @@ of the page is written by hand.
 
 from __future__ import annotations
 
+import calendar
 import dataclasses
 import io
 import json
@@ -98,8 +99,6 @@ def machine_line(load_before: float, load_after: float, packages: Iterable[str] 
 def jobs_span(results: dict[str, dict[str, Any]]) -> str:
     """When the jobs of `results` ran: from the first one's start to the last one's end (UTC),
     whichever call of the study ran them (a call that reuses finished jobs runs none)."""
-    import calendar
-
     timed = [r for r in results.values() if "finished" in r]
     ends = [calendar.timegm(time.strptime(r["finished"], "%Y-%m-%dT%H:%M:%SZ")) for r in timed]
     starts = [end - r["seconds"] for end, r in zip(ends, timed, strict=True)]

@@ -37,6 +37,8 @@ class DecisionHold:
 
     def restart(self, lanes: torch.Tensor) -> None:
         """Lanes [B] bool whose episode just ended: their agents decide at the next step."""
+        if self.steps == 1:  # every step decides anyway
+            return
         self.left = torch.where(lanes.unsqueeze(-1), torch.zeros_like(self.left), self.left)
 
     def state_dict(self) -> dict[str, torch.Tensor]:

@@ -281,8 +281,7 @@ class Trainer:
             with torch.no_grad():
                 outputs = self._outputs(frames, index)
                 targets = self._targets(rollout, outputs)
-                old = self._policy(outputs[0], rollout.safe, rollout.epsilon)
-                old = old.log_prob(rollout.actions.clamp(max=outputs[0].shape[-1] - 1))
+                _, old = self._policy(outputs[0], rollout.safe, rollout.actions, rollout.epsilon)
             per = -(-b // c.minibatches)
             for _ in range(c.ppo_epochs):
                 order = torch.randperm(b, generator=self.gen, device=c.device)
@@ -364,11 +363,14 @@ class Trainer:
                 "measured": measured,
             }
 
-    def _policy(self, logits, safe, epsilon: float):
-        """The policy over the safe set that the update moves: under ppo the behaviour policy
-        itself (its epsilon mixture), so that the ratio starts at 1; the paper's a2c ascends
-        the policy without the mixture (no importance correction)."""
-        return masked_distribution(logits, safe, epsilon if self.cfg.update == "ppo" else 0.0)
+    def _policy(self, logits, safe, actions, epsilon: float):
+        """(distribution, log-probabilities of `actions`) of the policy over the safe set that
+        the update moves: under ppo the behaviour policy itself (its epsilon mixture), so that
+        the ratio starts at 1; the paper's a2c ascends the policy without the mixture (no
+        importance correction). An emergency stop (action K) is scored as action K-1; its
+        decision is masked out of every policy loss."""
+        dist = masked_distribution(logits, safe, epsilon if self.cfg.update == "ppo" else 0.0)
+        return dist, dist.log_prob(actions.clamp(max=logits.shape[-1] - 1))
 
     def _losses(
         self, rollout, outputs, targets, old_log_probs=None, lanes=None
@@ -384,8 +386,7 @@ class Trainer:
 
         here = pick(rollout.present).to(values.dtype)
         safe, actions = pick(rollout.safe), pick(rollout.actions)
-        dist = self._policy(logits, safe, rollout.epsilon)
-        logp = dist.log_prob(actions.clamp(max=logits.shape[-1] - 1))
+        dist, logp = self._policy(logits, safe, actions, rollout.epsilon)
         w = pick(targets["valid"]).to(logp.dtype)
         n_valid = w.sum((0, 1)).clamp(min=1.0)  # per agent
         n_here = here.sum((0, 1)).clamp(min=1.0)

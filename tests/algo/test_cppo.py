@@ -176,8 +176,8 @@ def test_a_ppo_update_raises_the_probability_of_its_better_actions():
             index = window_index(steps, trainer.cfg.num_frames)
             frames = Graph(*(torch.stack(x) for x in zip(*rollout.frames, strict=True)))
             outputs = trainer._outputs(frames, index)
-            dist = trainer._policy(outputs[0], rollout.safe, rollout.epsilon)
-            return dist.log_prob(rollout.actions.clamp(max=6)), outputs
+            _, logp = trainer._policy(outputs[0], rollout.safe, rollout.actions, rollout.epsilon)
+            return logp, outputs
 
     old, outputs = log_probs(before)
     targets = trainer._targets(rollout, outputs)

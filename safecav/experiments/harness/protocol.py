@@ -238,9 +238,15 @@ def sampled_name(method: str) -> str:
     return f"{method} (sampled)"
 
 
+def _greedy_modes(cfg: ReproduceConfig) -> tuple[bool, ...]:
+    """How each method is tested: greedy, and sampled too with `sampled`."""
+    return (True, False) if cfg.sampled else (True,)
+
+
 def table_policies(cfg: ReproduceConfig) -> list[str]:
     """The policies of Table II in order: each method (and its sampled row), the baselines."""
-    methods = [n for m in cfg.methods for n in ((m, sampled_name(m)) if cfg.sampled else (m,))]
+    modes = _greedy_modes(cfg)
+    methods = [m if greedy else sampled_name(m) for m in cfg.methods for greedy in modes]
     return [*methods, *cfg.baselines]
 
 
@@ -278,11 +284,12 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
                 if row.shield_preset != "safecav" and METHODS[method]["shield"] == "off":
                     continue  # no shield, so no shield preset to compare
                 run = runs[method, row.model, seed]
-                for name in (method, sampled_name(method)) if cfg.sampled else (method,):
+                for greedy in _greedy_modes(cfg):
+                    name = method if greedy else sampled_name(method)
                     spec = _eval_spec(cfg, row, name, seed, run.folder)
-                    if name != method:
+                    if not greedy:
                         spec["greedy"] = False
-                    slug = name.replace(" (sampled)", "-sampled")
+                    slug = method if greedy else f"{method}-sampled"
                     jobs.append(
                         Job(
                             f"eval-{row.name}-{slug}-s{seed}",
