@@ -15,7 +15,7 @@ import torch
 
 from safecav.safety.barriers import BIG, Rows
 from safecav.safety.context import Setting, as_index, ego, veh
-from safecav.sim.sensing import hides_sight_line
+from safecav.safety.sightlines import vehicles_hide
 
 HIDDEN_STEP = 4.0
 """Spacing of the points behind the ego where a hidden vehicle is looked for [m]."""
@@ -38,27 +38,44 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     lanes = torch.arange(num, device=dev)
     lane_f = lanes.to(ds.dtype)
     s_e, road_e = ego(obs, "s"), as_index(ego(obs, "road"))
-    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
+    x_e, y_e = ego(obs, "x"), ego(obs, "y")
     count = int(math.ceil(st.sensor_range / HIDDEN_STEP))
     back = HIDDEN_STEP * torch.arange(1, count + 1, device=dev, dtype=ds.dtype)  # [P]
     s_pts = s_e.unsqueeze(-1).unsqueeze(-1) - back  # [B, A, 1, P]
-    d_pts = road.lane_offset(lanes).to(ds.dtype).view(1, 1, -1, 1).expand(*s_e.shape, num, count)
-    s_pts = s_pts.expand_as(d_pts)
-    pts = road.cartesian(s_pts, d_pts, road_e.unsqueeze(-1).unsqueeze(-1).expand_as(d_pts))
-    rel = pts - pos_e.unsqueeze(2).unsqueeze(2)  # [B, A, L, P, 2]
-    seen = (rel * rel).sum(-1) <= st.sensor_range**2
+    d_pts = road.lane_offset(lanes).to(ds.dtype).view(1, 1, -1, 1)  # [1, 1, L, 1]
+    # Broadcast, not expanded, and components apart (`road.cartesian` by hand): the road's
+    # vectors are gathered once per agent, and a trailing dimension of 2 makes every
+    # operation several times slower.
+    origin, axis = road.origin[road_e], road.direction[road_e]  # [B, A, 2]
+    normal = road.left_normal[road_e]
+
+    def rel(k: int, pos: torch.Tensor) -> torch.Tensor:  # [B, A, L, P]
+        per_agent = [v[..., k].unsqueeze(-1).unsqueeze(-1) for v in (origin, axis, normal)]
+        return (
+            per_agent[0]
+            + s_pts * per_agent[1]
+            + d_pts * per_agent[2]
+            - pos.unsqueeze(-1).unsqueeze(-1)
+        )
+
+    lx, ly = rel(0, x_e), rel(1, y_e)
+    s_pts = s_pts.expand(*s_e.shape, num, count)
+    seen = lx * lx + ly * ly <= st.sensor_range**2
+    # Only the lane a lane change goes to, outside the lanes the ego's body reaches into, gets
+    # a row (the other lanes' rows are switched off, whatever their gap).
+    alive = (ego(obs, "alive") > 0.5).unsqueeze(-1)
+    exists = lanes.view(1, 1, -1) < road.num_lanes[road_e].unsqueeze(-1)
+    target = (ego(obs, "target_lane").unsqueeze(0) + geo.delta).unsqueeze(-1)  # [G, B, A, 1]
+    changing = (geo.delta != 0).unsqueeze(-1)  # [G, 1, 1, 1]
+    mine = (lane_f >= r_lo.unsqueeze(-1)) & (lane_f <= r_hi.unsqueeze(-1))  # [1, B, A, L]
+    wanted = alive & exists & ((lane_f == target) & changing).any(0) & ~mine.squeeze(0)
     if st.vehicle_occlusion:
-        occ = torch.stack([veh(obs, "x"), veh(obs, "y")], -1) - pos_e.unsqueeze(2)  # [B, A, N, 2]
+        ox, oy = veh(obs, "x") - x_e.unsqueeze(-1), veh(obs, "y") - y_e.unsqueeze(-1)
         margin = st.occluder_radius_factor * vp.width
         radius = st.occluder_radius_factor * veh(obs, "width") + margin
-
-        def per_point(x: torch.Tensor) -> torch.Tensor:  # [B, A, N, ...] -> [B, A, 1, 1, N, ...]
-            return x.unsqueeze(2).unsqueeze(2)
-
-        hides = per_point(obs["known"]) & hides_sight_line(
-            per_point(occ), rel.unsqueeze(-2), per_point(radius)
-        )  # [B, A, L, P, N]
-        seen = seen & ~hides.any(-1)
+        # Only points in range on the road of the wanted lanes need the sight-line test.
+        test = seen & (s_pts >= 0.0) & wanted.unsqueeze(-1)
+        seen = seen & ~vehicles_hide(lx, ly, test, ox, oy, radius, obs["known"])
     hidden = ~seen & (s_pts >= 0.0)  # [B, A, L, P]
     has = hidden.any(-1)
     first = hidden.to(torch.uint8).argmax(-1)
@@ -69,14 +86,8 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     )
     nearer = same.unsqueeze(-1) & occupies & (ds.unsqueeze(-1) < 0)
     nearer = nearer & (-ds.unsqueeze(-1) < gap.unsqueeze(2))
-    alive = (ego(obs, "alive") > 0.5).unsqueeze(-1)
-    exists = lanes.view(1, 1, -1) < road.num_lanes[road_e].unsqueeze(-1)
-    valid = (has & ~nearer.any(2) & alive & exists).unsqueeze(0)  # [1, B, A, L]
-    # Only the lane a lane change goes to, outside the lanes the ego's body reaches into.
-    target = (ego(obs, "target_lane").unsqueeze(0) + geo.delta).unsqueeze(-1)  # [G, B, A, 1]
-    changing = (geo.delta != 0).unsqueeze(-1)  # [G, 1, 1, 1]
-    mine = (lane_f >= r_lo.unsqueeze(-1)) & (lane_f <= r_hi.unsqueeze(-1))  # [1, B, A, L]
-    apply = valid & changing & (lane_f == target) & ~mine
+    valid = (has & ~nearer.any(2) & wanted).unsqueeze(0)  # [1, B, A, L]
+    apply = valid & changing & (lane_f == target)
     v = torch.full_like(gap, float(st.hidden_speed)).unsqueeze(0)
     zero = torch.zeros_like(v)
     return Rows(

@@ -31,7 +31,8 @@ from safecav.safety.junction import (
     split_roles,
     waiting_at_red,
 )
-from safecav.sim.sensing import hides_sight_line, segment_hits_boxes
+from safecav.safety.sightlines import vehicles_hide
+from safecav.sim.sensing import segment_hits_boxes
 from safecav.sim.vehicle import powertrain_accel
 
 
@@ -76,24 +77,25 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     has_buildings = road.buildings is not None and road.buildings.numel() > 0
     if not (has_buildings or st.vehicle_occlusion):
         return seen | radar_seen
-    ib, ia, im, ip = (seen & ~radar_seen).nonzero(as_tuple=True)
-    p0, p1 = pos_e[ib, ia], pts[im, ip]  # [Q, 2]
-    blocked = torch.zeros(ib.shape, dtype=torch.bool, device=pos_e.device)
+    test = seen & ~radar_seen
     # An unknown vehicle can hide a point too. It is unknown because a building or another
     # vehicle hides it, and a sight line that passes within its radius of it passes within
     # that radius of what hides it (the lines from the ego only converge towards it): widen
     # every occluder by the largest vehicle's radius.
     margin = st.occluder_radius_factor * st.vehicle.width if st.vehicle_occlusion else 0.0
     if has_buildings:
+        ib, ia, im, ip = test.nonzero(as_tuple=True)
         grow = torch.tensor([-margin, -margin, margin, margin], dtype=pos_e.dtype)
-        blocked = segment_hits_boxes(p0, p1, road.buildings.to(pos_e.dtype) + grow)
+        boxes = road.buildings.to(pos_e.dtype) + grow
+        walls = segment_hits_boxes(pos_e[ib, ia], pts[im, ip], boxes)
+        seen = seen.index_put((ib, ia, im, ip), ~walls)
+        test = test & seen
     if st.vehicle_occlusion:
-        occ = torch.stack([veh(obs, "x"), veh(obs, "y")], -1)[ib, ia] - p0.unsqueeze(1)
-        line = (p1 - p0).unsqueeze(1)  # [Q, 1, 2]
-        radius = st.occluder_radius_factor * veh(obs, "width")[ib, ia] + margin
-        hides = obs["known"][ib, ia] & hides_sight_line(occ, line, radius)  # [Q, N]
-        blocked = blocked | hides.any(-1)
-    seen = seen.index_put((ib, ia, im, ip), ~blocked)
+        ox = veh(obs, "x") - pos_e[..., :1]  # [B, A, N]
+        oy = veh(obs, "y") - pos_e[..., 1:]
+        radius = st.occluder_radius_factor * veh(obs, "width") + margin
+        hides = vehicles_hide(rel[..., 0], rel[..., 1], test, ox, oy, radius, obs["known"])
+        seen = seen & ~hides
     return seen | radar_seen
 
 
