@@ -69,6 +69,17 @@ def sample_actions(avail: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return torch.multinomial(avail.reshape(b * a, k).float(), 1, generator=gen).reshape(b, a)
 
 
+def policy_actions(env, info: dict, gen: torch.Generator) -> torch.Tensor:
+    """A random driver's actions: uniform among the available ones, or with a shield among the
+    safe ones, the emergency stop where none is safe (the shielded random policy)."""
+    if env.shield is None:
+        return sample_actions(info["available_actions"], gen)
+    safe = info["safe_actions"]
+    none = ~safe.any(-1)
+    picked = sample_actions(safe | none.unsqueeze(-1), gen)
+    return torch.where(none, env.emergency_stop, picked)
+
+
 def make_env(scenario: str, batch: int, mode: str, seed: int = 0, **overrides):
     """safecav env in `mode` ("eager" or "compiled")."""
     if mode == "compiled":
@@ -95,17 +106,17 @@ def time_safecav(
         gen = torch.Generator().manual_seed(seed)
         _, info = env.reset(seed=seed)
         for _ in range(2):  # compiles in compiled mode
-            _, _, _, _, _, info = env.step(sample_actions(info["available_actions"], gen))
+            _, _, _, _, _, info = env.step(policy_actions(env, info, gen))
         setup = time.perf_counter() - t_setup
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < warmup:
-            _, _, _, _, _, info = env.step(sample_actions(info["available_actions"], gen))
+            _, _, _, _, _, info = env.step(policy_actions(env, info, gen))
         alive = torch.zeros((), dtype=torch.long)
         finished = torch.zeros((), dtype=torch.long)
         steps = 0
         t0 = time.perf_counter()
         while True:
-            actions = sample_actions(info["available_actions"], gen)
+            actions = policy_actions(env, info, gen)
             _, _, _, term, trunc, info = env.step(actions)
             # two tiny reductions per step, no sync on CPU: negligible next to a step
             alive += env.state.alive.sum()

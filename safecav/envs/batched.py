@@ -151,10 +151,11 @@ class BatchedEnv:
         self._exits_fn = self.shield.exits if self.shield is not None else None
         if compile:
             # Static shapes: B, N, A are fixed for the env's life. Without a shield the whole
-            # step is one graph; with one, four: the physics, the shield's exit check, the
-            # settling (resets, next observation) and the shield's verdict on the next state
-            # (see docs/benchmarks.md for when it pays off). The eager functions are the
-            # reference.
+            # step is one graph; with one, three: the physics, the shield's exit check and the
+            # settling (resets, next observation). The shield's verdict on the next state
+            # stays eager: compiled it was slower (highway-hard B = 512, 1 thread: 68 against
+            # 35 ms) or no faster (intersection: 65 against 64 ms, after 228 s of compiling;
+            # docs/benchmarks/shield-latency.md). The eager functions are the reference.
             with_channel = self.channel is not None
             if self.shield is None:
                 capped = functools.partial(steps.fused, capacity=self.fresh_capacity)
@@ -163,10 +164,6 @@ class BatchedEnv:
                 self._advance_fn = compile_static(steps.advance)
                 capped = functools.partial(steps.settle, capacity=self.fresh_capacity)
                 self._settle_fn = compile_static(capped, store_shared=with_channel)
-                # The sight-line test at a junction runs on the points it decides (`nonzero`)
-                # inside the graph: testing every point on fixed shapes made the
-                # intersection's compiled shield 5x slower, and slower than eager.
-                self._solve_fn = compile_static(self.shield.solve, data_dependent=True)
                 self._exits_fn = compile_static(self.shield.exits)
 
     @property

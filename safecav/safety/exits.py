@@ -27,6 +27,8 @@ def _group(x, group: torch.Tensor, shape: torch.Size) -> torch.Tensor:
     """A rows field broadcast to `shape` [G, B, A, J], taken at `group` [B, A] -> [B, A, J]."""
     if not isinstance(x, torch.Tensor):
         x = torch.tensor(x, device=group.device)
+    if x.dim() < len(shape) or x.shape[0] == 1:  # the same for every group: nothing to take
+        return x.expand(1, *shape[1:]).squeeze(0)
     x = x.expand(shape)
     idx = group.unsqueeze(0).unsqueeze(-1).expand(1, *shape[1:])
     return x.gather(0, idx).squeeze(0)
@@ -110,9 +112,12 @@ def exit_check(
     brake_travel, brake_v = predict(v, full_brake(vp, v), p.dt, substeps)
     gas_travel, gas_v = predict(v, full_throttle(vp, v), p.dt, substeps)
     broke_f, broke_r = short_f > EXIT_TOL, short_r > EXIT_TOL
-    keepable_f = _shortfalls(r_front, v, brake_travel, brake_v, p) <= EXIT_TOL
-    keepable_r = _shortfalls(r_rear, v, gas_travel, gas_v, p) <= EXIT_TOL
-    avoidable = (broke_f & keepable_f).any(-1) | (broke_r & keepable_r).any(-1)
+    if torch.compiler.is_compiling() or bool((broke_f.any() | broke_r.any()).item()):
+        keepable_f = _shortfalls(r_front, v, brake_travel, brake_v, p) <= EXIT_TOL
+        keepable_r = _shortfalls(r_rear, v, gas_travel, gas_v, p) <= EXIT_TOL
+        avoidable = (broke_f & keepable_f).any(-1) | (broke_r & keepable_r).any(-1)
+    else:  # no row broke (the rule under executed = verified): nothing to be avoidable
+        avoidable = torch.zeros_like(worst, dtype=torch.bool)
     onehot = column_kind.unsqueeze(-1) == torch.arange(num_kinds, device=column_kind.device)
     kinds = torch.cat(
         [(broke_f.unsqueeze(-1) & onehot).any(-2), (broke_r.unsqueeze(-1) & onehot).any(-2)], -1

@@ -63,8 +63,10 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     road, geo = st.road, st.geometry
     pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
     pts = geo.points.to(pos_e.dtype)  # [M, P, 2]
-    rel = pts - pos_e.unsqueeze(2).unsqueeze(2)  # [B, A, M, P, 2]
-    seen = ((rel * rel).sum(-1) <= st.sensor_range**2) & lanes.unsqueeze(-1) & geo.point_ok
+    # Components apart: a trailing dimension of 2 makes every operation several times slower.
+    lx = pts[..., 0] - pos_e[..., :1].unsqueeze(-1)  # [B, A, M, P]
+    ly = pts[..., 1] - pos_e[..., 1:].unsqueeze(-1)
+    seen = (lx * lx + ly * ly <= st.sensor_range**2) & lanes.unsqueeze(-1) & geo.point_ok
     radar_seen = torch.zeros_like(seen)
     if st.comm and road.radar_position is not None and st.channel is None:
         radar = torch.tensor(road.radar_position, dtype=pos_e.dtype, device=pos_e.device)
@@ -94,7 +96,7 @@ def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         ox = veh(obs, "x") - pos_e[..., :1]  # [B, A, N]
         oy = veh(obs, "y") - pos_e[..., 1:]
         radius = st.occluder_radius_factor * veh(obs, "width") + margin
-        hides = vehicles_hide(rel[..., 0], rel[..., 1], test, ox, oy, radius, obs["known"])
+        hides = vehicles_hide(lx, ly, test, ox, oy, radius, obs["known"])
         seen = seen & ~hides
     return seen | radar_seen
 

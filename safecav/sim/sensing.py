@@ -43,16 +43,24 @@ class Knowledge:
 
 
 def segment_hits_boxes(p0: torch.Tensor, p1: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-    """Whether segments p0->p1 ([..., 2]) cross any axis-aligned box [Q, 4]; returns [...]."""
-    d = (p1 - p0).unsqueeze(-2)  # [..., 1, 2]
-    o = p0.unsqueeze(-2)
-    lo, hi = boxes[:, :2], boxes[:, 2:]  # [Q, 2]
+    """Whether segments p0->p1 ([..., 2]) cross any axis-aligned box [Q, 4]; returns [...].
+
+    The slab test, one axis at a time: components apart, because a trailing dimension of 2
+    makes every operation several times slower."""
     eps = 1e-9
-    inv = 1.0 / torch.where(d.abs() < eps, torch.full_like(d, eps), d)
-    t1 = (lo - o) * inv
-    t2 = (hi - o) * inv
-    t_near = torch.minimum(t1, t2).amax(-1)  # [..., Q]
-    t_far = torch.maximum(t1, t2).amin(-1)
+
+    def slab(axis: int) -> tuple[torch.Tensor, torch.Tensor]:  # [..., Q] entry and exit
+        o = p0[..., axis].unsqueeze(-1)
+        d = p1[..., axis].unsqueeze(-1) - o
+        inv = 1.0 / torch.where(d.abs() < eps, torch.full_like(d, eps), d)
+        t1 = (boxes[:, axis] - o) * inv
+        t2 = (boxes[:, 2 + axis] - o) * inv
+        return torch.minimum(t1, t2), torch.maximum(t1, t2)
+
+    near_x, far_x = slab(0)
+    near_y, far_y = slab(1)
+    t_near = torch.maximum(near_x, near_y)
+    t_far = torch.minimum(far_x, far_y)
     return ((t_near <= t_far) & (t_far >= 0) & (t_near <= 1)).any(-1)
 
 
