@@ -29,7 +29,7 @@ import dataclasses
 import torch
 
 from safecav.safety.context import Setting, as_index, ego, full_throttle, veh
-from safecav.sim.collision import box_overlap
+from safecav.sim.collision import pair_overlap
 from safecav.sim.control import ControlParams, pure_pursuit_steering
 from safecav.sim.road import RoadMap
 from safecav.sim.vehicle import VehicleParams, bicycle_step
@@ -71,8 +71,17 @@ def pull_out_progress(
     ox, oy, oh, ol, ow, os, od = (rep(t) for t in other)
     v_ref = rep(speed)
     one = torch.ones_like(px)
-    length = one * (vp.length + 2 * MARGIN)
-    width = one * (vp.width + 2 * MARGIN)
+    # Everything about the standing car and the road is fixed along the path: taken once.
+    # (Components apart: a trailing dimension of 2 makes every operation several times
+    # slower; the same operations as `box_overlap` and `RoadMap.frenet`, so the same values.)
+    ego_half = (0.5 * (one * (vp.length + 2 * MARGIN)), 0.5 * (one * (vp.width + 2 * MARGIN)))
+    standing = (torch.cos(oh), torch.sin(oh), ol / 2, ow / 2)
+    origin, axis, normal = road.origin[rid], road.direction[rid], road.left_normal[rid]
+
+    def frenet(qx: torch.Tensor, qy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rx, ry = qx - origin[..., 0], qy - origin[..., 1]
+        return rx * axis[..., 0] + ry * axis[..., 1], rx * normal[..., 0] + ry * normal[..., 1]
+
     s0 = rep(s)
     free = torch.full_like(px, CLEAR)
     reached = s0.clone()  # route progress of the last pose that did not touch
@@ -80,23 +89,17 @@ def pull_out_progress(
     # Steps of STEP seconds at unit speed are STEP metres; the look-ahead is v_ref's.
     steps = int(round(LENGTH / STEP))
     for _ in range(steps + 1):  # a fixed count of path steps, not a loop over vehicles
-        pos = torch.stack([torch.stack([px, ox], -1), torch.stack([py, oy], -1)], -1)
-        hit = box_overlap(
-            pos.reshape(-1, 2, 2),
-            torch.stack([psi, oh], -1).reshape(-1, 2),
-            torch.stack([length, ol], -1).reshape(-1, 2),
-            torch.stack([width, ow], -1).reshape(-1, 2),
-        )[:, 0, 1].view_as(px)
+        hit = pair_overlap(ox - px, oy - py, (torch.cos(psi), torch.sin(psi), *ego_half), standing)
         first = hit & ~touched
         free = torch.where(first, reached - s0, free)
         touched = touched | hit
-        s_now, _ = road.frenet(torch.stack([px, py], -1), rid)
+        s_now, _ = frenet(px, py)
         reached = torch.where(touched, reached, s_now)
         steer = pure_pursuit_steering(road, vp, cp, rid, dd, psi, v_ref, target_lane)
         px, py, psi, _ = bicycle_step(vp, px, py, psi, one, torch.zeros_like(px), steer, STEP)
-        _, dd = road.frenet(torch.stack([px, py], -1), rid)
+        _, dd = frenet(px, py)
     # Not touched, but still beside or behind it at the path's end: touching it there.
-    s_end, _ = road.frenet(torch.stack([px, py], -1), rid)
+    s_end, _ = frenet(px, py)
     rel = psi - road.heading[rid]
     reach = 0.5 * (vp.length * rel.sin().abs() + vp.width * rel.cos().abs())
     beside = (dd - od).abs() < reach + 0.5 * ow + MARGIN
@@ -145,18 +148,19 @@ def pull_out_rows(obs, st: Setting, front, tr, same, ds_f, ds_r, half, lo_occ, h
         # Fixed shapes: every agent (the others' results are not used).
         free = pull_out_progress(*poses, target.long(), tuple(other), v_top, *args)
     else:
-        idx = need.any(0).nonzero(as_tuple=True)
+        # Only the paths of the groups that need one, each a lane of its own.
+        ig, ib, ia = need.nonzero(as_tuple=True)
         free = torch.full(target.shape, CLEAR, dtype=v.dtype, device=v.device)
-        if idx[0].numel() == 0:
+        if ig.numel() == 0:
             return front
         sub = pull_out_progress(
-            *(x[idx] for x in poses),
-            target.long()[:, idx[0], idx[1]],
-            tuple(x[idx] for x in other),
-            v_top[idx],
+            *(x[ib, ia] for x in poses),
+            target.long()[ig, ib, ia].unsqueeze(0),
+            tuple(x[ib, ia] for x in other),
+            v_top[ib, ia],
             *args,
         )
-        free[:, idx[0], idx[1]] = sub
+        free[ig, ib, ia] = sub[0]
     n = ds_f.shape[-1]
     mask = need.unsqueeze(-1) & (torch.arange(n, device=v.device) == lead.unsqueeze(-1))
     shape = torch.broadcast_shapes(mask.shape, front.gap.shape)

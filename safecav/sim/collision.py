@@ -23,19 +23,33 @@ def box_overlap(
     hl, hw = length / 2, width / 2
     dx = center[..., 0].unsqueeze(1) - center[..., 0].unsqueeze(2)  # [B, i, j]
     dy = center[..., 1].unsqueeze(1) - center[..., 1].unsqueeze(2)
-    ci, si = c.unsqueeze(2), s.unsqueeze(2)
-    cj, sj = c.unsqueeze(1), s.unsqueeze(1)
-    cos_d = (ci * cj + si * sj).abs()  # |cos(psi_j - psi_i)|
-    sin_d = (ci * sj - si * cj).abs()
-    li, bi = hl.unsqueeze(2), hw.unsqueeze(2)
-    lj, bj = hl.unsqueeze(1), hw.unsqueeze(1)
-    on_ui = (dx * ci + dy * si).abs() <= li + lj * cos_d + bj * sin_d
-    on_wi = (-dx * si + dy * ci).abs() <= bi + lj * sin_d + bj * cos_d
-    on_uj = (dx * cj + dy * sj).abs() <= lj + li * cos_d + bi * sin_d
-    on_wj = (-dx * sj + dy * cj).abs() <= bj + li * sin_d + bi * cos_d
-    overlap = on_ui & on_wi & on_uj & on_wj
+    overlap = pair_overlap(
+        dx,
+        dy,
+        (c.unsqueeze(2), s.unsqueeze(2), hl.unsqueeze(2), hw.unsqueeze(2)),
+        (c.unsqueeze(1), s.unsqueeze(1), hl.unsqueeze(1), hw.unsqueeze(1)),
+    )
     n = center.shape[1]
     overlap = overlap & ~torch.eye(n, dtype=torch.bool, device=center.device)
     if valid is not None:
         overlap = overlap & valid.unsqueeze(1) & valid.unsqueeze(2)
     return overlap
+
+
+def pair_overlap(
+    dx: torch.Tensor,  # centre of box j minus centre of box i, x [m]
+    dy: torch.Tensor,  # and y [m]
+    box_i: tuple[torch.Tensor, ...],  # (cos psi, sin psi, half length, half width) of box i
+    box_j: tuple[torch.Tensor, ...],  # the same of box j
+) -> torch.Tensor:
+    """Whether boxes i and j overlap (the separating-axis test of `box_overlap`), elementwise
+    over broadcastable inputs: for pairs known in advance, without the [N, N] table."""
+    ci, si, li, bi = box_i
+    cj, sj, lj, bj = box_j
+    cos_d = (ci * cj + si * sj).abs()  # |cos(psi_j - psi_i)|
+    sin_d = (ci * sj - si * cj).abs()
+    on_ui = (dx * ci + dy * si).abs() <= li + lj * cos_d + bj * sin_d
+    on_wi = (-dx * si + dy * ci).abs() <= bi + lj * sin_d + bj * cos_d
+    on_uj = (dx * cj + dy * sj).abs() <= lj + li * cos_d + bi * sin_d
+    on_wj = (-dx * sj + dy * cj).abs() <= bj + li * sin_d + bi * cos_d
+    return on_ui & on_wi & on_uj & on_wj
