@@ -23,6 +23,7 @@ Writes its section into docs/benchmarks/shield-latency.md.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
 import time
 import warnings
@@ -158,6 +159,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="small run, prints only")
     add_malloc_option(ap)
     args = ap.parse_args()
+    if importlib.util.find_spec("osqp") is None:
+        # Checked first: the OSQP column comes after minutes of timing.
+        raise SystemExit(
+            "shield_latency compares against OSQP, which is not installed: "
+            "pip install -c constraints.txt -e '.[bench]'"
+        )
     memory_note = set_malloc(args.malloc)
     if args.quick:
         args.batch, args.states, args.repeats, args.osqp_sample = 64, 3, 2, 100

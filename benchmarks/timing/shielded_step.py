@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--warmup", type=float, default=2.0, help="warm-up per config [s]")
     ap.add_argument("--threads", default="1,2", help="comma-separated intra-op thread counts")
     ap.add_argument("--modes", default="eager,compiled", help="comma-separated: eager,compiled")
-    ap.add_argument("--sumo-steps", type=int, default=3000)
+    # As benchmarks.timing.sim_throughput: over longer runs SUMO's vehicles leave the road.
+    ap.add_argument("--sumo-steps", type=int, default=1500, help="timed SUMO steps")
     ap.add_argument("--quick", action="store_true", help="small run, prints only")
     ap.add_argument("--note", default="", help="free text appended to the section")
     add_malloc_option(ap)
@@ -110,7 +111,8 @@ def main(argv: list[str] | None = None) -> None:
                 f"{per_vehicle:.2f}x highway-hard's (goal <= 1.5x)."
             )
     sumo_line = (
-        f"SUMO (libsumo, {sumo.vehicles:.0f} vehicles, {sumo.steps} steps of {sumo.sim_dt:g} s): "
+        f"SUMO (libsumo, {sumo.vehicles:.1f} vehicles in the scene on average, {sumo.steps} "
+        f"steps of {sumo.sim_dt:g} s): "
         f"{sumo.veh_s_per_s:,.0f} vehicle-s / s."
         if sumo
         else "SUMO: libsumo not installed, no ratio."
@@ -120,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
             "## The shielded step against SUMO",
             "",
             f"Command: `{command_line(argv)}`; run {utc_now()}. "
-            f"{machine_line(load_before, load_after)} Memory: {malloc}.",
+            f"{machine_line(load_before, load_after)} {malloc}",
             "",
             f"B = {args.batch}, comm on, a shielded random driver (uniform among the safe "
             "actions, the emergency stop where none is safe; the shield off: among the "

@@ -118,9 +118,10 @@ def main(argv: list[str] | None = None) -> int:
             f"--malloc {args.malloc}` "
             f"({utc_now()}): `highway` (3 agents), B = "
             f"{args.num_envs}, one training cycle every 16 steps, rollout, graph building, "
-            "shield and updates all included; compiled: `--set compile=true` (the env step, "
-            "the shield and the trainer's per-step forwards under torch.compile; compilation "
-            "not timed); each measurement in a fresh process. Freed memory: kept for reuse "
+            "shield and updates all included; compiled: `--set compile=true` (the env step's "
+            "physics, settling and exit check and the trainer's per-step forwards under "
+            "torch.compile, the shield's verdict eager; compilation not timed); each "
+            "measurement in a fresh process. Freed memory: kept for reuse "
             "(`safecav.runtime.keep_freed_memory`, as the safecav commands run) or returned "
             "to the system (glibc's malloc defaults). Goal: at least 25,000 agent-steps/s "
             "for gt-ca2c.",

@@ -153,8 +153,10 @@ class BatchedEnv:
             # Static shapes: B, N, A are fixed for the env's life. Without a shield the whole
             # step is one graph; with one, three: the physics, the shield's exit check and the
             # settling (resets, next observation). The shield's verdict on the next state
-            # stays eager: compiled it was slower (highway-hard B = 512, 1 thread: 68 against
-            # 35 ms) or no faster (intersection: 65 against 64 ms, after 228 s of compiling;
+            # stays eager: compiled it was no faster and took 150-230 s to compile cold
+            # (highway-hard B = 512 on one state: 68 against 35 ms with 1 thread, 39 against
+            # 32 with 2; the median over 20 states with 2 threads, 41 against 52, where many
+            # pull-out checks make eager dearer; intersection: 65 against 64 ms;
             # docs/benchmarks/shield-latency.md). The eager functions are the reference.
             with_channel = self.channel is not None
             if self.shield is None:
