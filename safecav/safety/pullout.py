@@ -88,18 +88,19 @@ def pull_out_progress(
     touched = torch.zeros_like(px, dtype=torch.bool)
     # Steps of STEP seconds at unit speed are STEP metres; the look-ahead is v_ref's.
     steps = int(round(LENGTH / STEP))
+    no_accel = torch.zeros_like(px)
+    s_now, _ = frenet(px, py)  # (the first pose's d is the observed one)
     for _ in range(steps + 1):  # a fixed count of path steps, not a loop over vehicles
         hit = pair_overlap(ox - px, oy - py, (torch.cos(psi), torch.sin(psi), *ego_half), standing)
         first = hit & ~touched
         free = torch.where(first, reached - s0, free)
         touched = touched | hit
-        s_now, _ = frenet(px, py)
         reached = torch.where(touched, reached, s_now)
         steer = pure_pursuit_steering(road, vp, cp, rid, dd, psi, v_ref, target_lane)
-        px, py, psi, _ = bicycle_step(vp, px, py, psi, one, torch.zeros_like(px), steer, STEP)
-        _, dd = frenet(px, py)
+        px, py, psi, _ = bicycle_step(vp, px, py, psi, one, no_accel, steer, STEP)
+        s_now, dd = frenet(px, py)
     # Not touched, but still beside or behind it at the path's end: touching it there.
-    s_end, _ = frenet(px, py)
+    s_end = s_now
     rel = psi - road.heading[rid]
     reach = 0.5 * (vp.length * rel.sin().abs() + vp.width * rel.cos().abs())
     beside = (dd - od).abs() < reach + 0.5 * ow + MARGIN
