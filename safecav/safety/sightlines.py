@@ -2,18 +2,18 @@
 
 The shield asks, for the points of a lane (behind the ego for `hidden.py`, along the junction's
 approach lanes for `phantoms.py`), whether a known vehicle stands on the sight line from the
-ego, with the sensors' own occlusion model (`safecav.sim.sensing.hides_sight_line`, computed here on
-components). Testing
-every point against every vehicle is a [B, A, L, P, N] tensor: 19 million floats per operation
-at B = 512 on highway-hard, and two thirds of the shield's step. Most pairs cannot decide it:
-a vehicle hides a point only when it stands within its radius of the sight line, and every sight
-line to a lane's points lies in the triangle of the ego and the lane's first and last point (a
-lane is a straight line). So the pairs of a lane and a vehicle are screened first, on [B, A, L,
-N], by the vehicle's distance to that triangle, and the exact test runs on the pairs that pass.
+ego, with the sensors' own occlusion model (`safecav.sim.sensing.hides_sight_line`, computed
+here on components). Testing every point against every vehicle is a [B, A, L, P, N] tensor:
+1.9 million elements per operation at B = 512 on highway-hard, and two thirds of the shield's
+step. Most pairs cannot decide it: a vehicle hides a point only when it stands within its
+radius of the sight line, and every sight line to a lane's points lies in the triangle of the
+ego and the lane's first and last point (a lane is a straight line). So the pairs of a lane
+and a vehicle are screened first, on [B, A, L, N], by the vehicle's distance to that triangle,
+and the exact test runs on the pairs that pass.
 
-The screen only drops pairs that the exact test would reject, so the answer is the exact test's,
-bit for bit: the exact test runs on the same values with the same operations. `SCREEN_MARGIN`
-widens the screen far beyond the rounding of either computation.
+The screen only drops pairs that the exact test would reject, so the answer is the exact
+test's, bit for bit: the exact test runs on the same values with the same operations.
+`SCREEN_MARGIN` widens the screen far beyond the rounding of either computation.
 """
 
 from __future__ import annotations
