@@ -43,22 +43,10 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     back = HIDDEN_STEP * torch.arange(1, count + 1, device=dev, dtype=ds.dtype)  # [P]
     s_pts = s_e.unsqueeze(-1).unsqueeze(-1) - back  # [B, A, 1, P]
     d_pts = road.lane_offset(lanes).to(ds.dtype).view(1, 1, -1, 1)  # [1, 1, L, 1]
-    # Broadcast, not expanded, and components apart (`road.cartesian` by hand): the road's
-    # vectors are gathered once per agent, and a trailing dimension of 2 makes every
-    # operation several times slower.
-    origin, axis = road.origin[road_e], road.direction[road_e]  # [B, A, 2]
-    normal = road.left_normal[road_e]
-
-    def rel(k: int, pos: torch.Tensor) -> torch.Tensor:  # [B, A, L, P]
-        per_agent = [v[..., k].unsqueeze(-1).unsqueeze(-1) for v in (origin, axis, normal)]
-        return (
-            per_agent[0]
-            + s_pts * per_agent[1]
-            + d_pts * per_agent[2]
-            - pos.unsqueeze(-1).unsqueeze(-1)
-        )
-
-    lx, ly = rel(0, x_e), rel(1, y_e)
+    # The road's frame gathered once per agent and broadcast over the points.
+    px, py = road.frame(road_e.unsqueeze(-1).unsqueeze(-1)).cartesian(s_pts, d_pts)
+    lx = px - x_e.unsqueeze(-1).unsqueeze(-1)  # [B, A, L, P] relative to the ego
+    ly = py - y_e.unsqueeze(-1).unsqueeze(-1)
     s_pts = s_pts.expand(*s_e.shape, num, count)
     seen = lx * lx + ly * ly <= st.sensor_range**2
     # Only the lane a lane change goes to, outside the lanes the ego's body reaches into, gets

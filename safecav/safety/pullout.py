@@ -72,15 +72,9 @@ def pull_out_progress(
     v_ref = rep(speed)
     one = torch.ones_like(px)
     # Everything about the standing car and the road is fixed along the path: taken once.
-    # (Components apart: a trailing dimension of 2 makes every operation several times
-    # slower; the same operations as `box_overlap` and `RoadMap.frenet`, so the same values.)
     ego_half = (0.5 * (one * (vp.length + 2 * MARGIN)), 0.5 * (one * (vp.width + 2 * MARGIN)))
     standing = (torch.cos(oh), torch.sin(oh), ol / 2, ow / 2)
-    origin, axis, normal = road.origin[rid], road.direction[rid], road.left_normal[rid]
-
-    def frenet(qx: torch.Tensor, qy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        rx, ry = qx - origin[..., 0], qy - origin[..., 1]
-        return rx * axis[..., 0] + ry * axis[..., 1], rx * normal[..., 0] + ry * normal[..., 1]
+    frenet = road.frame(rid).frenet
 
     s0 = rep(s)
     free = torch.full_like(px, CLEAR)

@@ -10,11 +10,36 @@ curved road would replace these projections by a polyline projection and nothing
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
 SIGNAL_GREEN, SIGNAL_YELLOW, SIGNAL_RED = 0, 1, 2
 """Signal states of a road's approach."""
+
+
+class RoadFrame(NamedTuple):
+    """The Frenet frame of roads, gathered once (`RoadMap.frame`): origin, unit direction and
+    left normal, each component a tensor of the gathered shape. Components apart, because a
+    trailing dimension of 2 makes every operation several times slower; broadcasting the
+    frame against points (e.g. [B, A, 1, 1] against [B, A, L, P]) gathers it once per road
+    use, not once per point."""
+
+    ox: torch.Tensor
+    oy: torch.Tensor
+    ax: torch.Tensor
+    ay: torch.Tensor
+    nx: torch.Tensor
+    ny: torch.Tensor
+
+    def frenet(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Progress s and lateral offset d of the points (x, y) [m]."""
+        rx, ry = x - self.ox, y - self.oy
+        return rx * self.ax + ry * self.ay, rx * self.nx + ry * self.ny
+
+    def cartesian(self, s: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Position (x, y) of Frenet coordinates (s, d) [m]."""
+        return self.ox + s * self.ax + d * self.nx, self.oy + s * self.ay + d * self.ny
 
 
 @dataclass(frozen=True)
@@ -92,20 +117,18 @@ class RoadMap:
         )
 
     # --- Frenet frame -------------------------------------------------------------------
+    def frame(self, road: torch.Tensor) -> RoadFrame:
+        """The Frenet frame of `road` [...] (long), as components of shape [...]."""
+        o, a, n = self.origin[road], self.direction[road], self.left_normal[road]
+        return RoadFrame(o[..., 0], o[..., 1], a[..., 0], a[..., 1], n[..., 0], n[..., 1])
+
     def frenet(self, pos: torch.Tensor, road: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Progress s and lateral offset d of `pos` [..., 2] on `road` [...] [m]."""
-        rel = pos - self.origin[road]
-        s = (rel * self.direction[road]).sum(-1)
-        d = (rel * self.left_normal[road]).sum(-1)
-        return s, d
+        return self.frame(road).frenet(pos[..., 0], pos[..., 1])
 
     def cartesian(self, s: torch.Tensor, d: torch.Tensor, road: torch.Tensor) -> torch.Tensor:
         """Position [..., 2] of Frenet coordinates (s, d) on `road` [m]."""
-        return (
-            self.origin[road]
-            + s.unsqueeze(-1) * self.direction[road]
-            + d.unsqueeze(-1) * self.left_normal[road]
-        )
+        return torch.stack(self.frame(road).cartesian(s, d), -1)
 
     def lane_offset(self, lane: torch.Tensor) -> torch.Tensor:
         """Lateral offset d of a lane's centre line [m]."""
