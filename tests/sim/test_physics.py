@@ -8,6 +8,7 @@ import torch
 
 import safecav
 from safecav.sim.actions import CHANGE_LANE_LEFT, KEEP_LANE_SPEED
+from safecav.sim.road import RoadMap
 from safecav.sim.vehicle import (
     VehicleParams,
     bicycle_step,
@@ -127,3 +128,22 @@ def test_lane_change_takes_two_to_four_seconds(name):
     checked = left & ~torch.isnan(settle)
     assert checked.sum() >= 3
     assert ((settle[checked] >= 2.0) & (settle[checked] <= 4.0)).all(), settle[checked]
+
+
+def test_the_frenet_frame_has_closed_form_answers():
+    """A road from (10, 5) pointing up (+y): its left normal is -x, so the point 2 m along it
+    and 3.5 m to its left is (6.5, 7); the frame's components broadcast against points."""
+    road = RoadMap(
+        origin=torch.tensor([[0.0, 0.0], [10.0, 5.0]]),
+        direction=torch.tensor([[1.0, 0.0], [0.0, 1.0]]),
+        num_lanes=torch.tensor([2, 2]),
+        length=torch.tensor([100.0, 100.0]),
+        lane_width=3.5,
+    )
+    frame = road.frame(torch.tensor([[1]]))  # [1, 1]
+    x, y = frame.cartesian(torch.tensor([[2.0, 4.0]]), torch.tensor([[3.5], [0.0]]))  # [2, 2]
+    assert torch.equal(x, torch.tensor([[6.5, 6.5], [10.0, 10.0]]))
+    assert torch.equal(y, torch.tensor([[7.0, 9.0], [7.0, 9.0]]))
+    s, d = road.frenet(torch.tensor([[6.5, 7.0]]), torch.tensor([1]))
+    assert torch.equal(s, torch.tensor([2.0])) and torch.equal(d, torch.tensor([3.5]))
+    assert torch.equal(road.cartesian(s, d, torch.tensor([1])), torch.tensor([[6.5, 7.0]]))
