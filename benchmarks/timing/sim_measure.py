@@ -74,10 +74,7 @@ def policy_actions(env, info: dict, gen: torch.Generator) -> torch.Tensor:
     safe ones, the emergency stop where none is safe (the shielded random policy)."""
     if env.shield is None:
         return sample_actions(info["available_actions"], gen)
-    safe = info["safe_actions"]
-    none = ~safe.any(-1)
-    picked = sample_actions(safe | none.unsqueeze(-1), gen)
-    return torch.where(none, env.emergency_stop, picked)
+    return sample_actions(env.action_mask(info), gen)
 
 
 def make_env(scenario: str, batch: int, mode: str, seed: int = 0, **overrides):

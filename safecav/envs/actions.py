@@ -148,6 +148,14 @@ class ActionRules:
         allowed = torch.cat([allowed, torch.ones_like(allowed[..., :1])], dim=-1)
         return allowed | ~st.alive[:, : self.num_agents].unsqueeze(-1)
 
+    def action_mask(self, decision: Decision) -> torch.Tensor:
+        """[B, A, K+1] bool: the actions a masked policy may choose under `decision`. The K
+        policy actions where available and, with a shield, safe; EMERGENCY_STOP (index K)
+        exactly where none of them is, so that no mask is empty and a masked policy has the
+        choices safecav's own policies have (the stop only as the fallback)."""
+        allowed = decision["available_actions"] & decision["safe_actions"]
+        return torch.cat([allowed, ~allowed.any(-1, keepdim=True)], dim=-1)
+
     def enforce(self, actions: torch.Tensor, decision: Decision, st: WorldState) -> Executed:
         """The actions to carry out for the checked `actions` [B, A] in `st` under `decision`:
         unchanged where allowed; elsewhere a ValueError (invalid_action="raise") or the closest

@@ -298,6 +298,13 @@ class BatchedEnv:
         """
         return self.rules.available(self.state if state is None else state)
 
+    def action_mask(self, decision: Decision | None = None) -> torch.Tensor:
+        """[B, A, K+1] bool, the mask of the Discrete(K+1) action space that the PettingZoo and
+        TorchRL envs expose: the available (and, with a shield, safe) policy actions, and
+        EMERGENCY_STOP exactly where none is (`ActionRules.action_mask`). `decision`: a step's
+        or reset's info (default: the current state's decision)."""
+        return self.rules.action_mask(self.current_decision() if decision is None else decision)
+
     def changing_lanes(self, st: WorldState) -> torch.Tensor:
         """Which agents are still changing lanes in `st`, [B, A] bool
         (`safecav.sim.actions.lane_change_under_way`)."""

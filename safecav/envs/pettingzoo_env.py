@@ -1,9 +1,13 @@
 """PettingZoo `ParallelEnv` over one episode lane of a safecav scenario.
 
 Agents are the CAVs `cav_0 .. cav_{A-1}`. Each observation is one agent's slice of the batched
-observation dict plus `action_mask` [K] int8: the actions that are available now (and, with a
-shield, safe). Cost is a separate output of the batched step (OmniSafe style); here it is
-`infos[agent]["cost"]`.
+observation dict plus `action_mask` [K+1] int8 (`BatchedEnv.action_mask`). The action space is
+Discrete(K+1): the K policy actions and EMERGENCY_STOP (index K, the shield's fallback). The
+mask holds the policy actions that are available now (and, with a shield, safe), and the
+emergency stop exactly where none of them is: a mask is never empty, so masked samplers
+(TorchRL's `MaskedCategorical`, BenchMARL) always have an action, and a masked policy has the
+choices safecav's own policies have. Cost is a separate output of the batched step (OmniSafe
+style); here it is `infos[agent]["cost"]`.
 
 Every element of `action_space(agent)` is a legal input to `step` (the ecosystem's convention;
 masks say which actions are sensible). With the default `invalid_action="substitute"` an action
@@ -80,7 +84,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         obs_space = self._make_observation_space()
         self.observation_spaces = {agent: obs_space for agent in self.possible_agents}
         self.action_spaces = {
-            agent: spaces.Discrete(self.env.num_actions) for agent in self.possible_agents
+            agent: spaces.Discrete(self.env.num_actions + 1) for agent in self.possible_agents
         }
         # The batched env spawns episode 0 on construction; the first reset() hands it out.
         self._fresh_pending = True
@@ -100,7 +104,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         fields["source"] = spaces.Box(0, SOURCE_INFRA, shape=(n,), dtype=np.int64)
         # Intention: -1 (none) .. K (emergency stop is also a valid last action).
         fields["intention"] = spaces.Box(-1, env.emergency_stop, shape=(n,), dtype=np.int64)
-        fields["action_mask"] = spaces.MultiBinary(k)
+        fields["action_mask"] = spaces.MultiBinary(k + 1)
         return spaces.Dict(fields)
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -108,8 +112,9 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         return self.observation_spaces[self._check_agent(agent)]
 
     def action_space(self, agent: str) -> spaces.Space:
-        """Discrete(K): every element is a legal action; `step` also accepts K
-        (= env.emergency_stop, full brake)."""
+        """Discrete(K+1): the K policy actions and EMERGENCY_STOP (index K = env.emergency_stop,
+        the shield's fallback); every element is a legal action, `action_mask` says which are
+        allowed now."""
         return self.action_spaces[self._check_agent(agent)]
 
     def _check_agent(self, agent: str) -> str:
@@ -127,13 +132,13 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         env = self.env
         if seed is not None:
             obs, info = env.reset(seed=int(seed))
-            avail = info["safe_actions"]
+            avail = env.action_mask(info)
         else:
             if not self._fresh_pending:
                 env.reset_lanes(torch.ones(1, dtype=torch.bool, device=env.device))
             # reset() would restart at episode 0: read the lane's next episode as it is.
             obs, info = env.current()
-            avail = info["safe_actions"]
+            avail = env.action_mask(info)
         self._fresh_pending = False
         self.agents = list(self.possible_agents)
         observations = self._split_obs(obs, avail[0])
@@ -151,10 +156,11 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         if done:
             # The lane has already been re-spawned: report the final state instead.
             obs = info["final_obs"]
-            avail = env.available_actions(env.state.select(info["final_index"]))
+            final = env.available_actions(env.state.select(info["final_index"]))
+            avail = env.action_mask({"available_actions": final, "safe_actions": final})
             self._fresh_pending = True
         else:
-            avail = info["safe_actions"]
+            avail = env.action_mask(info)
         alive = obs["ego"][0, :, EGO["alive"]] > 0.5  # [A]
         live = self.agents
         observations = self._split_obs(obs, avail[0], live)

@@ -415,7 +415,10 @@ def action_spec(env: Any) -> ActionSpec:
         description=(
             f"The policy chooses from Discrete({k}): actions 0..{k - 1}. Index {k}, "
             f"{EMERGENCY_STOP_NAME}, lies outside the policy's choices; the env executes it when "
-            "nothing is safe (with a shield: no action in info['safe_actions'])."
+            "nothing is safe (with a shield: no action in info['safe_actions']). The PettingZoo "
+            f"and TorchRL envs expose Discrete({k + 1}) with a mask (`env.action_mask`) that "
+            f"allows {EMERGENCY_STOP_NAME} exactly where no policy action is allowed, so that "
+            "no mask is empty."
         ),
     )
 

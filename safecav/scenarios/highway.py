@@ -188,15 +188,19 @@ class Highway:
         v^2 / 2b + t v <= gap - D + v_f^2 / 2b (the shield checks them all, not only the
         nearest). Unconnected vehicles too: a slowed CAV must not leave the car behind it
         unable to keep its gap (the shield's RSS rule counts on it). A capped vehicle slows
-        the ones behind it, so the cap is applied once per vehicle (a fixed count of
-        passes)."""
+        the ones behind it, so the cap is applied once per vehicle of the longest queue in a
+        lane (`rows` + 1 with the hazard vehicle's row; a fixed count of passes, each pass
+        over all pairs). More passes change nothing: from the fixed point on, every pass
+        computes the same caps from the same speeds."""
         c, b = self.config, self.vehicle.max_decel
         same = lane.unsqueeze(2) == lane.unsqueeze(1)  # [E, i, j]
         ahead = same & (s.unsqueeze(1) > s.unsqueeze(2))  # j ahead of i
         gap = s.unsqueeze(1) - s.unsqueeze(2) - self.vehicle.length  # bumper to bumper
         room = (gap - c.spawn_buffer).clamp(min=0.0)
         t = c.spawn_reaction
-        for _ in range(speed.shape[1]):  # a fixed count of passes, not a loop over vehicles
+        # Rows are strictly ordered along the road (`validate`: row_spacing > 2 spawn_jitter +
+        # 8 m) and hold one vehicle per lane, so a lane's queue has at most rows + 1 vehicles.
+        for _ in range(min(speed.shape[1], c.rows + 1)):
             v_f = speed.unsqueeze(1)  # [E, 1, j]
             v_max = b * (torch.sqrt(t * t + 2.0 * (room + v_f * v_f / (2.0 * b)) / b) - t)
             speed = torch.minimum(speed, torch.where(ahead, v_max, torch.inf).amin(-1))

@@ -125,7 +125,8 @@ def test_unmasked_random_rollout_reports_every_substitution(name, shield):
                 kept += 1
             else:
                 assert info["substituted"] and executed != requested, (ag, requested)
-                assert mask[executed] if executed < k else not mask.any(), (ag, executed)
+                assert mask[executed], (ag, executed)
+                assert executed < k or not mask[:k].any(), (ag, executed)
                 substituted += 1
                 counted += 1
         if not env.agents:
@@ -139,10 +140,11 @@ def test_unmasked_random_rollout_reports_every_substitution(name, shield):
 def test_raise_mode_refuses_actions_outside_the_mask():
     env = safecav.parallel_env("highway", seed=0, invalid_action="raise")
     obs, _ = env.reset(seed=0)
+    k = env.env.num_actions
     agent, action = next(
-        (a, int(np.flatnonzero(o["action_mask"] == 0)[0]))
+        (a, int(np.flatnonzero(o["action_mask"][:k] == 0)[0]))
         for a, o in obs.items()
-        if (o["action_mask"] == 0).any()
+        if (o["action_mask"][:k] == 0).any()
     )
     acts = {a: KEEP_LANE_SPEED for a in env.agents}
     acts[agent] = action
@@ -283,8 +285,36 @@ def test_shielded_env_masks_unsafe_actions():
     parallel_api_test(env, num_cycles=40)
     obs, infos = env.reset(seed=1)
     safe = env.env.current()[1]["safe_actions"][0]
+    k = env.env.num_actions
     for i, agent in enumerate(env.possible_agents):
-        assert (obs[agent]["action_mask"] == safe[i].numpy()).all()
+        assert (obs[agent]["action_mask"][:k] == safe[i].numpy()).all()
+        assert obs[agent]["action_mask"][k] == int(not safe[i].any())
+
+
+@pytest.mark.parametrize("name", safecav.SCENARIO_NAMES)
+def test_shielded_masks_are_never_empty_and_sampling_from_them_is_never_substituted(name):
+    """Issue 31: a live agent with no safe action used to get an all-zero mask (its only
+    action, the emergency stop, lay outside Discrete(K)). Now the stop is action K of
+    Discrete(K+1) and is allowed exactly where nothing else is (that such masks occur is
+    tests/envs/test_action_mask.py's)."""
+    env = safecav.parallel_env(name, seed=5, shield="mask", horizon=8.0)
+    k = env.env.num_actions
+    assert env.action_space("cav_0") == spaces.Discrete(k + 1)
+    rng = np.random.default_rng(11)
+    obs, _ = env.reset(seed=5)
+    for _ in range(300):
+        for agent in env.agents:
+            mask = obs[agent]["action_mask"]
+            assert mask.shape == (k + 1,) and mask.any(), (agent, mask)
+            assert mask[k] == int(not mask[:k].any()), (agent, mask)
+            assert env.observation_space(agent)["action_mask"].contains(mask)
+        actions = masked_actions(env, obs, rng)
+        obs, _, _, _, infos = env.step(actions)
+        for agent, requested in actions.items():
+            assert not infos[agent]["substituted"], (agent, requested)
+            assert infos[agent]["executed_action"] == requested
+        if not env.agents:
+            obs, _ = env.reset()
 
 
 def test_rgb_array_render_draws_the_current_scene():
