@@ -40,6 +40,7 @@ from torchrl.envs import EnvBase
 
 from safecav.envs.factory import make
 from safecav.envs.normalize import ObservationNormalizer
+from safecav.protocol import TEST_SEED_BASE
 
 GROUP = "agents"
 """The one multi-agent group: the CAVs, in agent order."""
@@ -80,6 +81,7 @@ class SafeCAVTorchRLEnv(EnvBase):
         # step finished (it spawned their next episode).
         self._pending = torch.ones(num_envs, dtype=torch.bool, device=env.device)
         self._reseed = False
+        self.last_episodes: tuple[torch.Tensor | None, dict | None] = (None, None)
         self._make_specs(self._start[0].shape[-1])
 
     # --- specs ----------------------------------------------------------------------------
@@ -191,6 +193,9 @@ class SafeCAVTorchRLEnv(EnvBase):
         env = self.env
         actions = tensordict.get((GROUP, "action"))
         obs, reward, cost, terminated, truncated, info = env.step(actions)
+        # The finished lanes' metrics (`BatchedEnv.step`'s info["episode"], lanes
+        # info["final_index"]), for evaluations that read safecav's own episode metrics.
+        self.last_episodes = (info.get("final_index"), info.get("episode"))
         flat, action_mask = self._flatten(obs), env.action_mask(info)
         # The next episodes' starts, for the reset that TorchRL sends after this step.
         self._start = (flat, action_mask)
@@ -231,3 +236,44 @@ def torchrl_env(name: str, num_envs: int = 1, seed: int = 0, **make_kwargs: Any)
     """Scenario `name` as a batched TorchRL env of `num_envs` episode lanes (safecav.torchrl_env);
     `make_kwargs` are those of `safecav.make` (shield, comm, device, config keys...)."""
     return SafeCAVTorchRLEnv(name, num_envs=num_envs, seed=seed, **make_kwargs)
+
+
+def evaluate_policy(
+    policy: Any,
+    name: str,
+    episodes: int,
+    seed: int = TEST_SEED_BASE,
+    deterministic: bool = True,
+    **make_kwargs: Any,
+) -> dict[str, torch.Tensor]:
+    """safecav's episode metrics of a TorchRL `policy` (a module from tensordicts with
+    `("agents", "observation")` and `("agents", "action_mask")` to `("agents", "action")`) on
+    `episodes` held-out episodes of scenario `name`: the first episode of each of `episodes`
+    lanes of `seed` (default the first test seed; each lane runs until its episode ends, so
+    short episodes are not over-counted). Returns the metrics of `BatchedEnv.step`'s
+    `info["episode"]` (return, collision, ...), one value per episode, in lane order.
+    `deterministic`: the policy's mode (greedy) rather than a sample."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    if seed < TEST_SEED_BASE:
+        raise ValueError(
+            f"evaluate_policy tests on held-out seeds (>= {TEST_SEED_BASE}), got seed {seed}"
+        )
+    env = SafeCAVTorchRLEnv(name, num_envs=episodes, seed=seed, **make_kwargs)
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    first: dict[str, torch.Tensor] = {}
+    seen = torch.zeros(episodes, dtype=torch.bool, device=env.device)
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(mode):
+        while not bool(seen.all()):
+            _, td = env.step_and_maybe_reset(policy(td))
+            idx, metrics = env.last_episodes
+            if idx is None:
+                continue
+            new = ~seen[idx]
+            for key, value in metrics.items():
+                if key not in first:
+                    first[key] = torch.zeros(episodes, dtype=value.dtype, device=env.device)
+                first[key][idx[new]] = value[new]
+            seen[idx] = True
+    return first

@@ -73,3 +73,36 @@ def test_benchmarl_experiment_trains_on_the_shielded_env(algorithm, tmp_path):
     assert experiment.total_frames == 160
     after = list(experiment.policy.parameters())
     assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True))
+
+
+def test_benchmarl_mappo_learns_on_highway_under_the_shield(tmp_path):
+    """Issue 31: a short BenchMARL MAPPO run (10 iterations of 64 lanes x 50 steps, training
+    seed 0) beats its own initial policy on 64 held-out episodes (test seeds), both sampling
+    their actions; measured: 3095 -> 3356 on 32 episodes (greedy after training: 3694)."""
+    from safecav.envs.torchrl_env import evaluate_policy
+
+    torch.manual_seed(0)
+    cfg = tiny_config(tmp_path)
+    cfg.on_policy_n_envs_per_worker, cfg.on_policy_collected_frames_per_batch = 64, 64 * 50
+    cfg.on_policy_n_minibatch_iters, cfg.on_policy_minibatch_size = 8, 800
+    cfg.max_n_frames, cfg.lr = 10 * 64 * 50, 1e-3
+    experiment = Experiment(
+        task=SafeCAVTask.HIGHWAY.get_task({"shield": "mask"}),
+        algorithm_config=MappoConfig.get_from_yaml(),
+        model_config=MlpConfig.get_from_yaml(),
+        critic_model_config=MlpConfig.get_from_yaml(),
+        seed=0,
+        config=cfg,
+    )
+
+    def held_out_return() -> float:
+        metrics = evaluate_policy(
+            experiment.policy, "highway", 64, shield="mask", deterministic=False
+        )
+        assert not metrics["collided"].any()  # the shield holds under a third-party learner
+        return float(metrics["return"].mean())
+
+    before = held_out_return()
+    experiment.run()
+    after = held_out_return()
+    assert after > before + 50.0, (before, after)
