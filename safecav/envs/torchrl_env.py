@@ -31,6 +31,7 @@ TorchRL is an optional dependency (`pip install -c constraints.txt -e ".[marl]"`
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -44,6 +45,29 @@ from safecav.protocol import TEST_SEED_BASE
 
 GROUP = "agents"
 """The one multi-agent group: the CAVs, in agent order."""
+
+
+class FlatObservation:
+    """One flat float32 vector per agent from an observation dict of `env`: every key of its
+    `observation_spec` in order, the float tables normalised (`ObservationNormalizer`), the
+    integer and boolean keys as floats. `layout` gives each key's columns."""
+
+    def __init__(self, env: Any):
+        self.keys = tuple(env.observation_spec)
+        self._normalize = ObservationNormalizer(env.observation_spec)
+        self.layout: dict[str, slice] = {}
+        start = 0
+        for key in self.keys:
+            width = math.prod(env.observation_spec[key].shape)
+            self.layout[key] = slice(start, start + width)
+            start += width
+        self.width = start
+
+    def __call__(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[b, A, D] float32 of `obs` (every key [b, A, ...])."""
+        normed = self._normalize(obs)
+        b, a = obs["ego"].shape[:2]
+        return torch.cat([normed[key].reshape(b, a, -1).float() for key in self.keys], dim=-1)
 
 
 class SafeCAVTorchRLEnv(EnvBase):
@@ -72,16 +96,15 @@ class SafeCAVTorchRLEnv(EnvBase):
         self.env = env
         self.name = name
         self._seed = seed
-        self._normalize = ObservationNormalizer(env.observation_spec)
+        self._flatten = FlatObservation(env)
+        self.observation_layout = self._flatten.layout
         obs, info = env.current()
-        self.observation_layout = self._layout(obs)
         self._start = (self._flatten(obs), env.action_mask(info))
         # Lanes whose current state is a start not yet handed out by a reset: all of them at
         # first (the batched env spawns episode 0 on construction), then the lanes that a
         # step finished (it spawned their next episode).
         self._pending = torch.ones(num_envs, dtype=torch.bool, device=env.device)
         self._reseed = False
-        self.last_episodes: tuple[torch.Tensor | None, dict | None] = (None, None)
         self._make_specs(self._start[0].shape[-1])
 
     # --- specs ----------------------------------------------------------------------------
@@ -120,24 +143,6 @@ class SafeCAVTorchRLEnv(EnvBase):
         self.full_done_spec = Composite(
             {"done": done.clone(), "terminated": done.clone(), "truncated": done.clone()},
             shape=(b,),
-        )
-
-    def _layout(self, obs: dict[str, torch.Tensor]) -> dict[str, slice]:
-        """Each observation key's columns of the flat observation."""
-        layout, start = {}, 0
-        for key in self.env.observation_spec:
-            width = int(obs[key][0, 0].numel())
-            layout[key] = slice(start, start + width)
-            start += width
-        return layout
-
-    def _flatten(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """[b, A, D] float32: the keys of `obs` normalised, flattened and joined."""
-        normed = self._normalize(obs)
-        b, a = obs["ego"].shape[:2]
-        return torch.cat(
-            [normed[key].reshape(b, a, -1).to(torch.float32) for key in self.env.observation_spec],
-            dim=-1,
         )
 
     def _set_mask(self, mask: torch.Tensor) -> None:
@@ -193,9 +198,6 @@ class SafeCAVTorchRLEnv(EnvBase):
         env = self.env
         actions = tensordict.get((GROUP, "action"))
         obs, reward, cost, terminated, truncated, info = env.step(actions)
-        # The finished lanes' metrics (`BatchedEnv.step`'s info["episode"], lanes
-        # info["final_index"]), for evaluations that read safecav's own episode metrics.
-        self.last_episodes = (info.get("final_index"), info.get("episode"))
         flat, action_mask = self._flatten(obs), env.action_mask(info)
         # The next episodes' starts, for the reset that TorchRL sends after this step.
         self._start = (flat, action_mask)
@@ -238,6 +240,32 @@ def torchrl_env(name: str, num_envs: int = 1, seed: int = 0, **make_kwargs: Any)
     return SafeCAVTorchRLEnv(name, num_envs=num_envs, seed=seed, **make_kwargs)
 
 
+class TorchRLDriver:
+    """A TorchRL policy as a safecav policy (`(obs, info) -> actions` [B, A], what
+    `safecav.experiments.evaluate.run_episodes` drives): it hands the policy the tensordict the
+    TorchRL env would, `("agents", "observation")` and `("agents", "action_mask")`, and reads
+    `("agents", "action")`. `deterministic`: the policy's mode (greedy), else a sample."""
+
+    def __init__(self, policy: Any, env: Any, deterministic: bool = True):
+        from torchrl.envs.utils import ExplorationType
+
+        self.policy, self.env = policy, env
+        self.flatten = FlatObservation(env)
+        self.mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+
+    def __call__(self, obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:
+        from torchrl.envs.utils import set_exploration_type
+
+        flat = self.flatten(obs)
+        agents = TensorDict(
+            {"observation": flat, "action_mask": self.env.action_mask(info)},
+            batch_size=flat.shape[:2],
+        )
+        td = TensorDict({GROUP: agents}, batch_size=flat.shape[:1], device=flat.device)
+        with torch.no_grad(), set_exploration_type(self.mode):
+            return self.policy(td).get((GROUP, "action"))
+
+
 def evaluate_policy(
     policy: Any,
     name: str,
@@ -246,34 +274,16 @@ def evaluate_policy(
     deterministic: bool = True,
     **make_kwargs: Any,
 ) -> dict[str, torch.Tensor]:
-    """safecav's episode metrics of a TorchRL `policy` (a module from tensordicts with
-    `("agents", "observation")` and `("agents", "action_mask")` to `("agents", "action")`) on
-    `episodes` held-out episodes of scenario `name`: the first episode of each of `episodes`
-    lanes of `seed` (default the first test seed; each lane runs until its episode ends, so
-    short episodes are not over-counted). Returns the metrics of `BatchedEnv.step`'s
-    `info["episode"]` (return, collision, ...), one value per episode, in lane order.
-    `deterministic`: the policy's mode (greedy) rather than a sample."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    """safecav's episode metrics (return, collided, ...; one value per episode) of a TorchRL
+    `policy` on `episodes` held-out episodes of scenario `name`: the first episode of each of
+    `episodes` lanes of `seed` (default the first test seed), driven by `run_episodes` as
+    every safecav policy is (`TorchRLDriver`)."""
+    from safecav.experiments.evaluate import run_episodes
 
     if seed < TEST_SEED_BASE:
         raise ValueError(
             f"evaluate_policy tests on held-out seeds (>= {TEST_SEED_BASE}), got seed {seed}"
         )
-    env = SafeCAVTorchRLEnv(name, num_envs=episodes, seed=seed, **make_kwargs)
-    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    first: dict[str, torch.Tensor] = {}
-    seen = torch.zeros(episodes, dtype=torch.bool, device=env.device)
-    td = env.reset()
-    with torch.no_grad(), set_exploration_type(mode):
-        while not bool(seen.all()):
-            _, td = env.step_and_maybe_reset(policy(td))
-            idx, metrics = env.last_episodes
-            if idx is None:
-                continue
-            new = ~seen[idx]
-            for key, value in metrics.items():
-                if key not in first:
-                    first[key] = torch.zeros(episodes, dtype=value.dtype, device=env.device)
-                first[key][idx[new]] = value[new]
-            seen[idx] = True
-    return first
+    env = make(name, num_envs=episodes, seed=seed, **make_kwargs)
+    driver = TorchRLDriver(policy, env, deterministic)
+    return run_episodes(env, driver, episodes, progress=False).metrics

@@ -1,0 +1,202 @@
+"""Third-party MARL on safecav: BenchMARL's MAPPO and IPPO trained on the shielded batched env
+within a wall-time budget, then tested beside IDM-MOBIL on the same held-out episodes.
+
+Each (scenario, algorithm, training seed) trains through BenchMARL's own `Experiment` on
+`safecav.envs.benchmarl_tasks.SafeCAVTask` (mask shield, comm on; BenchMARL's default MAPPO /
+IPPO and MLP settings except the batch sizes and learning rate below). The number of
+iterations is fitted to `--minutes` from a timed two-iteration run of the same settings.
+Testing: `--episodes` episodes, the first of each lane of test seed TEST_SEED_BASE + training
+seed (`safecav.envs.torchrl_env.evaluate_policy`), greedy and sampled, and IDM-MOBIL on the
+same episodes (`run_episodes` with one episode per lane, the same seed). Intervals: 95% Wilson
+for the collision-free rate, 95% t for the mean return.
+
+    python -m benchmarks.studies.third_party [--minutes 30] [--seeds 3] [--episodes 500]
+
+Appends each cell to benchmarks/results/third_party.jsonl and writes the section
+`third_party` of docs/benchmarks/learning.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from typing import Any
+
+import torch
+
+import safecav
+from benchmarks.common import (
+    ROOT,
+    append_jsonl,
+    command_line,
+    load_average,
+    machine_line,
+    page,
+    read_jsonl,
+    utc_now,
+    write_section,
+)
+from safecav.experiments.evaluate import EvalResult, run_episodes
+from safecav.policies import make_policy
+from safecav.protocol import TEST_SEED_BASE
+
+RESULTS = ROOT / "benchmarks" / "results" / "third_party.jsonl"
+ALGORITHMS = ("mappo", "ippo")
+NUM_ENVS = 64
+"""Training lanes B (BenchMARL's `on_policy_n_envs_per_worker`)."""
+ROLLOUT = 50
+"""Steps per lane and iteration: 64 x 50 = 3,200 frames per iteration."""
+LEARNING_RATE = 1e-3
+"""BenchMARL's default (5e-5) barely moves in 30 minutes here; 1e-3 learned in the suite's test."""
+
+
+def _experiment(scenario: str, algorithm: str, seed: int, iterations: int, folder: str):
+    from benchmarl.algorithms import IppoConfig, MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models.mlp import MlpConfig
+
+    from safecav.envs.benchmarl_tasks import SafeCAVTask
+
+    cfg = ExperimentConfig.get_from_yaml()
+    cfg.sampling_device = cfg.train_device = cfg.buffer_device = "cpu"
+    cfg.on_policy_n_envs_per_worker = NUM_ENVS
+    cfg.on_policy_collected_frames_per_batch = NUM_ENVS * ROLLOUT
+    cfg.on_policy_n_minibatch_iters, cfg.on_policy_minibatch_size = 8, 800
+    cfg.max_n_frames = iterations * NUM_ENVS * ROLLOUT
+    cfg.lr = LEARNING_RATE
+    cfg.evaluation, cfg.render, cfg.loggers, cfg.create_json = False, False, [], False
+    cfg.checkpoint_at_end, cfg.checkpoint_interval, cfg.save_folder = False, 0, folder
+    algo = {"mappo": MappoConfig, "ippo": IppoConfig}[algorithm].get_from_yaml()
+    task = SafeCAVTask[scenario.upper().replace("-", "_")].get_task({"shield": "mask"})
+    return Experiment(
+        task=task,
+        algorithm_config=algo,
+        model_config=MlpConfig.get_from_yaml(),
+        critic_model_config=MlpConfig.get_from_yaml(),
+        seed=seed,
+        config=cfg,
+    )
+
+
+def train(scenario: str, algorithm: str, seed: int, minutes: float) -> tuple[Any, dict]:
+    """The trained BenchMARL policy and what the training took."""
+    torch.manual_seed(seed)
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        _experiment(scenario, algorithm, seed, 2, folder).run()
+        per_iteration = (time.perf_counter() - start) / 2
+        iterations = max(1, int(minutes * 60 / per_iteration))
+        torch.manual_seed(seed)
+        experiment = _experiment(scenario, algorithm, seed, iterations, folder)
+        start = time.perf_counter()
+        experiment.run()
+        wall = time.perf_counter() - start
+    frames = iterations * NUM_ENVS * ROLLOUT
+    return experiment.policy, {"iterations": iterations, "frames": frames, "minutes": wall / 60}
+
+
+def summary(metrics: dict[str, torch.Tensor]) -> dict[str, Any]:
+    return EvalResult.from_rows([{k: v.cpu() for k, v in metrics.items()}], True).summary()
+
+
+def cell(scenario: str, algorithm: str, seed: int, minutes: float, episodes: int) -> dict:
+    from safecav.envs.torchrl_env import evaluate_policy
+
+    policy, trained = train(scenario, algorithm, seed, minutes)
+    test_seed = TEST_SEED_BASE + seed
+    out = {"scenario": scenario, "algorithm": algorithm, "seed": seed, **trained}
+    for mode, greedy in (("greedy", True), ("sampled", False)):
+        metrics = evaluate_policy(
+            policy, scenario, episodes, seed=test_seed, deterministic=greedy, shield="mask"
+        )
+        out[mode] = summary(metrics)
+    env = safecav.make(scenario, num_envs=episodes, seed=test_seed, shield="mask")
+    idm = run_episodes(env, make_policy("idm-mobil", env, test_seed), episodes, progress=False)
+    out["idm-mobil"] = idm.summary()
+    return out
+
+
+def _fmt(s: dict) -> str:
+    lo, hi = s["collision_free_ci"]
+    rlo, rhi = s["return_ci"]
+    return (
+        f"{s['collision_free_rate']:.3f} ({lo:.3f}-{hi:.3f}) / {s['mean_return']:.0f} "
+        f"({rlo:.0f}-{rhi:.0f})"
+    )
+
+
+def table(records: list[dict]) -> str:
+    rows = [
+        "| scenario | algorithm | seed | frames | minutes | greedy | sampled | IDM-MOBIL |",
+        "| --- | --- | ---: | ---: | ---: | --- | --- | --- |",
+    ]
+    for r in records:
+        rows.append(
+            f"| {r['scenario']} | {r['algorithm']} | {r['seed']} | {r['frames']:,} | "
+            f"{r['minutes']:.1f} | {_fmt(r['greedy'])} | {_fmt(r['sampled'])} | "
+            f"{_fmt(r['idm-mobil'])} |"
+        )
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--scenarios", default="highway,intersection")
+    ap.add_argument("--algorithms", default=",".join(ALGORITHMS))
+    ap.add_argument("--seeds", type=int, default=3, help="training seeds 0 .. N-1")
+    ap.add_argument("--minutes", type=float, default=30.0, help="training budget per run")
+    ap.add_argument("--episodes", type=int, default=500, help="held-out episodes per cell")
+    ap.add_argument("--jsonl", default=str(RESULTS), help="results appended here")
+    ap.add_argument("--note", default="", help="free text appended to the section")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    algorithms = [a for a in args.algorithms.split(",") if a]
+    bad = [a for a in algorithms if a not in ALGORITHMS]
+    if bad:
+        ap.error(f"--algorithms: a subset of {', '.join(ALGORITHMS)}, got {bad}")
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    bad = [s for s in scenarios if s not in safecav.SCENARIO_NAMES]
+    if bad:
+        ap.error(f"--scenarios: a subset of {', '.join(safecav.SCENARIO_NAMES)}, got {bad}")
+    load_before = load_average()
+    for scenario in scenarios:
+        for algorithm in algorithms:
+            for seed in range(args.seeds):
+                record = {
+                    **cell(scenario, algorithm, seed, args.minutes, args.episodes),
+                    "run": utc_now(),
+                    "command": command_line(argv),
+                    "episodes": args.episodes,
+                }
+                append_jsonl(args.jsonl, record)
+                print(table([record]).splitlines()[-1], flush=True)
+    load_after = load_average()
+    records = read_jsonl(args.jsonl)
+    body = "\n".join(
+        [
+            "## Third-party MARL: BenchMARL MAPPO and IPPO on the shielded env",
+            "",
+            f"Last command: `{command_line(argv)}`; "
+            + machine_line(load_before, load_after, ("benchmarl", "torchrl")),
+            "",
+            "Every record of benchmarks/results/third_party.jsonl. BenchMARL trains on "
+            f"{NUM_ENVS} lanes x {ROLLOUT} steps per iteration, learning rate {LEARNING_RATE:g}, "
+            "its default MAPPO / IPPO and MLP otherwise, mask shield, comm on, for the "
+            "wall-time budget; each cell is then tested on its held-out episodes (the first "
+            "episode of each lane of test seed 1000000 + training seed), greedy and sampled, "
+            "beside IDM-MOBIL on the same episodes. Each entry: collision-free rate (Wilson "
+            "95%) / mean return (95%).",
+            "",
+            table(records),
+            *(["", args.note] if args.note else []),
+        ]
+    )
+    print(body)
+    if not args.no_write:
+        write_section("third_party", body, page("learning"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
