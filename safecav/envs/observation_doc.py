@@ -156,7 +156,7 @@ def stale_sections(path: Path | str = DOC_PATH) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m safecav.envs.spaces",
+        prog="python -m safecav.envs.observation_doc",
         description="Regenerate the generated sections of docs/observation.md.",
     )
     ap.add_argument("--path", default=str(DOC_PATH), help="the Markdown file")
@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         stale = stale_sections(path)
         if stale:
-            print(f"{path}: stale sections {', '.join(stale)}; run python -m safecav.envs.spaces")
+            fix = "python -m safecav.envs.observation_doc"
+            print(f"{path}: stale sections {', '.join(stale)}; run {fix}")
             return 1
         print(f"{path}: up to date")
         return 0

@@ -159,7 +159,7 @@ def test_spaces_contain_observations(name):
     env = safecav.parallel_env(name, seed=1, horizon=SHORT)
     a = env.env.num_agents
     assert env.possible_agents == [f"cav_{i}" for i in range(a)]
-    assert env.action_space("cav_0").n == env.env.num_actions
+    assert env.action_space("cav_0").n == env.env.num_actions + 1  # EMERGENCY_STOP is K
     assert env.observation_space("cav_0") is env.observation_space("cav_0")
     rng = np.random.default_rng(0)
     obs, infos = env.reset(seed=1)
