@@ -364,8 +364,13 @@ def test_paper_preset_follows_the_protocol():
     assert all(j.spec["config"]["validate_every"] > 0 for j in trains)
     evals = [j for j in graph if j.kind == "eval"]
     assert all(j.spec["episodes"] >= 500 for j in evals)
-    learned = [j.spec for j in evals if j.spec["run"]]
+    learned = [j.spec for j in evals if j.spec["run"] and not j.spec.get("third_party")]
     assert all(s["checkpoint"] == "best.pt" for s in learned)
+    # BenchMARL's MAPPO and IPPO join as rows, trained with the same budget and seeds
+    assert cfg.third_party == ("mappo", "ippo")
+    third = [j for j in graph if j.kind == "call" and j.id.startswith("train-")]
+    assert len(third) == 2 * 2 * cfg.seeds
+    assert all(j.spec["args"]["frames"] == cfg.train_steps for j in third)
     assert {s.get("greedy", True) for s in learned} == {True, False}
     assert build_jobs(cfg) == graph  # deterministic ids, folders and specs
 
@@ -406,3 +411,37 @@ def test_a_finished_run_is_evaluated_before_the_next_run_trains(tmp_path):
     executor = _InlineExecutor()
     run_graph(graph, tmp_path, executor, echo=lambda _: None)
     assert executor.order == ["eval-baseline", "train-a", "eval-a", "train-b", "eval-b"]
+
+
+def test_third_party_rows_are_tested_on_the_same_cells(local_run, tmp_path):
+    """third_party=["mappo"] on a finished harness folder: BenchMARL's MAPPO is trained per
+    scenario and seed with the harness's budget and tested in every Table II row whose
+    scenario it can drive (not highway-hard: other vehicle and agent counts), on the same
+    held-out episodes as the rest; nothing else reruns."""
+    import shutil
+
+    pytest.importorskip("benchmarl")
+    _, out, report = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    saved = json.loads((copy / "reproduce.json").read_text())
+    saved["third_party"] = ["mappo"]
+    (copy / "reproduce.json").write_text(json.dumps(saved))
+    cfg = preset_config("quick", **{**TINY, "third_party": ("mappo",)})
+    again = reproduce(cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    started = _started(copy)[-1]
+    assert started and all("-mappo-" in job for job in started)
+    cells = {(c["row"], c["policy"]): c for c in again["table2"]}
+    for c in report["table2"]:
+        assert cells[c["row"], c["policy"]] == c
+    name = "mappo (BenchMARL)"
+    tested = {row for row, policy in cells if policy == name}
+    assert tested == {r.name for r in TEST_ROWS if not r.scenario.startswith("highway-hard")}
+    for row in tested:
+        mappo, keep = cells[row, name], cells[row, "keep-lane"]
+        assert mappo["episodes"] == keep["episodes"] == cfg.test_episodes
+        assert mappo["shield"] == "mask"
+    run = copy / "runs" / "highway-mappo-s0"
+    assert (run / "policy.pt").exists() and (run / "third_party.json").exists()
+    with pytest.raises(ConfigError, match="third_party"):
+        preset_config("quick", third_party=["qmix"])

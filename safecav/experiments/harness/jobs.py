@@ -48,6 +48,7 @@ from safecav.experiments.harness.snapshots import scenario_snapshots
 from safecav.experiments.train import train
 from safecav.files import atomic_write_bytes, write_new
 from safecav.policies import make_policy
+from safecav.protocol import is_test_seed
 from safecav.runtime import keep_freed_memory
 
 RESULT_FILE = "result.json"
@@ -191,7 +192,15 @@ def make_env(spec: dict[str, Any], shield: str):
 
 def _evaluate(job: Job, root: Path) -> dict[str, Any]:
     spec = job.spec
-    if spec["run"] is not None:
+    if spec.get("third_party"):  # a BenchMARL run (safecav/experiments/third_party.py)
+        from safecav.experiments.third_party import load_policy
+
+        if not is_test_seed(spec["seed"]):
+            raise ConfigError(f"eval job {job.id}: seed {spec['seed']} is not a test seed")
+        env = make_env(spec, shield="mask")
+        policy = load_policy(root / spec["run"], env, greedy=spec.get("greedy", True))
+        shield = "mask"
+    elif spec["run"] is not None:
         run = root / spec["run"]
         cfg = read_config(run)
         check_test_seed(run, cfg, spec["seed"])
@@ -201,13 +210,15 @@ def _evaluate(job: Job, root: Path) -> dict[str, Any]:
         chosen = run / spec.get("checkpoint", CHECKPOINT_FILE)
         greedy = spec.get("greedy", True)  # False: the "(sampled)" row of the method
         policy = make_policy(None, env, spec["seed"], checkpoint=chosen, greedy=greedy)
+        shield = cfg.shield
     else:
         env = make_env(spec, shield=spec["shield"])
         policy = make_policy(spec["policy"], env, spec["seed"])
+        shield = spec["shield"]
     result = run_episodes(env, policy, spec["episodes"], progress=False)
     return {
         "summary": result.summary(),
-        "shield": "off" if env.shield is None else (cfg.shield if spec["run"] else spec["shield"]),
+        "shield": "off" if env.shield is None else shield,
         "returns": [round(float(r), 3) for r in result.returns],
         "collided": [bool(c) for c in result.collided],
     }

@@ -20,7 +20,9 @@ from safecav.algo.config import METHODS, PAPER_METHODS, TrainConfig, method_conf
 from safecav.algo.runs import BEST_FILE
 from safecav.config import ConfigError, replace_checked, require
 from safecav.experiments.harness.jobs import Job
+from safecav.experiments.third_party import THIRD_PARTY, row_name
 from safecav.protocol import TEST_SEED_BASE
+from safecav.scenarios import SCENARIOS
 
 BASELINES = ("idm-mobil", "random", "keep-lane")
 """Reference drivers of Table II by default, all with the mask shield."""
@@ -83,6 +85,11 @@ class ReproduceConfig:
     baselines: tuple[str, ...] = BASELINES
     """Reference drivers (a subset of BASELINE_CHOICES: idm-mobil, random, keep-lane,
     planner)."""
+    third_party: tuple[str, ...] = ()
+    """Third-party learners trained by BenchMARL with the same budget and tested on the same
+    cells (a subset of THIRD_PARTY: mappo, ippo; the optional extra `marl`). Rows
+    "ALGORITHM (BenchMARL)"; not in the test rows whose scenario has other vehicle or agent
+    counts than the training scenario (their flat policies take a fixed observation width)."""
     train_steps: int = 102_400
     """Environment transitions per training run [-]."""
     train_num_envs: int = 64
@@ -121,6 +128,8 @@ class ReproduceConfig:
         require(self.methods and not bad, "methods", f"a subset of {', '.join(METHODS)}")
         bad = [b for b in self.baselines if b not in BASELINE_CHOICES]
         require(not bad, "baselines", f"a subset of {', '.join(BASELINE_CHOICES)}, got {bad}")
+        bad = [t for t in self.third_party if t not in THIRD_PARTY]
+        require(not bad, "third_party", f"a subset of {', '.join(THIRD_PARTY)}, got {bad}")
         for name in ("train_steps", "train_num_envs", "test_episodes", "test_num_envs"):
             value = getattr(self, name)
             require(isinstance(value, int) and value >= 1, name, f"positive, got {value!r}")
@@ -195,6 +204,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "methods": (*PAPER_METHODS, "gt-cppo"),
         "sampled": True,
         "checkpoint": "validation",
+        "third_party": THIRD_PARTY,
     },
 }
 
@@ -203,7 +213,7 @@ def preset_config(preset: str, **overrides: Any) -> ReproduceConfig:
     """The sizes of `preset` with `overrides` (unknown keys are an error naming them)."""
     if preset not in PRESETS:
         raise ConfigError(f"preset: unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
-    for key in ("methods", "baselines"):
+    for key in ("methods", "baselines", "third_party"):
         if key in overrides and isinstance(overrides[key], list):
             overrides[key] = tuple(overrides[key])
     return replace_checked(ReproduceConfig(preset=preset, **PRESETS[preset]), **overrides)
@@ -246,8 +256,32 @@ def _greedy_modes(cfg: ReproduceConfig) -> tuple[bool, ...]:
 def table_policies(cfg: ReproduceConfig) -> list[str]:
     """The policies of Table II in order: each method (and its sampled row), the baselines."""
     modes = _greedy_modes(cfg)
-    methods = [m if greedy else sampled_name(m) for m in cfg.methods for greedy in modes]
+    learners = [*cfg.methods, *(row_name(t) for t in cfg.third_party)]
+    methods = [m if greedy else sampled_name(m) for m in learners for greedy in modes]
     return [*methods, *cfg.baselines]
+
+
+def third_party_job(cfg: ReproduceConfig, algorithm: str, scenario: str, seed: int) -> Job:
+    """The training of a third-party learner: a "call" job of
+    `safecav.experiments.third_party.train_run`, the harness's budget and training lanes."""
+    name = f"{scenario}-{algorithm}-s{seed}"
+    args = {
+        "scenario": scenario,
+        "algorithm": algorithm,
+        "seed": seed,
+        "frames": cfg.train_steps,
+        "num_envs": cfg.train_num_envs,
+        "env": dict(cfg.env),
+    }
+    spec = {"function": "safecav.experiments.third_party:train_run", "args": args}
+    return Job(f"train-{name}", "call", f"runs/{name}", spec)
+
+
+def _same_shapes(row: TestRow) -> bool:
+    """Whether the test scenario has the training scenario's vehicle and agent counts."""
+    test, model = SCENARIOS[row.scenario].config, SCENARIOS[row.model].config
+    keys = ("num_cavs", "num_ucvs")
+    return all(getattr(test, k, None) == getattr(model, k, None) for k in keys)
 
 
 def _eval_spec(cfg: ReproduceConfig, row: TestRow, policy: str, seed: int, run: str | None):
@@ -278,6 +312,11 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
             for seed in range(cfg.seeds):
                 runs[method, scenario, seed] = job = train_job(cfg, method, scenario, seed)
                 jobs.append(job)
+        for algorithm in cfg.third_party:
+            for seed in range(cfg.seeds):
+                job = third_party_job(cfg, algorithm, scenario, seed)
+                runs[algorithm, scenario, seed] = job
+                jobs.append(job)
     for row in TEST_ROWS:
         for seed in range(cfg.seeds):
             for method in cfg.methods:
@@ -290,6 +329,26 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
                     if not greedy:
                         spec["greedy"] = False
                     slug = method if greedy else f"{method}-sampled"
+                    jobs.append(
+                        Job(
+                            f"eval-{row.name}-{slug}-s{seed}",
+                            "eval",
+                            f"evals/{row.name}/{slug}-s{seed}",
+                            spec,
+                            (run.id,),
+                            (run.folder,),
+                        )
+                    )
+            for algorithm in cfg.third_party if _same_shapes(row) else ():
+                run = runs[algorithm, row.model, seed]
+                for greedy in _greedy_modes(cfg):
+                    name = row_name(algorithm) if greedy else sampled_name(row_name(algorithm))
+                    spec = _eval_spec(cfg, row, name, seed, run.folder)
+                    spec.pop("checkpoint", None)  # one policy file per run, no validation
+                    spec["third_party"] = algorithm
+                    if not greedy:
+                        spec["greedy"] = False
+                    slug = algorithm if greedy else f"{algorithm}-sampled"
                     jobs.append(
                         Job(
                             f"eval-{row.name}-{slug}-s{seed}",
@@ -335,4 +394,5 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
 def harness_dict(cfg: ReproduceConfig) -> dict[str, Any]:
     data = dataclasses.asdict(cfg)
     data["methods"], data["baselines"] = list(cfg.methods), list(cfg.baselines)
+    data["third_party"] = list(cfg.third_party)
     return data
