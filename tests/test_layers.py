@@ -34,9 +34,15 @@ LAYERS = {
 ALLOWED_SAME_LAYER = {("safety", "scenarios")}
 """Imports between two packages of one layer that the table allows (safety may read scenarios)."""
 
-LOCAL_IMPORTS = {("envs/pettingzoo_env.py", "safecav.viz.video")}
+LOCAL_IMPORTS = {
+    ("envs/pettingzoo_env.py", "safecav.viz.video"),
+    ("__init__.py", "safecav.envs.torchrl_env"),
+    ("experiments/third_party.py", "safecav.envs.torchrl_env"),
+    ("experiments/third_party.py", "safecav.envs.benchmarl_tasks"),
+}
 """Function-local imports of safecav modules that defer an optional dependency (matplotlib when
-a PettingZoo env renders)."""
+a PettingZoo env renders; TorchRL and BenchMARL, the extra `marl`, for the third-party
+learners)."""
 
 
 def _modules() -> dict[str, Path]:

@@ -3,8 +3,8 @@ within a wall-time budget, then tested beside IDM-MOBIL on the same held-out epi
 
 Each (scenario, algorithm, training seed) trains through BenchMARL's own `Experiment` on
 `safecav.envs.benchmarl_tasks.SafeCAVTask` (mask shield, comm on; BenchMARL's default MAPPO /
-IPPO and MLP settings except the batch sizes and learning rate below). The number of
-iterations is fitted to `--minutes` from a timed two-iteration run of the same settings.
+IPPO and MLP settings except those of `ThirdPartySettings`, as the harness trains them). The
+number of iterations is fitted to `--minutes` from a timed two-iteration run of the same settings.
 Testing: `--episodes` episodes, the first of each lane of test seed TEST_SEED_BASE + training
 seed (`safecav.envs.torchrl_env.evaluate_policy`), greedy and sampled, and IDM-MOBIL on the
 same episodes (`run_episodes` with one episode per lane, the same seed). Intervals: 95% Wilson
@@ -38,62 +38,43 @@ from benchmarks.common import (
     write_section,
 )
 from safecav.experiments.evaluate import EvalResult, run_episodes
+from safecav.experiments.third_party import (
+    THIRD_PARTY,
+    ThirdPartySettings,
+    evaluate_policy,
+    experiment,
+)
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
 
 RESULTS = ROOT / "benchmarks" / "results" / "third_party.jsonl"
-ALGORITHMS = ("mappo", "ippo")
+ALGORITHMS = THIRD_PARTY
 NUM_ENVS = 64
 """Training lanes B (BenchMARL's `on_policy_n_envs_per_worker`)."""
 ROLLOUT = 50
 """Steps per lane and iteration: 64 x 50 = 3,200 frames per iteration."""
-LEARNING_RATE = 1e-3
-"""BenchMARL's default (5e-5) barely moves in 30 minutes here; 1e-3 learned in the suite's test."""
-
-
-def _experiment(scenario: str, algorithm: str, seed: int, iterations: int, folder: str):
-    from benchmarl.algorithms import IppoConfig, MappoConfig
-    from benchmarl.experiment import Experiment, ExperimentConfig
-    from benchmarl.models.mlp import MlpConfig
-
-    from safecav.envs.benchmarl_tasks import SafeCAVTask
-
-    cfg = ExperimentConfig.get_from_yaml()
-    cfg.sampling_device = cfg.train_device = cfg.buffer_device = "cpu"
-    cfg.on_policy_n_envs_per_worker = NUM_ENVS
-    cfg.on_policy_collected_frames_per_batch = NUM_ENVS * ROLLOUT
-    cfg.on_policy_n_minibatch_iters, cfg.on_policy_minibatch_size = 8, 800
-    cfg.max_n_frames = iterations * NUM_ENVS * ROLLOUT
-    cfg.lr = LEARNING_RATE
-    cfg.evaluation, cfg.render, cfg.loggers, cfg.create_json = False, False, [], False
-    cfg.checkpoint_at_end, cfg.checkpoint_interval, cfg.save_folder = False, 0, folder
-    algo = {"mappo": MappoConfig, "ippo": IppoConfig}[algorithm].get_from_yaml()
-    task = SafeCAVTask[scenario.upper().replace("-", "_")].get_task({"shield": "mask"})
-    return Experiment(
-        task=task,
-        algorithm_config=algo,
-        model_config=MlpConfig.get_from_yaml(),
-        critic_model_config=MlpConfig.get_from_yaml(),
-        seed=seed,
-        config=cfg,
-    )
 
 
 def train(scenario: str, algorithm: str, seed: int, minutes: float) -> tuple[Any, dict]:
     """The trained BenchMARL policy and what the training took."""
+
+    def settings(iterations: int) -> ThirdPartySettings:
+        frames = iterations * NUM_ENVS * ROLLOUT
+        return ThirdPartySettings(scenario, algorithm, seed, frames, NUM_ENVS, ROLLOUT)
+
     torch.manual_seed(seed)
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
-        _experiment(scenario, algorithm, seed, 2, folder).run()
+        experiment(settings(2), folder).run()
         per_iteration = (time.perf_counter() - start) / 2
         iterations = max(1, int(minutes * 60 / per_iteration))
         torch.manual_seed(seed)
-        experiment = _experiment(scenario, algorithm, seed, iterations, folder)
+        exp = experiment(settings(iterations), folder)
         start = time.perf_counter()
-        experiment.run()
+        exp.run()
         wall = time.perf_counter() - start
     frames = iterations * NUM_ENVS * ROLLOUT
-    return experiment.policy, {"iterations": iterations, "frames": frames, "minutes": wall / 60}
+    return exp.policy, {"iterations": iterations, "frames": frames, "minutes": wall / 60}
 
 
 def summary(metrics: dict[str, torch.Tensor]) -> dict[str, Any]:
@@ -101,8 +82,6 @@ def summary(metrics: dict[str, torch.Tensor]) -> dict[str, Any]:
 
 
 def cell(scenario: str, algorithm: str, seed: int, minutes: float, episodes: int) -> dict:
-    from safecav.envs.torchrl_env import evaluate_policy
-
     policy, trained = train(scenario, algorithm, seed, minutes)
     test_seed = TEST_SEED_BASE + seed
     out = {"scenario": scenario, "algorithm": algorithm, "seed": seed, **trained}
@@ -181,8 +160,9 @@ def main(argv: list[str] | None = None) -> int:
             + machine_line(load_before, load_after, ("benchmarl", "torchrl")),
             "",
             "Every record of benchmarks/results/third_party.jsonl. BenchMARL trains on "
-            f"{NUM_ENVS} lanes x {ROLLOUT} steps per iteration, learning rate {LEARNING_RATE:g}, "
-            "its default MAPPO / IPPO and MLP otherwise, mask shield, comm on, for the "
+            f"{NUM_ENVS} lanes x {ROLLOUT} steps per iteration, with the settings of "
+            "`safecav.experiments.third_party.ThirdPartySettings` (BenchMARL's default MAPPO / "
+            "IPPO and MLP otherwise), mask shield, comm on, for the "
             "wall-time budget; each cell is then tested on its held-out episodes (the first "
             "episode of each lane of test seed 1000000 + training seed), greedy and sampled, "
             "beside IDM-MOBIL on the same episodes. Each entry: collision-free rate (Wilson "

@@ -41,7 +41,6 @@ from torchrl.envs import EnvBase
 
 from safecav.envs.factory import make
 from safecav.envs.normalize import ObservationNormalizer
-from safecav.protocol import TEST_SEED_BASE
 
 GROUP = "agents"
 """The one multi-agent group: the CAVs, in agent order."""
@@ -264,26 +263,3 @@ class TorchRLDriver:
         td = TensorDict({GROUP: agents}, batch_size=flat.shape[:1], device=flat.device)
         with torch.no_grad(), set_exploration_type(self.mode):
             return self.policy(td).get((GROUP, "action"))
-
-
-def evaluate_policy(
-    policy: Any,
-    name: str,
-    episodes: int,
-    seed: int = TEST_SEED_BASE,
-    deterministic: bool = True,
-    **make_kwargs: Any,
-) -> dict[str, torch.Tensor]:
-    """safecav's episode metrics (return, collided, ...; one value per episode) of a TorchRL
-    `policy` on `episodes` held-out episodes of scenario `name`: the first episode of each of
-    `episodes` lanes of `seed` (default the first test seed), driven by `run_episodes` as
-    every safecav policy is (`TorchRLDriver`)."""
-    from safecav.experiments.evaluate import run_episodes
-
-    if seed < TEST_SEED_BASE:
-        raise ValueError(
-            f"evaluate_policy tests on held-out seeds (>= {TEST_SEED_BASE}), got seed {seed}"
-        )
-    env = make(name, num_envs=episodes, seed=seed, **make_kwargs)
-    driver = TorchRLDriver(policy, env, deterministic)
-    return run_episodes(env, driver, episodes, progress=False).metrics

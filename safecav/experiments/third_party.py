@@ -18,7 +18,10 @@ from typing import Any
 import torch
 
 from safecav.config import ConfigError
+from safecav.envs.factory import make
+from safecav.experiments.evaluate import run_episodes
 from safecav.files import atomic_write_bytes
+from safecav.protocol import TEST_SEED_BASE
 
 THIRD_PARTY = ("mappo", "ippo")
 """The third-party algorithms the harness can add (BenchMARL's configs of the same names)."""
@@ -70,7 +73,7 @@ def experiment(settings: ThirdPartySettings, folder: str | Path):
         from benchmarl.experiment import Experiment, ExperimentConfig
         from benchmarl.models.mlp import MlpConfig
 
-        from safecav.envs.benchmarl_tasks import SafeCAVTask
+        from safecav.envs.benchmarl_tasks import SafeCAVTask  # BenchMARL: the optional extra
     except ImportError as err:
         raise ConfigError(
             f"third-party methods need BenchMARL ({err}); install the extra: "
@@ -135,7 +138,7 @@ def _to_bytes(state: dict[str, torch.Tensor]) -> bytes:
 def load_policy(run: Path, env: Any, greedy: bool = True):
     """The trained policy of a third-party run folder as a safecav policy on `env`
     (`TorchRLDriver`); the state dict is loaded with weights_only=True."""
-    from safecav.envs.torchrl_env import TorchRLDriver
+    from safecav.envs.torchrl_env import TorchRLDriver  # TorchRL: the optional extra
 
     run = Path(run)
     settings = ThirdPartySettings(**json.loads((run / SETTINGS_FILE).read_text()))
@@ -144,3 +147,26 @@ def load_policy(run: Path, env: Any, greedy: bool = True):
     state = torch.load(run / POLICY_FILE, map_location="cpu", weights_only=True)
     policy.load_state_dict(state)
     return TorchRLDriver(policy, env, deterministic=greedy)
+
+
+def evaluate_policy(
+    policy: Any,
+    name: str,
+    episodes: int,
+    seed: int = TEST_SEED_BASE,
+    deterministic: bool = True,
+    **make_kwargs: Any,
+) -> dict[str, torch.Tensor]:
+    """safecav's episode metrics (return, collided, ...; one value per episode) of a TorchRL
+    `policy` on `episodes` held-out episodes of scenario `name`: the first episode of each of
+    `episodes` lanes of `seed` (default the first test seed), driven by `run_episodes` as
+    every safecav policy is (`TorchRLDriver`)."""
+    from safecav.envs.torchrl_env import TorchRLDriver  # TorchRL: the optional extra
+
+    if seed < TEST_SEED_BASE:
+        raise ValueError(
+            f"evaluate_policy tests on held-out seeds (>= {TEST_SEED_BASE}), got seed {seed}"
+        )
+    env = make(name, num_envs=episodes, seed=seed, **make_kwargs)
+    driver = TorchRLDriver(policy, env, deterministic)
+    return run_episodes(env, driver, episodes, progress=False).metrics

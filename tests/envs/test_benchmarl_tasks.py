@@ -79,7 +79,7 @@ def test_benchmarl_mappo_learns_on_highway_under_the_shield(tmp_path):
     """Issue 31: a short BenchMARL MAPPO run (10 iterations of 64 lanes x 50 steps, training
     seed 0) beats its own initial policy on 64 held-out episodes (test seeds), both sampling
     their actions; measured: 3095 -> 3356 on 32 episodes (greedy after training: 3694)."""
-    from safecav.envs.torchrl_env import evaluate_policy
+    from safecav.experiments.third_party import evaluate_policy
 
     torch.manual_seed(0)
     cfg = tiny_config(tmp_path)

@@ -45,6 +45,7 @@ from safecav.config import ConfigError, read_json_object
 from safecav.envs.factory import make
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.snapshots import scenario_snapshots
+from safecav.experiments.third_party import load_policy
 from safecav.experiments.train import train
 from safecav.files import atomic_write_bytes, write_new
 from safecav.policies import make_policy
@@ -193,8 +194,6 @@ def make_env(spec: dict[str, Any], shield: str):
 def _evaluate(job: Job, root: Path) -> dict[str, Any]:
     spec = job.spec
     if spec.get("third_party"):  # a BenchMARL run (safecav/experiments/third_party.py)
-        from safecav.experiments.third_party import load_policy
-
         if not is_test_seed(spec["seed"]):
             raise ConfigError(f"eval job {job.id}: seed {spec['seed']} is not a test seed")
         env = make_env(spec, shield="mask")
