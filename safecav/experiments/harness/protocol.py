@@ -303,6 +303,33 @@ def _eval_spec(cfg: ReproduceConfig, row: TestRow, policy: str, seed: int, run: 
     }
 
 
+def _learner_evals(
+    cfg: ReproduceConfig, row: TestRow, seed: int, name: str, slug: str, train: Job
+) -> list[Job]:
+    """The test cells of one trained run in `row`: greedy, and sampled with `sampled`. A
+    third-party run (a `call` job) is driven by its saved policy, with no validation pick."""
+    jobs = []
+    for greedy in _greedy_modes(cfg):
+        spec = _eval_spec(cfg, row, name if greedy else sampled_name(name), seed, train.folder)
+        if train.kind == "call":
+            spec.pop("checkpoint", None)  # one policy file per run, no validation
+            spec["third_party"] = train.spec["args"]["algorithm"]
+        if not greedy:
+            spec["greedy"] = False
+        cell = slug if greedy else f"{slug}-sampled"
+        jobs.append(
+            Job(
+                f"eval-{row.name}-{cell}-s{seed}",
+                "eval",
+                f"evals/{row.name}/{cell}-s{seed}",
+                spec,
+                (train.id,),
+                (train.folder,),
+            )
+        )
+    return jobs
+
+
 def build_jobs(cfg: ReproduceConfig) -> list[Job]:
     """Every job of the harness, training runs first; ids and folders depend only on `cfg`."""
     jobs: list[Job] = []
@@ -323,42 +350,10 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
                 if row.shield_preset != "safecav" and METHODS[method]["shield"] == "off":
                     continue  # no shield, so no shield preset to compare
                 run = runs[method, row.model, seed]
-                for greedy in _greedy_modes(cfg):
-                    name = method if greedy else sampled_name(method)
-                    spec = _eval_spec(cfg, row, name, seed, run.folder)
-                    if not greedy:
-                        spec["greedy"] = False
-                    slug = method if greedy else f"{method}-sampled"
-                    jobs.append(
-                        Job(
-                            f"eval-{row.name}-{slug}-s{seed}",
-                            "eval",
-                            f"evals/{row.name}/{slug}-s{seed}",
-                            spec,
-                            (run.id,),
-                            (run.folder,),
-                        )
-                    )
+                jobs += _learner_evals(cfg, row, seed, method, method, run)
             for algorithm in cfg.third_party if _same_shapes(row) else ():
                 run = runs[algorithm, row.model, seed]
-                for greedy in _greedy_modes(cfg):
-                    name = row_name(algorithm) if greedy else sampled_name(row_name(algorithm))
-                    spec = _eval_spec(cfg, row, name, seed, run.folder)
-                    spec.pop("checkpoint", None)  # one policy file per run, no validation
-                    spec["third_party"] = algorithm
-                    if not greedy:
-                        spec["greedy"] = False
-                    slug = algorithm if greedy else f"{algorithm}-sampled"
-                    jobs.append(
-                        Job(
-                            f"eval-{row.name}-{slug}-s{seed}",
-                            "eval",
-                            f"evals/{row.name}/{slug}-s{seed}",
-                            spec,
-                            (run.id,),
-                            (run.folder,),
-                        )
-                    )
+                jobs += _learner_evals(cfg, row, seed, row_name(algorithm), algorithm, run)
             for policy in cfg.baselines:
                 spec = _eval_spec(cfg, row, policy, seed, None)
                 folder = f"evals/{row.name}/{policy}-t{seed}"
