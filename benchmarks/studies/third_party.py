@@ -37,7 +37,7 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
-from safecav.experiments.evaluate import EvalResult, run_episodes
+from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.third_party import (
     THIRD_PARTY,
     ThirdPartySettings,
@@ -73,12 +73,8 @@ def train(scenario: str, algorithm: str, seed: int, minutes: float) -> tuple[Any
         start = time.perf_counter()
         exp.run()
         wall = time.perf_counter() - start
-    frames = iterations * NUM_ENVS * ROLLOUT
+    frames = settings(iterations).frames
     return exp.policy, {"iterations": iterations, "frames": frames, "minutes": wall / 60}
-
-
-def summary(metrics: dict[str, torch.Tensor]) -> dict[str, Any]:
-    return EvalResult.from_rows([{k: v.cpu() for k, v in metrics.items()}], True).summary()
 
 
 def cell(scenario: str, algorithm: str, seed: int, minutes: float, episodes: int) -> dict:
@@ -86,10 +82,10 @@ def cell(scenario: str, algorithm: str, seed: int, minutes: float, episodes: int
     test_seed = TEST_SEED_BASE + seed
     out = {"scenario": scenario, "algorithm": algorithm, "seed": seed, **trained}
     for mode, greedy in (("greedy", True), ("sampled", False)):
-        metrics = evaluate_policy(
+        result = evaluate_policy(
             policy, scenario, episodes, seed=test_seed, deterministic=greedy, shield="mask"
         )
-        out[mode] = summary(metrics)
+        out[mode] = result.summary()
     env = safecav.make(scenario, num_envs=episodes, seed=test_seed, shield="mask")
     idm = run_episodes(env, make_policy("idm-mobil", env, test_seed), episodes, progress=False)
     out["idm-mobil"] = idm.summary()

@@ -29,15 +29,11 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
+from benchmarks.timing.sim_measure import sample_actions
 
 PAGE = page("sim-throughput")
 SECTION = "torchrl_env"
 SCENARIOS = ("highway-hard", "intersection")
-
-
-def _sample(mask: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    b, a, k1 = mask.shape
-    return torch.multinomial(mask.reshape(b * a, k1).float(), 1, generator=gen).reshape(b, a)
 
 
 def compare(scenario: str, batch: int, window: float, rounds: int, seed: int = 0) -> dict:
@@ -53,7 +49,7 @@ def compare(scenario: str, batch: int, window: float, rounds: int, seed: int = 0
         nonlocal info
         steps = 0
         while time.perf_counter() < until:
-            _, _, _, _, _, info = native.step(_sample(native.action_mask(info), gen_n))
+            _, _, _, _, _, info = native.step(sample_actions(native.action_mask(info), gen_n))
             steps += 1
         return steps
 
@@ -61,7 +57,7 @@ def compare(scenario: str, batch: int, window: float, rounds: int, seed: int = 0
         nonlocal td
         steps = 0
         while time.perf_counter() < until:
-            td["agents", "action"] = _sample(td["agents", "action_mask"], gen_t)
+            td["agents", "action"] = sample_actions(td["agents", "action_mask"], gen_t)
             _, td = trl.step_and_maybe_reset(td)
             steps += 1
         return steps

@@ -305,6 +305,13 @@ class BatchedEnv:
         or reset's info (default: the current state's decision)."""
         return self.rules.action_mask(self.current_decision() if decision is None else decision)
 
+    def final_action_mask(self, info: dict[str, Any]) -> torch.Tensor:
+        """[E, A, K+1] bool, the mask of a step's finished lanes (`info["final_index"]`) at
+        their final state (`info["final_state"]`): the episode is over, so no shield; the
+        available actions, the emergency stop only where none is."""
+        final = self.available_actions(info["final_state"])
+        return self.action_mask({"available_actions": final, "safe_actions": final})
+
     def changing_lanes(self, st: WorldState) -> torch.Tensor:
         """Which agents are still changing lanes in `st`, [B, A] bool
         (`safecav.sim.actions.lane_change_under_way`)."""

@@ -156,8 +156,7 @@ class SafeCAVParallelEnv(pettingzoo.ParallelEnv):
         if done:
             # The lane has already been re-spawned: report the final state instead.
             obs = info["final_obs"]
-            final = env.available_actions(env.state.select(info["final_index"]))
-            avail = env.action_mask({"available_actions": final, "safe_actions": final})
+            avail = env.final_action_mask(info)
             self._fresh_pending = True
         else:
             avail = env.action_mask(info)

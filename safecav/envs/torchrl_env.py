@@ -93,7 +93,6 @@ class SafeCAVTorchRLEnv(EnvBase):
         )
         super().__init__(device=env.device, batch_size=torch.Size([num_envs]))
         self.env = env
-        self.name = name
         self._seed = seed
         self._flatten = FlatObservation(env)
         self.observation_layout = self._flatten.layout
@@ -201,15 +200,13 @@ class SafeCAVTorchRLEnv(EnvBase):
         # The next episodes' starts, for the reset that TorchRL sends after this step.
         self._start = (flat, action_mask)
         done = terminated | truncated
-        self._pending = done.clone()
+        self._pending = done
         out_obs, out_mask = flat, action_mask
         if "final_index" in info:
             idx = info["final_index"]
-            final = env.available_actions(info["final_state"])
-            final_mask = env.action_mask({"available_actions": final, "safe_actions": final})
             out_obs, out_mask = flat.clone(), action_mask.clone()
             out_obs[idx] = self._flatten(info["final_obs"])
-            out_mask[idx] = final_mask
+            out_mask[idx] = env.final_action_mask(info)
         self._set_mask(out_mask)
         agents = TensorDict(
             {

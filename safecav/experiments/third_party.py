@@ -9,6 +9,7 @@ run is trained or loaded.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import tempfile
 from dataclasses import dataclass, field
@@ -19,9 +20,9 @@ import torch
 
 from safecav.config import ConfigError
 from safecav.envs.factory import make
-from safecav.experiments.evaluate import run_episodes
+from safecav.experiments.evaluate import EvalResult, run_episodes
 from safecav.files import atomic_write_bytes
-from safecav.protocol import TEST_SEED_BASE
+from safecav.protocol import TEST_SEED_BASE, is_test_seed
 
 THIRD_PARTY = ("mappo", "ippo")
 """The third-party algorithms the harness can add (BenchMARL's configs of the same names)."""
@@ -121,18 +122,12 @@ def train_run(folder: Path, **settings: Any) -> dict[str, Any]:
         k: v.detach().cpu() if isinstance(v, torch.Tensor) else v
         for k, v in exp.policy.state_dict().items()
     }
-    atomic_write_bytes(folder / POLICY_FILE, _to_bytes(state))
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(folder / POLICY_FILE, buffer.getvalue())
     atomic_write_bytes(folder / SETTINGS_FILE, json.dumps(dataclasses.asdict(s)).encode())
     params = sum(p.numel() for p in exp.policy.parameters())
     return {"frames": exp.total_frames, "num_params": params}
-
-
-def _to_bytes(state: dict[str, torch.Tensor]) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    return buf.getvalue()
 
 
 def load_policy(run: Path, env: Any, greedy: bool = True):
@@ -156,17 +151,17 @@ def evaluate_policy(
     seed: int = TEST_SEED_BASE,
     deterministic: bool = True,
     **make_kwargs: Any,
-) -> dict[str, torch.Tensor]:
-    """safecav's episode metrics (return, collided, ...; one value per episode) of a TorchRL
-    `policy` on `episodes` held-out episodes of scenario `name`: the first episode of each of
-    `episodes` lanes of `seed` (default the first test seed), driven by `run_episodes` as
-    every safecav policy is (`TorchRLDriver`)."""
+) -> EvalResult:
+    """safecav's evaluation of a TorchRL `policy` on `episodes` held-out episodes of scenario
+    `name`: the first episode of each of `episodes` lanes of `seed` (default the first test
+    seed), driven by `run_episodes` as every safecav policy is (`TorchRLDriver`); its
+    `metrics` hold one value per episode, `summary()` the intervals."""
     from safecav.envs.torchrl_env import TorchRLDriver  # TorchRL: the optional extra
 
-    if seed < TEST_SEED_BASE:
+    if not is_test_seed(seed):
         raise ValueError(
             f"evaluate_policy tests on held-out seeds (>= {TEST_SEED_BASE}), got seed {seed}"
         )
     env = make(name, num_envs=episodes, seed=seed, **make_kwargs)
     driver = TorchRLDriver(policy, env, deterministic)
-    return run_episodes(env, driver, episodes, progress=False).metrics
+    return run_episodes(env, driver, episodes, progress=False)

@@ -98,7 +98,7 @@ def test_benchmarl_mappo_learns_on_highway_under_the_shield(tmp_path):
     def held_out_return() -> float:
         metrics = evaluate_policy(
             experiment.policy, "highway", 64, shield="mask", deterministic=False
-        )
+        ).metrics
         assert not metrics["collided"].any()  # the shield holds under a third-party learner
         return float(metrics["return"].mean())
 
