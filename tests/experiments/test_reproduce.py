@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+import safecav
 from safecav.algo.config import TrainConfig
 from safecav.algo.runs import METRICS_FILE
 from safecav.config import ConfigError
@@ -31,6 +32,7 @@ TINY = {
     "env": {"horizon": 2.0},
     "methods": ("gt-ca2c", "gt-ca2c-noss"),
     "baselines": ("keep-lane",),
+    "planner_episodes": None,
 }
 RESUMED = "train-highway-gt-ca2c-s0"
 
@@ -279,15 +281,97 @@ def test_validation_chooses_the_tested_checkpoint_on_request():
         preset_config("quick", checkpoint="best")
 
 
-def test_the_planner_is_a_baseline_on_request():
-    """Not by default (its cost), and as every baseline's cells when asked for."""
-    default = {j.id for j in build_jobs(preset_config("quick"))}
-    assert not any("planner" in job_id for job_id in default)
-    cfg = preset_config("quick", baselines=["idm-mobil", "planner"])
+def test_the_planner_runs_on_the_first_episodes_of_its_rows():
+    """The presets test the planner on the two main rows only, on the first episodes of their
+    cells; as a baseline of other rows and sizes on request, and bad settings refused by name."""
+    for preset, episodes in (("quick", 10), ("paper", 50)):
+        cfg = preset_config(preset)
+        planned = [j.spec for j in build_jobs(cfg) if j.spec.get("policy") == "planner"]
+        assert {s["row"] for s in planned} == {"intersection", "highway"}
+        assert len(planned) == 2 * cfg.seeds
+        assert all(s["episodes"] == s["num_envs"] == episodes for s in planned)
+        assert all(s["shield"] == "mask" and s["seed"] >= TEST_SEED_BASE for s in planned)
+    cfg = preset_config("quick", planner_rows=[r.name for r in TEST_ROWS], planner_episodes=None)
     planned = [j for j in build_jobs(cfg) if j.kind == "eval" and j.spec["policy"] == "planner"]
-    assert len(planned) == len(TEST_ROWS) and all(j.spec["shield"] == "mask" for j in planned)
+    assert len(planned) == len(TEST_ROWS)
+    assert all(j.spec["episodes"] == cfg.test_episodes for j in planned)
+    without = {j.id for j in build_jobs(preset_config("quick", baselines=["idm-mobil"]))}
+    assert not any("planner" in job_id for job_id in without)
     with pytest.raises(ConfigError, match="baselines: a subset of .*planner, got \\['oracle'\\]"):
         preset_config("quick", baselines=["oracle"])
+    with pytest.raises(
+        ConfigError, match="planner_rows: a subset of intersection, .*, got \\['hw'\\]"
+    ):
+        preset_config("quick", planner_rows=["hw"])
+    with pytest.raises(ConfigError, match=r"planner_episodes: null or an integer in \[1, 100\]"):
+        preset_config("quick", planner_episodes=101)
+
+
+def test_first_episodes_are_the_first_lanes_first_episodes():
+    """`first_episodes` finds episode 0 of the first lanes in a bigger cell's returns, and
+    those are the very episodes of a cell with that many lanes (the simulator's random numbers
+    are keyed by lane and episode, not by the batch): the planner's pairing holds."""
+    from safecav.experiments.evaluate import run_episodes
+    from safecav.experiments.harness.tables import first_episodes
+    from safecav.policies import make_policy
+
+    assert first_episodes(8, 8, 3) == [0, 1, 2]
+    assert first_episodes(16, 8, 3) == [0, 2, 4]
+    assert first_episodes(10, 4, 4) == [0, 3, 6, 8]  # lanes run 3, 3, 2, 2 episodes
+
+    def cell(episodes: int, lanes: int) -> list[float]:
+        env = safecav.make(
+            "highway", num_envs=lanes, seed=TEST_SEED_BASE, shield="mask", horizon=2.0
+        )
+        result = run_episodes(env, make_policy("idm-mobil", env, TEST_SEED_BASE), episodes)
+        return result.returns.tolist()
+
+    big, small = cell(10, 4), cell(3, 3)
+    assert [big[i] for i in first_episodes(10, 4, 3)] == small
+    assert big[1] != small[1]  # a lane's second episode is another one
+
+
+def test_the_ceiling_pairs_every_policy_with_the_planner(local_run, tmp_path):
+    """The planner and IDM-MOBIL added to a finished harness folder: only their cells run,
+    the planner's on the first 2 episodes of the highway row, and the ceiling table gives each
+    policy's mean return on exactly those episodes and its share of the gap."""
+    import shutil
+
+    from safecav.experiments.harness.tables import first_episodes
+
+    _, out, report = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    added = {
+        "baselines": ["keep-lane", "idm-mobil", "planner"],
+        "planner_rows": ["highway"],
+        "planner_episodes": 2,
+    }
+    saved = json.loads((copy / "reproduce.json").read_text())
+    (copy / "reproduce.json").write_text(json.dumps({**saved, **added}))
+    cfg = preset_config("quick", **{**TINY, **added})
+    again = reproduce(cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    started = _started(copy)[-1]
+    assert sorted(j for j in started if "planner" in j) == ["eval-highway-planner-t0"]
+    assert all("idm-mobil" in j or "planner" in j for j in started)
+    cells = {(c["row"], c["policy"]): c for c in again["table2"]}
+    for c in report["table2"]:
+        assert cells[c["row"], c["policy"]] == c
+    assert cells["highway", "planner"]["episodes"] == 2
+    ceiling = {c["policy"]: c for c in again["ceiling"]}
+    assert {c["row"] for c in again["ceiling"]} == {"highway"}
+    assert set(ceiling) == {*cfg.methods, *cfg.baselines}
+    planner = json.loads((copy / "evals/highway/planner-t0/result.json").read_text())
+    for policy, c in ceiling.items():
+        folder = f"{policy}-s0" if policy in cfg.methods else f"{policy}-t0"
+        returns = json.loads((copy / "evals/highway" / folder / "result.json").read_text())
+        paired = [returns["returns"][i] for i in first_episodes(8, 8, 2)]
+        assert c["episodes"] == 2 and c["mean_return"] == pytest.approx(sum(paired) / 2)
+        assert c["planner_return"] == pytest.approx(sum(planner["returns"]) / 2)
+    if ceiling["planner"]["planner_return"] != ceiling["idm-mobil"]["mean_return"]:
+        assert ceiling["planner"]["share_of_gap"] == pytest.approx(1.0)
+        assert ceiling["idm-mobil"]["share_of_gap"] == pytest.approx(0.0)
+    assert (copy / "ceiling.md").read_text().count("| highway |") == len(ceiling)
 
 
 def test_train_overrides_reach_only_their_scenarios_runs():
@@ -363,7 +447,7 @@ def test_paper_preset_follows_the_protocol():
     assert len(trains) == len(cfg.methods) * 2 * cfg.seeds
     assert all(j.spec["config"]["validate_every"] > 0 for j in trains)
     evals = [j for j in graph if j.kind == "eval"]
-    assert all(j.spec["episodes"] >= 500 for j in evals)
+    assert all(j.spec["episodes"] >= 500 for j in evals if j.spec["policy"] != "planner")
     learned = [j.spec for j in evals if j.spec["run"] and not j.spec.get("third_party")]
     assert all(s["checkpoint"] == "best.pt" for s in learned)
     # BenchMARL's MAPPO and IPPO join as rows, trained with the same budget and seeds

@@ -28,8 +28,9 @@ BASELINES = ("idm-mobil", "random", "keep-lane")
 """Reference drivers of Table II by default, all with the mask shield."""
 BASELINE_CHOICES = (*BASELINES, "planner")
 """The reference drivers a harness may add: the planning ceiling too (safecav/policies/
-planner.py, about 30x IDM-MOBIL's time per episode, so it is asked for:
-`--set 'baselines=["idm-mobil","random","keep-lane","planner"]'`)."""
+planner.py, 15-30x IDM-MOBIL's time per episode, so it runs only in `planner_rows`, on the
+first `planner_episodes` episodes of their cells; the quick preset has it on the two main rows,
+and `--set 'baselines=["idm-mobil","random","keep-lane","planner"]'` adds it to another)."""
 TRAIN_SCENARIOS = ("intersection", "highway")
 """Scenarios the methods are trained on."""
 HARNESS_FILE = "reproduce.json"
@@ -85,6 +86,12 @@ class ReproduceConfig:
     baselines: tuple[str, ...] = BASELINES
     """Reference drivers (a subset of BASELINE_CHOICES: idm-mobil, random, keep-lane,
     planner)."""
+    planner_rows: tuple[str, ...] = tuple(r.name for r in TEST_ROWS)
+    """Test rows (TEST_ROWS names) where the planner, when it is one of the baselines, runs."""
+    planner_episodes: int | None = None
+    """Episodes of each planner cell (None: test_episodes): episode 0 of the first lanes of
+    the row's cells, so every policy's returns on them pair with the planner's (the report's
+    "ceiling" table). At most test_num_envs, so that each is the first episode of its lane."""
     third_party: tuple[str, ...] = ()
     """Third-party learners trained by BenchMARL with the same budget and tested on the same
     cells (a subset of THIRD_PARTY: mappo, ippo; the optional extra `marl`). Rows
@@ -128,6 +135,19 @@ class ReproduceConfig:
         require(self.methods and not bad, "methods", f"a subset of {', '.join(METHODS)}")
         bad = [b for b in self.baselines if b not in BASELINE_CHOICES]
         require(not bad, "baselines", f"a subset of {', '.join(BASELINE_CHOICES)}, got {bad}")
+        rows = [r.name for r in TEST_ROWS]
+        bad = [r for r in self.planner_rows if r not in rows]
+        require(not bad, "planner_rows", f"a subset of {', '.join(rows)}, got {bad}")
+        if self.planner_episodes is not None:
+            most = min(self.test_episodes, self.test_num_envs)
+            require(
+                isinstance(self.planner_episodes, int)
+                and not isinstance(self.planner_episodes, bool)
+                and 1 <= self.planner_episodes <= most,
+                "planner_episodes",
+                f"null or an integer in [1, {most}] (test_episodes and test_num_envs), "
+                f"got {self.planner_episodes!r}",
+            )
         bad = [t for t in self.third_party if t not in THIRD_PARTY]
         require(not bad, "third_party", f"a subset of {', '.join(THIRD_PARTY)}, got {bad}")
         for name in ("train_steps", "train_num_envs", "test_episodes", "test_num_envs"):
@@ -191,6 +211,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "test_episodes": 100,
         "test_num_envs": 100,
         "methods": (*PAPER_METHODS, "gt-cppo"),
+        # The planning ceiling on the first 10 episodes of the two main rows (about 9 and 16 s
+        # per episode on this 2-core CPU, against IDM-MOBIL's 0.1).
+        "baselines": (*BASELINES, "planner"),
+        "planner_rows": ("intersection", "highway"),
+        "planner_episodes": 10,
     },
     # The full protocol: 3 seeds, 500 test episodes per training seed, each method tested
     # greedy and sampled at the checkpoint chosen on validation seeds (docs/design.md, "The
@@ -205,6 +230,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "sampled": True,
         "checkpoint": "validation",
         "third_party": THIRD_PARTY,
+        # The planning ceiling on the first 50 episodes of each main row and seed (about an
+        # hour of job time on this 2-core CPU).
+        "baselines": (*BASELINES, "planner"),
+        "planner_rows": ("intersection", "highway"),
+        "planner_episodes": 50,
     },
 }
 
@@ -213,7 +243,7 @@ def preset_config(preset: str, **overrides: Any) -> ReproduceConfig:
     """The sizes of `preset` with `overrides` (unknown keys are an error naming them)."""
     if preset not in PRESETS:
         raise ConfigError(f"preset: unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
-    for key in ("methods", "baselines", "third_party"):
+    for key in ("methods", "baselines", "planner_rows", "third_party"):
         if key in overrides and isinstance(overrides[key], list):
             overrides[key] = tuple(overrides[key])
     return replace_checked(ReproduceConfig(preset=preset, **PRESETS[preset]), **overrides)
@@ -355,7 +385,11 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
                 run = runs[algorithm, row.model, seed]
                 jobs += _learner_evals(cfg, row, seed, row_name(algorithm), algorithm, run)
             for policy in cfg.baselines:
+                if policy == "planner" and row.name not in cfg.planner_rows:
+                    continue
                 spec = _eval_spec(cfg, row, policy, seed, None)
+                if policy == "planner" and cfg.planner_episodes is not None:
+                    spec["episodes"] = spec["num_envs"] = cfg.planner_episodes
                 folder = f"evals/{row.name}/{policy}-t{seed}"
                 jobs.append(Job(f"eval-{row.name}-{policy}-t{seed}", "eval", folder, spec))
     if cfg.snapshot_episodes and "gt-ca2c" in cfg.methods:
@@ -389,5 +423,5 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
 def harness_dict(cfg: ReproduceConfig) -> dict[str, Any]:
     data = dataclasses.asdict(cfg)
     data["methods"], data["baselines"] = list(cfg.methods), list(cfg.baselines)
-    data["third_party"] = list(cfg.third_party)
+    data["third_party"], data["planner_rows"] = list(cfg.third_party), list(cfg.planner_rows)
     return data

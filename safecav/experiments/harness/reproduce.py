@@ -14,6 +14,8 @@ Output folder (--out):
   snapshots/SCEN/        scenario snapshots (PNG)
   table1.md/.csv, table2.md/.csv, figures/*.png, results.json (every figure, every config)
   paper_comparison.md    the paper's published Tables I and II next to this run's cells
+  ceiling.md             with planner cells: every policy on the planner's episodes, its share
+                         of the IDM-MOBIL-to-planner gap
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from safecav.experiments.harness.protocol import (
 from safecav.experiments.harness.tables import write_report
 from safecav.experiments.overrides import add_set_option
 from safecav.files import atomic_write_bytes
-from safecav.runtime import available_cores
+from safecav.runtime import default_threads
 
 
 def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
@@ -65,8 +67,11 @@ def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
 
 
 def default_jobs() -> int:
-    """One job per two cores."""
-    return max(1, available_cores() // 2)
+    """One job per core that other processes leave free (`runtime.default_threads`), each
+    with one torch thread: the quick preset took 611 s so on this project's 2-core CPU
+    against about 1,100 s one job at a time, with the same tables byte for byte (results do
+    not depend on how many jobs run at once)."""
+    return default_threads()
 
 
 def reproduce(
@@ -79,11 +84,11 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run (or continue) the harness into `out`; returns the contents of results.json.
 
-    `jobs`: local worker processes (default one per two cores); `ray`: a Ray address, "auto"
-    or "local" instead; `threads`: torch threads per job, and the CPUs each Ray task asks for
-    (default 1: on a loaded machine two threads per job ran training about ten times slower
-    than one, docs/benchmarks.md "CMAA2C constraint, optimizer and baselines", while on a
-    quiet one they gained only 25%).
+    `jobs`: local worker processes (default one per free core, `default_jobs`); `ray`: a Ray
+    address, "auto" or "local" instead; `threads`: torch threads per job, and the CPUs each Ray
+    task asks for (default 1: on a loaded machine two threads per job ran training about ten
+    times slower than one, docs/benchmarks.md "CMAA2C constraint, optimizer and baselines",
+    while on a quiet one they gained only 25%).
     """
     cfg.validate()
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
@@ -120,7 +125,7 @@ def add_reproduce_parser(sub, positive_int) -> None:
     rp.add_argument("--out", default=None, help="output folder (default results/PRESET)")
     rp.add_argument("--seeds", type=positive_int, default=None, help="training seeds")
     rp.add_argument(
-        "--jobs", type=int, default=None, help="parallel local jobs (default one per 2 cores)"
+        "--jobs", type=int, default=None, help="parallel local jobs (default one per free core)"
     )
     rp.add_argument("--ray", default=None, metavar="ADDRESS", help="Ray address, auto or local")
     rp.add_argument(
@@ -147,6 +152,9 @@ def main(args) -> int:
         return 1
     print()
     print((out / "table2.md").read_text(encoding="utf-8"))
+    if report["ceiling"]:
+        print("The planning ceiling: every policy on the planner's episodes")
+        print((out / "ceiling.md").read_text(encoding="utf-8"))
     budget = report.get("paper_budget_estimate")
     if budget:
         print(

@@ -145,6 +145,82 @@ def table2(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, Any
     return out
 
 
+def first_episodes(episodes: int, num_envs: int, lanes: int) -> list[int]:
+    """Where episode 0 of lanes 0 .. `lanes`-1 sits in the returns of a cell of `episodes`
+    episodes on `num_envs` lanes (run_episodes orders them by lane, then episode; lane i runs
+    episodes // num_envs episodes, one more for the first episodes % num_envs lanes)."""
+    share, extra = divmod(episodes, num_envs)
+    return [i * share + min(i, extra) for i in range(lanes)]
+
+
+def _paired_returns(cells, results, policy: str, seeds: list[int]) -> list[float] | None:
+    """The returns of `policy`'s cells (`cells`: (policy, training seed) -> job) on the
+    episodes of the planner's cells of `seeds`, seed after seed; None if a cell is missing."""
+    returns: list[float] = []
+    for seed in seeds:
+        job = cells.get((policy, seed))
+        if job is None:
+            return None
+        n = cells["planner", seed].spec["episodes"]
+        at = first_episodes(job.spec["episodes"], job.spec["num_envs"], n)
+        returns += [results[job.id]["returns"][i] for i in at]
+    return returns
+
+
+def ceiling(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every policy of a row with planner cells, on the planner's episodes: its mean return
+    there, IDM-MOBIL's and the planner's, and its share of the IDM-MOBIL-to-planner gap. The
+    planner's cells hold episode 0 of the first lanes, so the episodes pair one to one across
+    cells of the same test seed, and the seeds pool."""
+    evals = [j for j in graph if j.kind == "eval"]
+    out = []
+    for row in TEST_ROWS:
+        cells = {
+            (j.spec["policy"], j.spec["training_seed"]): j
+            for j in evals
+            if j.spec["row"] == row.name
+        }
+        seeds = sorted(s for p, s in cells if p == "planner")
+        if not seeds or "idm-mobil" not in cfg.baselines:
+            continue
+        planner = _paired_returns(cells, results, "planner", seeds)
+        idm = _paired_returns(cells, results, "idm-mobil", seeds)
+        top, base = sum(planner) / len(planner), sum(idm) / len(idm)
+        for policy in table_policies(cfg):
+            returns = _paired_returns(cells, results, policy, seeds)
+            if returns is None:
+                continue
+            mean = sum(returns) / len(returns)
+            out.append(
+                {
+                    "row": row.name,
+                    "policy": policy,
+                    "episodes": len(returns),
+                    "mean_return": mean,
+                    "over_idm_mobil": mean / base - 1.0,
+                    "share_of_gap": (mean - base) / (top - base) if top != base else math.nan,
+                    "idm_mobil_return": base,
+                    "planner_return": top,
+                }
+            )
+    return out
+
+
+def ceiling_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| test | policy | episodes | mean return on the planner's episodes | vs IDM-MOBIL "
+        "| share of the IDM-MOBIL-to-planner gap |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for c in rows:
+        share = c["share_of_gap"]
+        lines.append(
+            f"| {c['row']} | {c['policy']} | {c['episodes']} | {c['mean_return']:.0f} "
+            f"| {c['over_idm_mobil']:+.1%} | {'-' if math.isnan(share) else f'{share:.0%}'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 # --- formatting -------------------------------------------------------------------------------
 def _rate(c: dict[str, Any]) -> str:
     return rate_text(c["collision_free_rate"], (c["collision_free_lo"], c["collision_free_hi"]))
@@ -321,6 +397,7 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
     results.json into `root`; returns results.json."""
     t1, t2 = table1(cfg, graph, root), table2(cfg, graph, results)
     side_by_side = comparison(t1, t2)
+    ceiling_rows = ceiling(cfg, graph, results)
     files = {
         "table1.md": table1_markdown(t1),
         "table1.csv": to_csv(t1, TABLE1_COLUMNS),
@@ -328,6 +405,8 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
         "table2.csv": to_csv(t2, TABLE2_COLUMNS),
         "paper_comparison.md": comparison_markdown(side_by_side),
     }
+    if ceiling_rows:
+        files["ceiling.md"] = ceiling_markdown(ceiling_rows)
     for name, text in files.items():
         atomic_write_bytes(root / name, text.encode())
     figures = make_figures(cfg, graph, results, root, t2)
@@ -338,6 +417,7 @@ def write_report(cfg, graph, results, root: Path, wall_seconds: float) -> dict[s
         "table1": t1,
         "table2": t2,
         "paper_comparison": side_by_side,
+        "ceiling": ceiling_rows,
         "figures": figures,
         "snapshots": {j.id: results[j.id].get("files", {}) for j in graph if j.kind == "snapshot"},
         "wall_seconds_this_call": wall_seconds,
