@@ -38,7 +38,7 @@ from safecav.experiments.harness.protocol import (
 from safecav.experiments.harness.tables import write_report
 from safecav.experiments.overrides import add_set_option
 from safecav.files import atomic_write_bytes
-from safecav.runtime import default_threads
+from safecav.runtime import available_cores
 
 
 def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
@@ -67,11 +67,13 @@ def claim_folder(cfg: ReproduceConfig, out: Path) -> None:
 
 
 def default_jobs() -> int:
-    """One job per core that other processes leave free (`runtime.default_threads`), each
-    with one torch thread: the quick preset took 611 s so on this project's 2-core CPU
-    against about 1,100 s one job at a time, with the same tables byte for byte (results do
-    not depend on how many jobs run at once)."""
-    return default_threads()
+    """One job per core this process may use, each with one torch thread: the quick preset
+    took 611 s so on this project's 2-core CPU against about 1,100 s one job at a time, with
+    the same tables byte for byte (results do not depend on how many jobs run at once). Not
+    the cores the load average leaves free (`runtime.default_threads`): right after the
+    install that average still counts pip, and a harness run is long enough for a busy
+    neighbour to leave."""
+    return available_cores()
 
 
 def reproduce(
@@ -84,7 +86,7 @@ def reproduce(
 ) -> dict[str, Any]:
     """Run (or continue) the harness into `out`; returns the contents of results.json.
 
-    `jobs`: local worker processes (default one per free core, `default_jobs`); `ray`: a Ray
+    `jobs`: local worker processes (default one per core, `default_jobs`); `ray`: a Ray
     address, "auto" or "local" instead; `threads`: torch threads per job, and the CPUs each Ray
     task asks for (default 1: on a loaded machine two threads per job ran training about ten
     times slower than one, docs/benchmarks.md "CMAA2C constraint, optimizer and baselines",
@@ -125,7 +127,7 @@ def add_reproduce_parser(sub, positive_int) -> None:
     rp.add_argument("--out", default=None, help="output folder (default results/PRESET)")
     rp.add_argument("--seeds", type=positive_int, default=None, help="training seeds")
     rp.add_argument(
-        "--jobs", type=int, default=None, help="parallel local jobs (default one per free core)"
+        "--jobs", type=int, default=None, help="parallel local jobs (default one per core)"
     )
     rp.add_argument("--ray", default=None, metavar="ADDRESS", help="Ray address, auto or local")
     rp.add_argument(
