@@ -79,16 +79,6 @@ METHODS: dict[str, dict[str, Any]] = {
 }
 METHODS["fc-cppo"] = {**METHODS["gt-cppo"], "encoder": "fc"}
 
-SCENARIO_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
-    "gt-cppo": {"intersection": {"hold": 1}},
-    "fc-cppo": {"intersection": {"hold": 1}},
-}
-"""Settings of a method preset that depend on the training scenario, over METHODS (explicit
-overrides still win). gt-cppo decides every step at the intersection: a decision held for 0.4 s
-waits through the gap it should take, and on 3 seeds x 100 held-out episodes deciding every
-step gave more return there, while holding 4 steps gave more on highway
-(docs/benchmarks/ablation.md)."""
-
 PAPER_METHODS = ("gt-ca2c", "fc-ca2c", "gt-ca2c-noss")
 """The methods of the paper's tables (the harness's default rows)."""
 """The methods, each a preset of TrainConfig, not a code path of its own: the paper's three and
@@ -328,14 +318,10 @@ _MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shie
 
 
 def method_config(method: str, **overrides: Any) -> TrainConfig:
-    """The preset of `method` for the training scenario (`overrides`' or TrainConfig's
-    default, with its SCENARIO_SETTINGS), then `overrides` (unknown keys are an error listing
-    valid ones)."""
+    """The preset of `method` with `overrides` (unknown keys are an error listing valid ones)."""
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
-    scenario = overrides.get("scenario", TrainConfig.scenario)
-    preset = {**METHODS[method], **SCENARIO_SETTINGS.get(method, {}).get(scenario, {})}
-    return replace_checked(TrainConfig(method=method, **preset), **overrides)
+    return replace_checked(TrainConfig(method=method, **METHODS[method]), **overrides)
 
 
 def model_config(cfg: TrainConfig, num_actions: int, num_agents: int) -> ModelConfig:

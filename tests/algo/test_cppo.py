@@ -136,19 +136,6 @@ def test_bad_ppo_settings_name_the_field():
     method_config("gt-ca2c", num_envs=2).validate()  # the a2c update has no minibatches
 
 
-def test_gt_cppo_decides_every_step_at_the_intersection_only():
-    """The preset's scenario settings: hold 1 at the intersection, 4 elsewhere; an explicit
-    override wins over both; the other fields are the same preset."""
-    for method in ("gt-cppo", "fc-cppo"):
-        junction, highway = (method_config(method, scenario=s) for s in ("intersection", "highway"))
-        assert (junction.hold, highway.hold) == (1, 4)
-        assert method_config(method).hold == 4  # TrainConfig's default scenario is highway
-        assert method_config(method, scenario="intersection", hold=2).hold == 2
-        same = {k: v for k, v in vars(junction).items() if k not in ("hold", "scenario")}
-        assert same == {k: v for k, v in vars(highway).items() if k not in ("hold", "scenario")}
-    assert method_config("gt-ca2c", scenario="intersection").hold == 1
-
-
 def _ppo(**kw):
     base = dict(scenario="highway", num_envs=8, rollout_steps=16, minibatches=2, threads=1)
     return method_config("gt-cppo", **{**base, **kw})
