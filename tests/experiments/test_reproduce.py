@@ -372,6 +372,9 @@ def test_the_ceiling_pairs_every_policy_with_the_planner(local_run, tmp_path):
         assert ceiling["planner"]["share_of_gap"] == pytest.approx(1.0)
         assert ceiling["idm-mobil"]["share_of_gap"] == pytest.approx(0.0)
     assert (copy / "ceiling.md").read_text().count("| highway |") == len(ceiling)
+    # the planner's time per episode is its own in the paper preset's budget, not IDM-MOBIL's
+    rates = again["measured_rates"]["test_seconds_per_episode"]
+    assert rates["highway@planner"] > rates["highway@idm-mobil"] > 0
 
 
 def test_train_overrides_reach_only_their_scenarios_runs():

@@ -340,6 +340,12 @@ def to_csv(rows: list[dict[str, Any]], columns: tuple[str, ...]) -> str:
 
 
 # --- the paper preset's budget from measured rates ---------------------------------------------
+def _rate_key(job) -> str:
+    """What an eval cell's time per episode is pooled by: its row and "learned" for a trained
+    run, its row and the driver for a baseline (the planner costs 100x IDM-MOBIL)."""
+    return f"{job.spec['row']}@{'learned' if job.spec['run'] else job.spec['policy']}"
+
+
 def measured_rates(graph, results) -> dict[str, Any]:
     """Seconds per training transition by (method, scenario) and per test episode by
     (row, learned or baseline), from the jobs of this folder (as timed on this machine)."""
@@ -354,10 +360,7 @@ def measured_rates(graph, results) -> dict[str, Any]:
                 res["seconds"] / (share * res["steps"])
             )
         elif job.kind == "eval":
-            kind = "learned" if job.spec["run"] else "baseline"
-            test.setdefault(f"{job.spec['row']}@{kind}", []).append(
-                res["seconds"] / job.spec["episodes"]
-            )
+            test.setdefault(_rate_key(job), []).append(res["seconds"] / job.spec["episodes"])
     mean = {k: sum(v) / len(v) for k, v in train.items()}
     return {
         "train_seconds_per_transition": mean,
@@ -378,7 +381,7 @@ def paper_budget(rates: dict[str, Any]) -> dict[str, Any] | None:
                 return None
             train += per_t[key] * c["total_steps"]
         elif job.kind == "eval":
-            key = f"{job.spec['row']}@{'learned' if job.spec['run'] else 'baseline'}"
+            key = _rate_key(job)
             if key not in per_e:
                 return None
             test += per_e[key] * job.spec["episodes"]
