@@ -174,6 +174,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="cells run at once")
     ap.add_argument("--write-only", action="store_true", help="write from what is finished")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument(
+        "--section",
+        default="planner_ceiling",
+        help="section of docs/benchmarks/planner.md to write (another name keeps the others)",
+    )
     args = ap.parse_args(argv)
     for scenario in args.scenarios:
         if scenario not in safecav.SCENARIO_NAMES:
@@ -195,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         # The command that measures the cells (a --write-only call only rewrites the section).
         command = command_line(None if argv is None else [sys.argv[0], *argv])
         command = command.replace(" --write-only", "")
-        write_section("planner_ceiling", section(cells, command), page("planner"))
+        write_section(args.section, section(cells, command), page("planner"))
     print(f"{len(cells)} of {len(jobs)} cells finished ({os.cpu_count()} cores)")
     return 0
 

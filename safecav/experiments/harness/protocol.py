@@ -6,8 +6,10 @@ gt-ca2c-noss on `intersection` and `highway` (`seeds` training seeds 0, 1, ...),
 - Table II: test cells (TEST_ROWS) on held-out episodes: training seed s is tested on test
   seed TEST_SEED_BASE + s (`test_episodes` episodes), and the baselines (IDM-MOBIL, random,
   keep-lane, all with the mask shield) run on the same test seeds, so every policy of a row
-  meets the same episodes. A learned policy runs with its run's shield mode; the
-  no-communication rows run with this project's shield preset and with the paper's.
+  meets the same episodes; the planning ceiling drives the first `planner_episodes` of them
+  in `planner_rows` (the report's ceiling table pairs every policy with it there). A learned
+  policy runs with its run's shield mode; the no-communication rows run with this project's
+  shield preset and with the paper's.
 """
 
 from __future__ import annotations
