@@ -30,9 +30,10 @@ BASELINES = ("idm-mobil", "random", "keep-lane")
 """Reference drivers of Table II by default, all with the mask shield."""
 BASELINE_CHOICES = (*BASELINES, "planner")
 """The reference drivers a harness may add: the planning ceiling too (safecav/policies/
-planner.py, 15-30x IDM-MOBIL's time per episode, so it runs only in `planner_rows`, on the
-first `planner_episodes` episodes of their cells; the quick preset has it on the two main rows,
-and `--set 'baselines=["idm-mobil","random","keep-lane","planner"]'` adds it to another)."""
+planner.py, 30-150x IDM-MOBIL's time per episode, so it runs only in `planner_rows`, on the
+first `planner_episodes` episodes of their cells. Both presets have it on the two main rows;
+`--set 'baselines=["idm-mobil","random","keep-lane"]'` leaves it out, and `planner_rows`
+chooses its rows)."""
 TRAIN_SCENARIOS = ("intersection", "highway")
 """Scenarios the methods are trained on."""
 HARNESS_FILE = "reproduce.json"
