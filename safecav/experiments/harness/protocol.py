@@ -214,8 +214,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "test_episodes": 100,
         "test_num_envs": 100,
         "methods": (*PAPER_METHODS, "gt-cppo"),
-        # The planning ceiling on the first 10 episodes of the two main rows (about 9 and 16 s
-        # per episode on this 2-core CPU, against IDM-MOBIL's 0.1).
+        # The planning ceiling on the first 10 episodes of the two main rows (10-17 s per
+        # episode on this 2-core CPU, against IDM-MOBIL's 0.1).
         "baselines": (*BASELINES, "planner"),
         "planner_rows": ("intersection", "highway"),
         "planner_episodes": 10,
@@ -388,11 +388,12 @@ def build_jobs(cfg: ReproduceConfig) -> list[Job]:
                 run = runs[algorithm, row.model, seed]
                 jobs += _learner_evals(cfg, row, seed, row_name(algorithm), algorithm, run)
             for policy in cfg.baselines:
-                if policy == "planner" and row.name not in cfg.planner_rows:
-                    continue
                 spec = _eval_spec(cfg, row, policy, seed, None)
-                if policy == "planner" and cfg.planner_episodes is not None:
-                    spec["episodes"] = spec["num_envs"] = cfg.planner_episodes
+                if policy == "planner":
+                    if row.name not in cfg.planner_rows:
+                        continue
+                    if cfg.planner_episodes is not None:
+                        spec["episodes"] = spec["num_envs"] = cfg.planner_episodes
                 folder = f"evals/{row.name}/{policy}-t{seed}"
                 jobs.append(Job(f"eval-{row.name}-{policy}-t{seed}", "eval", folder, spec))
     if cfg.snapshot_episodes and "gt-ca2c" in cfg.methods:

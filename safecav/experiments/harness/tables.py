@@ -342,7 +342,7 @@ def to_csv(rows: list[dict[str, Any]], columns: tuple[str, ...]) -> str:
 # --- the paper preset's budget from measured rates ---------------------------------------------
 def _rate_key(job) -> str:
     """What an eval cell's time per episode is pooled by: its row and "learned" for a trained
-    run, its row and the driver for a baseline (the planner costs 100x IDM-MOBIL)."""
+    run, its row and the driver for a baseline (the planner costs 30-150x IDM-MOBIL)."""
     return f"{job.spec['row']}@{'learned' if job.spec['run'] else job.spec['policy']}"
 
 
