@@ -30,7 +30,7 @@ import torch
 
 from safecav.safety.context import Setting, as_index, ego, full_throttle, veh
 from safecav.sim.collision import pair_overlap
-from safecav.sim.control import ControlParams, pure_pursuit_steering
+from safecav.sim.control import ControlParams, pursuit_steering, pursuit_target
 from safecav.sim.road import RoadMap
 from safecav.sim.vehicle import VehicleParams, bicycle_step
 
@@ -77,22 +77,30 @@ def pull_out_progress(
     frenet = road.frame(rid).frenet
 
     s0 = rep(s)
-    free = torch.full_like(px, CLEAR)
-    reached = s0.clone()  # route progress of the last pose that did not touch
-    touched = torch.zeros_like(px, dtype=torch.bool)
-    # Steps of STEP seconds at unit speed are STEP metres; the look-ahead is v_ref's.
+    # The path does not depend on the standing car: it is followed first, one pose per STEP
+    # (steps of STEP seconds at unit speed are STEP metres; the look-ahead is v_ref's), and
+    # every pose is tested against the car at once afterwards.
+    target = pursuit_target(road, cp, rid, v_ref, target_lane)
     steps = int(round(LENGTH / STEP))
     no_accel = torch.zeros_like(px)
     s_now, _ = frenet(px, py)  # (the first pose's d is the observed one)
+    xs, ys, headings, progress = [px], [py], [psi], [s_now]
     for _ in range(steps + 1):  # a fixed count of path steps, not a loop over vehicles
-        hit = pair_overlap(ox - px, oy - py, (torch.cos(psi), torch.sin(psi), *ego_half), standing)
-        first = hit & ~touched
-        free = torch.where(first, reached - s0, free)
-        touched = touched | hit
-        reached = torch.where(touched, reached, s_now)
-        steer = pure_pursuit_steering(road, vp, cp, rid, dd, psi, v_ref, target_lane)
+        steer = pursuit_steering(vp, target, dd, psi)
         px, py, psi, _ = bicycle_step(vp, px, py, psi, one, no_accel, steer, STEP)
         s_now, dd = frenet(px, py)
+        xs.append(px), ys.append(py), headings.append(psi), progress.append(s_now)
+    # Poses 0..steps are tested; the last one only ends the path.
+    path_x, path_y = torch.stack(xs[:-1]), torch.stack(ys[:-1])  # [steps + 1, G, E]
+    path_psi = torch.stack(headings[:-1])
+    cos_psi, sin_psi = torch.cos(path_psi), torch.sin(path_psi)
+    hit = pair_overlap(ox - path_x, oy - path_y, (cos_psi, sin_psi, *ego_half), standing)
+    touched = hit.any(0)
+    first = hit.to(torch.uint8).argmax(0, keepdim=True)  # the first pose that touches
+    # The progress of the last pose before it (the observed s before the first pose).
+    before = torch.stack([s0, *progress[:-2]])
+    reached = before.gather(0, first).squeeze(0)
+    free = torch.where(touched, reached - s0, torch.full_like(px, CLEAR))
     # Not touched, but still beside or behind it at the path's end: touching it there.
     s_end = s_now
     rel = psi - road.heading[rid]

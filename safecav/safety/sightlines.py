@@ -8,8 +8,9 @@ here on components). Testing every point against every vehicle is a [B, A, L, P,
 step. Most pairs cannot decide it: a vehicle hides a point only when it stands within its
 radius of the sight line, and every sight line to a lane's points lies in the triangle of the
 ego and the lane's first and last point (a lane is a straight line). So the pairs of a lane
-and a vehicle are screened first, on [B, A, L, N], by the vehicle's distance to that triangle,
-and the exact test runs on the pairs that pass.
+and a vehicle are screened first by the vehicle's distance to that triangle, on [R, N] for the
+R lanes that have a point to test (the lane changes' target lanes, the crossing lanes in
+range), and the exact test runs on the pairs that pass.
 
 The screen only drops pairs that the exact test would reject, so the answer is the exact
 test's, bit for bit: the exact test runs on the same values with the same operations.
@@ -69,23 +70,30 @@ def vehicles_hide(
     `test` is False. Components come apart: a trailing dimension of 2 makes every operation
     several times slower."""
     b, a, lanes, points = test.shape
+    # Only the lanes with a point to test are screened (at most the lane changes' target lanes
+    # of the live agents), each a row of its own: [R] indices, lexicographic as `nonzero` of
+    # the full table would give them.
+    rb, ra, rl = test.any(-1).nonzero(as_tuple=True)
+    row_x, row_y = lx[rb, ra, rl], ly[rb, ra, rl]  # [R, P]
+    ox_r, oy_r = ox[rb, ra], oy[rb, ra]  # [R, N]
+    radius_r = radius[rb, ra]
     # The triangle of the ego and the lane's end points holds every sight line to the lane.
     near = _near_triangle(
-        ox.unsqueeze(2),
-        oy.unsqueeze(2),
-        lx[..., :1],
-        ly[..., :1],
-        lx[..., -1:],
-        ly[..., -1:],
-        radius.unsqueeze(2) + SCREEN_MARGIN,
-    )  # [B, A, L, N]
-    pairs = near & known.unsqueeze(2) & test.any(-1, keepdim=True)
-    ib, ia, il, ik = pairs.nonzero(as_tuple=True)
+        ox_r,
+        oy_r,
+        row_x[:, :1],
+        row_y[:, :1],
+        row_x[:, -1:],
+        row_y[:, -1:],
+        radius_r + SCREEN_MARGIN,
+    )  # [R, N]
+    ir, ik = (near & known[rb, ra]).nonzero(as_tuple=True)
+    ib, ia, il = rb[ir], ra[ir], rl[ir]
     # The exact test (`hides_sight_line`) on the pairs that passed, [S, P], with the same
     # operations on the same values.
-    px, py = lx[ib, ia, il], ly[ib, ia, il]
-    qx, qy = ox[ib, ia, ik].unsqueeze(1), oy[ib, ia, ik].unsqueeze(1)
-    r = radius[ib, ia, ik].unsqueeze(1)
+    px, py = row_x[ir], row_y[ir]
+    qx, qy = ox_r[ir, ik].unsqueeze(1), oy_r[ir, ik].unsqueeze(1)
+    r = radius_r[ir, ik].unsqueeze(1)
     len2 = px * px + py * py
     dot = qx * px + qy * py
     cross = qx * py - qy * px

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -38,6 +39,43 @@ def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
+class PursuitTarget(NamedTuple):
+    """What pure pursuit tracks, fixed while the speed, road and target lane are: look-ahead
+    distance [m], the target lane's lateral offset [m] and the road's heading [rad]."""
+
+    lookahead: torch.Tensor
+    lane_d: torch.Tensor
+    road_heading: torch.Tensor
+
+
+def pursuit_target(
+    road: RoadMap,
+    cp: ControlParams,
+    road_id: torch.Tensor,  # [B, N]
+    speed: torch.Tensor,  # [B, N] [m/s]
+    target_lane: torch.Tensor,  # [B, N]
+) -> PursuitTarget:
+    """The look-ahead and target line of pure pursuit (`pure_pursuit_steering`)."""
+    lookahead = (cp.lookahead_time * speed).clamp(min=cp.lookahead_min)
+    return PursuitTarget(lookahead, road.lane_offset(target_lane), road.heading[road_id])
+
+
+def pursuit_steering(
+    vp: VehicleParams,
+    target: PursuitTarget,
+    d: torch.Tensor,  # [B, N] [m]
+    heading: torch.Tensor,  # [B, N] [rad]
+) -> torch.Tensor:
+    """Steering angle [B, N] [rad] towards `target` from lateral offset `d` and `heading`.
+    Apart from `pursuit_target` so that a path followed at a fixed look-ahead
+    (`safety.pullout`) takes the target once, not once per pose."""
+    lateral_error = target.lane_d - d
+    heading_error = wrap_angle(heading - target.road_heading)
+    alpha = torch.atan2(lateral_error, target.lookahead) - heading_error
+    steer = torch.atan(2.0 * vp.wheelbase * torch.sin(alpha) / target.lookahead)
+    return steer.clamp(-vp.max_steering, vp.max_steering)
+
+
 def pure_pursuit_steering(
     road: RoadMap,
     vp: VehicleParams,
@@ -49,12 +87,7 @@ def pure_pursuit_steering(
     target_lane: torch.Tensor,  # [B, N]
 ) -> torch.Tensor:
     """Steering angle [B, N] [rad] that tracks the target lane's centre line (pure pursuit)."""
-    lookahead = (cp.lookahead_time * speed).clamp(min=cp.lookahead_min)
-    lateral_error = road.lane_offset(target_lane) - d
-    heading_error = wrap_angle(heading - road.heading[road_id])
-    alpha = torch.atan2(lateral_error, lookahead) - heading_error
-    steer = torch.atan(2.0 * vp.wheelbase * torch.sin(alpha) / lookahead)
-    return steer.clamp(-vp.max_steering, vp.max_steering)
+    return pursuit_steering(vp, pursuit_target(road, cp, road_id, speed, target_lane), d, heading)
 
 
 def lane_leaders(

@@ -104,3 +104,46 @@ def test_a_function_that_returns_no_dict_is_an_error(tmp_path):
 def test_an_unknown_job_kind_lists_the_kinds(tmp_path):
     with pytest.raises(ConfigError, match="train, eval, snapshot, call"):
         run_job(Job("x", "fit", "x", {}), tmp_path, threads=1)
+
+
+class _RecordingExecutor:
+    """Starts nothing: records the order in which jobs are submitted, one slot."""
+
+    slots = 1
+
+    def __init__(self):
+        self.started: list[str] = []
+
+    def submit(self, job: Job) -> str:
+        self.started.append(job.id)
+        return job.id
+
+    def wait(self, handles):
+        return handles
+
+    def result(self, handle: str) -> dict:
+        return {"seconds": 0.0}
+
+    def close(self):
+        pass
+
+
+def test_ready_jobs_start_evaluations_first_then_the_most_work_first(tmp_path):
+    train = [Job(f"train-{w}", "train", f"runs/{w}", {}, work=w) for w in (1.0, 3.0, 2.0)]
+    evals = [
+        Job("eval-free", "eval", "evals/free", {}),
+        Job("eval-of-3", "eval", "evals/of-3", {}, deps=("train-3.0",)),
+    ]
+    executor = _RecordingExecutor()
+    run_graph([*train, *evals], tmp_path, executor, echo=lambda _: None)
+    # The evaluation of a finished run goes before the next run; runs by work, most first.
+    assert executor.started == ["eval-free", "train-3.0", "eval-of-3", "train-2.0", "train-1.0"]
+
+
+def test_the_quick_preset_trains_its_costliest_runs_first():
+    from safecav.experiments.harness.protocol import build_jobs, preset_config
+
+    runs = [j for j in build_jobs(preset_config("quick")) if j.kind == "train"]
+    order = [j.id for j in sorted(runs, key=lambda j: -j.work)]
+    # gt-cppo (a shield and PPO's epochs) first, the runs without a shield last.
+    assert all("gt-cppo" in i for i in order[:2]) and all("noss" in i for i in order[-2:])

@@ -160,3 +160,75 @@ def test_a_pull_out_leaves_room_for_a_car_hidden_behind():
     assert not bool(safe[CHANGE_LANE_RIGHT])
     blind = _pull_out_past_a_hidden_lane(hidden_speed=None)
     assert bool(blind["safe_actions"][0, 0, CHANGE_LANE_RIGHT])
+
+
+def _reference_progress(x, y, heading, d, s, road_id, target_lane, other, speed, road, vp, cp):
+    """The pull-out's free progress by its definition, pose by pose: test each pose against the
+    standing car as the path reaches it, the progress of the pose before the first contact."""
+    from safecav.sim.collision import pair_overlap
+    from safecav.sim.control import pure_pursuit_steering
+    from safecav.sim.vehicle import bicycle_step
+
+    ox, oy, oh, ol, ow, os, od = other
+    one = torch.ones_like(x)
+    half = (
+        0.5 * (one * (vp.length + 2 * pullout.MARGIN)),
+        0.5 * (one * (vp.width + 2 * pullout.MARGIN)),
+    )
+    standing = (torch.cos(oh), torch.sin(oh), ol / 2, ow / 2)
+    frenet = road.frame(road_id).frenet
+    px, py, psi, dd = x, y, heading, d
+    free, reached = torch.full_like(x, pullout.CLEAR), s.clone()
+    touched = torch.zeros_like(x, dtype=torch.bool)
+    s_now, _ = frenet(px, py)
+    for _ in range(int(round(pullout.LENGTH / pullout.STEP)) + 1):
+        hit = pair_overlap(ox - px, oy - py, (torch.cos(psi), torch.sin(psi), *half), standing)
+        free = torch.where(hit & ~touched, reached - s, free)
+        touched = touched | hit
+        reached = torch.where(touched, reached, s_now)
+        steer = pure_pursuit_steering(road, vp, cp, road_id, dd, psi, speed, target_lane)
+        px, py, psi, _ = bicycle_step(
+            vp, px, py, psi, one, torch.zeros_like(x), steer, pullout.STEP
+        )
+        s_now, dd = frenet(px, py)
+    rel = psi - road.heading[road_id]
+    reach = 0.5 * (vp.length * rel.sin().abs() + vp.width * rel.cos().abs())
+    beside = (dd - od).abs() < reach + 0.5 * ow + pullout.MARGIN
+    behind = s_now - 0.5 * vp.length < os + 0.5 * ol + pullout.MARGIN
+    return torch.where(~touched & beside & behind, s_now - s, free).clamp(min=0.0)
+
+
+def test_the_batched_path_check_matches_the_pose_by_pose_definition():
+    # Egos at random gaps, offsets, headings and speeds behind a standing car in lane 0, each
+    # pulling out to lane 1 (or, for a third of them, staying: they touch it).
+    env = safecav.make("highway", num_envs=1, seed=5)
+    road, vp, cp = env.road, env.config.vehicle, env.config.control
+    gen = torch.Generator().manual_seed(11)
+    e = 300
+    u = torch.rand(6, e, generator=gen)
+    road_id = torch.zeros(e, dtype=torch.long)
+    s = 100.0 + 10.0 * u[0]
+    d = road.lane_offset(torch.zeros(e, dtype=torch.long)) + 1.5 * (u[1] - 0.5)
+    heading = road.heading[road_id] + 0.4 * (u[2] - 0.5)
+    x, y = road.frame(road_id).cartesian(s, d)
+    speed = 15.0 * u[3]
+    s_o = s + vp.length + 8.0 * u[4]
+    d_o = road.lane_offset(torch.zeros(e, dtype=torch.long))
+    ox, oy = road.frame(road_id).cartesian(s_o, d_o)
+    other = (
+        ox,
+        oy,
+        road.heading[road_id],
+        torch.full_like(x, vp.length),
+        torch.full_like(x, vp.width),
+        s_o,
+        d_o,
+    )
+    target = (u[5] > 1 / 3).long().unsqueeze(0)  # [G = 1, E]
+    args = (x, y, heading, d, s, road_id, target, other, speed, road, vp, cp)
+    got = pullout.pull_out_progress(*args)
+    want = _reference_progress(*args[:6], target[0], *args[7:])
+    assert got.shape == (1, e)
+    touched = want < pullout.CLEAR
+    assert 30 < int(touched.sum()) < e - 30  # both kinds of path are checked
+    assert torch.equal(got[0], want)

@@ -57,8 +57,8 @@ RESULT_FILE = "result.json"
 LOG_FILE = "jobs.log"
 """One line per harness call ("call") and job event (start, done, reused, failed), in --out."""
 SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt", "best.pt")
-JOB_KINDS = ("train", "eval", "snapshot", "call")
 """Files of a training run that an evaluation or snapshot job on another node needs."""
+JOB_KINDS = ("train", "eval", "snapshot", "call")
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,10 @@ class Job:
     """Ids of the jobs whose results this one reads (the training runs it evaluates)."""
     dep_folders: tuple[str, ...] = field(default=())
     """Folders of those jobs (shipped to a remote worker)."""
+    work: float = 0.0
+    """How much work the job is, relative to the others of its kind (0: unknown); it only
+    orders the ready jobs (`run_graph`), so it is not part of the spec a result is checked
+    against."""
 
 
 def read_result(root: Path, job: Job) -> dict[str, Any] | None:
@@ -392,7 +396,10 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
 
     A free slot takes a ready evaluation or snapshot before a new training run, so a finished
     run is evaluated at once: a harness stopped half-way holds complete cells of the runs it
-    finished rather than many runs and no cells."""
+    finished rather than many runs and no cells. Among ready jobs of the same rank the one with
+    the most `work` starts first, so that the graph does not end on one long run while the
+    other slots stand idle (the quick preset ended on 55 s of one job alone when its runs
+    started in graph order)."""
     results: dict[str, dict[str, Any]] = {}
     pending: dict[str, Job] = {}
     _log(root, "call", "-", f"{len(jobs)} jobs, pid {os.getpid()}")
@@ -409,7 +416,8 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
         while pending or running:
             ready = sorted(
                 (j for j in pending.values() if all(d in results for d in j.deps)),
-                key=lambda j: j.kind == "train",  # stable: graph order within each kind
+                # stable: graph order among equal keys
+                key=lambda j: (j.kind == "train", -j.work),
             )
             for job in ready[: max(0, executor.slots - len(running))]:
                 del pending[job.id]

@@ -273,7 +273,26 @@ def train_job(cfg: ReproduceConfig, method: str, scenario: str, seed: int) -> Jo
             validate_episodes=cfg.validation_episodes,
         )
     name = f"{scenario}-{method}-s{seed}"
-    return Job(f"train-{name}", "train", f"runs/{name}", {"config": dataclasses.asdict(train_cfg)})
+    spec = {"config": dataclasses.asdict(train_cfg)}
+    return Job(f"train-{name}", "train", f"runs/{name}", spec, work=train_work(train_cfg))
+
+
+SHIELD_WORK = 2.0
+"""A shielded transition's cost against an unshielded one's (the quick preset's measured
+rates: gt-ca2c 0.96 and 0.80 ms per transition, gt-ca2c-noss 0.44 and 0.38, intersection and
+highway)."""
+PPO_EPOCH_WORK = 0.1
+"""What each of PPO's epochs over a rollout adds, per transition, to acting (gt-cppo 1.35
+and 1.10 ms against gt-ca2c's 0.96 and 0.80, with 4 epochs)."""
+
+
+def train_work(cfg: TrainConfig) -> float:
+    """A training run's relative cost (`Job.work`): its transitions, weighted by the shield and
+    by PPO's epochs."""
+    per_transition = SHIELD_WORK if cfg.shield != "off" else 1.0
+    if cfg.update == "ppo":
+        per_transition *= 1.0 + PPO_EPOCH_WORK * cfg.ppo_epochs
+    return cfg.total_steps * per_transition
 
 
 def sampled_name(method: str) -> str:
