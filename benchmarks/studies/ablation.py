@@ -50,6 +50,8 @@ ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "gt-cppo, epsilon 0.2 held": ("gt-cppo", {"epsilon_start": 0.2, "epsilon_end": 0.2}),
     "gt-cppo, a decision every step": ("gt-cppo", {"hold": 1}),
     "fc-cppo (the FC encoder)": ("fc-cppo", {}),
+    "gt-cppo, released when the safe set changes": ("gt-cppo", {"hold_release": "safe-set"}),
+    "gt-cppo, decisions held 2 steps": ("gt-cppo", {"hold": 2}),
 }
 """Each row: (method preset, TrainConfig overrides); a gt-cppo row without one choice."""
 

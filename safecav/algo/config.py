@@ -37,6 +37,11 @@ DUAL_LR_COLLISION = 1.0
 order 0.1 (not metres), so 0.01 would need thousands of cycles to bind."""
 
 
+HOLD_RELEASES = ("unsafe", "safe-set")
+"""When a held decision ends early (safecav/algo/hold.py): "unsafe" once its action leaves the
+shield's safe set, "safe-set" also when the safe set changes in any way (an action becomes
+safe or stops being safe: the moment to go at a junction)."""
+
 UPDATES = ("a2c", "ppo")
 """Policy updates: "a2c" one step per cycle on n-step returns (the paper's CMAA2C), "ppo" the
 clipped surrogate on GAE advantages over several epochs of minibatches (gt-cppo)."""
@@ -164,6 +169,8 @@ class TrainConfig:
     shield still checks every step: a held action that is no longer safe is decided anew
     (safecav/algo/hold.py). Only decisions enter the policy loss; the trained policy holds
     its decisions the same way when it is evaluated."""
+    hold_release: str = "unsafe"
+    """When a held decision ends before its time (one of HOLD_RELEASES)."""
     value_coef: float = 0.5
     """Weight of the critic and cost-critic losses in each agent's loss."""
     entropy_coef: float = 0.01
@@ -268,6 +275,11 @@ class TrainConfig:
             self.dual_scaling in DUAL_SCALINGS,
             "dual_scaling",
             f"one of {', '.join(DUAL_SCALINGS)}, got {self.dual_scaling!r}",
+        )
+        require(
+            self.hold_release in HOLD_RELEASES,
+            "hold_release",
+            f"one of {', '.join(HOLD_RELEASES)}, got {self.hold_release!r}",
         )
         for name in ("value_norm", "agent_id", "central_critic"):
             require(isinstance(getattr(self, name), bool), name, "true or false")

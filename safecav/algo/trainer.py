@@ -131,7 +131,7 @@ class Trainer:
             uniform_weights(a, cfg.consensus_self_weight), self.num_params
         )
         self.dual = DualVariable(a, cfg.zeta, cfg.dual_lr, cfg.dual_decay, upper=cfg.upper_bound)
-        self.hold = DecisionHold(cfg.hold, cfg.num_envs, a, cfg.device)
+        self.hold = DecisionHold(cfg.hold, cfg.num_envs, a, cfg.device, cfg.hold_release)
         self.reward_norm = ValueNorm() if cfg.value_norm else IdentityNorm()
         self.cost_norm = ValueNorm() if cfg.value_norm else IdentityNorm()
         self.gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)

@@ -39,7 +39,7 @@ def trained_policy(run_dir: Path | str, env, greedy: bool = True, seed: int = 0)
     # is in (as the trainer does), instead of encoding the whole window at every step.
     tokens = FrameStack(mcfg.num_frames, frame_dim=2)
     gen = torch.Generator(device=env.device).manual_seed(seed)
-    hold = DecisionHold(cfg.hold, env.num_envs, env.num_agents, env.device)
+    hold = DecisionHold(cfg.hold, env.num_envs, env.num_agents, env.device, cfg.hold_release)
     first = [True]
     graph_cfg: list[Any] = [None]  # the env's slot counts are fixed: set on the first call
 

@@ -128,6 +128,7 @@ def test_bad_ppo_settings_name_the_field():
         ("clip_ratio", 1.5),
         ("gae_lambda", -0.1),
         ("value_norm", "yes"),
+        ("hold_release", "never"),
     ]:
         with pytest.raises(ConfigError, match=key):
             method_config("gt-cppo", **{key: value}).validate()
@@ -217,6 +218,29 @@ def test_a_held_decision_lasts_its_steps_unless_it_turns_unsafe():
     hold.restart(torch.tensor([True]))
     _, decided = hold.apply(torch.tensor([[2, 2]]), safe, calm)
     assert decided.all()  # a new episode decides at once
+
+
+def test_a_held_decision_released_by_a_change_of_the_safe_set():
+    # A car held braking before a junction: at step 2 its throttle becomes safe.
+    for release, decides_at_2 in (("unsafe", False), ("safe-set", True)):
+        hold = DecisionHold(4, num_envs=1, num_agents=1, device="cpu", release=release)
+        calm = torch.zeros(1, 1, dtype=torch.bool)
+        waiting = torch.tensor([[[True, True, False]]])  # brake, keep; throttle unsafe
+        go = torch.ones(1, 1, 3, dtype=torch.bool)
+        decided = []
+        for safe in [waiting, waiting, go, go]:
+            fresh = torch.tensor([[2 if bool(safe[0, 0, 2]) else 0]])
+            action, d = hold.apply(fresh, safe, calm)
+            decided.append(bool(d))
+            assert bool(safe[0, 0, action[0, 0]])
+        assert decided == [True, False, decides_at_2, False], release
+        # The last step's safe set is kept across a checkpoint.
+        again = DecisionHold(4, num_envs=1, num_agents=1, device="cpu", release=release)
+        again.load_state_dict(hold.state_dict())
+        assert ("safe" in hold.state_dict()) == (release == "safe-set")
+        assert torch.equal(
+            again.apply(fresh, waiting, calm)[1], hold.apply(fresh, waiting, calm)[1]
+        )
 
 
 def test_an_emergency_stop_is_never_held():

@@ -147,3 +147,22 @@ def test_the_quick_preset_trains_its_costliest_runs_first():
     order = [j.id for j in sorted(runs, key=lambda j: -j.work)]
     # gt-cppo (a shield and PPO's epochs) first, the runs without a shield last.
     assert all("gt-cppo" in i for i in order[:2]) and all("noss" in i for i in order[-2:])
+
+
+def test_a_result_made_before_a_config_field_existed_is_reused_at_its_default(tmp_path):
+    saved = {"config": {"scenario": "highway", "hold": 4}}
+    folder = tmp_path / "runs/a"
+    folder.mkdir(parents=True)
+    (folder / RESULT_FILE).write_text(json.dumps({"spec": saved, "seconds": 1.0}))
+    at_default = Job(
+        "train-a", "train", "runs/a", {"config": {**saved["config"], "hold_release": "unsafe"}}
+    )
+    assert read_result(tmp_path, at_default)["seconds"] == 1.0
+    other = Job(
+        "train-a", "train", "runs/a", {"config": {**saved["config"], "hold_release": "safe-set"}}
+    )
+    with pytest.raises(ConfigError, match="hold_release"):
+        read_result(tmp_path, other)
+    changed = Job("train-a", "train", "runs/a", {"config": {"scenario": "highway", "hold": 1}})
+    with pytest.raises(ConfigError, match="hold"):
+        read_result(tmp_path, changed)

@@ -27,7 +27,7 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -101,13 +101,26 @@ def read_result(root: Path, job: Job) -> dict[str, Any] | None:
     return result
 
 
+_TRAIN_DEFAULTS = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
+"""TrainConfig's fields with a plain default, which a field added later keeps at the
+behaviour runs had before it existed."""
+
+
 def _differences(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
     """The keys in which a saved job spec and the current one differ, as "key: a there, b now";
-    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, so
-    that a folder made before such a field existed is still reused."""
+    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, nor a
+    field the saved config does not have that is at its default now (added since, e.g.
+    `hold_release`), so that a folder made before such a field existed is still reused."""
     out = []
     for key in sorted(set(saved) | set(now)):
         if prefix == "config." and key in RESULT_NEUTRAL_FIELDS:
+            continue
+        if (
+            prefix == "config."
+            and key not in saved
+            and key in _TRAIN_DEFAULTS
+            and now.get(key) == _TRAIN_DEFAULTS[key]
+        ):
             continue
         a, b = saved.get(key), now.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
