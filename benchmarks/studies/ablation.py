@@ -39,21 +39,31 @@ from safecav.algo.config import method_config
 from safecav.experiments.harness.jobs import Job
 from safecav.experiments.stats import mean_interval
 
+HELD_4 = {"hold": 4}
+"""gt-cppo's hold before 2026-12-24: the rows measured around it keep it, so that their runs
+(folders r1-r10) stay the ones they were."""
+
 ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "gt-ca2c (the paper's)": ("gt-ca2c", {}),
-    "gt-cppo": ("gt-cppo", {}),
-    "gt-cppo, a2c update": ("gt-cppo", {"update": "a2c", "rollout_steps": 16}),
-    "gt-cppo, no value normalisation": ("gt-cppo", {"value_norm": False}),
-    "gt-cppo, no agent id": ("gt-cppo", {"agent_id": False}),
-    "gt-cppo, no centralised critic": ("gt-cppo", {"central_critic": False}),
-    "gt-cppo, the paper's dual term": ("gt-cppo", {"dual_scaling": "paper"}),
-    "gt-cppo, epsilon 0.2 held": ("gt-cppo", {"epsilon_start": 0.2, "epsilon_end": 0.2}),
+    "gt-cppo held 4 steps (its preset before)": ("gt-cppo", HELD_4),
+    "held 4, a2c update": ("gt-cppo", {**HELD_4, "update": "a2c", "rollout_steps": 16}),
+    "held 4, no value normalisation": ("gt-cppo", {**HELD_4, "value_norm": False}),
+    "held 4, no agent id": ("gt-cppo", {**HELD_4, "agent_id": False}),
+    "held 4, no centralised critic": ("gt-cppo", {**HELD_4, "central_critic": False}),
+    "held 4, the paper's dual term": ("gt-cppo", {**HELD_4, "dual_scaling": "paper"}),
+    "held 4, epsilon 0.2 held": ("gt-cppo", {**HELD_4, "epsilon_start": 0.2, "epsilon_end": 0.2}),
     "gt-cppo, a decision every step": ("gt-cppo", {"hold": 1}),
-    "fc-cppo (the FC encoder)": ("fc-cppo", {}),
-    "gt-cppo, released when the safe set changes": ("gt-cppo", {"hold_release": "safe-set"}),
-    "gt-cppo, decisions held 2 steps": ("gt-cppo", {"hold": 2}),
+    "fc-cppo held 4 steps (the FC encoder)": ("fc-cppo", HELD_4),
+    "held 4, released when the safe set changes": (
+        "gt-cppo",
+        {**HELD_4, "hold_release": "safe-set"},
+    ),
+    "gt-cppo (its preset: held 2 steps)": ("gt-cppo", {}),
+    "fc-cppo (held 2 steps, the FC encoder)": ("fc-cppo", {}),
 }
-"""Each row: (method preset, TrainConfig overrides); a gt-cppo row without one choice."""
+"""Each row: (method preset, TrainConfig overrides). Rows 2-7 take one choice back from gt-cppo
+as it was when they were measured (decisions held 4 steps); row 11 is gt-cppo's preset (held 2
+steps, chosen on validation episodes), row 12 the same learner on the FC encoder."""
 
 SLUGS = {name: str(i) for i, name in enumerate(ROWS)}
 """Folder names of the rows (their position in ROWS)."""

@@ -1,6 +1,7 @@
 """Information that matters: the GCN-Transformer against the FC encoder, both trained by
 gt-cppo's learner, in the test cells where what an agent knows should decide how it drives:
-more vehicles than in training, and the hazard ahead known only through V2X (on-board sight
+more vehicles than in training (highway-hard's 5 CAVs among 10, and highway's 3 CAVs among 10,
+the trained agents themselves), and the hazard ahead known only through V2X (on-board sight
 cut to 25 m, so that a follower learns of the braking car only from the CAVs ahead), with and
 without communication.
 
@@ -42,17 +43,27 @@ from safecav.policies import make_policy
 SIGHT = 25.0
 """On-board detection range of the V2X cells [m] (the radio's range stays 100 m)."""
 
+DENSE = {"num_ucvs": 6, "rows": 4, "row_spacing": 16.0, "spawn_jitter": 1.5}
+"""Highway with twice its vehicles (3 CAVs, 6 unconnected, the HAZV) in highway-hard's spawn
+rows: more vehicles than in training, and the trained agents, no parameters averaged for
+added CAVs."""
+
 CELLS: dict[str, tuple[str, bool, dict[str, Any]]] = {
     "highway, as trained": ("highway", True, {}),
     "highway-hard: 5 CAVs, denser traffic": ("highway-hard", True, {}),
     f"highway, sight {SIGHT:g} m: the hazard via V2X": ("highway", True, {"sensor_range": SIGHT}),
     f"highway, sight {SIGHT:g} m, no V2X": ("highway", False, {"sensor_range": SIGHT}),
     f"highway-hard, sight {SIGHT:g} m: via V2X": ("highway-hard", True, {"sensor_range": SIGHT}),
+    # Appended: a cell's position names its folders.
+    "highway, 3 CAVs among 10 vehicles": ("highway", True, DENSE),
 }
 """Test cells: (scenario, communication, safecav.make overrides)."""
 
-ENCODERS = {"GT": "gt-cppo", "FC": "fc-cppo (the FC encoder)"}
-"""The two encoders, by the ablation row that trained them."""
+ENCODERS = {
+    "GT": "gt-cppo (its preset: held 2 steps)",
+    "FC": "fc-cppo (held 2 steps, the FC encoder)",
+}
+"""The two encoders, by the ablation row that trained them (gt-cppo's preset on either)."""
 
 EVALUATE = "benchmarks.studies.information:evaluate_cell"
 
@@ -97,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     for c, (cell, (scenario, comm, env)) in enumerate(CELLS.items()):
         where = dict(scenario=scenario, comm=comm, env=env, episodes=args.episodes)
         for (enc, k), train in trains.items():
-            slug = f"info{c}-{enc}-s{k}-e{args.episodes}"
+            # The row names the run: cells of runs measured before (rows 1 and 9) stay apart.
+            slug = f"info{c}-{enc}-r{ablation.SLUGS[ENCODERS[enc]]}-s{k}-e{args.episodes}"
             run = str(root / train.folder)
             job = call_job(f"eval-{slug}", f"evals/{slug}", EVALUATE, run=run, **where)
             tests[(cell, enc, k)] = after(job, train)
