@@ -10,7 +10,9 @@ cut run continues where it stopped. A row's figure is the mean over seeds of eac
 test return, with a Student t interval over the seeds (3 seeds: wide; the per-seed figures are
 in the table), and the collision-free rate of all its test episodes together.
 Writes the section "ablation_SCENARIO_STEPSk" of docs/benchmarks/ablation.md (STEPS the budget
-in thousands of transitions).
+in thousands of transitions). With --validation the same runs are tested greedily on
+validation episodes instead, and only printed: a setting is chosen there, then reported on
+the test episodes (gt-cppo's hold, 4 or 2 steps: `--rows 1,11 --validation`).
 """
 
 from __future__ import annotations
@@ -38,32 +40,25 @@ from benchmarks.studies.learning import EVAL_SEED, eval_job
 from safecav.algo.config import method_config
 from safecav.experiments.harness.jobs import Job
 from safecav.experiments.stats import mean_interval
-
-HELD_4 = {"hold": 4}
-"""gt-cppo's hold before 2026-12-24: the rows measured around it keep it, so that their runs
-(folders r1-r10) stay the ones they were."""
+from safecav.protocol import VALIDATION_SEED_BASE
 
 ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "gt-ca2c (the paper's)": ("gt-ca2c", {}),
-    "gt-cppo held 4 steps (its preset before)": ("gt-cppo", HELD_4),
-    "held 4, a2c update": ("gt-cppo", {**HELD_4, "update": "a2c", "rollout_steps": 16}),
-    "held 4, no value normalisation": ("gt-cppo", {**HELD_4, "value_norm": False}),
-    "held 4, no agent id": ("gt-cppo", {**HELD_4, "agent_id": False}),
-    "held 4, no centralised critic": ("gt-cppo", {**HELD_4, "central_critic": False}),
-    "held 4, the paper's dual term": ("gt-cppo", {**HELD_4, "dual_scaling": "paper"}),
-    "held 4, epsilon 0.2 held": ("gt-cppo", {**HELD_4, "epsilon_start": 0.2, "epsilon_end": 0.2}),
+    "gt-cppo": ("gt-cppo", {}),
+    "gt-cppo, a2c update": ("gt-cppo", {"update": "a2c", "rollout_steps": 16}),
+    "gt-cppo, no value normalisation": ("gt-cppo", {"value_norm": False}),
+    "gt-cppo, no agent id": ("gt-cppo", {"agent_id": False}),
+    "gt-cppo, no centralised critic": ("gt-cppo", {"central_critic": False}),
+    "gt-cppo, the paper's dual term": ("gt-cppo", {"dual_scaling": "paper"}),
+    "gt-cppo, epsilon 0.2 held": ("gt-cppo", {"epsilon_start": 0.2, "epsilon_end": 0.2}),
     "gt-cppo, a decision every step": ("gt-cppo", {"hold": 1}),
-    "fc-cppo held 4 steps (the FC encoder)": ("fc-cppo", HELD_4),
-    "held 4, released when the safe set changes": (
-        "gt-cppo",
-        {**HELD_4, "hold_release": "safe-set"},
-    ),
-    "gt-cppo (its preset: held 2 steps)": ("gt-cppo", {}),
-    "fc-cppo (held 2 steps, the FC encoder)": ("fc-cppo", {}),
+    "fc-cppo (the FC encoder)": ("fc-cppo", {}),
+    "gt-cppo, released when the safe set changes": ("gt-cppo", {"hold_release": "safe-set"}),
+    "gt-cppo, decisions held 2 steps": ("gt-cppo", {"hold": 2}),
+    "fc-cppo, decisions held 2 steps": ("fc-cppo", {"hold": 2}),
 }
-"""Each row: (method preset, TrainConfig overrides). Rows 2-7 take one choice back from gt-cppo
-as it was when they were measured (decisions held 4 steps); row 11 is gt-cppo's preset (held 2
-steps, chosen on validation episodes), row 12 the same learner on the FC encoder."""
+"""Each row: (method preset, TrainConfig overrides); a gt-cppo row without one choice, or with
+another hold (rows 10-12)."""
 
 SLUGS = {name: str(i) for i, name in enumerate(ROWS)}
 """Folder names of the rows (their position in ROWS)."""
@@ -98,6 +93,35 @@ def seeds_text(values: list[float]) -> str:
     return f"{mean:.0f} ({lo:.0f}-{hi:.0f})"
 
 
+VALIDATION_SEED = VALIDATION_SEED_BASE + 7
+"""Episodes a setting is chosen on (--validation): a validation seed, neither a training seed
+nor a test seed, nor any training run's own checkpoint-choosing seed (VALIDATION_SEED_BASE +
+its training seed, 0..2 here)."""
+
+
+def choose_on_validation(scenarios, names, trains, root: Path, args) -> int:
+    """Every row's runs tested greedily on the validation episodes; prints each row's mean
+    over seeds and the seeds' figures, writes no section."""
+    tests = {
+        key: eval_job(
+            key[0],
+            f"r{SLUGS[key[1]]}-s{key[2]}-v{VALIDATION_SEED}",
+            args.episodes,
+            train,
+            run=str(root / train.folder),
+            seed=VALIDATION_SEED,
+        )
+        for key, train in trains.items()
+    }
+    results = run_cells([*trains.values(), *tests.values()], root, threads=1, workers=args.jobs)
+    for s in scenarios:
+        print(f"{s}, greedy on {args.episodes} validation episodes (seed {VALIDATION_SEED}):")
+        for r in names:
+            g = [results[tests[(s, r, k)].id]["value"]["mean_return"] for k in range(args.seeds)]
+            print(f"  {r}: {seeds_text(g)}; per seed {', '.join(f'{x:.0f}' for x in g)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=150_000, help="transitions per training run")
@@ -112,6 +136,12 @@ def main(argv: list[str] | None = None) -> int:
         "--planner",
         action="store_true",
         help="test the planning ceiling on the same episodes too (about 12 s per episode)",
+    )
+    ap.add_argument(
+        "--validation",
+        action="store_true",
+        help=f"test greedily on validation episodes (seed {VALIDATION_SEED}) to choose a "
+        "setting, not on test episodes; prints only",
     )
     ap.add_argument("--note", default="", help="a sentence for the section (e.g. the load)")
     ap.add_argument("--no-write", action="store_true")
@@ -131,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(args.seeds)
     }
     root = Path(args.runs).resolve()
+    if args.validation:
+        return choose_on_validation(scenarios, names, trains, root, args)
     tests: dict[tuple, Job] = {}
     for (s, r, k), train in trains.items():
         run = str(root / train.folder)

@@ -59,11 +59,8 @@ CELLS: dict[str, tuple[str, bool, dict[str, Any]]] = {
 }
 """Test cells: (scenario, communication, safecav.make overrides)."""
 
-ENCODERS = {
-    "GT": "gt-cppo (its preset: held 2 steps)",
-    "FC": "fc-cppo (held 2 steps, the FC encoder)",
-}
-"""The two encoders, by the ablation row that trained them (gt-cppo's preset on either)."""
+ENCODERS = {"GT": "gt-cppo", "FC": "fc-cppo (the FC encoder)"}
+"""The two encoders, by the ablation row that trained them."""
 
 EVALUATE = "benchmarks.studies.information:evaluate_cell"
 
@@ -108,8 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     for c, (cell, (scenario, comm, env)) in enumerate(CELLS.items()):
         where = dict(scenario=scenario, comm=comm, env=env, episodes=args.episodes)
         for (enc, k), train in trains.items():
-            # The row names the run: cells of runs measured before (rows 1 and 9) stay apart.
-            slug = f"info{c}-{enc}-r{ablation.SLUGS[ENCODERS[enc]]}-s{k}-e{args.episodes}"
+            slug = f"info{c}-{enc}-s{k}-e{args.episodes}"
             run = str(root / train.folder)
             job = call_job(f"eval-{slug}", f"evals/{slug}", EVALUATE, run=run, **where)
             tests[(cell, enc, k)] = after(job, train)

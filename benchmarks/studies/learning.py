@@ -172,12 +172,13 @@ def evaluate_cell(
     policy: str | None = None,
     run: str | None = None,
     greedy: bool = True,
+    seed: int = EVAL_SEED,
 ) -> dict:
     """One row of a scenario's table (a call job; `folder` is its own and stays empty): the
     driver `policy`, or the trained run folder `run` greedily or sampled (`greedy`), with the
-    mask shield on the test episodes; its summary with speed, min gap, mean cost and action
-    shares."""
-    env = safecav.make(scenario, num_envs=min(episodes, 100), seed=EVAL_SEED, shield="mask")
+    mask shield on the episodes of `seed` (the test episodes; a validation seed to choose a
+    setting); its summary with speed, min gap, mean cost and action shares."""
+    env = safecav.make(scenario, num_envs=min(episodes, 100), seed=seed, shield="mask")
     policy_fn = make_policy(policy, env, 0, checkpoint=run, greedy=greedy)
     counts = torch.zeros(env.num_actions + 1, dtype=torch.long)
     result = run_episodes(

@@ -72,7 +72,7 @@ METHODS: dict[str, dict[str, Any]] = {
         "shield": "mask",
         "update": "ppo",
         "rollout_steps": 32,
-        "hold": 2,
+        "hold": 4,
         "value_norm": True,
         "agent_id": True,
         "central_critic": True,

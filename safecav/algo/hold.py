@@ -10,7 +10,7 @@ class DecisionHold:
     safe: an agent decides anew when its hold has run out, when its held action is no longer in
     the shield's safe set, and at the start of an episode. With steps = 1 every step is a
     decision (the paper's). Holding shortens the horizon the policy gradient must assign credit
-    over (gt-cppo: a decision every 0.2 s instead of every 0.1 s) without giving up a step of the
+    over (gt-cppo: a decision every 0.4 s instead of every 0.1 s) without giving up a step of the
     shield.
 
     With `release="safe-set"` an agent also decides anew whenever its safe set changes (an
