@@ -89,7 +89,10 @@ def pull_out_progress(
         steer = pursuit_steering(vp, target, dd, psi)
         px, py, psi, _ = bicycle_step(vp, px, py, psi, one, no_accel, steer, STEP)
         s_now, dd = frenet(px, py)
-        xs.append(px), ys.append(py), headings.append(psi), progress.append(s_now)
+        xs.append(px)
+        ys.append(py)
+        headings.append(psi)
+        progress.append(s_now)
     # Poses 0..steps are tested; the last one only ends the path.
     path_x, path_y = torch.stack(xs[:-1]), torch.stack(ys[:-1])  # [steps + 1, G, E]
     path_psi = torch.stack(headings[:-1])

@@ -91,7 +91,7 @@ def read_result(root: Path, job: Job) -> dict[str, Any] | None:
         return None
     result = read_json_object(path, f"the result of job {job.id}")
     now = json.loads(json.dumps(job.spec))  # the form it takes in result.json
-    saved = result.get("spec", {})
+    saved = _with_added_defaults(result.get("spec", {}), now)
     differ = _differences(saved, now)
     if differ:
         raise ConfigError(
@@ -101,26 +101,31 @@ def read_result(root: Path, job: Job) -> dict[str, Any] | None:
     return result
 
 
-_TRAIN_DEFAULTS = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
-"""TrainConfig's fields with a plain default, which a field added later keeps at the
-behaviour runs had before it existed."""
+_TRAIN_DEFAULTS = json.loads(
+    json.dumps({f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING})
+)
+"""TrainConfig's fields with a plain default, in their result.json form: a field added later
+keeps at its default the behaviour runs had before it existed."""
+
+
+def _with_added_defaults(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, Any]:
+    """`saved` with the training-config fields it was made without (added since, e.g.
+    `hold_release`) at their defaults, so that a folder made before such a field existed is
+    still reused while the field is at its default."""
+    config, wanted = saved.get("config"), now.get("config")
+    if not (isinstance(config, dict) and isinstance(wanted, dict)):
+        return saved
+    added = {k: v for k, v in _TRAIN_DEFAULTS.items() if k in wanted and k not in config}
+    return {**saved, "config": {**added, **config}}
 
 
 def _differences(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
     """The keys in which a saved job spec and the current one differ, as "key: a there, b now";
-    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, nor a
-    field the saved config does not have that is at its default now (added since, e.g.
-    `hold_release`), so that a folder made before such a field existed is still reused."""
+    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, so
+    that a folder made before such a field existed is still reused."""
     out = []
     for key in sorted(set(saved) | set(now)):
         if prefix == "config." and key in RESULT_NEUTRAL_FIELDS:
-            continue
-        if (
-            prefix == "config."
-            and key not in saved
-            and key in _TRAIN_DEFAULTS
-            and now.get(key) == _TRAIN_DEFAULTS[key]
-        ):
             continue
         a, b = saved.get(key), now.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
