@@ -84,6 +84,16 @@ METHODS: dict[str, dict[str, Any]] = {
 }
 METHODS["fc-cppo"] = {**METHODS["gt-cppo"], "encoder": "fc"}
 
+METHOD_SCENARIO_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
+    method: {"intersection": {"hold_release": "safe-set"}} for method in ("gt-cppo", "fc-cppo")
+}
+"""Settings of a method preset on one training scenario, over METHODS (a task's own
+hyperparameters, as BenchMARL keeps per task), each chosen on validation episodes, never on
+test episodes. gt-cppo at the intersection ends a held decision also when the safe set
+changes, the moment to go at a junction; on highway the safe set changes nearly every step and
+the release loses (150,000 transitions, 3 seeds, validation episodes: intersection 3078
+against 3006, highway 4481 against 4587; docs/benchmarks/ablation.md)."""
+
 PAPER_METHODS = ("gt-ca2c", "fc-ca2c", "gt-ca2c-noss")
 """The methods of the paper's tables (the harness's default rows)."""
 """The methods, each a preset of TrainConfig, not a code path of its own: the paper's three and
@@ -330,10 +340,14 @@ _MAKE_ARGUMENTS = {"name", "num_envs", "seed", "comm", "device", "shield", "shie
 
 
 def method_config(method: str, **overrides: Any) -> TrainConfig:
-    """The preset of `method` with `overrides` (unknown keys are an error listing valid ones)."""
+    """The preset of `method` on `overrides["scenario"]` (TrainConfig's default scenario
+    without one): METHODS, then its METHOD_SCENARIO_SETTINGS there, then `overrides`
+    (unknown keys are an error listing valid ones)."""
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
-    return replace_checked(TrainConfig(method=method, **METHODS[method]), **overrides)
+    scenario = overrides.get("scenario", TrainConfig.scenario)
+    preset = {**METHODS[method], **METHOD_SCENARIO_SETTINGS.get(method, {}).get(scenario, {})}
+    return replace_checked(TrainConfig(method=method, **preset), **overrides)
 
 
 def model_config(cfg: TrainConfig, num_actions: int, num_agents: int) -> ModelConfig:

@@ -86,7 +86,9 @@ def _describe(name: str, value: Any) -> str:
 def _deviations(config: dict[str, Any]) -> dict[str, Any]:
     """The fields (env / model keys spread) in which `config` departs from its method's
     preset: what a label needs to say beyond the method name."""
-    preset = _flat(_experiment(asdict(method_config(config["method"]))))
+    preset = _flat(
+        _experiment(asdict(method_config(config["method"], scenario=config["scenario"])))
+    )
     flat = _flat(_experiment(config))
     return {k: v for k, v in flat.items() if k not in preset or preset[k] != v}
 

@@ -137,6 +137,18 @@ def test_bad_ppo_settings_name_the_field():
     method_config("gt-ca2c", num_envs=2).validate()  # the a2c update has no minibatches
 
 
+def test_a_method_preset_takes_its_scenario_settings_and_explicit_settings_win():
+    for method in ("gt-cppo", "fc-cppo"):
+        assert method_config(method, scenario="intersection").hold_release == "safe-set"
+        assert method_config(method, scenario="highway").hold_release == "unsafe"
+        assert method_config(method).hold_release == "unsafe"  # TrainConfig's default: highway
+        explicit = method_config(method, scenario="intersection", hold_release="unsafe")
+        assert explicit.hold_release == "unsafe"
+    assert method_config("gt-ca2c", scenario="intersection").hold == 1  # no settings of its own
+    with pytest.raises(ConfigError, match="hold_release"):
+        method_config("gt-cppo", scenario="intersection", hold_release="never").validate()
+
+
 def _ppo(**kw):
     base = dict(scenario="highway", num_envs=8, rollout_steps=16, minibatches=2, threads=1)
     return method_config("gt-cppo", **{**base, **kw})
