@@ -3,6 +3,12 @@ intersection against the shielded random, keep-lane and IDM-MOBIL drivers on the
 held-out episodes, with learning curves and what each policy does (action shares).
 
 Run: python -m benchmarks.studies.learning [--minutes 30] [--episodes 500] [--jobs 2]
+[--methods gt-ca2c,fc-ca2c] [--seeds 1] [--planner-episodes 0] [--section learning]
+With --seeds N every method trains seeds 0..N-1 and each seed's policy is tested on the same
+held-out episodes. With --planner-episodes N the planner (the planning ceiling,
+safecav/policies/planner.py), IDM-MOBIL and every run greedily also drive the first N
+episodes of the planning-ceiling study's test seed, where each run's share of the gap from
+IDM-MOBIL to the planner is taken (issue 30's goal: 30 minutes, 3 seeds, 500 episodes).
 Each trained method is evaluated twice: greedily (the policy's most likely safe action, as
 `safecav evaluate` does) and sampled (its distribution over the safe set), since a greedy
 policy that has not learned state-dependence collapses onto one action.
@@ -26,7 +32,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -39,12 +44,17 @@ from benchmarks.common import (
     ROOT,
     after,
     call_job,
+    command_line,
+    jobs_span,
+    load_average,
+    machine_line,
     page,
     run_cells,
     save_figure,
     write_section,
 )
 from safecav.algo.config import method_config
+from safecav.algo.runs import BEST_FILE
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.jobs import Job
 from safecav.experiments.overrides import add_set_option
@@ -55,6 +65,9 @@ from safecav.sim.features import EGO
 
 EVAL_SEED = TEST_SEED_BASE
 """Evaluation seed: a test seed, whose episodes never appear in training (seed 0)."""
+PLANNER_SEED = TEST_SEED_BASE + 21
+"""Test seed of the planner's cells: the planning-ceiling study's episodes
+(benchmarks/studies/planner_ceiling.py), so its budget check applies to the same episodes."""
 METHODS = ("gt-ca2c", "fc-ca2c")
 BASELINES = ("random", "keep-lane", "idm-mobil")
 CHECKPOINT_EVERY = 25
@@ -193,22 +206,30 @@ def evaluate_cell(
     return summary
 
 
-def train_job(scenario: str, method: str, args, overrides: dict) -> Job:
-    """The training job of (scenario, method) in the folder SCENARIO-METHOD of --runs, with the
-    wall-time budget --minutes, or --cycles."""
+def run_name(method: str, seed: int) -> str:
+    """A run's name in folders and tables: the method, and its seed from seed 1 on (seed 0's
+    folders keep the names they had before --seeds)."""
+    return method if seed == 0 else f"{method}-s{seed}"
+
+
+def train_job(scenario: str, method: str, args, overrides: dict, seed: int = 0) -> Job:
+    """The training job of (scenario, method, seed) in the folder SCENARIO-RUN of --runs
+    (`run_name`), with the wall-time budget --minutes, or --cycles."""
     cfg = method_config(
         method,
         scenario=scenario,
+        seed=seed,
         num_envs=args.num_envs,
         total_steps=10**9,
         checkpoint_every=CHECKPOINT_EVERY,
+        validate_every=args.validate_every,
         **overrides,
     )
     # --cycles: a budget in transitions, the same for every run whatever the load
     budget = (
         {"stop_after_cycles": args.cycles} if args.cycles else {"max_seconds": args.minutes * 60}
     )
-    folder = f"{scenario}-{method}"
+    folder = f"{scenario}-{run_name(method, seed)}"
     return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg), **budget})
 
 
@@ -224,23 +245,80 @@ def eval_job(
     return job if train is None else after(job, train)
 
 
+def tested(train: Job, args) -> str:
+    """The checkpoint of a trained run that its rows test: the run folder (its last
+    checkpoint), or with --validate-every the best one on its validation episodes."""
+    run = Path(args.runs).resolve() / train.folder
+    return str(run / BEST_FILE if args.validate_every else run)
+
+
 def eval_jobs(scenario: str, trains: dict[str, Job], args) -> dict[str, Job]:
-    """The call job of every row of a scenario's table, by the row's name: each trained method
-    greedy, each sampled (both after its training job), then the baselines."""
-    root = Path(args.runs).resolve()
+    """The call job of every row of a scenario's table, by the row's name: each trained run
+    (by `run_name`) greedy, each sampled (both after its training job), then the baselines."""
     jobs: dict[str, Job] = {}
 
     def add(name: str, slug: str, train: Job | None = None, **where) -> None:
         jobs[name] = eval_job(scenario, slug, args.episodes, train, **where)
 
-    for method, train in trains.items():
-        add(method, method, train, run=str(root / train.folder))
-    for method, train in trains.items():
-        run = str(root / train.folder)
-        add(f"{method} (sampled)", f"{method}-sampled", train, run=run, greedy=False)
+    for name, train in trains.items():
+        add(name, name, train, run=tested(train, args))
+    for name, train in trains.items():
+        add(f"{name} (sampled)", f"{name}-sampled", train, run=tested(train, args), greedy=False)
     for name in BASELINES:
         add(name, name, policy=name)
     return jobs
+
+
+def planner_jobs(scenario: str, trains: dict[str, Job], args) -> dict[str, Job]:
+    """The cells of the gap to the planner (--planner-episodes N): the planner, IDM-MOBIL and
+    every trained run greedily on the first N episodes of PLANNER_SEED, by row name."""
+    n = args.planner_episodes
+
+    def cell(slug: str, train: Job | None = None, **where) -> Job:
+        return eval_job(scenario, f"{slug}-p{PLANNER_SEED}", n, train, seed=PLANNER_SEED, **where)
+
+    jobs = {name: cell(name, policy=name) for name in ("planner", "idm-mobil")}
+    jobs.update({name: cell(name, t, run=tested(t, args)) for name, t in trains.items()})
+    return jobs
+
+
+def gap_text(methods: list[str], seeds: int, planner: dict[str, dict], n: int) -> str:
+    """Each method's share of the gap from IDM-MOBIL to the planner on the planner's cells,
+    per seed and as the mean over seeds (1 at the planner, 0 at IDM-MOBIL)."""
+    idm = planner["idm-mobil"]["mean_return"]
+    ceiling = planner["planner"]["mean_return"]
+    parts = [
+        f"On the first {n} episodes of test seed {PLANNER_SEED} (the planning-ceiling "
+        f"study's), the planner reaches {ceiling:.0f} and IDM-MOBIL {idm:.0f} "
+        f"({ceiling / idm - 1:+.1%})"
+    ]
+    for method in methods:
+        values = [planner[run_name(method, k)]["mean_return"] for k in range(seeds)]
+        shares = [(v - idm) / (ceiling - idm) for v in values]
+        mean = sum(values) / len(values)
+        parts.append(
+            f"{method} greedy {mean:.0f} (per seed "
+            + ", ".join(f"{v:.0f}" for v in values)
+            + f"): {sum(shares) / len(shares):+.0%} of the gap (per seed "
+            + ", ".join(f"{g:+.0%}" for g in shares)
+            + ")"
+        )
+    return "; ".join(parts) + "."
+
+
+def seeds_text(methods: list[str], seeds: int, cells: dict[str, dict], best: float) -> str:
+    """Each method's mean test return over its seeds, greedy and sampled, against the best
+    baseline's (--seeds above 1)."""
+    parts = []
+    for method in methods:
+        for mode, suffix in (("greedy", ""), ("sampled", " (sampled)")):
+            values = [cells[run_name(method, k) + suffix]["mean_return"] for k in range(seeds)]
+            mean = sum(values) / len(values)
+            parts.append(
+                f"{method} {mode} {mean:.0f} over {seeds} seeds ({mean / best - 1:+.1%}; "
+                f"{min(values):.0f}-{max(values):.0f})"
+            )
+    return "Mean over seeds against the best baseline: " + "; ".join(parts) + "."
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -250,9 +328,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--scenarios", default="highway,intersection")
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--seeds", type=int, default=1, help="training seeds 0..N-1 per method")
+    ap.add_argument(
+        "--planner-episodes",
+        type=int,
+        default=0,
+        help="also the gap to the planner on this many episodes (0: no planner)",
+    )
+    ap.add_argument(
+        "--validate-every",
+        type=int,
+        default=0,
+        help="cycles between validations; the rows then test each run's best.pt (0: the last)",
+    )
     ap.add_argument(
         "--runs", default=str(ROOT / "runs" / "learning"), help="the job engine's folder"
     )
+    ap.add_argument("--section", default="learning", help="section of docs/benchmarks/learning.md")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument(
         "--reuse",
@@ -267,6 +359,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cycles % CHECKPOINT_EVERY:
         ap.error(f"--cycles must be a multiple of {CHECKPOINT_EVERY} (the checkpoint period)")
+    if args.validate_every < 0 or args.validate_every % CHECKPOINT_EVERY:
+        ap.error(
+            f"--validate-every must be 0 or a multiple of {CHECKPOINT_EVERY} (the checkpoint "
+            f"period), got {args.validate_every}"
+        )
+    if args.seeds < 1:
+        ap.error(f"--seeds must be at least 1, got {args.seeds}")
+    if args.planner_episodes < 0:
+        ap.error(f"--planner-episodes must be 0 (no planner) or more, got {args.planner_episodes}")
     if args.reuse:
         print(
             "--reuse is deprecated and ignored: the finished jobs in --runs are always reused",
@@ -275,27 +376,44 @@ def main(argv: list[str] | None = None) -> int:
     methods = args.methods.split(",")
     sets = dict(args.overrides)
     scenarios = args.scenarios.split(",")
-    trains = {s: {m: train_job(s, m, args, sets) for m in methods} for s in scenarios}
+    trains = {
+        s: {
+            run_name(m, k): train_job(s, m, args, sets, seed=k)
+            for m in methods
+            for k in range(args.seeds)
+        }
+        for s in scenarios
+    }
     evals = {s: eval_jobs(s, trains[s], args) for s in scenarios}
-    jobs = [j for s in scenarios for j in (*trains[s].values(), *evals[s].values())]
+    planners = {s: planner_jobs(s, trains[s], args) for s in scenarios if args.planner_episodes}
+    jobs = [
+        j
+        for s in scenarios
+        for j in (*trains[s].values(), *evals[s].values(), *planners.get(s, {}).values())
+    ]
     root = Path(args.runs)
+    load_before = load_average()
     results = run_cells(jobs, root, threads=1, workers=args.jobs)
-    budget = f"--cycles {args.cycles}" if args.cycles else f"--minutes {args.minutes:g}"
-    extra = "".join(f" --set {k}={json.dumps(v)}" for k, v in sets.items())
+    seeds = "seed 0" if args.seeds == 1 else f"seeds 0-{args.seeds - 1}"
     parts = [
         "## Learning within a wall-time budget, against IDM-MOBIL",
         "",
-        f"Measured by `python -m benchmarks.studies.learning {budget} --episodes "
-        f"{args.episodes} --num-envs {args.num_envs} --jobs {args.jobs}{extra}`: "
+        f"Measured by `{command_line(argv)}`, {jobs_span(results)}: "
         f"{', '.join(methods)} each trained for "
         + (
-            f"{args.cycles} cycles of 16 steps"
+            f"{args.cycles} training cycles"
             if args.cycles
             else f"at most {args.minutes:g} minutes of wall time"
         )
-        + " on this CPU (seed 0, "
-        f"one torch thread per run, {args.jobs} runs at a time in their own processes), "
-        "then evaluated with the mask shield, greedily and sampled (the rows "
+        + f" on this CPU ({seeds}, "
+        f"one torch thread per run, {args.jobs} runs at a time in their own processes)"
+        + (
+            f"; the checkpoint tested is the run's best on 100 validation episodes of its "
+            f"validation seed, checked every {args.validate_every} cycles"
+            if args.validate_every
+            else ""
+        )
+        + ", then evaluated with the mask shield, greedily and sampled (the rows "
         "marked sampled draw from the policy's distribution over the safe set), on "
         f"{args.episodes} held-out episodes (test seed {EVAL_SEED}), next to the shielded "
         "random, keep-lane and IDM-MOBIL drivers on the same episodes. Intervals: 95% Wilson "
@@ -303,18 +421,20 @@ def main(argv: list[str] | None = None) -> int:
         "episode's mean team speed (return / steps) [m/s]; action shares over the decisions of "
         "agents still in the scene; min gap: mean over episodes of the smallest CAV distance; "
         "mean cost: mean over episodes of the per-step cost (distance to the closest vehicle), "
-        "the undiscounted counterpart of J^C.",
+        "the undiscounted counterpart of J^C. " + machine_line(load_before, load_average()),
     ]
     for scenario in scenarios:
-        runs = {m: root / job.folder for m, job in trains[scenario].items()}
-        notes = [note(m, results[job.id], runs[m]) for m, job in trains[scenario].items()]
+        runs = {name: root / job.folder for name, job in trains[scenario].items()}
+        notes = [note(n, results[job.id], runs[n]) for n, job in trains[scenario].items()]
         fig = FIGURES / f"learning_{scenario}.png"
-        if not args.no_write:
+        if not args.no_write and args.section == "learning":
             plot(runs, scenario, fig)
         cells = {name: results[job.id]["value"] for name, job in evals[scenario].items()}
         best_name = max(BASELINES, key=lambda k: cells[k]["mean_return"])
         best = cells[best_name]["mean_return"]
-        gains = ", ".join(f"{m} {cells[m]['mean_return'] / best - 1:+.1%}" for m in methods)
+        gains = ", ".join(
+            f"{n} {cells[n]['mean_return'] / best - 1:+.1%}" for n in trains[scenario]
+        )
         vs_fc = ""
         if "gt-ca2c" in cells and "fc-ca2c" in cells:
             gain = cells["gt-ca2c"]["mean_return"] / cells["fc-ca2c"]["mean_return"] - 1
@@ -323,19 +443,26 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"**{scenario}**: " + "; ".join(notes) + ". Return against the best baseline "
             f"({best_name}): {gains}{vs_fc}.",
+        ]
+        if args.seeds > 1:
+            parts += ["", seeds_text(methods, args.seeds, cells, best)]
+        if scenario in planners:
+            gap = {name: results[job.id]["value"] for name, job in planners[scenario].items()}
+            parts += ["", gap_text(methods, args.seeds, gap, args.planner_episodes)]
+        parts += [
             "",
             "| policy (mask shield) | collision-free rate (95% CI) | mean return (95% CI) | "
             "speed [m/s] | throttle | keep | brake | lane change | emergency | min gap [m] | "
             "mean cost [m] |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
             *(row(k, v) for k, v in cells.items()),
-            "",
-            f"![learning curve {scenario}](../figures/learning_{scenario}.png)",
         ]
+        if args.section == "learning":
+            parts += ["", f"![learning curve {scenario}](../figures/learning_{scenario}.png)"]
     body = "\n".join(parts)
     print(body)
     if not args.no_write:
-        write_section("learning", body, page("learning"))
+        write_section(args.section, body, page("learning"))
     return 0
 
 
