@@ -83,6 +83,11 @@ METHODS: dict[str, dict[str, Any]] = {
     },
 }
 METHODS["fc-cppo"] = {**METHODS["gt-cppo"], "encoder": "fc"}
+"""The methods, each a preset of TrainConfig, not a code path of its own: the paper's three and
+gt-cppo, the improved learner (same encoder, shield, constraint and consensus; a PPO update,
+value normalisation, agent roles, a centralised critic, a normalised dual term and exploration
+that ends; docs/benchmarks/ablation.md measures each), and fc-cppo, the same learner on the FC
+encoder."""
 
 METHOD_SCENARIO_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
     method: {"intersection": {"hold_release": "safe-set"}} for method in ("gt-cppo", "fc-cppo")
@@ -96,11 +101,6 @@ against 3006, highway 4481 against 4587; docs/benchmarks/ablation.md)."""
 
 PAPER_METHODS = ("gt-ca2c", "fc-ca2c", "gt-ca2c-noss")
 """The methods of the paper's tables (the harness's default rows)."""
-"""The methods, each a preset of TrainConfig, not a code path of its own: the paper's three and
-gt-cppo, the improved learner (same encoder, shield, constraint and consensus; a PPO update,
-value normalisation, agent roles, a centralised critic, a normalised dual term and exploration
-that ends; docs/benchmarks/ablation.md measures each), and fc-cppo, the same learner on the FC
-encoder."""
 
 
 @dataclass(frozen=True)
@@ -110,7 +110,7 @@ class TrainConfig:
     scenario: str = "highway"
     """Scenario to train on (one of safecav.SCENARIO_NAMES)."""
     method: str = "gt-ca2c"
-    """Method preset (gt-ca2c, fc-ca2c, gt-ca2c-noss, gt-cppo); sets encoder and shield."""
+    """Method preset (one of METHODS); sets encoder, shield and the learner's choices."""
     encoder: str = "gt"
     """Encoder kind: "gt" GCN-Transformer or "fc" fully connected."""
     shield: str = "mask"
