@@ -4,7 +4,8 @@ within a wall-time budget, then tested beside IDM-MOBIL on the same held-out epi
 Each (scenario, algorithm, training seed) trains through BenchMARL's own `Experiment` on
 `safecav.envs.benchmarl_tasks.SafeCAVTask` (mask shield, comm on; BenchMARL's default MAPPO /
 IPPO and MLP settings except those of `ThirdPartySettings`, as the harness trains them). The
-number of iterations is fitted to `--minutes` from a timed two-iteration run of the same settings.
+number of iterations is fitted to `--minutes` from two timed short runs of the same settings
+(2 and 6 iterations: the time per iteration and the run's start-up).
 Testing: `--episodes` episodes, the first of each lane of test seed TEST_SEED_BASE + training
 seed (`safecav.envs.torchrl_env.evaluate_policy`), greedy and sampled, and IDM-MOBIL on the
 same episodes (`run_episodes` with one episode per lane, the same seed). Intervals: 95% Wilson
@@ -53,6 +54,8 @@ NUM_ENVS = 64
 """Training lanes B (BenchMARL's `on_policy_n_envs_per_worker`)."""
 ROLLOUT = 50
 """Steps per lane and iteration: 64 x 50 = 3,200 frames per iteration."""
+FIT_ITERATIONS = (2, 6)
+"""The two short runs whose times fit the iteration count to the budget [iterations]."""
 
 
 def train(scenario: str, algorithm: str, seed: int, minutes: float) -> tuple[Any, dict]:
@@ -62,17 +65,23 @@ def train(scenario: str, algorithm: str, seed: int, minutes: float) -> tuple[Any
         frames = iterations * NUM_ENVS * ROLLOUT
         return ThirdPartySettings(scenario, algorithm, seed, frames, NUM_ENVS, ROLLOUT)
 
-    torch.manual_seed(seed)
-    with tempfile.TemporaryDirectory() as folder:
-        start = time.perf_counter()
-        experiment(settings(2), folder).run()
-        per_iteration = (time.perf_counter() - start) / 2
-        iterations = max(1, int(minutes * 60 / per_iteration))
+    def timed_run(iterations: int, folder: str) -> tuple[Any, float]:
         torch.manual_seed(seed)
         exp = experiment(settings(iterations), folder)
         start = time.perf_counter()
         exp.run()
-        wall = time.perf_counter() - start
+        return exp, time.perf_counter() - start
+
+    with tempfile.TemporaryDirectory() as folder:
+        # The marginal time per iteration, from two short runs: a run pays its collector's
+        # start once, which a single short run would count against every iteration (a fit on
+        # 2 iterations alone trained 20.7 of 30 minutes).
+        short, long = FIT_ITERATIONS
+        seconds = {n: timed_run(n, folder)[1] for n in FIT_ITERATIONS}
+        per_iteration = max((seconds[long] - seconds[short]) / (long - short), 1e-3)
+        start_up = max(seconds[short] - short * per_iteration, 0.0)
+        iterations = max(1, int((minutes * 60 - start_up) / per_iteration))
+        exp, wall = timed_run(iterations, folder)
     frames = settings(iterations).frames
     return exp.policy, {"iterations": iterations, "frames": frames, "minutes": wall / 60}
 
