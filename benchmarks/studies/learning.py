@@ -1,6 +1,7 @@
-"""Learning within a wall-time budget: gt-ca2c and fc-ca2c (same budget each) on highway and
-intersection against the shielded random, keep-lane and IDM-MOBIL drivers on the same
-held-out episodes, with learning curves and what each policy does (action shares).
+"""Learning within a wall-time budget: safecav's methods (gt-ca2c and fc-ca2c by default, the
+same budget each) on highway and intersection against the shielded random, keep-lane and
+IDM-MOBIL drivers on the same held-out episodes, with learning curves and what each policy
+does (action shares).
 
 Run: python -m benchmarks.studies.learning [--minutes 30] [--episodes 500] [--jobs 2]
 [--methods gt-ca2c,fc-ca2c] [--seeds 1] [--planner-episodes 0] [--section learning]
@@ -23,8 +24,8 @@ as soon as it is done. A training run stopped half-way resumes from its last che
 its whole budget (--minutes or --cycles, per call) again. The training summary of the section
 (transitions, minutes, J^C, lambda, parameters, spread) is read from the training job's
 result and the run's metrics.csv.
-Writes the section "learning" of docs/benchmarks/learning.md and
-docs/figures/learning_<scenario>.png.
+Writes the section --section (default "learning") of docs/benchmarks/learning.md, and for
+the default section docs/figures/learning_<scenario>.png.
 """
 
 from __future__ import annotations
@@ -396,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     results = run_cells(jobs, root, threads=1, workers=args.jobs)
     seeds = "seed 0" if args.seeds == 1 else f"seeds 0-{args.seeds - 1}"
     parts = [
-        "## Learning within a wall-time budget, against IDM-MOBIL",
+        "## Learning within a wall-time budget, against IDM-MOBIL"
+        + (" and the planning ceiling" if args.planner_episodes else ""),
         "",
         f"Measured by `{command_line(argv)}`, {jobs_span(results)}: "
         f"{', '.join(methods)} each trained for "
