@@ -39,7 +39,7 @@ from benchmarks.common import (
 from benchmarks.studies.learning import EVAL_SEED, eval_job
 from safecav.algo.config import method_config
 from safecav.experiments.harness.jobs import Job
-from safecav.experiments.stats import mean_interval
+from safecav.experiments.stats import gap_share, mean_interval
 from safecav.protocol import VALIDATION_SEED_BASE
 
 ROWS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -77,12 +77,6 @@ def train_job(scenario: str, row: str, seed: int, args) -> Job:
     )
     folder = f"{scenario}-r{SLUGS[row]}-s{seed}"
     return Job(f"train-{folder}", "train", folder, {"config": dataclasses.asdict(cfg)})
-
-
-def gap_share(value: float, idm: dict, ceiling: dict) -> float:
-    """(value - IDM-MOBIL) / (planner - IDM-MOBIL): 1 at the ceiling, 0 at IDM-MOBIL."""
-    room = ceiling["mean_return"] - idm["mean_return"]
-    return (value - idm["mean_return"]) / room if room > 0 else float("nan")
 
 
 def seeds_text(values: list[float]) -> str:
@@ -223,10 +217,11 @@ def main(argv: list[str] | None = None) -> int:
                 for side in (greedy, sampled)
             ]
             minutes = [results[trains[(s, r, k)].id]["seconds"] / 60 for k in seeds]
+            share = gap_share(best, idm["mean_return"], ceiling["mean_return"]) if ceiling else 0
             parts.append(
                 f"| {r} | {seeds_text(g)} | {seeds_text(p)} | "
                 f"{best / idm['mean_return'] - 1:+.1%} | "
-                + (f"{gap_share(best, idm, ceiling):.0%} | " if ceiling else "")
+                + (f"{share:.0%} | " if ceiling else "")
                 + f"{free[0]:.3f}, {free[1]:.3f} | "
                 f"{sum(minutes) / len(minutes):.1f} | {', '.join(f'{x:.0f}' for x in g)} |"
             )

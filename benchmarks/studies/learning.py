@@ -59,6 +59,7 @@ from safecav.algo.runs import BEST_FILE
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.jobs import Job
 from safecav.experiments.overrides import add_set_option
+from safecav.experiments.stats import gap_share
 from safecav.policies import make_policy
 from safecav.protocol import TEST_SEED_BASE
 from safecav.sim.actions import BRAKE, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT
@@ -295,7 +296,7 @@ def gap_text(methods: list[str], seeds: int, planner: dict[str, dict], n: int) -
     ]
     for method in methods:
         values = [planner[run_name(method, k)]["mean_return"] for k in range(seeds)]
-        shares = [(v - idm) / (ceiling - idm) for v in values]
+        shares = [gap_share(v, idm, ceiling) for v in values]
         mean = sum(values) / len(values)
         parts.append(
             f"{method} greedy {mean:.0f} (per seed "

@@ -58,6 +58,13 @@ def mean_interval(values: torch.Tensor) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def gap_share(value: float, base: float, ceiling: float) -> float:
+    """(value - base) / (ceiling - base): a policy's share of the gap from a baseline's mean
+    return (IDM-MOBIL's) to the planning ceiling's, 1 at the ceiling and 0 at the baseline;
+    NaN where the ceiling leaves no gap."""
+    return (value - base) / (ceiling - base) if ceiling != base else math.nan
+
+
 def rate_text(rate: float, interval: tuple[float, float] | list[float]) -> str:
     """A rate with its interval as the tables print it, "0.990 (0.946-0.998)"."""
     lo, hi = interval

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,7 @@ from safecav.experiments.harness.jobs import LOG_FILE, RESULT_FILE
 from safecav.experiments.harness.paper import PAPER_ROW_MATCHES, PAPER_TABLE1, PAPER_TABLE2
 from safecav.experiments.harness.protocol import TEST_ROWS, build_jobs, preset_config
 from safecav.experiments.harness.reproduce import claim_folder, reproduce
-from safecav.experiments.stats import wilson_interval
+from safecav.experiments.stats import gap_share, wilson_interval
 from safecav.experiments.train import train
 from safecav.protocol import TEST_SEED_BASE
 
@@ -329,6 +330,14 @@ def test_first_episodes_are_the_first_lanes_first_episodes():
     big, small = cell(10, 4), cell(3, 3)
     assert [big[i] for i in first_episodes(10, 4, 3)] == small
     assert big[1] != small[1]  # a lane's second episode is another one
+
+
+def test_gap_share_is_zero_at_the_baseline_one_at_the_ceiling_and_nan_without_a_gap():
+    assert gap_share(3000.0, 3000.0, 3200.0) == 0.0
+    assert gap_share(3200.0, 3000.0, 3200.0) == 1.0
+    assert gap_share(3050.0, 3000.0, 3200.0) == 0.25
+    assert gap_share(2900.0, 3000.0, 3200.0) == -0.5  # below the baseline: negative
+    assert math.isnan(gap_share(3100.0, 3000.0, 3000.0))
 
 
 def test_the_ceiling_pairs_every_policy_with_the_planner(local_run, tmp_path):

@@ -121,8 +121,8 @@ def _with_added_defaults(saved: dict[str, Any], now: dict[str, Any]) -> dict[str
 
 def _differences(saved: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
     """The keys in which a saved job spec and the current one differ, as "key: a there, b now";
-    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, so
-    that a folder made before such a field existed is still reused."""
+    a training config's RESULT_NEUTRAL_FIELDS (threads, checkpoint cadence) never count, since
+    they do not change what the run computes."""
     out = []
     for key in sorted(set(saved) | set(now)):
         if prefix == "config." and key in RESULT_NEUTRAL_FIELDS:

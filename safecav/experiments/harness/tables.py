@@ -27,7 +27,13 @@ from safecav.experiments.harness.protocol import (
     preset_config,
     table_policies,
 )
-from safecav.experiments.stats import mean_interval, mean_text, rate_text, wilson_interval
+from safecav.experiments.stats import (
+    gap_share,
+    mean_interval,
+    mean_text,
+    rate_text,
+    wilson_interval,
+)
 from safecav.files import atomic_write_bytes
 
 CELL_COLUMNS = (
@@ -198,7 +204,7 @@ def ceiling(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, An
                     "episodes": len(returns),
                     "mean_return": mean,
                     "over_idm_mobil": mean / base - 1.0,
-                    "share_of_gap": (mean - base) / (top - base) if top != base else math.nan,
+                    "share_of_gap": gap_share(mean, base, top),
                     "idm_mobil_return": base,
                     "planner_return": top,
                 }
