@@ -151,12 +151,12 @@ class BatchedEnv:
         self._exits_fn = self.shield.exits if self.shield is not None else None
         if compile:
             # Static shapes: B, N, A are fixed for the env's life. Without a shield the whole
-            # step is one graph; with one, three: the physics, the shield's exit check and the
-            # settling (resets, next observation). The shield's verdict on the next state
-            # stays eager: compiled it was no faster and took 150-230 s to compile cold
-            # (highway-hard B = 512 on one state: 68 against 35 ms with 1 thread, 39 against
-            # 32 with 2; the median over 20 states with 2 threads, 41 against 52, where many
-            # pull-out checks make eager dearer; intersection: 65 against 64 ms;
+            # step is one graph; with one, four: the physics, the shield's exit check, the
+            # settling (resets, next observation) and the shield's verdict on the next state.
+            # The verdict's sight lines and pull-out paths run on the cases they decide
+            # (`nonzero`) inside its graph: on fixed shapes every agent's pull-out path made it
+            # slower than eager (highway-hard B = 512, 2 threads: 12 against 23 ms eager
+            # with the subset, 26 ms for the pull-out alone without it;
             # docs/benchmarks/shield-latency.md). The eager functions are the reference.
             with_channel = self.channel is not None
             if self.shield is None:
@@ -166,6 +166,9 @@ class BatchedEnv:
                 self._advance_fn = compile_static(steps.advance)
                 capped = functools.partial(steps.settle, capacity=self.fresh_capacity)
                 self._settle_fn = compile_static(capped, store_shared=with_channel)
+                self._solve_fn = compile_static(
+                    self.shield.solve, data_dependent=True, store_shared=True
+                )
                 self._exits_fn = compile_static(self.shield.exits)
 
     @property

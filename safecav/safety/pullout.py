@@ -150,23 +150,21 @@ def pull_out_rows(obs, st: Setting, front, tr, same, ds_f, ds_r, half, lo_occ, h
     # The fastest speed within the step sets the look-ahead of the path (`pullout.py`).
     v_top = v + full_throttle(st.vehicle, v).clamp(min=0.0) * st.params.dt
     args = (road, st.vehicle, st.control)
-    if torch.compiler.is_compiling():
-        # Fixed shapes: every agent (the others' results are not used).
-        free = pull_out_progress(*poses, target.long(), tuple(other), v_top, *args)
-    else:
-        # Only the paths of the groups that need one, each a lane of its own.
-        ig, ib, ia = need.nonzero(as_tuple=True)
-        free = torch.full(target.shape, CLEAR, dtype=v.dtype, device=v.device)
-        if ig.numel() == 0:
-            return front
-        sub = pull_out_progress(
-            *(x[ib, ia] for x in poses),
-            target.long()[ig, ib, ia].unsqueeze(0),
-            tuple(x[ib, ia] for x in other),
-            v_top[ib, ia],
-            *args,
-        )
-        free[ig, ib, ia] = sub[0]
+    # Only the paths of the groups that need one, each a lane of its own (compiled too, as a
+    # part of data-dependent size: every agent's path made the compiled shield 25 ms slower
+    # at highway-hard B = 512, where few agents ever need one).
+    ig, ib, ia = need.nonzero(as_tuple=True)
+    if not torch.compiler.is_compiling() and ig.numel() == 0:
+        return front
+    free = torch.full(target.shape, CLEAR, dtype=v.dtype, device=v.device)
+    sub = pull_out_progress(
+        *(x[ib, ia] for x in poses),
+        target.long()[ig, ib, ia].unsqueeze(0),
+        tuple(x[ib, ia] for x in other),
+        v_top[ib, ia],
+        *args,
+    )
+    free = free.index_put((ig, ib, ia), sub[0])
     n = ds_f.shape[-1]
     mask = need.unsqueeze(-1) & (torch.arange(n, device=v.device) == lead.unsqueeze(-1))
     shape = torch.broadcast_shapes(mask.shape, front.gap.shape)

@@ -306,7 +306,7 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
 @pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
 def test_compiled_step_with_the_shield_matches_the_eager_step():
     """At a junction (crossing rows, phantoms, sight lines, the fallback) with an emergency:
-    on the compiled step (physics, settling and exit check compiled, the verdict eager) the
+    on the compiled step (physics, settling, exit check and verdict compiled) the
     shield's verdicts equal the eager step's, its numbers to float rounding."""
     kw = {"num_envs": 3, "seed": 5, "shield": "mask", "invalid_action": "substitute"}
     eager = safecav.make("intersection", **kw)
