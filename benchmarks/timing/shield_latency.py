@@ -182,7 +182,7 @@ def main() -> None:
             rows.append((f"eager, {threads} thread(s)", med, best))
         if not args.eager_only:
             t0 = time.perf_counter()
-            compiled = compile_static(shield.solve, data_dependent=True)
+            compiled = compile_static(shield.solve, data_dependent=True, store_shared=True)
             compiled(*snaps[0])
             compile_s = time.perf_counter() - t0
             for threads in (1, 2):
