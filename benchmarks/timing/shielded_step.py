@@ -128,8 +128,8 @@ def main(argv: list[str] | None = None) -> None:
             "actions, the emergency stop where none is safe; the shield off: among the "
             f"available ones), each configuration warmed up {args.warmup:g} s and timed over "
             f"{args.window:g} s. `eager` is what `safecav.make` gives by default; `compiled` is "
-            "`compile=True` (physics, settling, exit check and the shield's verdict compiled; "
-            "the verdict eager before 2026-12-24 19:00 UTC). `setup s`: make, reset and two "
+            "`compile=True` (physics, settling, exit check and the shield's verdict "
+            "compiled). `setup s`: make, reset and two "
             "steps (compiling, from the inductor cache "
             "where it is warm).",
             "",

@@ -142,12 +142,12 @@ def make(
     (e.g. `c1=0.5`); an unknown scenario or key raises `ConfigError` listing the valid ones.
     `first_lane` shifts the batch lanes whose seeded episodes are drawn (lane b plays lane
     `first_lane + b`'s episodes). `compile=False` (the default) gives the eager step, the
-    fastest with a shield on a CPU; `compile=True` compiles it with torch.compile for its
-    fixed shapes (without a shield the whole step, with one the physics, the settling and the
-    exit check; the shield's verdict stays eager, which compiled was slower). Compiling takes
-    tens of seconds the first time and a few once torch's inductor cache is warm; it pays off
-    without a shield (docs/benchmarks/sim-throughput.md, sections `sim_throughput` and
-    `shielded_step`).
+    reference; `compile=True` compiles it with torch.compile for its fixed shapes (without a
+    shield the whole step as one graph, with one the physics, the settling, the exit check and
+    the shield's verdict). Compiled, the step agrees with eager to float rounding, not bit for
+    bit. Compiling takes 1-4 minutes the first time and seconds once torch's inductor cache is
+    warm; it makes the step 2-3x faster, with the shield or without
+    (docs/benchmarks/sim-throughput.md, sections `sim_throughput` and `shielded_step`).
     """
     spec = resolve(
         scenario,
