@@ -9,6 +9,9 @@ check whose box is narrower than the car is caught.
 
 from __future__ import annotations
 
+import shutil
+
+import pytest
 import torch
 
 import safecav
@@ -74,15 +77,11 @@ def test_without_the_pull_out_it_stays_behind():
     assert not passed
 
 
-def contact_errors(gaps: torch.Tensor) -> tuple[int, int, int]:
-    """(cars whose predicted free progress exceeds their real progress at contact, cars that
-    touched, cars whose path was clear): CAV 0 stands `gaps` [E] (bumper to bumper) behind the
-    standing HAZV, one lane each; the shield predicts the free progress of its pull-out to the
-    left; then the car drives it without a shield (a left lane change, then keeping its lane
-    at the lane change's speed floor, the look-ahead of the prediction) until it touches the
-    standing car or has passed it."""
+def _behind_standing(gaps: torch.Tensor, **kw):
+    """`gaps.shape[0]` highway lanes, in each CAV 0 standing `gaps` [E] (bumper to bumper)
+    behind the standing HAZV in lane 0, the other vehicles far ahead in the other lanes."""
     e = gaps.shape[0]
-    env = safecav.make("highway", num_envs=e, seed=5)
+    env = safecav.make("highway", num_envs=e, seed=5, **kw)
     env.reset()
     st, vp = env.state, env.config.vehicle
     s0 = torch.tensor([100.0, 600.0, 700.0, 800.0, 0.0]).expand(e, -1).clone()
@@ -94,11 +93,27 @@ def contact_errors(gaps: torch.Tensor) -> tuple[int, int, int]:
     st.pos = env.road.cartesian(st.s, st.d, st.road)
     st.heading = env.road.heading[st.road].clone()
     st.hazard_onset = torch.zeros(e)
+    return env
+
+
+def _left_free_progress(env, front) -> torch.Tensor:
+    """CAV 0's free progress to the standing HAZV in the left group's front rows, [E] [m]."""
+    left = rows_of_group(front, torch.full((front.gap.shape[1], env.num_agents), 1))
+    return (left.gap - left.half)[:, 0, env.num_vehicles - 1]
+
+
+def contact_errors(gaps: torch.Tensor) -> tuple[int, int, int]:
+    """(cars whose predicted free progress exceeds their real progress at contact, cars that
+    touched, cars whose path was clear): CAV 0 stands `gaps` [E] (bumper to bumper) behind the
+    standing HAZV, one lane each; the shield predicts the free progress of its pull-out to the
+    left; then the car drives it without a shield (a left lane change, then keeping its lane
+    at the lane change's speed floor, the look-ahead of the prediction) until it touches the
+    standing car or has passed it."""
+    e = gaps.shape[0]
+    env = _behind_standing(gaps)
     obs, _ = env.current()  # (the state was set by hand)
     shield = safecav.safety.Shield.of_env(env)  # (qp_data ignores the mode)
-    front = shield.qp_data(obs)["front"]
-    left = rows_of_group(front, torch.full((e, env.num_agents), 1))
-    free = (left.gap - left.half)[:, 0, env.num_vehicles - 1]  # CAV 0's row of the HAZV
+    free = _left_free_progress(env, shield.qp_data(obs)["front"])
     act = torch.full((e, env.num_agents), KEEP_LANE_SPEED)
     act[:, 0] = CHANGE_LANE_LEFT
     touched = torch.zeros(e, dtype=torch.bool)
@@ -232,3 +247,29 @@ def test_the_batched_path_check_matches_the_pose_by_pose_definition():
     touched = want < pullout.CLEAR
     assert 30 < int(touched.sum()) < e - 30  # both kinds of path are checked
     assert torch.equal(got[0], want)
+
+
+@pytest.mark.skipif(
+    shutil.which("c++") is None and shutil.which("g++") is None,
+    reason="torch.compile needs a C++ compiler",
+)
+def test_the_compiled_verdict_follows_the_pull_out_path_where_one_is_needed():
+    """CAVs stopped 0.5-5 m behind a standing car (the pull-out's case): the compiled verdict,
+    which follows pull-out paths only for the agents that need one (a data-dependent count
+    inside its graph), gives the eager verdict and the same rows, and some of those paths touch
+    the standing car (a finite free progress), so the paths decide the rows."""
+    gaps = torch.linspace(0.5, 5.0, 8)
+    results = {}
+    for name, kw in (("eager", {}), ("compiled", {"compile": True})):
+        env = _behind_standing(gaps, shield="mask", **kw)
+        _, info = env.current()  # (the state was set by hand)
+        results[name] = info["shield"]
+    se, sc = results["eager"], results["compiled"]
+    free = _left_free_progress(env, se.rows[0])
+    assert bool((free < pullout.CLEAR / 2).any()) and bool((free >= pullout.CLEAR / 2).any())
+    torch.testing.assert_close(_left_free_progress(env, sc.rows[0]), free, rtol=1e-5, atol=1e-4)
+    for field in ("feasible", "safe", "nominal_safe", "binding", "emergency"):
+        assert torch.equal(getattr(sc, field), getattr(se, field)), field
+    torch.testing.assert_close(sc.u, se.u, rtol=1e-5, atol=1e-5, equal_nan=True)
+    for block_c, block_e in zip(sc.rows, se.rows, strict=True):
+        torch.testing.assert_close(block_c.gap, block_e.gap, rtol=1e-5, atol=1e-4)
