@@ -93,19 +93,15 @@ def fallback_control(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-violating keep-lane acceleration of the agents in an emergency [B, A] [m/s^2]
     (nan elsewhere) and its violation of the rows, summed [B, A] [m] (0 elsewhere)."""
-    if torch.compiler.is_compiling():
-        # Fixed shapes for the compiled step: every agent, kept where in an emergency. An
-        # agent's value depends on its own rows only, so it equals the gathered one.
-        def pick(x: torch.Tensor) -> torch.Tensor:
-            return x
-    else:
-        # Eager: only the agents in an emergency (a few per step).
-        idx = emergency.nonzero(as_tuple=True)
-        if idx[0].numel() == 0:
-            return torch.full_like(v, float("nan")), torch.zeros_like(v)
+    # Only the agents in an emergency (a few per step), compiled too as a part of
+    # data-dependent size (on fixed shapes every agent's fallback cost 0.67 ms per step
+    # at highway-hard B = 512, where most steps have none).
+    idx = emergency.nonzero(as_tuple=True)
+    if not torch.compiler.is_compiling() and idx[0].numel() == 0:
+        return torch.full_like(v, float("nan")), torch.zeros_like(v)
 
-        def pick(x: torch.Tensor) -> torch.Tensor:
-            return x[idx]
+    def pick(x: torch.Tensor) -> torch.Tensor:
+        return x[idx]
 
     vp, dt = vehicle, params.dt
     ve = pick(v)
@@ -146,10 +142,5 @@ def fallback_control(
         ub,
         params,
     )
-    if torch.compiler.is_compiling():
-        return torch.where(emergency, u_e, float("nan")), torch.where(emergency, viol_e, 0.0)
-    u = torch.full_like(v, float("nan"))
-    violation = torch.zeros_like(v)
-    u[idx] = u_e
-    violation[idx] = viol_e
-    return u, violation
+    u = torch.full_like(v, float("nan")).index_put(idx, u_e)
+    return u, torch.zeros_like(v).index_put(idx, viol_e)
