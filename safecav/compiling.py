@@ -9,6 +9,14 @@ from typing import Any
 import torch
 
 
+def nothing_selected(index: torch.Tensor) -> bool:
+    """Whether `index` (indices from `nonzero`) selects nothing and the code runs eagerly, so
+    that the work on the selected cases can be skipped. A compiled graph cannot branch on a
+    tensor's size: there the work runs on the (data-dependent, maybe empty) selection, which
+    is why the shield's subsets compile with `compile_static(..., data_dependent=True)`."""
+    return not torch.compiler.is_compiling() and index.numel() == 0
+
+
 def compile_static(
     fn: Callable[..., Any], *, data_dependent: bool = False, store_shared: bool = False
 ) -> Callable[..., Any]:

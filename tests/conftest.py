@@ -1,6 +1,15 @@
+import shutil
+
+import pytest
 import torch
 
 import safecav
+
+requires_compiler = pytest.mark.skipif(
+    shutil.which("g++") is None and shutil.which("c++") is None,
+    reason="torch.compile needs a C++ compiler",
+)
+"""Marks a test that compiles with torch.compile (inductor builds C++ on a CPU)."""
 
 
 def random_actions(info, gen):

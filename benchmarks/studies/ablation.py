@@ -217,11 +217,15 @@ def main(argv: list[str] | None = None) -> int:
                 for side in (greedy, sampled)
             ]
             minutes = [results[trains[(s, r, k)].id]["seconds"] / 60 for k in seeds]
-            share = gap_share(best, idm["mean_return"], ceiling["mean_return"]) if ceiling else 0
+            share = (
+                f"{gap_share(best, idm['mean_return'], ceiling['mean_return']):.0%} | "
+                if ceiling
+                else ""
+            )
             parts.append(
                 f"| {r} | {seeds_text(g)} | {seeds_text(p)} | "
                 f"{best / idm['mean_return'] - 1:+.1%} | "
-                + (f"{share:.0%} | " if ceiling else "")
+                + share
                 + f"{free[0]:.3f}, {free[1]:.3f} | "
                 f"{sum(minutes) / len(minutes):.1f} | {', '.join(f'{x:.0f}' for x in g)} |"
             )

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from safecav.compiling import nothing_selected
 from safecav.safety.action_qps import QPData
 from safecav.safety.barriers import BIG, BarrierParams, band_terms, block_slopes
 from safecav.safety.context import full_brake, full_throttle
@@ -97,7 +98,7 @@ def fallback_control(
     # data-dependent size (on fixed shapes every agent's fallback cost 0.67 ms per step
     # at highway-hard B = 512, where most steps have none).
     idx = emergency.nonzero(as_tuple=True)
-    if not torch.compiler.is_compiling() and idx[0].numel() == 0:
+    if nothing_selected(idx[0]):
         return torch.full_like(v, float("nan")), torch.zeros_like(v)
 
     def pick(x: torch.Tensor) -> torch.Tensor:

@@ -28,6 +28,7 @@ import dataclasses
 
 import torch
 
+from safecav.compiling import nothing_selected
 from safecav.safety.context import Setting, as_index, ego, full_throttle, veh
 from safecav.sim.collision import pair_overlap
 from safecav.sim.control import ControlParams, pursuit_steering, pursuit_target
@@ -154,7 +155,7 @@ def pull_out_rows(obs, st: Setting, front, tr, same, ds_f, ds_r, half, lo_occ, h
     # part of data-dependent size: every agent's path made the compiled shield 25 ms slower
     # at highway-hard B = 512, where few agents ever need one).
     ig, ib, ia = need.nonzero(as_tuple=True)
-    if not torch.compiler.is_compiling() and ig.numel() == 0:
+    if nothing_selected(ig):
         return front
     free = torch.full(target.shape, CLEAR, dtype=v.dtype, device=v.device)
     sub = pull_out_progress(

@@ -4,10 +4,10 @@ the eager one, and the env on a GPU where there is one."""
 
 import dataclasses
 import io
-import shutil
 
 import pytest
 import torch
+from conftest import requires_compiler
 
 import safecav
 from safecav.scenarios import SpawnKeys
@@ -247,10 +247,6 @@ def test_settling_only_the_finished_lanes_equals_settling_every_lane(channel):
             assert torch.equal(post.pos[~done], new.pos[~done])
 
 
-def _compiler_available() -> bool:
-    return shutil.which("g++") is not None or shutil.which("c++") is not None
-
-
 def _assert_step_close(got, want, t: int) -> None:
     """Observations, rewards and costs of a compiled step against eager's: equal where
     discrete, the same up to float rounding elsewhere (the compiler fuses and reorders)."""
@@ -264,7 +260,7 @@ def _assert_step_close(got, want, t: int) -> None:
     torch.testing.assert_close(cost_c, cost_e, rtol=1e-4, atol=1e-3)
 
 
-@pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
+@requires_compiler
 def test_compiled_step_matches_the_eager_step_and_is_deterministic():
     """Through steps where no lane finishes and one where every lane does (more than the
     compiled step's room for fresh episodes: they are settled eagerly)."""
@@ -303,7 +299,7 @@ def test_compiled_step_matches_the_eager_step_and_is_deterministic():
         assert torch.equal(compiled.state.pos, trajectory[t])
 
 
-@pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
+@requires_compiler
 def test_compiled_step_with_the_shield_matches_the_eager_step():
     """At a junction (crossing rows, phantoms, sight lines, the fallback) with an emergency:
     on the compiled step (physics, settling, exit check and verdict compiled) the
@@ -335,7 +331,7 @@ def test_compiled_step_with_the_shield_matches_the_eager_step():
     assert emergencies > 0  # the fallback ran
 
 
-@pytest.mark.skipif(not _compiler_available(), reason="torch.compile needs a C++ compiler")
+@requires_compiler
 def test_compiled_step_with_a_v2x_channel_matches_the_eager_step():
     """A lossy, late, noisy, bursty channel with the shield and two rounds of episode resets:
     the compiled step's observations, rewards, safe sets and channel memory equal eager's."""

@@ -9,10 +9,8 @@ check whose box is narrower than the car is caught.
 
 from __future__ import annotations
 
-import shutil
-
-import pytest
 import torch
+from conftest import requires_compiler
 
 import safecav
 from safecav.safety import pullout
@@ -249,10 +247,7 @@ def test_the_batched_path_check_matches_the_pose_by_pose_definition():
     assert torch.equal(got[0], want)
 
 
-@pytest.mark.skipif(
-    shutil.which("c++") is None and shutil.which("g++") is None,
-    reason="torch.compile needs a C++ compiler",
-)
+@requires_compiler
 def test_the_compiled_verdict_follows_the_pull_out_path_where_one_is_needed():
     """CAVs stopped 0.5-5 m behind a standing car (the pull-out's case): the compiled verdict,
     which follows pull-out paths only for the agents that need one (a data-dependent count
