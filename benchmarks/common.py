@@ -27,7 +27,13 @@ import torch
 
 import safecav
 from safecav.docsections import replace_section
-from safecav.experiments.harness.jobs import Job, LocalExecutor, read_result, run_graph
+from safecav.experiments.harness.jobs import (
+    HarnessInterrupted,
+    Job,
+    LocalExecutor,
+    read_result,
+    run_graph,
+)
 from safecav.files import atomic_write_bytes
 from safecav.runtime import keep_freed_memory
 
@@ -231,7 +237,11 @@ def run_cells(
     if not run:
         return {j.id: r for j in jobs if (r := read_result(root, j)) is not None}
     root.mkdir(parents=True, exist_ok=True)
-    return run_graph(jobs, root, LocalExecutor(root, jobs=workers, threads=threads))
+    try:
+        return run_graph(jobs, root, LocalExecutor(root, jobs=workers, threads=threads))
+    except HarnessInterrupted as stop:  # one line, as the safecav commands print it
+        print(f"{Path(sys.argv[0]).name}: {stop}", file=sys.stderr)
+        raise SystemExit(128 + stop.signum) from None
 
 
 def record_results(

@@ -13,6 +13,7 @@ from safecav.experiments.commands import (
     train_command,
 )
 from safecav.experiments.compare import add_compare_parser, compare_main
+from safecav.experiments.harness.jobs import HarnessInterrupted
 from safecav.experiments.harness.reproduce import add_reproduce_parser
 from safecav.experiments.harness.reproduce import main as reproduce_main
 from safecav.experiments.overrides import add_set_option
@@ -215,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileExistsError, ValueError, FloatingPointError) as err:
         print(f"safecav: error: {err}", file=sys.stderr)
         return 2
-    except TrainingInterrupted as stop:
+    except (TrainingInterrupted, HarnessInterrupted) as stop:
         print(f"safecav: {stop}", file=sys.stderr)
         return 128 + stop.signum  # the shell's convention for a process ended by a signal
     except KeyboardInterrupt:

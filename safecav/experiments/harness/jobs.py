@@ -25,8 +25,12 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -59,6 +63,9 @@ LOG_FILE = "jobs.log"
 SHIPPED_RUN_FILES = ("config.json", "checkpoint.pt", "best.pt")
 """Files of a training run that an evaluation or snapshot job on another node needs."""
 JOB_KINDS = ("train", "eval", "snapshot", "call")
+STOP_GRACE_SECONDS = 120.0
+"""Wall time [s] the jobs under way get to stop after an interrupt (a training run finishes
+its cycle and writes its checkpoint) before their workers are killed."""
 
 
 @dataclass(frozen=True)
@@ -284,8 +291,40 @@ def _call(job: Job, root: Path) -> dict[str, Any]:
 
 
 # --- executors --------------------------------------------------------------------------------
+_job_running = False
+_stop_requested = False
+"""State of a local worker process: whether it is inside a job, and whether the harness has
+asked it to stop (`_stop_on_sigterm`)."""
+
+
+def _stop_on_sigterm(signum, frame) -> None:
+    """A local worker's SIGTERM: the job under way unwinds (its temporary folders are removed),
+    and a job not yet started does not start. A safecav training run replaces this handler
+    while it trains, and then finishes its cycle and checkpoints first (train.py)."""
+    global _stop_requested
+    _stop_requested = True
+    if _job_running:
+        raise KeyboardInterrupt
+
+
 def _init_worker(threads: int) -> None:
     torch.set_num_threads(max(1, threads))
+    # A Ctrl-C in the terminal reaches every process of the group; the workers leave it to the
+    # harness's process, which stops them all the same way (`LocalExecutor.interrupt`), as it
+    # does when the harness alone gets SIGINT or SIGTERM.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+
+
+def _worker_job(job: Job, root: str, threads: int) -> dict[str, Any]:
+    global _job_running
+    if _stop_requested:
+        raise KeyboardInterrupt(f"job {job.id} not started: the harness was interrupted")
+    _job_running = True
+    try:
+        return run_job(job, root, threads)
+    finally:
+        _job_running = False
 
 
 class LocalExecutor:
@@ -299,7 +338,7 @@ class LocalExecutor:
         )
 
     def submit(self, job: Job) -> cf.Future:
-        return self.pool.submit(run_job, job, str(self.root), self.threads)
+        return self.pool.submit(_worker_job, job, str(self.root), self.threads)
 
     def wait(self, futures: list[cf.Future]) -> list[cf.Future]:
         done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
@@ -309,8 +348,30 @@ class LocalExecutor:
     def result(future: cf.Future) -> dict[str, Any]:
         return future.result()
 
+    def interrupt(self, futures: list[cf.Future], grace: float = STOP_GRACE_SECONDS) -> None:
+        """Stop the jobs under way: SIGTERM to every worker (`_stop_on_sigterm`), then, after
+        `grace` seconds or a second Ctrl-C, SIGKILL to those still running. Without it the
+        pool's shutdown would wait for every job to end, a 30-minute BenchMARL run included."""
+        # The harness's process starts no other multiprocessing children than this pool's
+        # workers; the pool itself offers no public way to signal them.
+        workers = multiprocessing.active_children()
+        for proc in workers:
+            proc.terminate()
+        try:
+            _, late = cf.wait(futures, timeout=grace)
+        except KeyboardInterrupt:
+            late = set(futures)
+        if late:
+            for proc in workers:
+                proc.kill()
+
     def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        try:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        except KeyboardInterrupt:  # Ctrl-C while the pool winds down: stop at once
+            for proc in multiprocessing.active_children():
+                proc.kill()
+            raise
 
 
 def _folder_files(folder: Path, names: tuple[str, ...] | None = None) -> dict[str, bytes]:
@@ -392,6 +453,12 @@ class RayExecutor:
         write_new(folder / RESULT_FILE, json.dumps(result, indent=1).encode())
         return result
 
+    def interrupt(self, refs: list, grace: float = STOP_GRACE_SECONDS) -> None:
+        """Cancel the tasks under way. A task's files come back only with its result, so an
+        interrupted task has nothing to keep on this side, a training run's checkpoint included."""
+        for ref in refs:
+            self.ray.cancel(ref, force=True)
+
     def close(self) -> None:
         if self.started_here:
             self.ray.shutdown()
@@ -400,6 +467,40 @@ class RayExecutor:
 # --- the scheduler ----------------------------------------------------------------------------
 class JobFailed(RuntimeError):
     """A job raised; the message names it."""
+
+
+class HarnessInterrupted(Exception):
+    """SIGINT or SIGTERM stopped the harness; the jobs under way were stopped (`interrupted`)."""
+
+    def __init__(self, signum: int, interrupted: list[str]):
+        self.signum, self.interrupted = signum, interrupted
+        name = signal.Signals(signum).name
+        under_way = ", ".join(interrupted) or "none"
+        super().__init__(
+            f"{name}: stopped; jobs under way were stopped ({under_way}). Finished jobs and the "
+            "training runs' checkpoints are kept: run the same command again to continue"
+        )
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM of the harness's process, raised where it runs (`_sigterm_interrupts`)."""
+
+
+@contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """SIGTERM stops the harness as Ctrl-C does (signal handlers: main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise _Terminated
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _log(root: Path, event: str, job_id: str, extra: str = "") -> None:
@@ -431,29 +532,42 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
     total, running = len(jobs), {}
     echo(f"{total - len(pending)} of {total} jobs already finished, {len(pending)} to run")
     try:
-        while pending or running:
-            ready = sorted(
-                (j for j in pending.values() if all(d in results for d in j.deps)),
-                # stable: graph order among equal keys
-                key=lambda j: (j.kind == "train", -j.work),
+        with _sigterm_interrupts():
+            while pending or running:
+                ready = sorted(
+                    (j for j in pending.values() if all(d in results for d in j.deps)),
+                    # stable: graph order among equal keys
+                    key=lambda j: (j.kind == "train", -j.work),
+                )
+                for job in ready[: max(0, executor.slots - len(running))]:
+                    del pending[job.id]
+                    _log(root, "start", job.id)
+                    running[executor.submit(job)] = job
+                if not running:
+                    missing = sorted({d for j in pending.values() for d in j.deps} - set(results))
+                    raise JobFailed(f"jobs wait on unknown jobs {missing}")
+                for handle in executor.wait(list(running)):
+                    job = running.pop(handle)
+                    try:
+                        results[job.id] = executor.result(handle)
+                    except Exception as err:
+                        _log(root, "failed", job.id, repr(err)[:300])
+                        raise JobFailed(f"job {job.id} failed: {err}") from err
+                    seconds = results[job.id]["seconds"]
+                    _log(root, "done", job.id, f"{seconds:.1f}s")
+                    echo(f"[{len(results)}/{total}] {job.id} done in {seconds:.0f} s")
+    except KeyboardInterrupt as stop:
+        # Logged before the workers stop, so that a second interrupt still leaves the record.
+        for job in running.values():
+            _log(root, "interrupted", job.id)
+        if running:
+            echo(
+                f"stopping {len(running)} job(s) under way; training runs finish their cycle "
+                f"and checkpoint (at most {STOP_GRACE_SECONDS:.0f} s; Ctrl-C again: at once)"
             )
-            for job in ready[: max(0, executor.slots - len(running))]:
-                del pending[job.id]
-                _log(root, "start", job.id)
-                running[executor.submit(job)] = job
-            if not running:
-                missing = sorted({d for j in pending.values() for d in j.deps} - set(results))
-                raise JobFailed(f"jobs wait on unknown jobs {missing}")
-            for handle in executor.wait(list(running)):
-                job = running.pop(handle)
-                try:
-                    results[job.id] = executor.result(handle)
-                except Exception as err:
-                    _log(root, "failed", job.id, repr(err)[:300])
-                    raise JobFailed(f"job {job.id} failed: {err}") from err
-                seconds = results[job.id]["seconds"]
-                _log(root, "done", job.id, f"{seconds:.1f}s")
-                echo(f"[{len(results)}/{total}] {job.id} done in {seconds:.0f} s")
+            executor.interrupt(list(running))
+        signum = signal.SIGTERM if isinstance(stop, _Terminated) else signal.SIGINT
+        raise HarnessInterrupted(signum, sorted(j.id for j in running.values())) from None
     finally:
         executor.close()
     return results
