@@ -3,10 +3,31 @@
 from __future__ import annotations
 
 import functools
+import shutil
 from collections.abc import Callable
 from typing import Any
 
 import torch
+
+TRAIN_COMPILE_MIN_STEPS = 500_000
+"""A new training run of at least this many transitions compiles its step by default
+(`default_compile`). Compiled, gt-ca2c trained 1.35x faster on `highway` at B = 256
+(docs/benchmarks/train-throughput.md); the compilation costs about 10 s per run once torch's
+inductor cache holds the graphs and 1-4 minutes for the first run of a machine. A run of
+the quick preset (102,400 transitions, about a minute) would not win that back; one of the
+paper preset (1.5 M transitions, 15-20 minutes) does, the cache being shared by its runs."""
+
+
+def compiler_available() -> bool:
+    """Whether torch.compile can build code here: inductor compiles C++ on a CPU."""
+    return shutil.which("g++") is not None or shutil.which("c++") is not None
+
+
+def default_compile(total_steps: int) -> bool:
+    """The step mode a new training run of `total_steps` transitions takes when none is given:
+    compiled when the run is long enough to win back the compilation
+    (`TRAIN_COMPILE_MIN_STEPS`) and a C++ compiler is there, eager otherwise."""
+    return total_steps >= TRAIN_COMPILE_MIN_STEPS and compiler_available()
 
 
 def nothing_selected(index: torch.Tensor) -> bool:

@@ -1,13 +1,12 @@
-import shutil
 
 import pytest
 import torch
 
 import safecav
+from safecav.compiling import compiler_available
 
 requires_compiler = pytest.mark.skipif(
-    shutil.which("g++") is None and shutil.which("c++") is None,
-    reason="torch.compile needs a C++ compiler",
+    not compiler_available(), reason="torch.compile needs a C++ compiler"
 )
 """Marks a test that compiles with torch.compile (inductor builds C++ on a CPU)."""
 

@@ -32,6 +32,7 @@ from benchmarks.common import (
 )
 from safecav.algo.config import METHODS, method_config
 from safecav.algo.trainer import Trainer
+from safecav.compiling import TRAIN_COMPILE_MIN_STEPS
 
 
 def measure(
@@ -120,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.num_envs}, one training cycle every 16 steps, rollout, graph building, "
             "shield and updates all included; compiled: `--set compile=true` (the env step's "
             "physics, settling, exit check and shield's verdict and the trainer's per-step "
-            "forwards under torch.compile; compilation not timed); each "
+            "forwards under torch.compile; compilation not timed). `safecav train` takes "
+            f"eager for a run under {TRAIN_COMPILE_MIN_STEPS:,} transitions and compiled from "
+            "there on (section `compile_payoff`); each "
             "measurement in a fresh process. Freed memory: kept for reuse "
             "(`safecav.runtime.keep_freed_memory`, as the safecav commands run) or returned "
             "to the system (glibc's malloc defaults). Goal: at least 25,000 agent-steps/s "

@@ -147,7 +147,9 @@ def make(
     the shield's verdict). Compiled, the step agrees with eager to float rounding, not bit for
     bit. Compiling takes 1-4 minutes the first time and seconds once torch's inductor cache is
     warm; it makes the step 2-3x faster, with the shield or without
-    (docs/benchmarks/sim-throughput.md, sections `sim_throughput` and `shielded_step`).
+    (docs/benchmarks/sim-throughput.md, sections `sim_throughput` and `shielded_step`). This
+    function gives the eager step unless asked; `safecav train` compiles a run long enough to
+    win the compilation back (`safecav.compiling.default_compile`).
     """
     spec = resolve(
         scenario,

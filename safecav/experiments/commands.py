@@ -126,8 +126,11 @@ def _run_settings(args: argparse.Namespace, defaults: dict) -> list[str]:
             if getattr(args, key) is None:
                 setattr(args, key, value)
                 from_run.append(key)
-        if args.scenario == cfg.scenario and cfg.env:
-            args.run_env = dict(cfg.env)  # the run's scenario settings; --set goes on top
+        # The run's scenario settings (--set goes on top), not its step mode: that is the
+        # training's, chosen for its length (evaluate steps eagerly unless --set compile=true).
+        run_env = {k: v for k, v in cfg.env.items() if k != "compile"}
+        if args.scenario == cfg.scenario and run_env:
+            args.run_env = run_env
             from_run.append("env")
     elif args.scenario is None:
         raise ConfigError(

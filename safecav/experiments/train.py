@@ -41,6 +41,7 @@ from safecav.algo.runs import (
     write_validation,
 )
 from safecav.algo.trainer import Trainer, run_env
+from safecav.compiling import default_compile
 from safecav.config import ConfigError
 from safecav.experiments.evaluate import run_episodes
 from safecav.policies import make_policy
@@ -93,6 +94,20 @@ class _StopRequests:
     def __exit__(self, *exc) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+def with_step_mode(cfg: TrainConfig, saved: TrainConfig | None = None) -> TrainConfig:
+    """`cfg` with its step mode (the env key `compile`) set: as given, else the resumed run's
+    (`saved`, where a run made before the default existed was eager), else the default of a
+    new run of its length (`compiling.default_compile`). Recorded in config.json, so a resume
+    or a second machine steps the run as it began."""
+    if "compile" in cfg.env:
+        return cfg
+    if saved is not None:
+        mode = bool(saved.env.get("compile", False))
+    else:
+        mode = default_compile(cfg.total_steps)
+    return dataclasses.replace(cfg, env={**cfg.env, "compile": mode})
 
 
 def _resume_config(saved: TrainConfig, cfg: TrainConfig) -> None:
@@ -175,13 +190,17 @@ def train(
     if resume:
         if not (run / CONFIG_FILE).exists():
             raise ConfigError(f"--resume: {run} holds no run ({CONFIG_FILE} missing)")
-        _resume_config(read_config(run), cfg)
+        saved = read_config(run)
+        cfg = with_step_mode(cfg, saved)
+        _resume_config(with_step_mode(saved, saved), cfg)
         if not (run / CHECKPOINT_FILE).exists():
             raise ConfigError(
                 f"--resume: {run} has no {CHECKPOINT_FILE} (it stopped before its first "
                 f"checkpoint), so there is nothing to continue; remove the folder or choose "
                 f"another --out to start afresh"
             )
+    else:
+        cfg = with_step_mode(cfg)
     cfg = dataclasses.replace(cfg, threads=set_threads(cfg.threads))  # recorded as run
     trainer = Trainer(cfg)  # first: a bad env or model key fails before the run folder is written
     run.mkdir(parents=True, exist_ok=True)

@@ -62,7 +62,7 @@ def test_training_keys_reach_config_json_and_env_keys_the_env(made, tmp_path, ca
     assert _train(run, *opts) == 0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["zeta"] == 5 and cfg["shield_preset"] == "paper"
-    assert cfg["env"] == {"horizon": 1.0, "c1": 0.7}
+    assert cfg["env"] == {"horizon": 1.0, "c1": 0.7, "compile": False}  # short: eager
     ((kwargs, env),) = made
     assert kwargs["shield_preset"] == "paper" and "zeta" not in kwargs
     assert env.config.horizon == 1.0
