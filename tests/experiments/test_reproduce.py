@@ -541,3 +541,45 @@ def test_third_party_rows_are_tested_on_the_same_cells(local_run, tmp_path):
     assert (run / "policy.pt").exists() and (run / "third_party.json").exists()
     with pytest.raises(ConfigError, match="third_party"):
         preset_config("quick", third_party=["qmix"])
+
+
+def test_partial_tables_show_the_finished_cells_and_run_nothing(local_run, tmp_path, capsys):
+    """`--partial` on a harness folder not finished: Table II and the ceiling of the cells
+    finished so far, in partial/, with nothing run and the folder's own tables untouched."""
+    import shutil
+
+    from safecav.experiments.cli import main
+    from safecav.experiments.harness.reproduce import write_partial
+
+    _, out, report = local_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    added = {"baselines": ["keep-lane", "idm-mobil", "planner"], "planner_rows": ["highway"],
+             "planner_episodes": 2}  # fmt: skip
+    saved = json.loads((copy / "reproduce.json").read_text())
+    (copy / "reproduce.json").write_text(json.dumps({**saved, **added}))
+    cfg = preset_config("quick", **{**TINY, **added})
+    full = reproduce(cfg, copy, jobs=1, threads=1, echo=lambda *_: None)
+    assert full["ceiling"]  # finished, the highway row has a ceiling
+    for cell in ("gt-ca2c-s0", "idm-mobil-t0"):  # as if not run yet
+        (copy / "evals/highway" / cell / RESULT_FILE).unlink()
+    log, table = (copy / LOG_FILE).read_text(), (copy / "table2.md").read_text()
+    results = sorted(copy.rglob(RESULT_FILE))
+
+    part = write_partial(cfg, copy)
+    assert part["finished"] == part["jobs"] - 2 == len(results)
+    cells = {(c["row"], c["policy"]): c for c in part["table2"]}
+    expected = {(c["row"], c["policy"]): c for c in full["table2"]}
+    del expected["highway", "gt-ca2c"], expected["highway", "idm-mobil"]
+    assert cells == expected
+    assert part["ceiling"] == []  # the highway row's IDM-MOBIL cell is missing: no ceiling yet
+    assert (copy / "partial/table2.md").read_text().count("| highway |") == sum(
+        row == "highway" for row, _ in expected
+    )
+    assert (copy / LOG_FILE).read_text() == log and (copy / "table2.md").read_text() == table
+    assert sorted(copy.rglob(RESULT_FILE)) == results  # nothing ran
+
+    with pytest.raises(ConfigError, match="holds no harness run"):
+        write_partial(cfg, tmp_path / "elsewhere")
+    assert main(["reproduce", "--out", str(copy), "--partial", "--jobs", "2"]) == 2
+    assert "--jobs: --partial runs nothing" in capsys.readouterr().err

@@ -16,6 +16,7 @@ Output folder (--out):
   paper_comparison.md    the paper's published Tables I and II next to this run's cells
   ceiling.md             with planner cells: every policy on the planner's episodes, its share
                          of the IDM-MOBIL-to-planner gap
+  partial/               `--partial`: Table II and the ceiling of the cells finished so far
 """
 
 from __future__ import annotations
@@ -26,7 +27,13 @@ from pathlib import Path
 from typing import Any
 
 from safecav.config import ConfigError, read_json_object
-from safecav.experiments.harness.jobs import JobFailed, LocalExecutor, RayExecutor, run_graph
+from safecav.experiments.harness.jobs import (
+    JobFailed,
+    LocalExecutor,
+    RayExecutor,
+    read_result,
+    run_graph,
+)
 from safecav.experiments.harness.protocol import (
     HARNESS_FILE,
     PRESETS,
@@ -35,7 +42,13 @@ from safecav.experiments.harness.protocol import (
     harness_dict,
     preset_config,
 )
-from safecav.experiments.harness.tables import write_report
+from safecav.experiments.harness.tables import (
+    ceiling,
+    ceiling_markdown,
+    table2,
+    table2_markdown,
+    write_report,
+)
 from safecav.experiments.overrides import add_set_option
 from safecav.files import atomic_write_bytes
 from safecav.runtime import available_cores
@@ -119,6 +132,30 @@ def reproduce(
     return report
 
 
+PARTIAL_FOLDER = "partial"
+"""Sub-folder of --out for the tables of a harness that has not finished (`write_partial`)."""
+
+
+def write_partial(cfg: ReproduceConfig, out: Path | str) -> dict[str, Any]:
+    """Table II and the planning ceiling of the cells finished so far in `out`, written into
+    out/partial/ without running anything (a run of the paper preset takes hours). A cell pools
+    the training seeds finished for it: its last column lists one value per seed. Returns
+    {"finished": jobs finished, "jobs": jobs of the graph, "table2": ..., "ceiling": ...}."""
+    out = Path(out)
+    if not (out / HARNESS_FILE).exists():
+        raise ConfigError(f"--partial: {out} holds no harness run ({HARNESS_FILE} missing)")
+    claim_folder(cfg, out)  # the same configuration as the folder's, or an error naming it
+    graph = build_jobs(cfg)
+    results = {j.id: r for j in graph if (r := read_result(out, j)) is not None}
+    finished = [j for j in graph if j.id in results]
+    t2, top = table2(cfg, finished, results), ceiling(cfg, finished, results)
+    folder = out / PARTIAL_FOLDER
+    folder.mkdir(exist_ok=True)
+    atomic_write_bytes(folder / "table2.md", table2_markdown(t2).encode())
+    atomic_write_bytes(folder / "ceiling.md", ceiling_markdown(top).encode())
+    return {"finished": len(finished), "jobs": len(graph), "table2": t2, "ceiling": top}
+
+
 # --- command line -----------------------------------------------------------------------------
 def add_reproduce_parser(sub, positive_int) -> None:
     """`safecav reproduce` options (the CLI's subparsers `sub`)."""
@@ -137,6 +174,12 @@ def add_reproduce_parser(sub, positive_int) -> None:
         help="torch threads per job, the CPUs each Ray task asks for (default 1, so that jobs x "
         "threads <= cores)",
     )
+    rp.add_argument(
+        "--partial",
+        action="store_true",
+        help="run nothing: write Table II and the ceiling of the cells finished so far in --out "
+        "into --out/partial/",
+    )
     add_set_option(rp)  # ReproduceConfig keys, e.g. --set test_episodes=200
 
 
@@ -147,6 +190,17 @@ def main(args) -> int:
         overrides["seeds"] = args.seeds
     cfg = preset_config(args.preset, **overrides)
     out = Path(args.out or f"results/{cfg.preset}")
+    if args.partial:
+        for option in ("jobs", "ray", "threads"):
+            if getattr(args, option) is not None:
+                raise ConfigError(f"--{option}: --partial runs nothing")
+        part = write_partial(cfg, out)
+        print(f"{part['finished']} of {part['jobs']} jobs finished in {out}")
+        print((out / PARTIAL_FOLDER / "table2.md").read_text(encoding="utf-8"))
+        if part["ceiling"]:
+            print("The planning ceiling so far: every policy on the planner's episodes")
+            print((out / PARTIAL_FOLDER / "ceiling.md").read_text(encoding="utf-8"))
+        return 0
     try:
         report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray, threads=args.threads)
     except JobFailed as err:

@@ -191,6 +191,8 @@ def ceiling(cfg, graph, results: dict[str, dict[str, Any]]) -> list[dict[str, An
             continue
         planner = _paired_returns(cells, results, "planner", seeds)
         idm = _paired_returns(cells, results, "idm-mobil", seeds)
+        if idm is None:  # a harness not finished yet (`reproduce.write_partial`)
+            continue
         top, base = sum(planner) / len(planner), sum(idm) / len(idm)
         for policy in table_policies(cfg):
             returns = _paired_returns(cells, results, policy, seeds)
