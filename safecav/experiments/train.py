@@ -128,7 +128,10 @@ def validate(run: Path, cfg: TrainConfig, cycle: int, step: int) -> dict[str, fl
     in validation.csv; best.pt becomes this checkpoint's networks when it is the best so far
     (`best_row`), written before the row, so that a crash in between redoes this validation
     on resume."""
-    env = run_env(cfg, min(cfg.validate_episodes, VALIDATION_LANES), validation_seed(cfg.seed))
+    # Eager, as evaluations are (a validation is too short to win back the compilation of
+    # its own batch size: 3-5 minutes the first time, docs/design.md "Step mode by default").
+    eager = dataclasses.replace(cfg, env={**cfg.env, "compile": False})
+    env = run_env(eager, min(cfg.validate_episodes, VALIDATION_LANES), validation_seed(cfg.seed))
     policy = make_policy(None, env, 0, checkpoint=run / CHECKPOINT_FILE)
     summary = run_episodes(env, policy, cfg.validate_episodes, progress=False).summary()
     row = {

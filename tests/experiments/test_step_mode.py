@@ -92,3 +92,24 @@ def test_evaluate_does_not_take_the_training_step_mode(tmp_path, monkeypatch):
     assert main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--num-envs", "1",
                  "--set", "compile=false"]) == 0  # fmt: skip
     assert built[-1]["compile"] is False  # asked for: given
+
+
+def test_a_compiled_run_validates_on_the_eager_step(tmp_path, monkeypatch):
+    import dataclasses
+
+    from safecav.experiments import train as train_module
+
+    run = tmp_path / "run"
+    cfg = _cfg(validate_episodes=2)
+    train(cfg, run, progress=False, stop_after_cycles=1)
+    built = []
+    real_run_env = train_module.run_env
+
+    def run_env(c, num_envs, seed):
+        built.append(dict(c.env))
+        return real_run_env(c, num_envs, seed)
+
+    monkeypatch.setattr(train_module, "run_env", run_env)
+    compiled = dataclasses.replace(cfg, env={"compile": True})
+    row = train_module.validate(run, compiled, 1, CYCLE)
+    assert built == [{"compile": False}] and row["episodes"] == 2
