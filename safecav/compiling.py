@@ -11,11 +11,14 @@ import torch
 
 TRAIN_COMPILE_MIN_STEPS = 500_000
 """A new training run of at least this many transitions compiles its step by default
-(`default_compile`). Compiled, gt-ca2c trained 1.35x faster on `highway` at B = 256
-(docs/benchmarks/train-throughput.md); the compilation costs about 10 s per run once torch's
-inductor cache holds the graphs and 1-4 minutes for the first run of a machine. A run of
-the quick preset (102,400 transitions, about a minute) would not win that back; one of the
-paper preset (1.5 M transitions, 15-20 minutes) does, the cache being shared by its runs."""
+(`default_compile`). Measured for gt-ca2c at B = 64 with one thread, as a harness job trains
+(docs/benchmarks/train-throughput.md, section `compile_payoff`): compiled, a transition took
+0.30 against 0.46 ms eager on `highway` and 0.31 against 0.70 ms at the intersection, and the
+compilation cost 19-26 s from a warm inductor cache and 156-162 s from an empty one. A run
+wins that back after 42,000-150,000 transitions warm and 403,000-946,000 cold: from 500,000
+on it pays for itself from the second run of a machine on (the cache persists), and at the
+intersection from the first. The quick preset's runs (102,400 transitions) stay eager, the
+paper preset's (1.5 M) compile."""
 
 
 def compiler_available() -> bool:
