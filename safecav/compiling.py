@@ -26,11 +26,26 @@ def compiler_available() -> bool:
     return shutil.which("g++") is not None or shutil.which("c++") is not None
 
 
+@functools.cache
+def compiler_works() -> bool:
+    """Whether torch.compile builds and runs a small function here (once per process): a C++
+    compiler on the PATH is not enough where, for example, Python's headers are missing, and
+    a default that then failed deep inside inductor would stop a run that eager would train."""
+    if not compiler_available():
+        return False
+    try:
+        double = torch.compile(lambda x: 2.0 * x + 1.0, dynamic=False, fullgraph=True)
+        return bool((double(torch.ones(3)) == 3.0).all())
+    except Exception:  # any failure of the toolchain means: step eagerly
+        return False
+
+
 def default_compile(total_steps: int) -> bool:
     """The step mode a new training run of `total_steps` transitions takes when none is given:
     compiled when the run is long enough to win back the compilation
-    (`TRAIN_COMPILE_MIN_STEPS`) and a C++ compiler is there, eager otherwise."""
-    return total_steps >= TRAIN_COMPILE_MIN_STEPS and compiler_available()
+    (`TRAIN_COMPILE_MIN_STEPS`) and torch.compile works here (`compiler_works`), eager
+    otherwise."""
+    return total_steps >= TRAIN_COMPILE_MIN_STEPS and compiler_works()
 
 
 def nothing_selected(index: torch.Tensor) -> bool:

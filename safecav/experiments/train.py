@@ -203,7 +203,15 @@ def train(
                 f"another --out to start afresh"
             )
     else:
+        chosen = "compile" not in cfg.env
         cfg = with_step_mode(cfg)
+        if chosen and cfg.env["compile"] and progress is not False:
+            print(
+                f"compiling the step: a run of {cfg.total_steps:,} transitions wins the "
+                "compilation back (1-4 minutes the first time on a machine, seconds later); "
+                "--set compile=false steps eagerly",
+                flush=True,
+            )
     cfg = dataclasses.replace(cfg, threads=set_threads(cfg.threads))  # recorded as run
     trainer = Trainer(cfg)  # first: a bad env or model key fails before the run folder is written
     run.mkdir(parents=True, exist_ok=True)

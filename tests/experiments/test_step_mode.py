@@ -26,20 +26,20 @@ def _cfg(**kw):
 
 
 def test_a_run_compiles_by_default_only_when_long_enough_and_a_compiler_is_there(monkeypatch):
-    monkeypatch.setattr(compiling, "compiler_available", lambda: True)
+    monkeypatch.setattr(compiling, "compiler_works", lambda: True)
     long = compiling.TRAIN_COMPILE_MIN_STEPS
     assert with_step_mode(_cfg(total_steps=long)).env == {"compile": True}
     assert with_step_mode(_cfg(total_steps=long - 1)).env == {"compile": False}
     given = _cfg(total_steps=long, env={"compile": False, "horizon": 12.0})
     assert with_step_mode(given).env == {"compile": False, "horizon": 12.0}  # as given
-    monkeypatch.setattr(compiling, "compiler_available", lambda: False)
+    monkeypatch.setattr(compiling, "compiler_works", lambda: False)
     assert with_step_mode(_cfg(total_steps=long)).env == {"compile": False}
 
 
 def test_the_quick_preset_trains_eagerly_and_the_paper_preset_compiles(monkeypatch):
     """The quick preset's tables stay those of the eager step (docs/results.md); the paper
     preset's runs are long enough for the compilation to pay for itself."""
-    monkeypatch.setattr(compiling, "compiler_available", lambda: True)
+    monkeypatch.setattr(compiling, "compiler_works", lambda: True)
     assert not compiling.default_compile(PRESETS["quick"]["train_steps"])
     assert compiling.default_compile(PRESETS["paper"]["train_steps"])
 
@@ -50,7 +50,7 @@ def test_the_step_mode_is_recorded_and_a_resume_keeps_it(tmp_path, monkeypatch):
     assert read_config(run).env == {"compile": False}  # a short run: eager, written down
     # Were the run new now, it would compile; resumed, it steps as it began.
     monkeypatch.setattr(compiling, "TRAIN_COMPILE_MIN_STEPS", 1)
-    monkeypatch.setattr(compiling, "compiler_available", lambda: True)
+    monkeypatch.setattr(compiling, "compiler_works", lambda: True)
     trainer = train(_cfg(), run, resume=True, progress=False)
     assert trainer.cycles == 2 and not trainer.env.compiled
     assert read_config(run).env == {"compile": False}
@@ -65,7 +65,7 @@ def test_a_run_from_before_the_default_resumes_eagerly_and_a_change_is_refused(
     saved["env"] = {}  # as runs were written before the step mode was recorded
     (run / "config.json").write_text(json.dumps(saved))
     monkeypatch.setattr(compiling, "TRAIN_COMPILE_MIN_STEPS", 1)
-    monkeypatch.setattr(compiling, "compiler_available", lambda: True)
+    monkeypatch.setattr(compiling, "compiler_works", lambda: True)
     with pytest.raises(ConfigError, match=r"env: the run has \{'compile': False\}"):
         train(_cfg(env={"compile": True}), run, resume=True, progress=False)
     trainer = train(_cfg(), run, resume=True, progress=False)
@@ -113,3 +113,19 @@ def test_a_compiled_run_validates_on_the_eager_step(tmp_path, monkeypatch):
     compiled = dataclasses.replace(cfg, env={"compile": True})
     row = train_module.validate(run, compiled, 1, CYCLE)
     assert built == [{"compile": False}] and row["episodes"] == 2
+
+
+def test_a_toolchain_that_fails_to_compile_means_eager(monkeypatch):
+    import torch
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("inductor: Python.h: No such file or directory")
+
+    compiling.compiler_works.cache_clear()
+    monkeypatch.setattr(compiling, "compiler_available", lambda: True)
+    monkeypatch.setattr(torch, "compile", broken)
+    try:
+        assert not compiling.compiler_works()
+        assert not compiling.default_compile(compiling.TRAIN_COMPILE_MIN_STEPS)
+    finally:
+        compiling.compiler_works.cache_clear()
