@@ -129,7 +129,9 @@ def main(argv: list[str] | None = None) -> None:
             f"available ones), each configuration warmed up {args.warmup:g} s and timed over "
             f"{args.window:g} s. `eager` is what `safecav.make` gives by default; `compiled` is "
             "`compile=True` (physics, settling, exit check and the shield's verdict "
-            "compiled). `setup s`: make, reset and two steps (compiling, from the inductor "
+            "compiled): what `safecav train` steps by default from 500,000 transitions on, and "
+            "evaluation with `--set compile=true`. `setup s`: make, reset and two steps "
+            "(compiling, from the inductor "
             "cache where it is warm).",
             "",
             sumo_line,
