@@ -23,17 +23,41 @@ def box_overlap(
     hl, hw = length / 2, width / 2
     dx = center[..., 0].unsqueeze(1) - center[..., 0].unsqueeze(2)  # [B, i, j]
     dy = center[..., 1].unsqueeze(1) - center[..., 1].unsqueeze(2)
+    n = center.shape[1]
+    others = ~torch.eye(n, dtype=torch.bool, device=center.device)
+    if valid is not None:
+        others = others & valid.unsqueeze(1) & valid.unsqueeze(2)
+    box = (c, s, hl, hw)
+    if n >= PRUNE_MIN_BOXES and not torch.compiler.is_compiling():
+        # Broad phase: boxes whose centres lie farther apart than their half diagonals (plus a
+        # margin far above rounding) cannot touch, so the exact test runs on the other pairs
+        # only, with the same operations on the same values. On a crowded road (100
+        # vehicles) the all-pairs test was most of the step's [B, N, N] work; a compiled
+        # step keeps its fixed shapes.
+        diag = torch.sqrt(hl * hl + hw * hw)
+        reach = diag.unsqueeze(1) + diag.unsqueeze(2) + PRUNE_MARGIN
+        bi, ii, jj = ((dx * dx + dy * dy <= reach * reach) & others).nonzero(as_tuple=True)
+        hit = pair_overlap(
+            dx[bi, ii, jj],
+            dy[bi, ii, jj],
+            tuple(t[bi, ii] for t in box),
+            tuple(t[bi, jj] for t in box),
+        )
+        return torch.zeros_like(others).index_put_((bi, ii, jj), hit)
     overlap = pair_overlap(
         dx,
         dy,
-        (c.unsqueeze(2), s.unsqueeze(2), hl.unsqueeze(2), hw.unsqueeze(2)),
-        (c.unsqueeze(1), s.unsqueeze(1), hl.unsqueeze(1), hw.unsqueeze(1)),
+        tuple(t.unsqueeze(2) for t in box),
+        tuple(t.unsqueeze(1) for t in box),
     )
-    n = center.shape[1]
-    overlap = overlap & ~torch.eye(n, dtype=torch.bool, device=center.device)
-    if valid is not None:
-        overlap = overlap & valid.unsqueeze(1) & valid.unsqueeze(2)
-    return overlap
+    return overlap & others
+
+
+PRUNE_MIN_BOXES = 32
+"""From this many boxes per episode on, `box_overlap` tests only the pairs near enough to
+touch (below it the broad phase's extra operations cost more than they save) [-]."""
+PRUNE_MARGIN = 0.01
+"""Slack of the broad phase [m]."""
 
 
 def pair_overlap(

@@ -7,6 +7,7 @@ With `comm=False` only own sensing counts.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -103,20 +104,86 @@ def own_detection(
             obs, pos.unsqueeze(1).expand_as(obs), road.buildings
         )
     if params.vehicle_occlusion:
-        # Occluder k hides target j from observer a when its projection on the sight line falls
-        # strictly between them and it passes within its radius of the line: [B, A, j, k].
-        ox, oy = rx.unsqueeze(2), ry.unsqueeze(2)  # occluder offsets, [B, A, 1, k]
-        tx, ty = rx.unsqueeze(3), ry.unsqueeze(3)  # target offsets, [B, A, j, 1]
-        len2 = dist2.unsqueeze(3).clamp(min=1e-6)
-        dot = ox * tx + oy * ty
-        cross = ox * ty - oy * tx
-        radius = (params.occluder_radius_factor * width).unsqueeze(1).unsqueeze(2)  # [B,1,1,k]
-        # perpendicular distance^2 = cross^2 / len2, compared without dividing
-        blocks = (dot > 0) & (dot < len2) & (cross * cross < radius * radius * len2)
-        blocks = blocks & alive.unsqueeze(1).unsqueeze(2)
-        blocks = blocks & ~torch.eye(n, dtype=torch.bool, device=pos.device)  # j never hides j
-        visible = visible & ~blocks.any(-1)
+        radius = params.occluder_radius_factor * width  # [B, N]
+        near = _near_vehicles(dist2, alive, radius, params.sensor_range)
+        if near is None:
+            hidden = _occluded(rx, ry, dist2, radius.unsqueeze(1), alive.unsqueeze(1))
+        else:  # the same test on the vehicles near enough to matter (`_near_vehicles`)
+            take = functools.partial(torch.gather, dim=2, index=near)
+            every = rx.shape  # [B, A, N]
+            hidden_near = _occluded(
+                take(rx),
+                take(ry),
+                take(dist2),
+                take(radius.unsqueeze(1).expand(every)),
+                take(alive.unsqueeze(1).expand(every)),
+                near,
+            )
+            hidden = torch.zeros_like(visible).scatter_(2, near, hidden_near)
+        visible = visible & ~hidden
     return visible & ~self_mask
+
+
+def _occluded(
+    rx: torch.Tensor,  # [B, A, M] offsets of M vehicles from each observer, x [m]
+    ry: torch.Tensor,  # [B, A, M] and y [m]
+    dist2: torch.Tensor,  # [B, A, M] their squared distances [m^2]
+    radius: torch.Tensor,  # [B, A|1, M] their occlusion radii [m]
+    alive: torch.Tensor,  # [B, A|1, M] bool
+    index: torch.Tensor | None = None,  # [B, A, M] long, which vehicle each is (None: 0..M-1)
+) -> torch.Tensor:
+    """Which of the M vehicles another of them hides from the observer, [B, A, M] bool.
+
+    Occluder k hides target j when its projection on the sight line falls strictly between
+    observer and target and the line passes within its radius of it: [B, A, j, k]."""
+    ox, oy = rx.unsqueeze(2), ry.unsqueeze(2)  # occluder offsets, [B, A, 1, k]
+    tx, ty = rx.unsqueeze(3), ry.unsqueeze(3)  # target offsets, [B, A, j, 1]
+    len2 = dist2.unsqueeze(3).clamp(min=1e-6)
+    dot = ox * tx + oy * ty
+    cross = ox * ty - oy * tx
+    r = radius.unsqueeze(2)  # [B, A|1, 1, k]
+    # perpendicular distance^2 = cross^2 / len2, compared without dividing
+    blocks = (dot > 0) & (dot < len2) & (cross * cross < r * r * len2)
+    blocks = blocks & alive.unsqueeze(2)
+    if index is None:  # j never hides j
+        blocks = blocks & ~torch.eye(rx.shape[-1], dtype=torch.bool, device=rx.device)
+    else:
+        blocks = blocks & (index.unsqueeze(3) != index.unsqueeze(2))
+    return blocks.any(-1)
+
+
+OCCLUSION_PRUNE_SHARE = 0.5
+"""The occlusion test runs on the vehicles near each observer only when they are at most this
+share of the scene (otherwise on all: the gathers would cost more than they save) [-]."""
+OCCLUSION_MARGIN = 1.0
+"""Slack of the distance within which a vehicle can hide or be seen, far above float
+rounding [m]."""
+
+
+def _near_vehicles(
+    dist2: torch.Tensor, alive: torch.Tensor, radius: torch.Tensor, sensor_range: float
+) -> torch.Tensor | None:
+    """[B, A, K] indices of the vehicles each observer's occlusion test needs, the nearest
+    first of each row being all that can matter, or None to test all N.
+
+    A target is in range (|t| <= R). An occluder k that hides it projects strictly inside
+    the sight line (dot < |t|^2, so its along-line offset is below |t|) and passes within its
+    radius r_k of it, so |k|^2 < R^2 + r_k^2: a vehicle farther than R + max r (+ a margin)
+    neither is seen nor hides, and dropping it changes no answer. The K kept per observer are
+    the most any observer has near; the others of a row fill up with far vehicles, whose
+    answers are not used. Eager only, and where it pays: on a crowded road (100 vehicles, B =
+    512) the full test was 55% of the step; a compiled step keeps the fixed shapes."""
+    if torch.compiler.is_compiling():
+        return None
+    n = dist2.shape[-1]
+    reach = sensor_range + float(radius.max()) + OCCLUSION_MARGIN
+    near = (dist2 <= reach * reach) & alive.unsqueeze(1)
+    k = int(near.sum(-1).max())
+    if k > OCCLUSION_PRUNE_SHARE * n:
+        return None
+    # stable: the near vehicles first, in index order, then the far ones
+    order = torch.argsort((~near).to(torch.uint8), dim=-1, stable=True)
+    return order[..., : max(k, 1)]
 
 
 def radar_view(pos: torch.Tensor, alive: torch.Tensor, road: RoadMap) -> torch.Tensor:

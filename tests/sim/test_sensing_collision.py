@@ -189,3 +189,86 @@ def test_own_detection_is_symmetric(name):
     in_range = (pos.unsqueeze(1) - pos.unsqueeze(2)).norm(dim=-1) <= SensingParams().sensor_range
     hidden = in_range & both_alive & ~own & ~torch.eye(n, dtype=torch.bool)
     assert int(own.sum()) > 1000 and int(hidden.sum()) > 1000  # both sides of the test occur
+
+
+def _crowd(gen, b: int, n: int, length: float):
+    """Vehicles on a 3-lane road `length` m long, a third of them bunched near the range's
+    edge seen from vehicle 0 (100 m), some dead."""
+    x = torch.rand(b, n, generator=gen) * length
+    x[:, n // 3 : 2 * n // 3] = x[:, :1] + 100.0 + (torch.rand(b, n // 3, generator=gen) - 0.5)
+    y = torch.randint(0, 3, (b, n), generator=gen).float() * 3.5
+    y += (torch.rand(b, n, generator=gen) - 0.5) * 0.6
+    width = 1.6 + torch.rand(b, n, generator=gen) * 0.8
+    alive = torch.rand(b, n, generator=gen) > 0.1
+    return torch.stack([x, y], -1), width, alive
+
+
+@pytest.mark.parametrize("layout", ["random road", "highway-hard, 100 vehicles", "intersection"])
+def test_occlusion_on_the_near_vehicles_equals_the_test_on_all(layout, monkeypatch):
+    """The eager step tests occlusion only among the vehicles near each observer; its answer
+    is the full test's, bit for bit (the full one runs when pruning is off)."""
+    from benchmarks.timing.scaling import crowd
+
+    from safecav.sim import sensing
+
+    gen = torch.Generator().manual_seed(3)
+    if layout == "random road":
+        pos, width, alive = _crowd(gen, 16, 120, 2000.0)
+        road, a = safecav.make("highway").road, 5
+    else:
+        name, extra = ("intersection", {}) if layout == "intersection" else (
+            "highway-hard", crowd(100, 5))  # fmt: skip
+        env = safecav.make(name, num_envs=16, seed=2, **extra)
+        env.reset()
+        for _ in range(30):
+            env.step(torch.zeros(16, env.num_agents, dtype=torch.long))
+        st = env.state
+        pos, width, alive, road, a = st.pos, st.width, st.alive, env.road, env.num_agents
+    params = SensingParams()
+    monkeypatch.setattr(sensing, "OCCLUSION_PRUNE_SHARE", 1.0)  # always on the near ones
+    near = sensing._near_vehicles(
+        ((pos[:, :a].unsqueeze(2) - pos.unsqueeze(1)) ** 2).sum(-1),
+        alive,
+        params.occluder_radius_factor * width,
+        params.sensor_range,
+    )
+    pruned = sensing.own_detection(pos, width, alive, a, road, params)
+    monkeypatch.setattr(sensing, "OCCLUSION_PRUNE_SHARE", 0.0)  # always on all
+    full = sensing.own_detection(pos, width, alive, a, road, params)
+    assert torch.equal(pruned, full)
+    if layout != "intersection":  # a crowded road: pruning leaves most vehicles out
+        assert near.shape[-1] < pos.shape[1] / 2
+    no_occlusion = sensing.own_detection(
+        pos, width, alive, a, road, SensingParams(vehicle_occlusion=False)
+    )
+    assert (no_occlusion & ~full).any()  # vehicles do hide others here
+
+
+def test_the_broad_phase_keeps_every_collision_of_the_all_pairs_test(monkeypatch):
+    """From PRUNE_MIN_BOXES boxes on, `box_overlap` tests only the pairs near enough to touch;
+    its answer is the all-pairs test's, bit for bit, on a crowd with boxes that overlap, touch
+    corner to corner and nearly touch."""
+    from safecav.sim import collision
+
+    gen = torch.Generator().manual_seed(5)
+    b, n = 8, 80
+    center = torch.rand(b, n, 2, generator=gen) * torch.tensor([120.0, 12.0])
+    heading = (torch.rand(b, n, generator=gen) - 0.5) * 2 * math.pi
+    length = 3.0 + torch.rand(b, n, generator=gen) * 3.0
+    width = 1.5 + torch.rand(b, n, generator=gen) * 1.0
+    # Pairs corner to corner, just apart along their diagonal: the broad phase's edge case.
+    heading[:, 1], length[:, 1], width[:, 1] = heading[:, 0], length[:, 0], width[:, 0]
+    diag = torch.stack([length[:, 0], width[:, 0]], -1)
+    direction = torch.stack([torch.cos(heading[:, 0]), torch.sin(heading[:, 0])], -1)
+    normal = torch.stack([-direction[:, 1], direction[:, 0]], -1)
+    gap = torch.linspace(-0.02, 0.02, b).unsqueeze(-1)
+    offset = direction * diag[:, :1] + normal * diag[:, 1:]
+    center[:, 1] = center[:, 0] + offset * (1.0 + gap)
+    valid = torch.rand(b, n, generator=gen) > 0.1
+    valid[:, :2] = True
+    monkeypatch.setattr(collision, "PRUNE_MIN_BOXES", 2)
+    pruned = collision.box_overlap(center, heading, length, width, valid)
+    monkeypatch.setattr(collision, "PRUNE_MIN_BOXES", 10**9)
+    full = collision.box_overlap(center, heading, length, width, valid)
+    assert torch.equal(pruned, full)
+    assert full.any() and full[:, 0, 1].any() and not full[:, 0, 1].all()
