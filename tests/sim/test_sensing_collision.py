@@ -207,9 +207,11 @@ def _crowd(gen, b: int, n: int, length: float):
 def test_occlusion_on_the_near_vehicles_equals_the_test_on_all(layout, monkeypatch):
     """The eager step tests occlusion only among the vehicles near each observer; its answer
     is the full test's, bit for bit (the full one runs when pruning is off)."""
-    from benchmarks.timing.scaling import crowd
-
     from safecav.sim import sensing
+
+    # highway-hard with 100 vehicles: 33 spawn rows of 3 behind the hazard vehicle, which
+    # starts far enough ahead for the last row to lie on the road (benchmarks/timing/scaling.py)
+    crowd = dict(num_cavs=5, num_ucvs=94, rows=33, front_s=(568.0, 608.0), pass_s=898.0)
 
     gen = torch.Generator().manual_seed(3)
     if layout == "random road":
@@ -217,7 +219,7 @@ def test_occlusion_on_the_near_vehicles_equals_the_test_on_all(layout, monkeypat
         road, a = safecav.make("highway").road, 5
     else:
         name, extra = ("intersection", {}) if layout == "intersection" else (
-            "highway-hard", crowd(100, 5))  # fmt: skip
+            "highway-hard", crowd)  # fmt: skip
         env = safecav.make(name, num_envs=16, seed=2, **extra)
         env.reset()
         for _ in range(30):
