@@ -66,6 +66,10 @@ class TrainingInterrupted(Exception):
             f"continue with: safecav train --resume {run}"
         )
 
+    def __reduce__(self):
+        # Picklable with its fields: a harness worker hands it to the harness's process.
+        return type(self), (self.run, self.cycles, self.steps, self.signum)
+
 
 class _StopRequests:
     """SIGINT / SIGTERM handlers for the training loop: the first signal asks the loop to stop

@@ -166,3 +166,36 @@ def test_a_result_made_before_a_config_field_existed_is_reused_at_its_default(tm
     changed = Job("train-a", "train", "runs/a", {"config": {"scenario": "highway", "hold": 1}})
     with pytest.raises(ConfigError, match="hold"):
         read_result(tmp_path, changed)
+
+
+def test_a_training_job_stopped_by_a_signal_stops_the_harness(tmp_path):
+    """A worker's training run that a signal stopped (one this process did not get, e.g. its
+    SIGINT was left ignored) ends the harness as its own interrupt would: HarnessInterrupted
+    with that signal, the job logged as interrupted, not a failed job."""
+    import pickle
+    import signal
+
+    from safecav.experiments.harness.jobs import LOG_FILE, HarnessInterrupted
+    from safecav.experiments.train import TrainingInterrupted
+
+    stop = TrainingInterrupted(tmp_path / "run", 3, 384, signal.SIGTERM)
+    again = pickle.loads(pickle.dumps(stop))  # it crosses the process pool
+    assert (again.run, again.cycles, again.steps, again.signum) == (
+        tmp_path / "run", 3, 384, signal.SIGTERM)  # fmt: skip
+    assert str(again) == str(stop)
+
+    class Stopped(_InProcessExecutor):
+        def submit(self, job):
+            return job.id
+
+        def result(self, handle):
+            raise stop
+
+        def interrupt(self, handles):
+            self.interrupted = list(handles)
+
+    executor = Stopped(tmp_path)
+    with pytest.raises(HarnessInterrupted, match="SIGTERM.*cell-3") as caught:
+        run_graph([_call(3)], tmp_path, executor, echo=lambda _: None)
+    assert caught.value.signum == signal.SIGTERM and executor.interrupted == ["cell-3"]
+    assert " interrupted cell-3" in (tmp_path / LOG_FILE).read_text()

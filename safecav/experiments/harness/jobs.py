@@ -50,7 +50,7 @@ from safecav.envs.factory import make
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.snapshots import scenario_snapshots
 from safecav.experiments.third_party import load_policy
-from safecav.experiments.train import train
+from safecav.experiments.train import TrainingInterrupted, train
 from safecav.files import atomic_write_bytes, write_new
 from safecav.policies import make_policy
 from safecav.protocol import is_test_seed
@@ -482,8 +482,13 @@ class HarnessInterrupted(Exception):
         )
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM of the harness's process, raised where it runs (`_sigterm_interrupts`)."""
+class _Interrupted(KeyboardInterrupt):
+    """A signal other than this process's own Ctrl-C: SIGTERM of the harness's process
+    (`_sigterm_interrupts`), or the signal that stopped a training job."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
 
 
 @contextmanager
@@ -494,7 +499,7 @@ def _sigterm_interrupts() -> Iterator[None]:
         return
 
     def interrupt(signum, frame):
-        raise _Terminated
+        raise _Interrupted(signum)
 
     previous = signal.signal(signal.SIGTERM, interrupt)
     try:
@@ -550,6 +555,11 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
                     job = running.pop(handle)
                     try:
                         results[job.id] = executor.result(handle)
+                    except TrainingInterrupted as stop:
+                        # The signal reached the training run, not this process (whose SIGINT
+                        # an ignoring parent may have left ignored): stop as if it had.
+                        running[handle] = job
+                        raise _Interrupted(stop.signum) from None
                     except Exception as err:
                         _log(root, "failed", job.id, repr(err)[:300])
                         raise JobFailed(f"job {job.id} failed: {err}") from err
@@ -566,7 +576,7 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
                 f"and checkpoint (at most {STOP_GRACE_SECONDS:.0f} s; Ctrl-C again: at once)"
             )
             executor.interrupt(list(running))
-        signum = signal.SIGTERM if isinstance(stop, _Terminated) else signal.SIGINT
+        signum = stop.signum if isinstance(stop, _Interrupted) else signal.SIGINT
         raise HarnessInterrupted(signum, sorted(j.id for j in running.values())) from None
     finally:
         executor.close()
