@@ -198,8 +198,9 @@ def train(
         if not (run / CONFIG_FILE).exists():
             raise ConfigError(f"--resume: {run} holds no run ({CONFIG_FILE} missing)")
         saved = read_config(run)
+        saved = with_step_mode(saved, saved)  # recorded, or eager for a run from before
         cfg = with_step_mode(cfg, saved)
-        _resume_config(with_step_mode(saved, saved), cfg)
+        _resume_config(saved, cfg)
         if not (run / CHECKPOINT_FILE).exists():
             raise ConfigError(
                 f"--resume: {run} has no {CHECKPOINT_FILE} (it stopped before its first "

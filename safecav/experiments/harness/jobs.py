@@ -453,7 +453,7 @@ class RayExecutor:
         write_new(folder / RESULT_FILE, json.dumps(result, indent=1).encode())
         return result
 
-    def interrupt(self, refs: list, grace: float = STOP_GRACE_SECONDS) -> None:
+    def interrupt(self, refs: list) -> None:
         """Cancel the tasks under way. A task's files come back only with its result, so an
         interrupted task has nothing to keep on this side, a training run's checkpoint included."""
         for ref in refs:
@@ -552,17 +552,17 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
                     missing = sorted({d for j in pending.values() for d in j.deps} - set(results))
                     raise JobFailed(f"jobs wait on unknown jobs {missing}")
                 for handle in executor.wait(list(running)):
-                    job = running.pop(handle)
+                    job = running[handle]  # under way until its result is in
                     try:
                         results[job.id] = executor.result(handle)
                     except TrainingInterrupted as stop:
                         # The signal reached the training run, not this process (whose SIGINT
                         # an ignoring parent may have left ignored): stop as if it had.
-                        running[handle] = job
                         raise _Interrupted(stop.signum) from None
                     except Exception as err:
                         _log(root, "failed", job.id, repr(err)[:300])
                         raise JobFailed(f"job {job.id} failed: {err}") from err
+                    del running[handle]
                     seconds = results[job.id]["seconds"]
                     _log(root, "done", job.id, f"{seconds:.1f}s")
                     echo(f"[{len(results)}/{total}] {job.id} done in {seconds:.0f} s")

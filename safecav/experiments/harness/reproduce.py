@@ -196,10 +196,10 @@ def main(args) -> int:
                 raise ConfigError(f"--{option}: --partial runs nothing")
         part = write_partial(cfg, out)
         print(f"{part['finished']} of {part['jobs']} jobs finished in {out}")
-        print((out / PARTIAL_FOLDER / "table2.md").read_text(encoding="utf-8"))
+        print(table2_markdown(part["table2"]))
         if part["ceiling"]:
             print("The planning ceiling so far: every policy on the planner's episodes")
-            print((out / PARTIAL_FOLDER / "ceiling.md").read_text(encoding="utf-8"))
+            print(ceiling_markdown(part["ceiling"]))
         return 0
     try:
         report = reproduce(cfg, out, jobs=args.jobs, ray=args.ray, threads=args.threads)
