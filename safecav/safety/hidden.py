@@ -25,7 +25,7 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     """The vehicle that may be hidden behind the ego in the lane a lane change goes to,
     [G, B, A, L] rear rows (L: the lanes of the road, as the range phantoms' columns): at the
     nearest point of that lane behind the ego that its own sensors cannot see (out of range,
-    or a known vehicle on the sight line, widened as `phantoms._coverage` widens them), at
+    or a known vehicle on the sight line, widened as `phantoms._first_hidden` widens them), at
     `hidden_speed` and no faster (the stated assumption: a speed limit of the road). A lane
     change cuts in front of it, so its row is fresh (it must hold after the step); none where a
     known vehicle of that lane stands between (it cannot be passed; its own row covers what is

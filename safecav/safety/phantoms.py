@@ -49,56 +49,99 @@ def radar_edge_now(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
     return edge, view.speed.to(edge.dtype)[k]
 
 
-def _coverage(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
-    """Which phantom sample points the ego can see, [B, A, M, P] bool (only `lanes` [B, A, M]).
+NEAR_POINTS = (2, 8)
+"""Where the building test of a lane's points stops and restarts (`_first_hidden`): its first 2
+points to test, nearest the junction, then up to its 8th, then the rest, each only on the
+lanes that no building hid before. From an ego on its approach the corner buildings mostly hide
+a crossing lane within a few points of the first it could see: at the intersection, B = 512,
+a third of the points tested in one pass."""
+
+
+def _first_true(mask: torch.Tensor) -> torch.Tensor:
+    """Index of the first True along the last dimension, its length where there is none."""
+    first = mask.to(torch.uint8).argmax(-1)
+    return torch.where(mask.any(-1), first, mask.shape[-1])
+
+
+def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest phantom sample point the ego cannot see on each of `lanes`
+    [B, A, M] bool, [B, A, M] long: P (the points per lane) where it sees them all, and where
+    the lane is not one of `lanes`.
 
     Own sensors: in range, and neither a building nor a known vehicle on the sight line (the
     sensors' own occlusion model: a vehicle hides what lies behind it within
     `occluder_radius_factor` of its width of its centre); with communication also the radar's
     disc when the ego is within radio range of it. Relayed detections are left out: fewer
     covered points put the phantoms nearer, which is safe. Occluders are widened for the
-    unknown vehicles they may hide (below). The sight-line tests run only where they decide
-    the answer (in range, outside the radar).
+    unknown vehicles they may hide (below).
+
+    Only the first hidden point counts, so the sight-line tests run only where they can move it:
+    on the rows of `lanes`, in range, outside the radar's disc, nearer the junction than the
+    first point out of sight by range (then than the first behind a building, for the
+    vehicles). Every point tested is tested as it would be alone, with the same operations on
+    the same values, so the index is the one of testing every point, bit for bit
+    (tests/safety/test_phantom_coverage.py holds that full test as the reference).
     """
     road, geo = st.road, st.geometry
-    pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
-    pts = geo.points.to(pos_e.dtype)  # [M, P, 2]
+    out = torch.full(lanes.shape, geo.points.shape[1], dtype=torch.long, device=lanes.device)
+    rb, ra, rm = lanes.nonzero(as_tuple=True)  # [R] rows, one per (episode, agent, lane)
+    ex, ey = ego(obs, "x")[rb, ra], ego(obs, "y")[rb, ra]  # [R]
+    pts = geo.points.to(ex.dtype)  # [M, P, 2]
     # Components apart: a trailing dimension of 2 makes every operation several times slower.
-    lx = pts[..., 0] - pos_e[..., :1].unsqueeze(-1)  # [B, A, M, P]
-    ly = pts[..., 1] - pos_e[..., 1:].unsqueeze(-1)
-    seen = (lx * lx + ly * ly <= st.sensor_range**2) & lanes.unsqueeze(-1) & geo.point_ok
+    lx = pts[rm, :, 0] - ex.unsqueeze(-1)  # [R, P]
+    ly = pts[rm, :, 1] - ey.unsqueeze(-1)
+    point_ok = geo.point_ok[rm]
+    seen = (lx * lx + ly * ly <= st.sensor_range**2) & point_ok
     radar_seen = torch.zeros_like(seen)
     if st.comm and road.radar_position is not None and st.channel is None:
-        radar = torch.tensor(road.radar_position, dtype=pos_e.dtype, device=pos_e.device)
+        radar = torch.tensor(road.radar_position, dtype=ex.dtype, device=ex.device)
         in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
+        pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
         served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
-        radar_seen = in_disc & served.unsqueeze(-1).unsqueeze(-1)
+        radar_seen = in_disc[rm] & served[rb, ra].unsqueeze(-1)
     elif st.radar_view is not None:
         edge, _ = radar_edge_now(obs, st)
-        radar_seen = geo.radar_inside & (geo.point_t <= edge.unsqueeze(-1))
+        radar_seen = geo.radar_inside[rm] & (geo.point_t[rm] <= edge[rb, ra, rm].unsqueeze(-1))
+    first = _first_true(point_ok & ~(seen | radar_seen))  # [R] out of sight by range
     has_buildings = road.buildings is not None and road.buildings.numel() > 0
-    if not (has_buildings or st.vehicle_occlusion):
-        return seen | radar_seen
-    test = seen & ~radar_seen
+    index = torch.arange(seen.shape[-1], device=seen.device)
+    test = seen & ~radar_seen & (index < first.unsqueeze(-1))
     # An unknown vehicle can hide a point too. It is unknown because a building or another
     # vehicle hides it, and a sight line that passes within its radius of it passes within
     # that radius of what hides it (the lines from the ego only converge towards it): widen
     # every occluder by the largest vehicle's radius.
     margin = st.occluder_radius_factor * st.vehicle.width if st.vehicle_occlusion else 0.0
     if has_buildings:
-        ib, ia, im, ip = test.nonzero(as_tuple=True)
-        grow = torch.tensor([-margin, -margin, margin, margin], dtype=pos_e.dtype)
-        boxes = road.buildings.to(pos_e.dtype) + grow
-        walls = segment_hits_boxes(pos_e[ib, ia], pts[im, ip], boxes)
-        seen = seen.index_put((ib, ia, im, ip), ~walls)
-        test = test & seen
+        grow = torch.tensor([-margin, -margin, margin, margin], dtype=ex.dtype)
+        boxes = road.buildings.to(ex.dtype) + grow
+        # Each lane's nearest points to test first: a lane with one behind a building needs
+        # no test further out.
+        rank = test.cumsum(-1, dtype=torch.int32)  # 1 for a lane's first point to test
+        bounds = (0, *NEAR_POINTS, seen.shape[-1])
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            now = test & (rank > lo) & (rank <= hi) & (index < first.unsqueeze(-1))
+            ir, ip = now.nonzero(as_tuple=True)
+            p0 = torch.stack([ex[ir], ey[ir]], -1)
+            walls = segment_hits_boxes(p0, pts[rm[ir], ip], boxes)
+            first = first.scatter_reduce(0, ir[walls], ip[walls], reduce="amin")
+        test = test & (index < first.unsqueeze(-1))
     if st.vehicle_occlusion:
-        ox = veh(obs, "x") - pos_e[..., :1]  # [B, A, N]
-        oy = veh(obs, "y") - pos_e[..., 1:]
-        radius = st.occluder_radius_factor * veh(obs, "width") + margin
-        hides = vehicles_hide(lx, ly, test, ox, oy, radius, obs["known"])
-        seen = seen & ~hides
-    return seen | radar_seen
+        ox = veh(obs, "x")[rb, ra] - ex.unsqueeze(-1)  # [R, N]
+        oy = veh(obs, "y")[rb, ra] - ey.unsqueeze(-1)
+        radius = st.occluder_radius_factor * veh(obs, "width")[rb, ra] + margin
+        # vehicles_hide takes [B, A, L, P] rows: here R episodes of one agent and one lane.
+        r, p = test.shape
+        hides = vehicles_hide(
+            lx.view(r, 1, 1, p),
+            ly.view(r, 1, 1, p),
+            test.view(r, 1, 1, p),
+            ox.unsqueeze(1),
+            oy.unsqueeze(1),
+            radius.unsqueeze(1),
+            obs["known"][rb, ra].unsqueeze(1),
+        ).view(r, p)
+        first = torch.minimum(first, _first_true(hides))
+    return out.index_put((rb, ra, rm), first)
 
 
 NO_MEMORY = -1.0e6
@@ -156,7 +199,7 @@ class SightPhantoms(NamedTuple):
 
 def sight_phantoms(obs, st: Setting) -> SightPhantoms:
     """Where sight alone puts each lane's phantom: at the nearest point the ego cannot see
-    (`_coverage`, points every `phantom_spacing` from the junction entry outwards), at the
+    (`_first_hidden`, points every `phantom_spacing` from the junction entry outwards), at the
     fastest speed a vehicle can have there, or at the retreating edge of the radar's last view
     (with a channel). A lane seen whole has none (`has`), and stands for nothing unknown up to
     the lane's start."""
@@ -166,9 +209,9 @@ def sight_phantoms(obs, st: Setting) -> SightPhantoms:
     dir_e = road.direction[road_e].unsqueeze(2)  # [B, A, 1, 2]
     dir_m = road.direction[geo.lane_road].to(dir_e.dtype)  # [M, 2]
     crossing = ((dir_e * dir_m).sum(-1).abs() < 0.5) & alive.unsqueeze(-1)  # [B, A, M]
-    hidden = ~_coverage(obs, st, crossing) & geo.point_ok  # [B, A, M, P]
-    has = hidden.any(-1) & crossing
-    first = hidden.to(torch.uint8).argmax(-1)  # nearest hidden point towards the junction
+    first = _first_hidden(obs, st, crossing)  # [B, A, M] nearest hidden point to the junction
+    has = first < geo.points.shape[1]
+    first = torch.where(has, first, 0)
     lane_ids = torch.arange(geo.points.shape[0], device=first.device)
     point_t = geo.point_t.to(dir_e.dtype)
     t_ph = point_t[lane_ids, first]  # [B, A, M]
@@ -198,7 +241,7 @@ def sight_phantoms(obs, st: Setting) -> SightPhantoms:
 def phantoms(obs, st: Setting, memory: SightMemory | None = None) -> Phantoms:
     """Where each crossing approach lane's phantom stands, and how fast it may drive.
 
-    From sight: the nearest point the ego cannot see (`_coverage`, points every
+    From sight: the nearest point the ego cannot see (`_first_hidden`, points every
     `phantom_spacing` from the junction entry outwards), at the fastest speed a vehicle can
     have there. With `memory` (the last step's): what was seen empty stays empty but for its
     worst-case refill, the last phantom driven on one step (`phantom_motion`), so the phantom
