@@ -15,6 +15,7 @@ docs/benchmarks/ablation.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from benchmarks.studies.learning import EVAL_SEED
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.stats import mean_interval
 from safecav.policies import make_policy
+from safecav.policies.base import safe_set
 
 SIGHT = 25.0
 """On-board detection range of the V2X cells [m] (the radio's range stays 100 m)."""
@@ -63,6 +65,9 @@ ENCODERS = {"GT": "gt-cppo", "FC": "fc-cppo (the FC encoder)"}
 """The two encoders, by the ablation row that trained them."""
 
 EVALUATE = "benchmarks.studies.information:evaluate_cell"
+AGREE = "benchmarks.studies.information:agreement_cell"
+AGREEMENT_STEPS = 200
+"""Steps of the agreement drive (one episode's length on highway) [-]."""
 
 
 def evaluate_cell(
@@ -81,6 +86,50 @@ def evaluate_cell(
     )
     act = make_policy(policy, test_env, 0, checkpoint=run)
     return run_episodes(test_env, act, episodes, progress=False).summary()
+
+
+def agreement_cell(
+    scenario: str, comm: bool, env: dict[str, Any], episodes: int, folder: Path, runs: list[str]
+) -> dict:
+    """How often the greedy policies of `runs` and IDM-MOBIL pick the same action, on the
+    states the first run drives into (mask shield, the cell's test episodes, `episodes` lanes
+    for AGREEMENT_STEPS steps): over the agent-steps where the safe set leaves a choice (two
+    or more safe actions), [R + 1, R + 1] shares, the last row and column IDM-MOBIL's."""
+    test_env = safecav.make(
+        scenario, num_envs=episodes, seed=EVAL_SEED, shield="mask", comm=comm, **env
+    )
+    policies = [make_policy(None, test_env, 0, checkpoint=r) for r in runs]
+    policies.append(make_policy("idm-mobil", test_env, 0))
+    obs, info = test_env.reset()
+    same = torch.zeros(len(policies), len(policies), dtype=torch.long)
+    choices = 0
+    for _ in range(AGREEMENT_STEPS):
+        actions = torch.stack([p(obs, info) for p in policies])  # [R + 1, B, A]
+        choice = safe_set(info).sum(-1) >= 2  # [B, A]
+        picks = actions[:, choice]  # [R + 1, C]
+        same += (picks.unsqueeze(0) == picks.unsqueeze(1)).sum(-1)
+        choices += int(choice.sum())
+        obs, _, _, _, _, info = test_env.step(actions[0])
+    return {"agreement": (same.double() / max(choices, 1)).tolist(), "choices": choices}
+
+
+def agreement_lines(value: dict, seeds: int) -> list[str]:
+    """The agreement table's rows: mean share over pairs of distinct runs, by kind of pair."""
+    share = torch.tensor(value["agreement"])
+    gt, fc, idm = list(range(seeds)), list(range(seeds, 2 * seeds)), 2 * seeds
+
+    def mean(pairs: list[tuple[int, int]]) -> str:
+        values = [float(share[i, j]) for i, j in pairs if i != j]
+        return f"{sum(values) / len(values):.1%}" if values else "-"
+
+    return [
+        f"| GT with GT (seeds apart) | {mean([(i, j) for i in gt for j in gt if i < j])} |",
+        f"| FC with FC (seeds apart) | {mean([(i, j) for i in fc for j in fc if i < j])} |",
+        f"| GT with FC (same seed) | {mean([(i, i + seeds) for i in gt])} |",
+        f"| GT with FC (any seeds) | {mean([(i, j) for i in gt for j in fc])} |",
+        f"| GT with IDM-MOBIL | {mean([(i, idm) for i in gt])} |",
+        f"| FC with IDM-MOBIL | {mean([(j, idm) for j in fc])} |",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,7 +162,23 @@ def main(argv: list[str] | None = None) -> int:
         tests[(cell, "IDM-MOBIL")] = call_job(
             f"eval-{slug}", f"evals/{slug}", EVALUATE, policy="idm-mobil", **where
         )
-    results = run_cells([*trains.values(), *tests.values()], root, threads=1, workers=args.jobs)
+    order = [trains[(enc, k)] for enc in ENCODERS for k in range(args.seeds)]
+    scenario, comm, env = CELLS["highway, as trained"]
+    agree = call_job(
+        f"agree-info0-e{args.episodes}",
+        f"evals/agree-info0-e{args.episodes}",
+        AGREE,
+        scenario=scenario,
+        comm=comm,
+        env=env,
+        episodes=args.episodes,
+        runs=[str(root / t.folder) for t in order],
+    )
+    agree = dataclasses.replace(
+        agree, deps=tuple(t.id for t in order), dep_folders=tuple(t.folder for t in order)
+    )
+    jobs = [*trains.values(), *tests.values(), agree]
+    results = run_cells(jobs, root, threads=1, workers=args.jobs)
     parts = [
         "## Information that matters: GT against FC",
         "",
@@ -145,6 +210,19 @@ def main(argv: list[str] | None = None) -> int:
             f"{fc[2]:.0f}) | {gt[0] / fc[0] - 1:+.1%} | {apart} | {idm:.0f} | "
             f"{gt[3]:.3f}, {fc[3]:.3f} |"
         )
+    value = results[agree.id]["value"]
+    parts += [
+        "",
+        "Do the two encoders learn different drivers? How often two greedy policies pick the "
+        "same action, on the states GT seed 0 drives into on highway as trained "
+        f"({args.episodes} test episodes x {AGREEMENT_STEPS} steps, test seed {EVAL_SEED}), "
+        f"over the {value['choices']:,} agent-steps where the shield leaves two or more safe "
+        "actions (`agreement_cell`):",
+        "",
+        "| pair | same action |",
+        "| --- | ---: |",
+        *agreement_lines(value, args.seeds),
+    ]
     body = "\n".join(parts)
     print(body)
     if not args.no_write:
