@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 import safecav
 from benchmarks.common import (
     ROOT,
@@ -33,7 +35,7 @@ from benchmarks.common import (
 )
 from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.harness.jobs import Job
-from safecav.experiments.stats import mean_text, rate_text
+from safecav.experiments.stats import mean_interval, mean_text, rate_text
 from safecav.policies import make_policy
 from safecav.policies.planner import PlannerBudget, planner_policy
 from safecav.protocol import TEST_SEED_BASE
@@ -116,6 +118,17 @@ def cell_job(scenario: str, row: str, episodes: int, num_envs: int) -> Job:
     )
 
 
+def paired(plan: dict, big: dict) -> str:
+    """The 4x budget's change episode by episode (the same episodes), its 95% interval, as a
+    share of the planner's mean return; empty when the cells do not hold the same episodes."""
+    a, b = plan.get("returns"), big.get("returns")
+    if not a or not b or len(a) != len(b) or len(a) < 2:
+        return ""
+    diff = torch.tensor(b, dtype=torch.float64) - torch.tensor(a, dtype=torch.float64)
+    change, lo, hi = (100.0 * x / plan["mean_return"] for x in mean_interval(diff))
+    return f"; paired over the same episodes {change:+.2f}% ({lo:+.2f} to {hi:+.2f}%)"
+
+
 def section(cells: list[dict], command: str) -> str:
     info = machine_info()
     versions = ", ".join(f"{k} {v}" for k, v in info.items() if k not in ("cpu", "cores"))
@@ -153,7 +166,7 @@ def section(cells: list[dict], command: str) -> str:
         if plan and big:
             change = 100.0 * (big["mean_return"] - plan["mean_return"]) / plan["mean_return"]
             verdict = "tight" if abs(change) < 2.0 else "not tight"
-            notes.append(f"{scenario}: 4x budget {change:+.1f}% ({verdict})")
+            notes.append(f"{scenario}: 4x budget {change:+.1f}% ({verdict}{paired(plan, big)})")
         elif plan:
             notes.append(f"{scenario}: 4x budget not measured yet")
         if plan and base:
