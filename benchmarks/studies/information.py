@@ -41,6 +41,13 @@ from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.stats import mean_interval
 from safecav.policies import make_policy
 from safecav.policies.base import safe_set
+from safecav.sim.actions import (
+    BRAKE,
+    CHANGE_LANE_LEFT,
+    CHANGE_LANE_RIGHT,
+    FIRST_THROTTLE,
+    KEEP_LANE_SPEED,
+)
 
 SIGHT = 25.0
 """On-board detection range of the V2X cells [m] (the radio's range stays 100 m)."""
@@ -88,25 +95,59 @@ def evaluate_cell(
     return run_episodes(test_env, act, episodes, progress=False).summary()
 
 
+def fastest_safe(env):
+    """A rule for reference: the strongest safe throttle, else keep the lane and speed, else a
+    lane change, else brake (the emergency stop where nothing is safe)."""
+    k = env.num_actions
+    order = [*range(k - 1, FIRST_THROTTLE - 1, -1), KEEP_LANE_SPEED]
+    order += [CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, BRAKE]
+    preference = torch.zeros(k)
+    preference[torch.tensor(order)] = torch.arange(k, 0, -1).float()
+
+    def act(obs, info) -> torch.Tensor:
+        safe = safe_set(info)
+        choice = torch.where(safe, preference, 0.0).argmax(-1)
+        return torch.where(safe.any(-1), choice, env.emergency_stop)
+
+    return act
+
+
+REFERENCES = {
+    "idm-mobil": lambda env: make_policy("idm-mobil", env, 0),
+    "fastest-safe": fastest_safe,
+}
+"""Drivers the trained policies are compared with in `agreement_cell`, by name."""
+
+
 def agreement_cell(
-    scenario: str, comm: bool, env: dict[str, Any], episodes: int, folder: Path, runs: list[str]
+    scenario: str,
+    comm: bool,
+    env: dict[str, Any],
+    episodes: int,
+    folder: Path,
+    runs: list[str],
+    references: list[str],
 ) -> dict:
     """How often the greedy policies of `runs` and IDM-MOBIL pick the same action, on the
     states the first run drives into (mask shield, the cell's test episodes, `episodes` lanes
     for AGREEMENT_STEPS steps): over the agent-steps where the safe set leaves a choice (two
-    or more safe actions), [R + 1, R + 1] shares, the last row and column IDM-MOBIL's."""
+    or more safe actions), [R + F, R + F] shares for the F `references` (REFERENCES' names) after
+    the runs."""
     test_env = safecav.make(
         scenario, num_envs=episodes, seed=EVAL_SEED, shield="mask", comm=comm, **env
     )
     policies = [make_policy(None, test_env, 0, checkpoint=r) for r in runs]
-    policies.append(make_policy("idm-mobil", test_env, 0))
+    unknown = [name for name in references if name not in REFERENCES]
+    if unknown:
+        raise ValueError(f"references: unknown {unknown}; valid: {', '.join(REFERENCES)}")
+    policies += [REFERENCES[name](test_env) for name in references]
     obs, info = test_env.reset()
     same = torch.zeros(len(policies), len(policies), dtype=torch.long)
     choices = 0
     for _ in range(AGREEMENT_STEPS):
-        actions = torch.stack([p(obs, info) for p in policies])  # [R + 1, B, A]
+        actions = torch.stack([p(obs, info) for p in policies])  # [R + F, B, A]
         choice = safe_set(info).sum(-1) >= 2  # [B, A]
-        picks = actions[:, choice]  # [R + 1, C]
+        picks = actions[:, choice]  # [R + F, C]
         same += (picks.unsqueeze(0) == picks.unsqueeze(1)).sum(-1)
         choices += int(choice.sum())
         obs, _, _, _, _, info = test_env.step(actions[0])
@@ -116,7 +157,7 @@ def agreement_cell(
 def agreement_lines(value: dict, seeds: int) -> list[str]:
     """The agreement table's rows: mean share over pairs of distinct runs, by kind of pair."""
     share = torch.tensor(value["agreement"])
-    gt, fc, idm = list(range(seeds)), list(range(seeds, 2 * seeds)), 2 * seeds
+    gt, fc, idm, rule = list(range(seeds)), list(range(seeds, 2 * seeds)), 2 * seeds, 2 * seeds + 1
 
     def mean(pairs: list[tuple[int, int]]) -> str:
         values = [float(share[i, j]) for i, j in pairs if i != j]
@@ -129,6 +170,9 @@ def agreement_lines(value: dict, seeds: int) -> list[str]:
         f"| GT with FC (any seeds) | {mean([(i, j) for i in gt for j in fc])} |",
         f"| GT with IDM-MOBIL | {mean([(i, idm) for i in gt])} |",
         f"| FC with IDM-MOBIL | {mean([(j, idm) for j in fc])} |",
+        f"| GT with the fastest safe action | {mean([(i, rule) for i in gt])} |",
+        f"| FC with the fastest safe action | {mean([(j, rule) for j in fc])} |",
+        f"| IDM-MOBIL with the fastest safe action | {mean([(idm, rule)])} |",
     ]
 
 
@@ -173,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         env=env,
         episodes=args.episodes,
         runs=[str(root / t.folder) for t in order],
+        references=["idm-mobil", "fastest-safe"],
     )
     agree = dataclasses.replace(
         agree, deps=tuple(t.id for t in order), dep_folders=tuple(t.folder for t in order)
