@@ -1,5 +1,5 @@
-"""Process-wide settings under which the batched CPU code runs fast: torch's thread count and
-glibc's handling of freed memory.
+"""Process-wide settings under which the batched CPU code runs fast: torch's thread count,
+glibc's handling of freed memory and the cyclic garbage collector's view of long-lived objects.
 
 A training cycle and a compiled env step allocate and free many large tensors every call.
 glibc's malloc serves large sizes from fresh `mmap` pages and gives them back on `free`, so
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
 import platform
 
@@ -105,3 +106,29 @@ def set_threads(threads: int) -> int:
     if threads:
         torch.set_num_threads(threads)
     return torch.get_num_threads()
+
+
+def freeze_long_lived_objects() -> None:
+    """Collect garbage once, then take every object alive now out of the cyclic garbage
+    collector's scans (`gc.freeze`).
+
+    A full collection scans every tracked object of the process: torch's and its imports'
+    (sympy and inductor's under torch.compile) make that about 150 ms, once every 60 or so
+    intersection steps at B = 512 (2.3-2.6 ms per step of a 75 ms step; 0.02 ms frozen, by hand
+    on 2026-12-25 with `gc.callbacks`), and a shielded step that lands on one takes three times
+    its usual time. The objects frozen are the modules and the state a command keeps until it
+    exits; anything made later is collected as before, but an object frozen here that a later
+    cycle of references alone keeps is never freed, so only a process that runs one command
+    calls it: the `safecav` command (`safecav.experiments.cli.entry`) and the harness's worker
+    processes, when they start (not `cli.main`, which tests call in their own process).
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def freeze_again() -> None:
+    """In a process that froze its objects (`freeze_long_lived_objects`), freeze what it made
+    since, e.g. the modules and graphs a first compiled training cycle imported; elsewhere
+    nothing."""
+    if gc.get_freeze_count():
+        freeze_long_lived_objects()

@@ -20,7 +20,7 @@ from safecav.experiments.overrides import add_set_option
 from safecav.experiments.train import TrainingInterrupted
 from safecav.policies import policy_names
 from safecav.protocol import TEST_SEED_BASE
-from safecav.runtime import keep_freed_memory
+from safecav.runtime import freeze_long_lived_objects, keep_freed_memory
 from safecav.safety import SHIELD_MODES, SHIELD_PRESETS
 from safecav.scenarios import scenario_names
 
@@ -197,6 +197,13 @@ def _parser() -> argparse.ArgumentParser:
     add_reproduce_parser(sub, _positive_int)
     add_compare_parser(sub)
     return p
+
+
+def entry() -> int:
+    """The `safecav` command: `main` in a process of its own, its long-lived objects out of the
+    garbage collector's full scans (no 150 ms pauses over torch's imports, safecav/runtime.py)."""
+    freeze_long_lived_objects()
+    return main()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -46,7 +46,7 @@ from safecav.config import ConfigError
 from safecav.experiments.evaluate import run_episodes
 from safecav.policies import make_policy
 from safecav.protocol import validation_seed
-from safecav.runtime import set_threads
+from safecav.runtime import freeze_again, set_threads
 
 PROGRESS_SECONDS = 30.0
 """Wall time [s] between plain-text progress lines when stdout is not a terminal."""
@@ -253,6 +253,8 @@ def train(
                 metrics = trainer.cycle()
                 now = time.perf_counter()
                 metrics["perf/agent_steps_per_s"] = per_cycle * trainer.env.num_agents / (now - t0)
+                if done_here == 0:
+                    freeze_again()  # what the first cycle compiled and imported
                 rows.writerow(
                     [trainer.steps, trainer.cycles, *(metrics.get(k, "") for k in METRIC_KEYS)]
                 )

@@ -54,7 +54,7 @@ from safecav.experiments.train import TrainingInterrupted, train
 from safecav.files import atomic_write_bytes, write_new
 from safecav.policies import make_policy
 from safecav.protocol import is_test_seed
-from safecav.runtime import keep_freed_memory
+from safecav.runtime import freeze_long_lived_objects, keep_freed_memory
 
 RESULT_FILE = "result.json"
 """Written last into a job's folder: its presence means the job is finished."""
@@ -309,6 +309,7 @@ def _stop_on_sigterm(signum, frame) -> None:
 
 def _init_worker(threads: int) -> None:
     torch.set_num_threads(max(1, threads))
+    freeze_long_lived_objects()  # a process that only runs jobs (safecav/runtime.py)
     # A Ctrl-C in the terminal reaches every process of the group; the workers leave it to the
     # harness's process, which stops them all the same way (`LocalExecutor.interrupt`), as it
     # does when the harness alone gets SIGINT or SIGTERM.
