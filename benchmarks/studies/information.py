@@ -41,6 +41,7 @@ from safecav.experiments.evaluate import run_episodes
 from safecav.experiments.stats import mean_interval
 from safecav.policies import make_policy
 from safecav.policies.base import safe_set
+from safecav.policies.reference import first_safe_in_order
 from safecav.sim.actions import (
     BRAKE,
     CHANGE_LANE_LEFT,
@@ -98,18 +99,9 @@ def evaluate_cell(
 def fastest_safe(env):
     """A rule for reference: the strongest safe throttle, else keep the lane and speed, else a
     lane change, else brake (the emergency stop where nothing is safe)."""
-    k = env.num_actions
-    order = [*range(k - 1, FIRST_THROTTLE - 1, -1), KEEP_LANE_SPEED]
-    order += [CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, BRAKE]
-    preference = torch.zeros(k)
-    preference[torch.tensor(order)] = torch.arange(k, 0, -1).float()
-
-    def act(obs, info) -> torch.Tensor:
-        safe = safe_set(info)
-        choice = torch.where(safe, preference, 0.0).argmax(-1)
-        return torch.where(safe.any(-1), choice, env.emergency_stop)
-
-    return act
+    throttles = list(range(env.num_actions - 1, FIRST_THROTTLE - 1, -1))
+    order = [*throttles, KEEP_LANE_SPEED, CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT, BRAKE]
+    return first_safe_in_order(env, order)
 
 
 REFERENCES = {

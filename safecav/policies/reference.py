@@ -19,6 +19,24 @@ from safecav.sim.actions import (
 )
 
 
+def first_safe_in_order(env, order: list[int]) -> Policy:
+    """Each agent takes the first safe action (the available ones without a shield) of
+    `order`, the emergency stop where none is safe; deterministic."""
+    k = env.num_actions
+    # score: higher for earlier preference, so argmax over safe actions picks the first one
+    preference = torch.zeros(k, device=env.device)
+    preference[torch.tensor(order, device=env.device)] = torch.arange(
+        k, k - len(order), -1, device=env.device
+    ).float()
+
+    def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
+        safe = safe_set(info)
+        choice = torch.where(safe, preference, torch.zeros_like(preference)).argmax(-1)
+        return torch.where(safe.any(-1), choice, env.emergency_stop)
+
+    return act
+
+
 def keep_lane_policy(env, seed: int = 0) -> Policy:
     """Every agent keeps its lane and speed (KEEP_LANE_SPEED); deterministic (`seed` unused).
 
@@ -26,19 +44,14 @@ def keep_lane_policy(env, seed: int = 0) -> Policy:
     order BRAKE, THROTTLE_1..k, lane changes, and the emergency stop when none is safe.
     """
     shape = (env.num_envs, env.num_agents)
-    device = env.device
     k = env.num_actions
     order = [KEEP_LANE_SPEED, BRAKE, *range(FIRST_THROTTLE, k), CHANGE_LANE_LEFT, CHANGE_LANE_RIGHT]
-    # score: higher for earlier preference, so argmax over safe actions picks the first one
-    preference = torch.zeros(k, device=device)
-    preference[torch.tensor(order, device=device)] = torch.arange(k, 0, -1, device=device).float()
+    shielded = first_safe_in_order(env, order)
 
     def act(obs: dict[str, torch.Tensor], info: dict[str, Any]) -> torch.Tensor:  # [B, A]
         if env.shield is None:
-            return torch.full(shape, KEEP_LANE_SPEED, dtype=torch.long, device=device)
-        safe = safe_set(info)
-        choice = torch.where(safe, preference, torch.zeros_like(preference)).argmax(-1)
-        return torch.where(safe.any(-1), choice, env.emergency_stop)
+            return torch.full(shape, KEEP_LANE_SPEED, dtype=torch.long, device=env.device)
+        return shielded(obs, info)
 
     return act
 

@@ -116,7 +116,7 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         boxes = road.buildings.to(ex.dtype) + grow
         # Each lane's nearest points to test first: a lane with one behind a building needs
         # no test further out.
-        rank = test.cumsum(-1, dtype=torch.int32)  # 1 for a lane's first point to test
+        rank = test.cumsum(-1)  # 1 for a lane's first point to test
         bounds = (0, *NEAR_POINTS, seen.shape[-1])
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             now = test & (rank > lo) & (rank <= hi) & (index < first.unsqueeze(-1))
