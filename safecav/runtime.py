@@ -113,10 +113,10 @@ def freeze_long_lived_objects() -> None:
     collector's scans (`gc.freeze`).
 
     A full collection scans every tracked object of the process: torch's and its imports'
-    (sympy and inductor's under torch.compile) make that about 150 ms, once every 60 or so
-    intersection steps at B = 512 (2.3-2.6 ms per step of a 75 ms step; 0.02 ms frozen, by hand
-    on 2026-12-25 with `gc.callbacks`), and a shielded step that lands on one takes three times
-    its usual time. The objects frozen are the modules and the state a command keeps until it
+    (sympy and inductor's under torch.compile) make that 214,000 objects and 110-150 ms, within
+    every 60-120 intersection steps at B = 512: about 1 ms per step of a 54 ms step over 120
+    steps, 0.01 frozen (benchmarks/timing/gc_pauses.py), and the step it lands on takes three
+    times its usual time. The objects frozen are the modules and the state a command keeps until it
     exits; anything made later is collected as before, but an object frozen here that a later
     cycle of references alone keeps is never freed, so only a process that runs one command
     calls it: the `safecav` command (`safecav.experiments.cli.entry`) and the harness's worker

@@ -1,11 +1,11 @@
 """Before/after of the simulator step, interleaved in one run so that both see the same load.
 
 The machine is shared, so a time measured on another day is no baseline. This script times
-`env.step` of `highway-hard` at one B (random available actions, sampling included, as in
-benchmarks/timing/sim_throughput.py) for a "before" source tree and for this one (eager and
-compiled), round after round, each arm in a fresh subprocess, and reports the median and best
-ms per step of each arm over the rounds, with aten ops per step from torch.profiler. Export
-the before tree with git, e.g.
+`env.step` of one scenario (`--scenario`, default `highway-hard`) at one B (random available
+actions, sampling included, as in benchmarks/timing/sim_throughput.py) for a "before" source
+tree and for this one (eager and compiled), round after round, each arm in a fresh
+subprocess, and reports the median and best ms per step of each arm over the rounds, with aten
+ops per step from torch.profiler. Export the before tree with git, e.g.
 
     mkdir /tmp/safecav-before && git archive c53ae59 safecav | tar -x -C /tmp/safecav-before
     python -m benchmarks.timing.sim_step_ab --before /tmp/safecav-before --before-label c53ae59
@@ -31,6 +31,7 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
+from safecav.scenarios import SCENARIO_NAMES
 
 SECTION = "sim_step_ab"
 TITLE = "Simulator step before and after the fused step (issue 10)"
@@ -89,7 +90,7 @@ print(json.dumps({"ms": 1000 * wall / steps, "ops": ops / int(ops_steps), "setup
 def run_arm(tree: Path, threads: int, mode: str, args: argparse.Namespace) -> dict:
     """One measurement of one arm in a fresh interpreter importing safecav from `tree`."""
     env = dict(os.environ, PYTHONPATH=str(tree))
-    code = CHILD % {"scenario": SCENARIO}
+    code = CHILD % {"scenario": args.scenario}
     argv = [str(threads), mode, str(args.batch), str(args.window), str(args.warmup), "10"]
     argv.append(args.shield)
     out = subprocess.run(
@@ -120,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--before", required=True, type=Path, help="source tree of the baseline")
     ap.add_argument("--before-label", default="", help="name of the baseline (e.g. its commit)")
+    ap.add_argument("--scenario", default=SCENARIO, choices=SCENARIO_NAMES, help="scenario")
     ap.add_argument("--batch", type=int, default=512, help="parallel episodes B")
     ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
     ap.add_argument("--rounds", type=int, default=3, help="rounds over all arms")
@@ -186,8 +188,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{utc_now()}; before = commit "
             f"{args.before_label or git_commit(args.before)}, after = commit {git_commit(HERE)}.",
             "",
-            f"`{SCENARIO}`, B = {args.batch}, shield {args.shield}, random available (with the "
-            "shield: safe) actions, sampling timed too, "
+            f"`{args.scenario}`, B = {args.batch}, shield {args.shield}, random available "
+            "(with the shield: safe) actions, sampling timed too, "
             f"{args.rounds} rounds; in each round every arm runs in a fresh process "
             f"({args.warmup:g} s warm-up, then a {args.window:g} s window), so that all arms "
             "see the same load. aten ops per step: every `aten::` event torch.profiler records "

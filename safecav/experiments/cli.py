@@ -201,7 +201,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def entry() -> int:
     """The `safecav` command: `main` in a process of its own, its long-lived objects out of the
-    garbage collector's full scans (no 150 ms pauses over torch's imports, safecav/runtime.py)."""
+    garbage collector's full scans (no 110-150 ms pauses over torch's imports; runtime.py)."""
     freeze_long_lived_objects()
     return main()
 
