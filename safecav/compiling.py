@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import shutil
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -26,15 +27,29 @@ def compiler_available() -> bool:
     return shutil.which("g++") is not None or shutil.which("c++") is not None
 
 
+STATIC_OPTIONS: dict[str, Any] = {"cpp.vec_isa_ok": False}
+"""Inductor's options for every graph compiled in this process (`compile_static`, and the
+probe of `compiler_works`). They must be the same for all: inductor decides once per process
+which SIMD instruction sets its C++ may use (`torch._inductor.cpu_vec_isa.valid_vec_isa_list`
+is cached on its first call, under the options of the graph compiled first). The probe
+compiled without `cpp.vec_isa_ok=False` until 2026-12-25, so every graph of a default-compiled
+training run was vectorised after all, and one of them (a masked tail of the shield's verdict
+at the intersection) failed its bounds check on lanes past the tail, 2-3 minutes into
+intersection gt-ca2c runs of the paper preset. tests/test_compiling.py checks a fresh process."""
+
+
 @functools.cache
 def compiler_works() -> bool:
     """Whether torch.compile builds and runs a small function here (once per process): a C++
     compiler on the PATH is not enough where, for example, Python's headers are missing, and
-    a default that then failed deep inside inductor would stop a run that eager would train."""
+    a default that then failed deep inside inductor would stop a run that eager would train.
+    The probe compiles with `STATIC_OPTIONS`, as every graph after it."""
     if not compiler_available():
         return False
     try:
-        double = torch.compile(lambda x: 2.0 * x + 1.0, dynamic=False, fullgraph=True)
+        double = torch.compile(
+            lambda x: 2.0 * x + 1.0, dynamic=False, fullgraph=True, options=dict(STATIC_OPTIONS)
+        )
         return bool((double(torch.ones(3)) == 3.0).all())
     except Exception:  # any failure of the toolchain means: step eagerly
         return False
@@ -79,17 +94,77 @@ def compile_static(
     again, the hash and noise draws inlined into one giant loop nest, and 32 ms with it
     (eager: 44 ms; measured beside two benchmark processes on the 2 cores).
     """
-    options: dict[str, Any] = {"cpp.vec_isa_ok": False}
+    options = dict(STATIC_OPTIONS)
     if store_shared:
         options["realize_reads_threshold"] = 1
         options["realize_opcount_threshold"] = 30
     compiled = torch.compile(fn, dynamic=False, fullgraph=True, options=options)
     if not data_dependent:
-        return compiled
+        return eager_on_failure(compiled, fn)
 
     @functools.wraps(fn)
     def run(*args: Any, **kwargs: Any) -> Any:
         with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=True):
             return compiled(*args, **kwargs)
 
-    return run
+    return eager_on_failure(run, fn)
+
+
+class CompileFallbackWarning(RuntimeWarning):
+    """A compiled function failed where its eager reference ran: the process steps eagerly
+    from there on (slower, and equal to the compiled results only to float rounding)."""
+
+
+def eager_on_failure(compiled: Callable[..., Any], eager: Callable[..., Any]) -> Callable[..., Any]:
+    """`compiled`, or `eager` from the first call on which `compiled` raises and `eager` does
+    not, with one `CompileFallbackWarning` that names the function and the error.
+
+    Compiling is a default chosen for speed (`default_compile`), so it must not stop a run that
+    eager would finish: paper-preset runs of 2026-12-25 died minutes in on an inductor kernel's
+    own bounds check ("index out of bounds" in its C++; see `STATIC_OPTIONS` for that cause),
+    and a kernel loaded from a damaged cache fails the same way. An error that eager raises
+    too is the function's own and is raised as is.
+    The functions compiled here return new tensors and write none of their inputs, so the
+    eager call sees the inputs the compiled one got."""
+    fallen_back = False
+
+    @functools.wraps(eager)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        nonlocal fallen_back
+        if fallen_back:
+            return eager(*args, **kwargs)
+        try:
+            return compiled(*args, **kwargs)
+        except Exception as error:
+            result = eager(*args, **kwargs)  # raises the function's own error, if it has one
+            fallen_back = True
+            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            warnings.warn(
+                CompileFallbackWarning(
+                    f"the compiled {function_name(eager)} failed "
+                    f"({type(error).__name__}: {first_line[:300]}); this process runs it "
+                    f"eagerly from now on. If inductor's cache was damaged, remove "
+                    f"{inductor_cache_dir()} (or set TORCHINDUCTOR_CACHE_DIR) and run again."
+                ),
+                stacklevel=2,
+            )
+            return result
+
+    return call
+
+
+def function_name(fn: Callable[..., Any]) -> str:
+    """`fn`'s qualified name, through `functools.partial`."""
+    while isinstance(fn, functools.partial):
+        fn = fn.func
+    return getattr(fn, "__qualname__", repr(fn))
+
+
+def inductor_cache_dir() -> str:
+    """Where inductor keeps its compiled kernels between processes."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+        return cache_dir()
+    except Exception:  # a private module of torch: its place may change between versions
+        return "inductor's cache directory (TORCHINDUCTOR_CACHE_DIR)"
