@@ -9,7 +9,14 @@ from pathlib import Path
 import pytest
 
 from safecav.config import ConfigError
-from safecav.experiments.harness.jobs import RESULT_FILE, Job, read_result, run_graph, run_job
+from safecav.experiments.harness.jobs import (
+    RESULT_FILE,
+    Job,
+    JobFailed,
+    read_result,
+    run_graph,
+    run_job,
+)
 
 
 def count_calls(n: int, folder: Path) -> dict:
@@ -199,3 +206,49 @@ def test_a_training_job_stopped_by_a_signal_stops_the_harness(tmp_path):
         run_graph([_call(3)], tmp_path, executor, echo=lambda _: None)
     assert caught.value.signum == signal.SIGTERM and executor.interrupted == ["cell-3"]
     assert " interrupted cell-3" in (tmp_path / LOG_FILE).read_text()
+
+
+def fails(n: int, folder: Path) -> dict:
+    raise RuntimeError(f"kernel {n}: index out of bounds")
+
+
+class _TwoSlotExecutor:
+    """Two slots; the first job submitted finishes first, the other stays under way."""
+
+    slots = 2
+
+    def __init__(self, root: Path):
+        self.root, self.started = root, []
+
+    def submit(self, job: Job) -> str:
+        self.started.append(job.id)
+        return job.id
+
+    def wait(self, handles):
+        return handles[:1]
+
+    def result(self, handle: str) -> dict:
+        job = next(j for j in self.jobs if j.id == handle)
+        return run_job(job, self.root, threads=1)
+
+    def close(self):
+        pass
+
+
+def test_a_failed_job_is_said_at_once_and_stops_the_call(tmp_path):
+    """The failure is printed when it happens, with the jobs still under way (the pool lets
+    them finish before the call ends), logged, and no further job starts."""
+    jobs = [_call(1, f"{__name__}:fails"), _call(2), _call(3)]
+    executor = _TwoSlotExecutor(tmp_path)
+    executor.jobs = jobs
+    said: list[str] = []
+    with pytest.raises(JobFailed, match="job cell-1 failed: kernel 1: index out of bounds"):
+        run_graph(jobs, tmp_path, executor, echo=said.append)
+    assert executor.started == ["cell-1", "cell-2"]  # cell-3 never started
+    assert said[-1] == (
+        "job cell-1 failed: kernel 1: index out of bounds; the call stops once the 1 other "
+        "job(s) under way finish (Ctrl-C: at once, runs resume from their checkpoints)"
+    )
+    log = (tmp_path / "jobs.log").read_text()
+    assert "failed cell-1 RuntimeError('kernel 1: index out of bounds')" in log
+    assert not (tmp_path / "cells/1" / RESULT_FILE).exists()
