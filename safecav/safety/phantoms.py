@@ -103,6 +103,13 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         edge, _ = radar_edge_now(obs, st)
         radar_seen = geo.radar_inside[rm] & (geo.point_t[rm] <= edge[rb, ra, rm].unsqueeze(-1))
     first = _first_true(point_ok & ~(seen | radar_seen))  # [R] out of sight by range
+    points = seen.shape[-1]
+    cap = int(first.max()) if first.numel() and not torch.compiler.is_compiling() else points
+    if 0 < cap < points:
+        # Eagerly, the tests below run on the points before the furthest first point out of
+        # range (the intersection, B = 512: at most 27 of 76); a compiled graph keeps its
+        # fixed shapes. Same values, same operations: the same index.
+        lx, ly, seen, radar_seen = lx[:, :cap], ly[:, :cap], seen[:, :cap], radar_seen[:, :cap]
     has_buildings = road.buildings is not None and road.buildings.numel() > 0
     index = torch.arange(seen.shape[-1], device=seen.device)
     test = seen & ~radar_seen & (index < first.unsqueeze(-1))
