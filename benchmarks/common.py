@@ -19,6 +19,7 @@ import platform
 import shlex
 import sys
 import time
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from typing import Any
 import torch
 
 import safecav
+from safecav.compiling import CompileFallbackWarning
 from safecav.docsections import replace_section
 from safecav.experiments.harness.jobs import (
     HarnessInterrupted,
@@ -36,6 +38,19 @@ from safecav.experiments.harness.jobs import (
 )
 from safecav.files import atomic_write_bytes
 from safecav.runtime import keep_freed_memory
+
+# A benchmark names the path it measures: a compiled graph that fell back to eager
+# (`safecav.compiling.eager_on_failure`) would time eager under the name "compiled".
+warnings.simplefilter("error", CompileFallbackWarning)
+FALLBACK_IS_AN_ERROR = """
+import warnings
+try:
+    from safecav.compiling import CompileFallbackWarning
+    warnings.simplefilter("error", CompileFallbackWarning)
+except ImportError:  # a tree from before the fallback
+    pass
+"""
+"""The same for a measuring child process (`python -c`), whatever tree it imports."""
 
 ROOT = Path(__file__).resolve().parent.parent
 """The repository."""

@@ -27,15 +27,19 @@ def compiler_available() -> bool:
     return shutil.which("g++") is not None or shutil.which("c++") is not None
 
 
-STATIC_OPTIONS: dict[str, Any] = {"cpp.vec_isa_ok": False}
-"""Inductor's options for every graph compiled in this process (`compile_static`, and the
-probe of `compiler_works`). They must be the same for all: inductor decides once per process
-which SIMD instruction sets its C++ may use (`torch._inductor.cpu_vec_isa.valid_vec_isa_list`
-is cached on its first call, under the options of the graph compiled first). The probe
-compiled without `cpp.vec_isa_ok=False` until 2026-12-25, so every graph of a default-compiled
-training run was vectorised after all, and one of them (a masked tail of the shield's verdict
-at the intersection) failed its bounds check on lanes past the tail, 2-3 minutes into
-intersection gt-ca2c runs of the paper preset. tests/test_compiling.py checks a fresh process."""
+STATIC_OPTIONS: dict[str, Any] = {"cpp.vec_isa_ok": False, "cpp.simdlen": 1}
+"""Inductor's options for every graph compiled here (`compile_static`, and the probe of
+`compiler_works`): scalar C++ loops. `cpp.vec_isa_ok=False` alone does not make them so:
+inductor decides once per process which SIMD instruction sets its C++ may use
+(`torch._inductor.cpu_vec_isa.valid_vec_isa_list` is cached on its first call, under the
+options of the graph compiled first), and the probe compiled without it until 2026-12-25, so
+every graph of a default-compiled training run was vectorised after all; one of them (a masked
+tail of the shield's verdict at the intersection) failed its bounds check on lanes past the
+tail minutes into paper-preset gt-ca2c runs. `cpp.simdlen` = 1 matches no instruction set, and
+inductor reads it on every compilation, so a graph compiles scalar whatever the process
+compiled before. It also keys inductor's cache apart from the vectorised sources those runs
+left under the old options, which a scalar build cannot compile ("'at::vec' has not been
+declared"). tests/test_compiling.py checks a fresh process."""
 
 
 @functools.cache
@@ -138,12 +142,10 @@ def eager_on_failure(compiled: Callable[..., Any], eager: Callable[..., Any]) ->
         except Exception as error:
             result = eager(*args, **kwargs)  # raises the function's own error, if it has one
             fallen_back = True
-            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
             warnings.warn(
                 CompileFallbackWarning(
-                    f"the compiled {function_name(eager)} failed "
-                    f"({type(error).__name__}: {first_line[:300]}); this process runs it "
-                    f"eagerly from now on. If inductor's cache was damaged, remove "
+                    f"the compiled {function_name(eager)} failed ({describe(error)}); this "
+                    "process runs it eagerly from now on. If inductor's cache was damaged, remove "
                     f"{inductor_cache_dir()} (or set TORCHINDUCTOR_CACHE_DIR) and run again."
                 ),
                 stacklevel=2,
@@ -151,6 +153,18 @@ def eager_on_failure(compiled: Callable[..., Any], eager: Callable[..., Any]) ->
             return result
 
     return call
+
+
+def describe(error: BaseException) -> str:
+    """The error's type and first line, and its cause's (inductor wraps the compiler's error:
+    "BackendCompilerFailed: backend='inductor' raised:")."""
+
+    def line(e: BaseException) -> str:
+        first = (str(e).strip().splitlines() or [""])[0]
+        return f"{type(e).__name__}: {first[:300]}"
+
+    cause = getattr(error, "inner_exception", None) or error.__cause__
+    return line(error) + (f"; {line(cause)}" if cause is not None else "")
 
 
 def function_name(fn: Callable[..., Any]) -> str:

@@ -90,29 +90,40 @@ def test_an_env_whose_compiled_step_fails_steps_as_the_eager_env(monkeypatch, sc
     assert compiling.function_name(_double) == "_double"
 
 
-PROBE_THEN_COMPILE = """
+AFTER_ANOTHER_GRAPH = """
 import torch
-from torch._inductor import cpu_vec_isa
 from safecav import compiling
-assert compiling.compiler_works()
-step = compiling.compile_static(lambda x, i: (x[i] * 2.0 + 1.0).sum(-1))
+if {probe_first}:
+    assert compiling.compiler_works()
+else:  # a third party compiles first, with inductor's default options
+    torch.compile(lambda x: (x * 2.0 + 1.0).sum(-1))(torch.randn(64, 37))
+step = compiling.compile_static(lambda x, i: (x[i] * 3.0 - 1.0).sum(-1))
 step(torch.randn(64, 37), torch.randint(0, 64, (50,)))
-print(len(cpu_vec_isa.valid_vec_isa_list()))
 """
 
 
 @pytest.mark.skipif(not compiling.compiler_available(), reason="no C++ compiler for inductor")
-def test_the_compiler_probe_leaves_every_graph_of_the_process_scalar(tmp_path):
-    """Inductor picks its SIMD sets once per process, under the graph compiled first: the
-    probe of `compiler_works` must not make the graphs after it vectorised (a fresh process,
-    with a cache of its own)."""
-    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}
+@pytest.mark.parametrize("probe_first", [True, False])
+def test_a_graph_compiles_scalar_whatever_the_process_compiled_before(tmp_path, probe_first):
+    """Inductor picks its SIMD sets once per process, under the graph compiled first: neither
+    the probe of `compiler_works` nor another library's graph may make this project's graphs
+    vectorised (a fresh process, with a cache of its own; the C++ of every graph read from
+    inductor's output-code log)."""
+    env = {
+        **os.environ,
+        "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor"),
+        "TORCH_LOGS": "output_code",
+    }
     out = subprocess.run(
-        [sys.executable, "-c", PROBE_THEN_COMPILE],
+        [sys.executable, "-c", AFTER_ANOTHER_GRAPH.format(probe_first=probe_first)],
         env=env,
         capture_output=True,
         text=True,
         timeout=300,
         check=True,
     )
-    assert out.stdout.strip().splitlines()[-1] == "0", out.stdout
+    graphs = out.stderr.split("Output code")[1:]
+    assert len(graphs) >= 2, out.stderr[-2000:]
+    if not probe_first:
+        assert "at::vec" in graphs[0]  # the other library's graph: vectorised, as it asked
+    assert not any("at::vec" in code for code in graphs[1:])

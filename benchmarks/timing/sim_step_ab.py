@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.common import (
+    FALLBACK_IS_AN_ERROR,
     ROOT,
     command_line,
     load_average,
@@ -46,6 +47,7 @@ import torch
 threads, mode, batch, window, warmup, ops_steps, shield = sys.argv[1:8]
 torch.set_num_threads(int(threads))
 import safecav
+%(fallback)s
 from torch.profiler import ProfilerActivity, profile, record_function
 kw = {"compile": True} if mode == "compiled" else {}
 t0 = time.perf_counter()
@@ -90,7 +92,7 @@ print(json.dumps({"ms": 1000 * wall / steps, "ops": ops / int(ops_steps), "setup
 def run_arm(tree: Path, threads: int, mode: str, args: argparse.Namespace) -> dict:
     """One measurement of one arm in a fresh interpreter importing safecav from `tree`."""
     env = dict(os.environ, PYTHONPATH=str(tree))
-    code = CHILD % {"scenario": args.scenario}
+    code = CHILD % {"scenario": args.scenario, "fallback": FALLBACK_IS_AN_ERROR}
     argv = [str(threads), mode, str(args.batch), str(args.window), str(args.warmup), "10"]
     argv.append(args.shield)
     out = subprocess.run(

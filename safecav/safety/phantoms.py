@@ -104,7 +104,7 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         radar_seen = geo.radar_inside[rm] & (geo.point_t[rm] <= edge[rb, ra, rm].unsqueeze(-1))
     first = _first_true(point_ok & ~(seen | radar_seen))  # [R] out of sight by range
     points = seen.shape[-1]
-    cap = int(first.max()) if first.numel() and not torch.compiler.is_compiling() else points
+    cap = points if torch.compiler.is_compiling() or first.numel() == 0 else int(first.max())
     if 0 < cap < points:
         # Eagerly, the tests below run on the points before the furthest first point out of
         # range (the intersection, B = 512: at most 27 of 76); a compiled graph keeps its
