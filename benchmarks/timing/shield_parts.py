@@ -1,12 +1,13 @@
 """Where the shield's verdict spends its time: every function of `safecav.safety`, timed inside
 `Shield.solve` as the env calls it.
 
-For each scenario, B episodes of a shielded random driver (uniform among the safe actions),
-stepped by `safecav.make(..., shield="mask")` with its sight memory; on `--states` of their
-states (two steps apart, after ten steps) the verdict `env.shield.solve(obs, available, sight)`
-runs eagerly with every module-level function of the `safecav.safety` modules wrapped in a
-timer (inclusive: a function's time contains its callees'). The wrapper costs about a
-microsecond per call, which the `calls` column bounds. Reported per verdict: each function's
+For each scenario, B episodes of the shielded random driver (`random_policy`: uniform among
+the safe actions, the emergency stop where none is), stepped by `safecav.make(...,
+shield="mask")` with its sight memory; on `--states` of their states (two steps apart, after
+ten steps) the verdict `env.shield.solve(obs, available, sight)` runs eagerly with every
+module-level function of the `safecav.safety` modules wrapped in a timer (inclusive: a
+function's time contains its callees'). The wrapper costs about a microsecond per call, which
+the `calls` column bounds. Reported per verdict: each function's
 inclusive milliseconds, its calls, and its share of `Shield.solve`.
 
 It is the profile to start from when making the shield faster (issue 32): torch's profiler
@@ -29,8 +30,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import torch
-
 import safecav
 import safecav.safety
 from benchmarks.common import (
@@ -43,6 +42,7 @@ from benchmarks.common import (
     utc_now,
     write_section,
 )
+from safecav.policies.reference import random_policy
 from safecav.runtime import set_threads
 from safecav.safety.shield import Shield
 
@@ -105,17 +105,14 @@ class PartTimer:
 
 
 def shielded_states(scenario: str, batch: int, count: int, seed: int = 3):
-    """`count` (env, obs, available, sight) of a shielded random driver, 2 steps apart."""
-    env = safecav.make(
-        scenario, num_envs=batch, seed=seed, shield="mask", invalid_action="substitute"
-    )
-    _, info = env.reset()
-    gen = torch.Generator().manual_seed(seed)
+    """`count` (obs, available, sight) of the shielded random driver (`random_policy`), 2 steps
+    apart, and its env."""
+    env = safecav.make(scenario, num_envs=batch, seed=seed, shield="mask")
+    driver = random_policy(env, seed)
+    obs, info = env.reset()
     out = []
     for t in range(10 + 2 * count):
-        allowed = info["available_actions"] & info["safe_actions"]
-        score = torch.rand(allowed.shape, generator=gen).masked_fill(~allowed, -1.0)
-        obs, _, _, _, _, info = env.step(score.argmax(-1))
+        obs, _, _, _, _, info = env.step(driver(obs, info))
         if t >= 10 and t % 2 == 0:
             out.append((obs, info["available_actions"], env.memory.sight))
     return env, out
@@ -139,7 +136,7 @@ def profile(scenario: str, batch: int, count: int) -> tuple[int, list[tuple[str,
 
 
 def table(scenario: str, batch: int, agents: int, rows: list[tuple[str, float, float]]) -> str:
-    total = dict((k, ms) for k, ms, _ in rows)["Shield.solve"]
+    total = next(ms for name, ms, _ in rows if name == "Shield.solve")
     lines = [
         f"### {scenario}: B = {batch}, {agents} agents, {batch * agents:,} agents per verdict",
         "",

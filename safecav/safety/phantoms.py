@@ -107,8 +107,8 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     cap = points if torch.compiler.is_compiling() or first.numel() == 0 else int(first.max())
     if 0 < cap < points:
         # Eagerly, the tests below run on the points before the furthest first point out of
-        # range (the intersection, B = 512: at most 27 of 76); a compiled graph keeps its
-        # fixed shapes. Same values, same operations: the same index.
+        # range (the intersection, B = 512, a shielded random driver: 46-50 of 76); a compiled
+        # graph keeps its fixed shapes. Same values, same operations: the same index.
         lx, ly, seen, radar_seen = lx[:, :cap], ly[:, :cap], seen[:, :cap], radar_seen[:, :cap]
     has_buildings = road.buildings is not None and road.buildings.numel() > 0
     index = torch.arange(seen.shape[-1], device=seen.device)

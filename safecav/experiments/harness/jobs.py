@@ -562,18 +562,14 @@ def run_graph(jobs: list[Job], root: Path, executor, echo=print) -> dict[str, di
                         raise _Interrupted(stop.signum) from None
                     except Exception as err:
                         _log(root, "failed", job.id, repr(err)[:300])
-                        others = len(running) - 1
                         # Said at once: the pool lets the jobs under way finish (their work is
                         # kept) before the call stops, which can take as long as a training run.
-                        echo(
-                            f"job {job.id} failed: {err}"
-                            + (
-                                f"; the call stops once the {others} other job(s) under way "
-                                "finish (Ctrl-C: at once, runs resume from their checkpoints)"
-                                if others
-                                else ""
-                            )
+                        others = len(running) - 1
+                        waiting = (
+                            f"; the call stops once the {others} other job(s) under way finish "
+                            "(Ctrl-C: at once, runs resume from their checkpoints)"
                         )
+                        echo(f"job {job.id} failed: {err}{waiting if others else ''}")
                         raise JobFailed(f"job {job.id} failed: {err}") from err
                     del running[handle]
                     seconds = results[job.id]["seconds"]
