@@ -126,4 +126,6 @@ def test_a_graph_compiles_scalar_whatever_the_process_compiled_before(tmp_path, 
     assert len(graphs) >= 2, out.stderr[-2000:]
     if not probe_first:
         assert "at::vec" in graphs[0]  # the other library's graph: vectorised, as it asked
-    assert not any("at::vec" in code for code in graphs[1:])
+    # This project's graphs, the probe's included when it ran first.
+    ours = graphs if probe_first else graphs[1:]
+    assert not any("at::vec" in code for code in ours)
