@@ -15,7 +15,7 @@ import torch
 
 from safecav.safety.barriers import BIG, Rows
 from safecav.safety.context import Setting, as_index, ego, veh
-from safecav.safety.sightlines import vehicles_hide
+from safecav.safety.sightlines import first_hidden, first_true
 
 HIDDEN_STEP = 4.0
 """Spacing of the points behind the ego where a hidden vehicle is looked for [m]."""
@@ -41,14 +41,6 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     x_e, y_e = ego(obs, "x"), ego(obs, "y")
     count = int(math.ceil(st.sensor_range / HIDDEN_STEP))
     back = HIDDEN_STEP * torch.arange(1, count + 1, device=dev, dtype=ds.dtype)  # [P]
-    s_pts = s_e.unsqueeze(-1).unsqueeze(-1) - back  # [B, A, 1, P]
-    d_pts = road.lane_offset(lanes).to(ds.dtype).view(1, 1, -1, 1)  # [1, 1, L, 1]
-    # The road's frame gathered once per agent and broadcast over the points.
-    px, py = road.frame(road_e.unsqueeze(-1).unsqueeze(-1)).cartesian(s_pts, d_pts)
-    lx = px - x_e.unsqueeze(-1).unsqueeze(-1)  # [B, A, L, P] relative to the ego
-    ly = py - y_e.unsqueeze(-1).unsqueeze(-1)
-    s_pts = s_pts.expand(*s_e.shape, num, count)
-    seen = lx * lx + ly * ly <= st.sensor_range**2
     # Only the lane a lane change goes to, outside the lanes the ego's body reaches into, gets
     # a row (the other lanes' rows are switched off, whatever their gap).
     alive = (ego(obs, "alive") > 0.5).unsqueeze(-1)
@@ -57,17 +49,40 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     changing = (geo.delta != 0).unsqueeze(-1)  # [G, 1, 1, 1]
     mine = (lane_f >= r_lo.unsqueeze(-1)) & (lane_f <= r_hi.unsqueeze(-1))  # [1, B, A, L]
     wanted = alive & exists & ((lane_f == target) & changing).any(0) & ~mine.squeeze(0)
+    # The points of the wanted lanes only, one row [P] per (episode, agent, lane): [R]
+    # indices into the flat [B * A * L] lanes and [B * A] egos.
+    shape = wanted.shape
+    flat = wanted.view(-1).nonzero().squeeze(1)
+    ego_of = torch.div(flat, num, rounding_mode="floor")
+    lane_of = flat - ego_of * num
+
+    def pick(x: torch.Tensor) -> torch.Tensor:  # [B, A] -> [R, 1]
+        return x.reshape(-1).index_select(0, ego_of).unsqueeze(-1)
+
+    s_pts = pick(s_e) - back  # [R, P]
+    d_pts = road.lane_offset(lane_of).to(ds.dtype).unsqueeze(-1)  # [R, 1]
+    px, py = road.frame(pick(road_e)).cartesian(s_pts, d_pts)
+    lx, ly = px - pick(x_e), py - pick(y_e)  # relative to the ego
+    seen = lx * lx + ly * ly <= st.sensor_range**2
+    on_road = s_pts >= 0.0
+    first = first_true(~seen & on_road)  # [R] the first point out of range
     if st.vehicle_occlusion:
         ox, oy = veh(obs, "x") - x_e.unsqueeze(-1), veh(obs, "y") - y_e.unsqueeze(-1)
         margin = st.occluder_radius_factor * vp.width
         radius = st.occluder_radius_factor * veh(obs, "width") + margin
-        # Only points in range on the road of the wanted lanes need the sight-line test.
-        test = seen & (s_pts >= 0.0) & wanted.unsqueeze(-1)
-        seen = seen & ~vehicles_hide(lx, ly, test, ox, oy, radius, obs["known"])
-    hidden = ~seen & (s_pts >= 0.0)  # [B, A, L, P]
-    has = hidden.any(-1)
-    first = hidden.to(torch.uint8).argmax(-1)
-    gap = back[first]  # [B, A, L] centre distance behind the ego
+
+        def egos(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [B * A, N]
+            return x.reshape(-1, x.shape[-1])
+
+        # Only points in range on the road need the sight-line test.
+        behind = first_hidden(
+            lx, ly, seen & on_road, egos(ox), egos(oy), egos(radius), egos(obs["known"]), ego_of
+        )
+        first = torch.minimum(first, behind)
+    has = torch.zeros(shape, dtype=torch.bool, device=dev).view(-1)
+    has = has.index_put((flat,), first < count).view(shape)  # [B, A, L]
+    gap = torch.full(shape, HIDDEN_STEP, dtype=ds.dtype, device=dev).view(-1)
+    gap = gap.index_put((flat,), back[first.clamp(max=count - 1)]).view(shape)
     # A known vehicle of the lane between the ego and that point stands between.
     occupies = (lo_occ.squeeze(0).unsqueeze(-1) <= lane_f) & (
         hi_occ.squeeze(0).unsqueeze(-1) >= lane_f

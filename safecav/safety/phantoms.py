@@ -31,7 +31,7 @@ from safecav.safety.junction import (
     split_roles,
     waiting_at_red,
 )
-from safecav.safety.sightlines import vehicles_hide
+from safecav.safety.sightlines import first_hidden, first_true
 from safecav.sim.sensing import segment_hits_boxes
 from safecav.sim.vehicle import powertrain_accel
 
@@ -55,12 +55,6 @@ points to test, nearest the junction, then up to its 8th, then the rest, each on
 lanes that no building hid before. From an ego on its approach the corner buildings mostly hide
 a crossing lane within a few points of the first it could see: at the intersection, B = 512,
 a third of the points tested in one pass."""
-
-
-def _first_true(mask: torch.Tensor) -> torch.Tensor:
-    """Index of the first True along the last dimension, its length where there is none."""
-    first = mask.to(torch.uint8).argmax(-1)
-    return torch.where(mask.any(-1), first, mask.shape[-1])
 
 
 def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
@@ -102,7 +96,7 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     elif st.radar_view is not None:
         edge, _ = radar_edge_now(obs, st)
         radar_seen = geo.radar_inside[rm] & (geo.point_t[rm] <= edge[rb, ra, rm].unsqueeze(-1))
-    first = _first_true(point_ok & ~(seen | radar_seen))  # [R] out of sight by range
+    first = first_true(point_ok & ~(seen | radar_seen))  # [R] out of sight by range
     points = seen.shape[-1]
     cap = points if torch.compiler.is_compiling() or first.numel() == 0 else int(first.max())
     if 0 < cap < points:
@@ -133,21 +127,12 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
             first = first.scatter_reduce(0, ir[walls], ip[walls], reduce="amin")
         test = test & (index < first.unsqueeze(-1))
     if st.vehicle_occlusion:
-        ox = veh(obs, "x")[rb, ra] - ex.unsqueeze(-1)  # [R, N]
+        ox = veh(obs, "x")[rb, ra] - ex.unsqueeze(-1)  # [R, N], each lane its own ego
         oy = veh(obs, "y")[rb, ra] - ey.unsqueeze(-1)
         radius = st.occluder_radius_factor * veh(obs, "width")[rb, ra] + margin
-        # vehicles_hide takes [B, A, L, P] rows: here R episodes of one agent and one lane.
-        r, p = test.shape
-        hides = vehicles_hide(
-            lx.view(r, 1, 1, p),
-            ly.view(r, 1, 1, p),
-            test.view(r, 1, 1, p),
-            ox.unsqueeze(1),
-            oy.unsqueeze(1),
-            radius.unsqueeze(1),
-            obs["known"][rb, ra].unsqueeze(1),
-        ).view(r, p)
-        first = torch.minimum(first, _first_true(hides))
+        own = torch.arange(rb.shape[0], device=rb.device)
+        hidden = first_hidden(lx, ly, test, ox, oy, radius, obs["known"][rb, ra], own)
+        first = torch.minimum(first, hidden)
     return out.index_put((rb, ra, rm), first)
 
 

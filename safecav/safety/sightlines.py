@@ -13,8 +13,10 @@ R lanes that have a point to test (the lane changes' target lanes, the crossing 
 range), and the exact test runs on the pairs that pass.
 
 The screen only drops pairs that the exact test would reject, so the answer is the exact
-test's, bit for bit: the exact test runs on the same values with the same operations.
-`SCREEN_MARGIN` widens the screen far beyond the rounding of either computation.
+test's, bit for bit: the exact test runs on the same values with the same arithmetic, and its
+three comparisons become one that is equivalent in floating point (`first_hidden`).
+`SCREEN_MARGIN` widens the screen far beyond the rounding of either computation. Only the
+first hidden point of a lane counts for both callers, so that is what comes back.
 """
 
 from __future__ import annotations
@@ -55,50 +57,58 @@ def _near_triangle(px, py, ax, ay, bx, by, reach: torch.Tensor) -> torch.Tensor:
     return near | inside
 
 
-def vehicles_hide(
-    lx: torch.Tensor,  # [B, A, L, P] points relative to the ego, x, collinear along each lane [m]
-    ly: torch.Tensor,  # [B, A, L, P] and y [m]
-    test: torch.Tensor,  # [B, A, L, P] bool, the points whose answer is needed
-    ox: torch.Tensor,  # [B, A, N] vehicle centres relative to the ego, x [m]
-    oy: torch.Tensor,  # [B, A, N] and y [m]
-    radius: torch.Tensor,  # [B, A, N] their occlusion radii [m]
-    known: torch.Tensor,  # [B, A, N] bool, the vehicles that occlude (those the ego knows)
+def first_true(mask: torch.Tensor) -> torch.Tensor:
+    """Index of the first True along the last dimension, [...] long; its length P where there
+    is none. Through the largest of `mask` times P, P - 1, ..., 1 in bytes: torch's argmax over
+    a short last dimension is ten times slower on a CPU."""
+    points = mask.shape[-1]
+    if points > 255:
+        first = mask.to(torch.uint8).argmax(-1)
+        return torch.where(mask.any(-1), first, points)
+    desc = torch.arange(points, 0, -1, dtype=torch.uint8, device=mask.device)
+    return points - (mask * desc).amax(-1).to(torch.long)
+
+
+def first_hidden(
+    lx: torch.Tensor,  # [R, P] points of R lanes relative to their ego, x, collinear per lane [m]
+    ly: torch.Tensor,  # [R, P] and y [m]
+    test: torch.Tensor,  # [R, P] bool, the points whose answer is needed
+    ox: torch.Tensor,  # [E, N] vehicle centres relative to each ego, x [m]
+    oy: torch.Tensor,  # [E, N] and y [m]
+    radius: torch.Tensor,  # [E, N] their occlusion radii [m]
+    known: torch.Tensor,  # [E, N] bool, the vehicles that occlude (those the ego knows)
+    owner: torch.Tensor,  # [R] long, the ego (row of ox, oy, radius, known) of every lane
 ) -> torch.Tensor:
-    """Which `test` points a known vehicle hides from the ego, [B, A, L, P] bool: the same as
-    `known & hides_sight_line(occluder, line, radius)` for any vehicle, computed on the pairs
-    of a lane and a vehicle that can hide one of its points (module docstring). False where
-    `test` is False. Components come apart: a trailing dimension of 2 makes every operation
-    several times slower."""
-    b, a, lanes, points = test.shape
-    # Only the lanes with a point to test are screened (at most the lane changes' target lanes
-    # of the live agents), each a row of its own: [R] indices, lexicographic as `nonzero` of
-    # the full table would give them.
-    rb, ra, rl = test.any(-1).nonzero(as_tuple=True)
-    row_x, row_y = lx[rb, ra, rl], ly[rb, ra, rl]  # [R, P]
-    ox_r, oy_r = ox[rb, ra], oy[rb, ra]  # [R, N]
-    radius_r = radius[rb, ra]
+    """Index of the first `test` point of each lane that a known vehicle of its ego hides, [R]
+    long, P where none: the same as the first point where `known & hides_sight_line(occluder,
+    line, radius)` holds for some vehicle, computed on the pairs of a lane and a vehicle that
+    can hide one of its points (module docstring). Components come apart: a trailing
+    dimension of 2 makes every operation several times slower; gathers go through
+    `index_select`, four times faster than advanced indexing here."""
+    rows, points = test.shape
+    vehicles = ox.shape[-1]
+    ox_r, oy_r = ox.index_select(0, owner), oy.index_select(0, owner)  # [R, N]
+    radius_r = radius.index_select(0, owner)
     # The triangle of the ego and the lane's end points holds every sight line to the lane.
     near = _near_triangle(
-        ox_r,
-        oy_r,
-        row_x[:, :1],
-        row_y[:, :1],
-        row_x[:, -1:],
-        row_y[:, -1:],
-        radius_r + SCREEN_MARGIN,
+        ox_r, oy_r, lx[:, :1], ly[:, :1], lx[:, -1:], ly[:, -1:], radius_r + SCREEN_MARGIN
     )  # [R, N]
-    ir, ik = (near & known[rb, ra]).nonzero(as_tuple=True)
-    ib, ia, il = rb[ir], ra[ir], rl[ir]
+    pair = (near & known.index_select(0, owner)).view(-1).nonzero().squeeze(1)  # [S]
+    ir = torch.div(pair, vehicles, rounding_mode="floor")
     # The exact test (`hides_sight_line`) on the pairs that passed, [S, P], with the same
     # operations on the same values.
-    px, py = row_x[ir], row_y[ir]
-    qx, qy = ox_r[ir, ik].unsqueeze(1), oy_r[ir, ik].unsqueeze(1)
-    r = radius_r[ir, ik].unsqueeze(1)
+    px, py = lx.index_select(0, ir), ly.index_select(0, ir)
+    qx = ox_r.view(-1).index_select(0, pair).unsqueeze(1)
+    qy = oy_r.view(-1).index_select(0, pair).unsqueeze(1)
+    r = radius_r.view(-1).index_select(0, pair).unsqueeze(1)
     len2 = px * px + py * py
     dot = qx * px + qy * py
     cross = qx * py - qy * px
-    hides = (dot > 0) & (dot < len2) & (cross * cross < r * r * len2) & test[ib, ia, il]
-    row = (ib * a + ia) * lanes + il
-    count = torch.zeros(b * a * lanes, points, dtype=torch.int32, device=test.device)
-    count.index_add_(0, row, hides.to(torch.int32))
-    return (count > 0).view(b, a, lanes, points)
+    # (dot > 0) & (dot < len2) & (cross^2 < r^2 len2) as one comparison: for finite floats
+    # y - x > 0 exactly when x < y (the difference is rounded to nearest, with subnormals it
+    # is 0 only where x == y), and a nan anywhere is False either way.
+    # Comparisons are several times slower than arithmetic on a CPU.
+    margin = torch.minimum(torch.minimum(dot, len2 - dot), r * r * len2 - cross * cross)
+    hides = (margin > 0) & test.index_select(0, ir)
+    first = torch.full((rows,), points, dtype=torch.long, device=test.device)
+    return first.scatter_reduce(0, ir, first_true(hides), reduce="amin")

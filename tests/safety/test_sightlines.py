@@ -1,4 +1,5 @@
-"""The screened sight-line test against every point tested against every vehicle."""
+"""The screened sight-line test against every point tested against every vehicle: the first
+hidden point of every lane."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from safecav.safety import sightlines
-from safecav.safety.sightlines import vehicles_hide
+from safecav.safety.sightlines import first_hidden, first_true
 from safecav.sim.sensing import hides_sight_line
 
 
@@ -53,12 +54,30 @@ def _case(seed: int, b=64, a=3, lanes=4, points=25, n=10):
     return lx, ly, test, ox, oy, radius, known
 
 
+def _first_hidden(lx, ly, test, ox, oy, radius, known):
+    """`first_hidden` on the [B, A, L, P] lanes of `_case`, each a row of its ego: [B, A, L]."""
+    b, a, lanes, points = test.shape
+    owner = torch.arange(b * a).repeat_interleave(lanes)
+    rows = [x.reshape(-1, points) for x in (lx, ly, test)]
+    egos = [x.reshape(b * a, -1) for x in (ox, oy, radius, known)]
+    return first_hidden(*rows, *egos, owner).view(b, a, lanes)
+
+
+def test_first_true_against_argmax():
+    gen = torch.Generator().manual_seed(5)
+    mask = torch.rand(200, 25, generator=gen) < 0.05
+    want = torch.where(mask.any(-1), mask.to(torch.uint8).argmax(-1), 25)
+    assert (want == 25).any() and (want < 25).any()
+    assert torch.equal(first_true(mask), want)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_screened_test_equals_every_pair(seed):
     args = _case(seed)
-    got = vehicles_hide(*args)
-    want = _brute_force(*args)
-    assert want.any() and not want.all()  # the cases decide something
+    got = _first_hidden(*args)
+    want = first_true(_brute_force(*args))
+    points = args[0].shape[-1]
+    assert (want < points).any() and (want == points).any()  # the cases decide something
     assert torch.equal(got, want)
 
 
@@ -66,26 +85,26 @@ def test_a_screen_that_drops_deciding_pairs_is_caught(monkeypatch):
     """A screen tighter than the vehicles' radii loses vehicles that do hide a point."""
     args = _case(0)
     monkeypatch.setattr(sightlines, "SCREEN_MARGIN", -0.4)
-    assert not torch.equal(vehicles_hide(*args), _brute_force(*args))
+    assert not torch.equal(_first_hidden(*args), first_true(_brute_force(*args)))
 
 
 def test_unknown_vehicles_and_untested_points_hide_nothing():
     lx, ly, test, ox, oy, radius, known = _case(1)
-    assert not vehicles_hide(lx, ly, test, ox, oy, radius, torch.zeros_like(known)).any()
-    assert not vehicles_hide(lx, ly, torch.zeros_like(test), ox, oy, radius, known).any()
+    points = lx.shape[-1]
+    assert (_first_hidden(lx, ly, test, ox, oy, radius, torch.zeros_like(known)) == points).all()
+    assert (_first_hidden(lx, ly, torch.zeros_like(test), ox, oy, radius, known) == points).all()
 
 
 def test_a_car_between_ego_and_point_hides_it_and_one_beyond_does_not():
-    """Closed form: the ego at the origin, a lane along y = 10 from x = -20; a car of radius 1
-    at (0, 5) hides the lane's points whose sight line passes within 1 m of it, and a car at
-    (0, 15), beyond the lane, hides none."""
-    lx = (-20.0 + 4.0 * torch.arange(11, dtype=torch.float32)).view(1, 1, 1, -1)
+    """Closed form: the ego at the origin, a lane along y = 10 with points every 4 m from
+    x = -20; a car of radius 1 at (0, 5) hides the points whose sight line passes within 1 m of
+    it, |x| 5 / sqrt(x^2 + 100) < 1, i.e. |x| < 2.04 m: only x = 0, the sixth point. A car at
+    (0, 15), beyond the lane, hides none (11: past the last point)."""
+    lx = (-20.0 + 4.0 * torch.arange(11, dtype=torch.float32)).view(1, -1)
     ly = torch.full_like(lx, 10.0)
     test = torch.ones_like(lx, dtype=torch.bool)
-    for y, hides in ((5.0, True), (15.0, False)):
-        ox, oy = torch.zeros(1, 1, 1), torch.full((1, 1, 1), y)
-        got = vehicles_hide(lx, ly, test, ox, oy, torch.ones(1, 1, 1), torch.ones(1, 1, 1) > 0)
-        # Distance of (0, y) to the line from the origin to (x, 10): |x y| / sqrt(x^2 + 100).
-        x = lx.flatten()
-        want = (x.abs() * y / torch.sqrt(x * x + 100.0) < 1.0) & hides
-        assert torch.equal(got.flatten(), want)
+    owner = torch.zeros(1, dtype=torch.long)
+    for y, want in ((5.0, 5), (15.0, 11)):
+        ox, oy = torch.zeros(1, 1), torch.full((1, 1), y)
+        got = first_hidden(lx, ly, test, ox, oy, torch.ones(1, 1), torch.ones(1, 1) > 0, owner)
+        assert got.tolist() == [want]
