@@ -116,12 +116,14 @@ def exit_check(
         keepable_f = _shortfalls(r_front, v, brake_travel, brake_v, p) <= EXIT_TOL
         keepable_r = _shortfalls(r_rear, v, gas_travel, gas_v, p) <= EXIT_TOL
         avoidable = (broke_f & keepable_f).any(-1) | (broke_r & keepable_r).any(-1)
-    else:  # no row broke (the rule under executed = verified): nothing to be avoidable
+        onehot = column_kind.unsqueeze(-1) == torch.arange(num_kinds, device=column_kind.device)
+        kinds = torch.cat(
+            [(broke_f.unsqueeze(-1) & onehot).any(-2), (broke_r.unsqueeze(-1) & onehot).any(-2)],
+            -1,
+        )
+    else:  # no row broke (the rule under executed = verified): nothing avoidable, no kind
         avoidable = torch.zeros_like(worst, dtype=torch.bool)
-    onehot = column_kind.unsqueeze(-1) == torch.arange(num_kinds, device=column_kind.device)
-    kinds = torch.cat(
-        [(broke_f.unsqueeze(-1) & onehot).any(-2), (broke_r.unsqueeze(-1) & onehot).any(-2)], -1
-    )
+        kinds = torch.zeros((*worst.shape, 2 * num_kinds), dtype=torch.bool, device=worst.device)
     return ExitCheck(
         exit=worst > EXIT_TOL, shortfall=worst.clamp(min=0.0), avoidable=avoidable, kinds=kinds
     )
