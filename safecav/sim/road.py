@@ -69,6 +69,14 @@ class RoadMap:
         d = self.direction
         object.__setattr__(self, "_left_normal", torch.stack([-d[:, 1], d[:, 0]], dim=-1))
         object.__setattr__(self, "_heading", torch.atan2(d[:, 1], d[:, 0]))
+        # The frame's six components as rows [6, R], so that `frame` gathers them in one
+        # index_select along the roads (2-3x faster than advanced indexing of [R, 2] tables on
+        # a CPU, and every component comes out contiguous).
+        n = self._left_normal
+        table = torch.stack(
+            [self.origin[:, 0], self.origin[:, 1], d[:, 0], d[:, 1], n[:, 0], n[:, 1]]
+        )
+        object.__setattr__(self, "_frame_table", table)
         # A Python int, so that compiled code reads no tensor for it.
         object.__setattr__(self, "_max_lanes", int(self.num_lanes.max()))
 
@@ -119,8 +127,8 @@ class RoadMap:
     # --- Frenet frame -------------------------------------------------------------------
     def frame(self, road: torch.Tensor) -> RoadFrame:
         """The Frenet frame of `road` [...] (long), as components of shape [...]."""
-        o, a, n = self.origin[road], self.direction[road], self.left_normal[road]
-        return RoadFrame(o[..., 0], o[..., 1], a[..., 0], a[..., 1], n[..., 0], n[..., 1])
+        rows = self._frame_table.index_select(1, road.reshape(-1))  # type: ignore[attr-defined]
+        return RoadFrame(*(row.view(road.shape) for row in rows))
 
     def frenet(self, pos: torch.Tensor, road: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Progress s and lateral offset d of `pos` [..., 2] on `road` [...] [m]."""
