@@ -25,10 +25,12 @@ from pathlib import Path
 from benchmarks.common import (
     FALLBACK_IS_AN_ERROR,
     ROOT,
+    add_malloc_option,
     command_line,
     load_average,
     machine_line,
     page,
+    set_malloc,
     utc_now,
     write_section,
 )
@@ -44,9 +46,12 @@ PAGE = page("sim-step-ab")
 CHILD = r"""
 import json, sys, time
 import torch
-threads, mode, batch, window, warmup, ops_steps, shield = sys.argv[1:8]
+threads, mode, batch, window, warmup, ops_steps, shield, malloc = sys.argv[1:9]
 torch.set_num_threads(int(threads))
 import safecav
+if malloc == "kept":  # as the safecav commands run (the tree must have it: since 2026-12-18)
+    from safecav.runtime import keep_freed_memory
+    keep_freed_memory()
 %(fallback)s
 from torch.profiler import ProfilerActivity, profile, record_function
 kw = {"compile": True} if mode == "compiled" else {}
@@ -94,7 +99,7 @@ def run_arm(tree: Path, threads: int, mode: str, args: argparse.Namespace) -> di
     env = dict(os.environ, PYTHONPATH=str(tree))
     code = CHILD % {"scenario": args.scenario, "fallback": FALLBACK_IS_AN_ERROR}
     argv = [str(threads), mode, str(args.batch), str(args.window), str(args.warmup), "10"]
-    argv.append(args.shield)
+    argv += [args.shield, args.malloc]
     out = subprocess.run(
         [sys.executable, "-c", code, *argv],
         cwd=tree,
@@ -136,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         "--before-modes", default="eager", help="comma-separated modes of the before tree"
     )
     ap.add_argument(
+        "--after-modes",
+        default="eager,compiled",
+        help="comma-separated modes of this tree",
+    )
+    add_malloc_option(ap)
+    ap.add_argument(
         "--section",
         default=SECTION,
         help=f"section of docs/benchmarks/sim-step-ab.md to write (default {SECTION}, the A/B "
@@ -152,8 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     before_modes = args.before_modes.split(",")
     if not set(before_modes) <= {"eager", "compiled"}:
         raise SystemExit(f"--before-modes: {before_modes}; allowed: eager, compiled")
+    after_modes = args.after_modes.split(",")
+    if not set(after_modes) <= {"eager", "compiled"}:
+        raise SystemExit(f"--after-modes: {after_modes}; allowed: eager, compiled")
     arms = [("before", args.before, mode) for mode in before_modes]
-    arms += [("after", HERE, "eager"), ("after", HERE, "compiled")]
+    arms += [("after", HERE, mode) for mode in after_modes]
     load_before = load_average()
     results: dict[tuple[str, str, int], list[dict]] = {}
     for r in range(args.rounds):
@@ -169,18 +183,22 @@ def main(argv: list[str] | None = None) -> int:
     load_after = load_average()
     rows = [
         "| tree | mode | threads | aten ops / step | ms / step, median | ms / step, best | "
-        f"speed-up over before {before_modes[0]} (median) | setup s, median |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        f"speed-up over before {before_modes[0]} (median) | same-round speed-up, median | "
+        "setup s, median |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for n in threads:
-        base = statistics.median(m["ms"] for m in results[("before", before_modes[0], n)])
+        before_ms = [m["ms"] for m in results[("before", before_modes[0], n)]]
+        base = statistics.median(before_ms)
         for name, _, mode in arms:
             ms = [m["ms"] for m in results[(name, mode, n)]]
             ops = results[(name, mode, n)][0]["ops"]
             setup = statistics.median(m["setup"] for m in results[(name, mode, n)])
+            paired = statistics.median(b / a for b, a in zip(before_ms, ms, strict=True))
             rows.append(
                 f"| {name} | {mode} | {n} | {ops:,.0f} | {statistics.median(ms):.2f} | "
-                f"{min(ms):.2f} | {base / statistics.median(ms):.2f} | {setup:.1f} |"
+                f"{min(ms):.2f} | {base / statistics.median(ms):.2f} | {paired:.2f} | "
+                f"{setup:.1f} |"
             )
     text = "\n".join(
         [
@@ -198,7 +216,9 @@ def main(argv: list[str] | None = None) -> int:
             "inside `env.step` over 10 steps, nested ones included (load-independent). `setup` "
             "is make + reset + two steps; for the compiled arm that is torch.compile's "
             "compilation, here mostly from a warm inductor cache. The ratios between arms of "
-            "one run are the figure to read. glibc's malloc at its defaults in every arm.",
+            "one run are the figure to read; the same-round speed-up divides each round's "
+            "before time by the arm's time in that round, so that the machine's drift between "
+            "rounds cancels. " + set_malloc(args.malloc).rstrip(".") + ", in every arm.",
             "",
             machine_line(load_before, load_after),
             "",

@@ -87,14 +87,22 @@ def first_hidden(
     `index_select`, four times faster than advanced indexing here."""
     rows, points = test.shape
     vehicles = ox.shape[-1]
-    ox_r, oy_r = ox.index_select(0, owner), oy.index_select(0, owner)  # [R, N]
-    radius_r = radius.index_select(0, owner)
+    # Only the lanes with a point to test are screened, each against its ego's vehicles:
+    # [R'] rows, [R', N] pairs.
+    live = test.any(-1).nonzero().squeeze(1)
+    own = owner.index_select(0, live)
+    ox_r, oy_r = ox.index_select(0, own), oy.index_select(0, own)
+    radius_r = radius.index_select(0, own)
+
+    def end(x: torch.Tensor, at: int) -> torch.Tensor:  # [R, P] -> [R', 1]
+        return x[:, at].index_select(0, live).unsqueeze(1)
+
     # The triangle of the ego and the lane's end points holds every sight line to the lane.
     near = _near_triangle(
-        ox_r, oy_r, lx[:, :1], ly[:, :1], lx[:, -1:], ly[:, -1:], radius_r + SCREEN_MARGIN
-    )  # [R, N]
-    pair = (near & known.index_select(0, owner)).view(-1).nonzero().squeeze(1)  # [S]
-    ir = torch.div(pair, vehicles, rounding_mode="floor")
+        ox_r, oy_r, end(lx, 0), end(ly, 0), end(lx, -1), end(ly, -1), radius_r + SCREEN_MARGIN
+    )  # [R', N]
+    pair = (near & known.index_select(0, own)).view(-1).nonzero().squeeze(1)  # [S]
+    ir = live.index_select(0, torch.div(pair, vehicles, rounding_mode="floor"))
     # The exact test (`hides_sight_line`) on the pairs that passed, [S, P], with the same
     # operations on the same values.
     px, py = lx.index_select(0, ir), ly.index_select(0, ir)
