@@ -220,28 +220,53 @@ def same_road_rows(obs, st: Setting) -> tuple[Rows, Rows]:
     return front, rear
 
 
+def chain_end(start: torch.Tensor, end: torch.Tensor, on: torch.Tensor) -> torch.Tensor:
+    """The end of the chain of stretches [start, end] that starts with stretch 0, [C, ...] ->
+    [...]: the largest end reachable from stretch 0's through stretches that start at or before
+    the chain's end so far (those with `on` False do not count; +inf where stretch 0 is off:
+    there is no chain, and every stretch would be "reached", so nothing grows).
+
+    A fixed point, grown a stretch at a time and stopped where it no longer grows (at most C
+    rounds), over C in the leading dimension: sorting the stretches by their start and a running
+    maximum over a short last dimension cost several times more on a CPU. The edge is always one
+    of the ends (reached stretches' ends pass through unchanged), so it is exact.
+    """
+    edge = torch.where(on[0], end[0], torch.inf)
+    off = BIG * 1.0e3  # farther than any two ends on a road lie apart [m]: lowers the unreached
+    for _ in range(start.shape[0]):
+        reached = on & (start <= edge)
+        grown = torch.maximum(edge, (end - off * ~reached).amax(0))
+        if not torch.compiler.is_compiling() and torch.equal(grown, edge):
+            break
+        edge = grown
+    return edge
+
+
 def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     """How far ahead along each lane of its road the ego knows the road, [B, A, L] [m] (an s).
 
     Sensors: the ego's own, and with communication those of the linked CAVs on its road (their
     detections reach the ego). Each covers the lane where its range disc crosses the lane's
-    centre line; the edge is the end of the chain of covered stretches that starts at the ego.
-    Chained without a loop: stretches sorted by their start, a running maximum of their ends,
-    and the first break at or after the ego's own stretch.
+    centre line; the edge is the end of the chain of covered stretches that starts at the ego
+    (`chain_end`). The sensors are laid out first, [C, B, A, L].
     """
     w, r = st.road.lane_width, st.sensor_range
     s_e, d_e = ego(obs, "s"), ego(obs, "d")
-    # Sensors [B, A, C]: the ego first, then every vehicle (linked CAVs on its road only).
+
+    def sensors(own: torch.Tensor, others: torch.Tensor) -> torch.Tensor:  # -> [C, B, A]
+        return torch.cat([own.unsqueeze(0), others.movedim(-1, 0)], 0)
+
+    # Sensors: the ego first, then every vehicle (linked CAVs on its road only).
     sens = linked(obs, st) & (veh(obs, "road") == ego(obs, "road").unsqueeze(-1))
-    s_c = torch.cat([s_e.unsqueeze(-1), veh(obs, "s")], -1)
-    d_c = torch.cat([d_e.unsqueeze(-1), veh(obs, "d")], -1)
-    use = torch.cat([torch.ones_like(sens[..., :1]), sens], -1)
+    s_c = sensors(s_e, veh(obs, "s"))
+    d_c = sensors(d_e, veh(obs, "d"))
+    use = sensors(torch.ones_like(sens[..., 0]), sens)
     off = lanes.to(d_c.dtype) * w  # [L]
-    lat2 = (off.view(1, 1, -1, 1) - d_c.unsqueeze(2)).square()  # [B, A, L, C]
+    lat2 = (off - d_c.unsqueeze(-1)).square()  # [C, B, A, L]
     half = (r * r - lat2).clamp(min=0.0).sqrt()
-    on = use.unsqueeze(2) & (lat2 < r * r)
-    start = s_c.unsqueeze(2) - half
-    end = s_c.unsqueeze(2) + half
+    on = use.unsqueeze(-1) & (lat2 < r * r)
+    start = s_c.unsqueeze(-1) - half
+    end = s_c.unsqueeze(-1) + half
     if st.channel is not None:
         # A linked CAV's stretch is what it saw when it sent its packet, tau ago, where it
         # reported itself: an unseen vehicle behind the stretch may have driven tau * v_top
@@ -250,29 +275,20 @@ def coverage_edge(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         # Seen by the ego's own sensors, a CAV is where it is now, up to (v + b tau) tau ahead
         # of where it sent from.
         ch, vp = st.channel, st.vehicle
-        zero = torch.zeros_like(s_e.unsqueeze(-1))
+        zero = torch.zeros_like(s_e)
         age_o = obs["shared_age"]  # linked CAVs: the age of the packet of their stretch
         decel = vp.max_decel + vp.air_drag * vp.engine_top_speed**2
         own = obs["source"] == SOURCE_OWN
         moved_o = torch.where(own, (veh(obs, "speed") + decel * age_o) * age_o, ch.position_bound)
-        age = torch.cat([zero, age_o], -1)
-        moved = torch.cat([zero, moved_o], -1)
-        start = start + (vp.engine_top_speed * age + moved).unsqueeze(2)
-        end = end - moved.unsqueeze(2)
+        age = sensors(zero, age_o)
+        moved = sensors(zero, moved_o)
+        start = start + (vp.engine_top_speed * age + moved).unsqueeze(-1)
+        end = end - moved.unsqueeze(-1)
         on = on & (end > start)
-    start = torch.where(on, start, torch.inf)
-    end = torch.where(on, end, -torch.inf)
-    start, order = start.sort(-1)
-    end = end.gather(-1, order).cummax(-1).values
-    nxt = torch.cat([start[..., 1:], torch.full_like(start[..., :1], torch.inf)], -1)
-    brk = nxt > end  # the covered chain ends after stretch i
-    mine = order == 0  # the ego's own stretch
-    after = mine.to(torch.int8).cummax(-1).values.bool()
-    first = (brk & after).to(torch.int8).argmax(-1, keepdim=True)
-    edge = end.gather(-1, first).squeeze(-1)
+    edge = chain_end(start, end, on)
     # Where the ego's own disc misses the lane (a lane further than the sensor range away),
     # the lane is unknown right in front of it.
-    return torch.where(on[..., 0], edge, s_e.unsqueeze(-1))
+    return torch.where(on[0], edge, s_e.unsqueeze(-1))
 
 
 def range_phantom_rows(
