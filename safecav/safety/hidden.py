@@ -15,7 +15,8 @@ import torch
 
 from safecav.safety.barriers import BIG, Rows
 from safecav.safety.context import Setting, as_index, ego, veh
-from safecav.safety.sightlines import first_hidden, first_true
+from safecav.safety.reductions import first_true
+from safecav.safety.sightlines import first_hidden
 
 HIDDEN_STEP = 4.0
 """Spacing of the points behind the ego where a hidden vehicle is looked for [m]."""

@@ -31,7 +31,8 @@ from safecav.safety.junction import (
     split_roles,
     waiting_at_red,
 )
-from safecav.safety.sightlines import first_hidden, first_true
+from safecav.safety.reductions import first_true
+from safecav.safety.sightlines import first_hidden
 from safecav.sim.sensing import segment_hits_boxes
 from safecav.sim.vehicle import powertrain_accel
 

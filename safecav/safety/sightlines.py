@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import torch
 
+from safecav.safety.reductions import first_true
+
 SCREEN_MARGIN = 0.05
 """How much further than its radius from the triangle a vehicle still gets the exact test [m]:
 float32 rounding of positions within a few kilometres is below 1 mm."""
@@ -55,18 +57,6 @@ def _near_triangle(px, py, ax, ay, bx, by, reach: torch.Tensor) -> torch.Tensor:
     s3 = -bx * (py - by) + by * (px - bx)
     inside = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
     return near | inside
-
-
-def first_true(mask: torch.Tensor) -> torch.Tensor:
-    """Index of the first True along the last dimension, [...] long; its length P where there
-    is none. Through the largest of `mask` times P, P - 1, ..., 1 in bytes: torch's argmax over
-    a short last dimension is ten times slower on a CPU."""
-    points = mask.shape[-1]
-    if points > 255:
-        first = mask.to(torch.uint8).argmax(-1)
-        return torch.where(mask.any(-1), first, points)
-    desc = torch.arange(points, 0, -1, dtype=torch.uint8, device=mask.device)
-    return points - (mask * desc).amax(-1).to(torch.long)
 
 
 def first_hidden(

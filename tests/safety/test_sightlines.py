@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from safecav.safety import sightlines
-from safecav.safety.sightlines import first_hidden, first_true
+from safecav.safety.reductions import first_true
+from safecav.safety.sightlines import first_hidden
 from safecav.sim.sensing import hides_sight_line
 
 
@@ -61,14 +62,6 @@ def _first_hidden(lx, ly, test, ox, oy, radius, known):
     rows = [x.reshape(-1, points) for x in (lx, ly, test)]
     egos = [x.reshape(b * a, -1) for x in (ox, oy, radius, known)]
     return first_hidden(*rows, *egos, owner).view(b, a, lanes)
-
-
-def test_first_true_against_argmax():
-    gen = torch.Generator().manual_seed(5)
-    mask = torch.rand(200, 25, generator=gen) < 0.05
-    want = torch.where(mask.any(-1), mask.to(torch.uint8).argmax(-1), 25)
-    assert (want == 25).any() and (want < 25).any()
-    assert torch.equal(first_true(mask), want)
 
 
 @pytest.mark.parametrize("seed", range(4))
