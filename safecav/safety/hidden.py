@@ -80,17 +80,20 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
             lx, ly, seen & on_road, egos(ox), egos(oy), egos(radius), egos(obs["known"]), ego_of
         )
         first = torch.minimum(first, behind)
-    has = torch.zeros(shape, dtype=torch.bool, device=dev).view(-1)
-    has = has.index_put((flat,), first < count).view(shape)  # [B, A, L]
-    gap = torch.full(shape, HIDDEN_STEP, dtype=ds.dtype, device=dev).view(-1)
-    gap = gap.index_put((flat,), back[first.clamp(max=count - 1)]).view(shape)
+    gap_r = back[first.clamp(max=count - 1)]  # [R] centre distance behind the ego
+
+    def rows_of(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [R, N]
+        return x.reshape(-1, x.shape[-1]).index_select(0, ego_of)
+
     # A known vehicle of the lane between the ego and that point stands between.
-    occupies = (lo_occ.squeeze(0).unsqueeze(-1) <= lane_f) & (
-        hi_occ.squeeze(0).unsqueeze(-1) >= lane_f
-    )
-    nearer = same.unsqueeze(-1) & occupies & (ds.unsqueeze(-1) < 0)
-    nearer = nearer & (-ds.unsqueeze(-1) < gap.unsqueeze(2))
-    valid = (has & ~nearer.any(2) & wanted).unsqueeze(0)  # [1, B, A, L]
+    lane_r = lane_f.index_select(0, lane_of).unsqueeze(-1)  # [R, 1]
+    ds_r = rows_of(ds)
+    occupies = (rows_of(lo_occ.squeeze(0)) <= lane_r) & (rows_of(hi_occ.squeeze(0)) >= lane_r)
+    nearer = rows_of(same) & occupies & (ds_r < 0) & (-ds_r < gap_r.unsqueeze(-1))
+    valid = torch.zeros(shape, dtype=torch.bool, device=dev).view(-1)
+    valid = valid.index_put((flat,), (first < count) & ~nearer.any(-1)).view(shape).unsqueeze(0)
+    gap = torch.full(shape, HIDDEN_STEP, dtype=ds.dtype, device=dev).view(-1)
+    gap = gap.index_put((flat,), gap_r).view(shape)  # [B, A, L]
     apply = valid & changing & (lane_f == target)
     v = torch.full_like(gap, float(st.hidden_speed)).unsqueeze(0)
     zero = torch.zeros_like(v)
