@@ -41,6 +41,8 @@ from benchmarks.timing.sim_step_ab import git_commit
 
 SECTION = "shield_ab"
 PAGE = page("shield-latency")
+STEP_PAGE = page("sim-step-ab")
+"""Where `--part step` writes its section."""
 SCENARIOS = ("highway-hard", "intersection")
 
 CHILD = r"""
@@ -65,9 +67,14 @@ for s in states:
     env.shield.solve(*s)
 print("ready", flush=True)
 for line in sys.stdin:
-    s = states[int(line)]
-    t0 = time.perf_counter()
-    env.shield.solve(*s)
+    if line.strip() == "step":  # one shielded step of the drive, sampling excluded
+        actions = driver(obs, info)
+        t0 = time.perf_counter()
+        obs, _, _, _, _, info = env.step(actions)
+    else:
+        s = states[int(line)]
+        t0 = time.perf_counter()
+        env.shield.solve(*s)
     print(1000 * (time.perf_counter() - t0), flush=True)
 """
 
@@ -96,7 +103,8 @@ class Arm:
         if self._line() != "ready":
             raise SystemExit("an arm's process printed something before it was ready")
 
-    def time(self, state: int) -> float:
+    def time(self, state: int | str) -> float:
+        """ms of the verdict on state `state`, or of the drive's next step for "step"."""
         self.proc.stdin.write(f"{state}\n")
         self.proc.stdin.flush()
         return float(self._line())
@@ -115,6 +123,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--states", type=int, default=6, help="states per arm")
     ap.add_argument("--repeats", type=int, default=30, help="timed verdicts per state and arm")
+    ap.add_argument(
+        "--part",
+        choices=("verdict", "step"),
+        default="verdict",
+        help="verdict: Shield.solve on the fixed states; step: the drive's next env.step "
+        "(states x repeats steps per arm; both trees drive the same episodes where the step "
+        "is unchanged)",
+    )
+    ap.add_argument("--section", default=SECTION, help="section of the page to write")
     ap.add_argument("--note", default="", help="sentence appended to the section")
     ap.add_argument("--no-write", action="store_true", help="print only, write no page")
     add_malloc_option(ap)
@@ -127,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     scenarios = args.scenarios.split(",")
     memory = set_malloc(args.malloc)
     load_before = load_average()
+    unit = "verdict" if args.part == "verdict" else "step"
     rows = [
-        "| scenario | before ms / verdict, median | after ms / verdict, median | "
+        f"| scenario | before ms / {unit}, median | after ms / {unit}, median | "
         "speed-up, median of the paired ratios (quartiles) | pairs |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
@@ -141,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             for rep in range(args.repeats):
                 for state in range(args.states):
                     first, second = arms if rep % 2 == 0 else arms[::-1]
-                    t_first, t_second = first.time(state), second.time(state)
+                    what = "step" if args.part == "step" else state
+                    t_first, t_second = first.time(what), second.time(what)
                     b, a = (t_first, t_second) if rep % 2 == 0 else (t_second, t_first)
                     before.append(b)
                     after.append(a)
@@ -161,15 +180,25 @@ def main(argv: list[str] | None = None) -> int:
     load_after = load_average()
     text = "\n".join(
         [
-            "## The shield's verdict before and after",
+            "## The shield's verdict before and after"
+            if args.part == "verdict"
+            else "## The shielded step before and after, step by step",
             "",
             f"Command: `{command_line(elide=('--before-label', '--note'))}`; run {utc_now()}; "
             f"before = commit {args.before_label or git_commit(args.before)}, after = commit "
             f"{git_commit(ROOT)}. {machine_line(load_before, load_after)} {memory}",
             "",
             f"B = {args.batch}, {args.threads} thread(s), eager; the two arms in resident "
-            f"processes taking turns, {args.states} states of the shielded random driver, "
-            f"{args.repeats} verdicts per state and arm.{args.note}",
+            "processes taking turns, "
+            + (
+                f"{args.states} states of the shielded random driver, {args.repeats} verdicts "
+                "per state and arm."
+                if args.part == "verdict"
+                else f"each driving the shielded random driver's episodes, "
+                f"{args.states * args.repeats} steps per arm after ten, each timed alone "
+                "(the driver's sampling excluded)."
+            )
+            + args.note,
             "",
             *rows,
         ]
@@ -177,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(text)
     if not args.no_write:
-        print(f"\nwrote {write_section(SECTION, text, PAGE)}")
+        target = PAGE if args.part == "verdict" else STEP_PAGE
+        print(f"\nwrote {write_section(args.section, text, target)}")
     return 0
 
 
