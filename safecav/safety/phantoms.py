@@ -80,12 +80,22 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     road, geo = st.road, st.geometry
     out = torch.full(lanes.shape, geo.points.shape[1], dtype=torch.long, device=lanes.device)
     rb, ra, rm = lanes.nonzero(as_tuple=True)  # [R] rows, one per (episode, agent, lane)
-    ex, ey = ego(obs, "x")[rb, ra], ego(obs, "y")[rb, ra]  # [R]
+    agents, num_lanes = lanes.shape[1], lanes.shape[2]
+    owner = rb * agents + ra  # [R] the row's ego in [B * A]
+
+    # Gathers through index_select: advanced indexing is 2-4x slower on a CPU.
+    def of_ego(x: torch.Tensor) -> torch.Tensor:  # [B, A, ...] -> [B * A, ...]
+        return x.reshape(-1, *x.shape[2:])
+
+    def at_rows(x: torch.Tensor) -> torch.Tensor:  # [B, A, ...] -> [R, ...]
+        return of_ego(x).index_select(0, owner)
+
+    ex, ey = at_rows(ego(obs, "x")), at_rows(ego(obs, "y"))  # [R]
     pts = geo.points.to(ex.dtype)  # [M, P, 2]
     # Components apart: a trailing dimension of 2 makes every operation several times slower.
-    lx = pts[rm, :, 0] - ex.unsqueeze(-1)  # [R, P]
-    ly = pts[rm, :, 1] - ey.unsqueeze(-1)
-    point_ok = geo.point_ok[rm]
+    lx = pts[..., 0].index_select(0, rm) - ex.unsqueeze(-1)  # [R, P]
+    ly = pts[..., 1].index_select(0, rm) - ey.unsqueeze(-1)
+    point_ok = geo.point_ok.index_select(0, rm)
     seen = (lx * lx + ly * ly <= st.sensor_range**2) & point_ok
     radar_seen = torch.zeros_like(seen)
     if st.comm and road.radar_position is not None and st.channel is None:
@@ -93,10 +103,12 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
         pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
         served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
-        radar_seen = in_disc[rm] & served[rb, ra].unsqueeze(-1)
+        radar_seen = in_disc.index_select(0, rm) & at_rows(served).unsqueeze(-1)
     elif st.radar_view is not None:
         edge, _ = radar_edge_now(obs, st)
-        radar_seen = geo.radar_inside[rm] & (geo.point_t[rm] <= edge[rb, ra, rm].unsqueeze(-1))
+        edge = edge.reshape(-1).index_select(0, owner * num_lanes + rm)
+        point_t = geo.point_t.index_select(0, rm)
+        radar_seen = geo.radar_inside.index_select(0, rm) & (point_t <= edge.unsqueeze(-1))
     first = first_true(point_ok & ~(seen | radar_seen))  # [R] out of sight by range
     points = seen.shape[-1]
     cap = points if torch.compiler.is_compiling() or first.numel() == 0 else int(first.max())
@@ -128,12 +140,12 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
             first = first.scatter_reduce(0, ir[walls], ip[walls], reduce="amin")
         test = test & (index < first.unsqueeze(-1))
     if st.vehicle_occlusion:
-        ox = veh(obs, "x")[rb, ra] - ex.unsqueeze(-1)  # [R, N], each lane its own ego
-        oy = veh(obs, "y")[rb, ra] - ey.unsqueeze(-1)
-        radius = st.occluder_radius_factor * veh(obs, "width")[rb, ra] + margin
-        own = torch.arange(rb.shape[0], device=rb.device)
-        hidden = first_hidden(lx, ly, test, ox, oy, radius, obs["known"][rb, ra], own)
-        first = torch.minimum(first, hidden)
+        # Per ego [B * A, N]; first_hidden takes each row's from `owner`.
+        ox = of_ego(veh(obs, "x") - ego(obs, "x").unsqueeze(-1))
+        oy = of_ego(veh(obs, "y") - ego(obs, "y").unsqueeze(-1))
+        radius = of_ego(st.occluder_radius_factor * veh(obs, "width") + margin)
+        known = of_ego(obs["known"])
+        first = torch.minimum(first, first_hidden(lx, ly, test, ox, oy, radius, known, owner))
     return out.index_put((rb, ra, rm), first)
 
 
