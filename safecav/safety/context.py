@@ -232,6 +232,17 @@ def ego(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
     return obs["ego"][..., EGO[name]]
 
 
+def per_ego(x: torch.Tensor) -> torch.Tensor:
+    """[B, A, ...] -> [B * A, ...]: one row per agent, as `at_egos` and `first_hidden` index."""
+    return x.reshape(-1, *x.shape[2:])
+
+
+def at_egos(x: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+    """The rows of `x` [B, A, ...] of the agents `owner` [R] (flat indices b * A + a), [R, ...].
+    Through index_select: advanced indexing is 2-4x slower on a CPU."""
+    return per_ego(x).index_select(0, owner)
+
+
 def as_index(x: torch.Tensor) -> torch.Tensor:
     """Integer features (road, lane) stored as exact floats, as long (faster than round)."""
     return x.to(torch.long)

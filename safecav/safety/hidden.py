@@ -14,7 +14,7 @@ import math
 import torch
 
 from safecav.safety.barriers import BIG, Rows
-from safecav.safety.context import Setting, as_index, ego, veh
+from safecav.safety.context import Setting, as_index, at_egos, ego, per_ego, veh
 from safecav.safety.reductions import first_true
 from safecav.safety.sightlines import first_hidden
 
@@ -58,7 +58,7 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
     lane_of = flat - ego_of * num
 
     def pick(x: torch.Tensor) -> torch.Tensor:  # [B, A] -> [R, 1]
-        return x.reshape(-1).index_select(0, ego_of).unsqueeze(-1)
+        return at_egos(x, ego_of).unsqueeze(-1)
 
     s_pts = pick(s_e) - back  # [R, P]
     d_pts = road.lane_offset(lane_of).to(ds.dtype).unsqueeze(-1)  # [R, 1]
@@ -71,27 +71,20 @@ def hidden_rear_rows(obs, st: Setting, r_lo, r_hi, lo_occ, hi_occ, same, ds) -> 
         ox, oy = veh(obs, "x") - x_e.unsqueeze(-1), veh(obs, "y") - y_e.unsqueeze(-1)
         margin = st.occluder_radius_factor * vp.width
         radius = st.occluder_radius_factor * veh(obs, "width") + margin
-
-        def egos(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [B * A, N]
-            return x.reshape(-1, x.shape[-1])
-
         # Only points in range on the road need the sight-line test.
-        behind = first_hidden(
-            lx, ly, seen & on_road, egos(ox), egos(oy), egos(radius), egos(obs["known"]), ego_of
-        )
+        per = [per_ego(x) for x in (ox, oy, radius, obs["known"])]
+        behind = first_hidden(lx, ly, seen & on_road, *per, ego_of)
         first = torch.minimum(first, behind)
     gap_r = back[first.clamp(max=count - 1)]  # [R] centre distance behind the ego
-
-    def rows_of(x: torch.Tensor) -> torch.Tensor:  # [B, A, N] -> [R, N]
-        return x.reshape(-1, x.shape[-1]).index_select(0, ego_of)
-
-    # A known vehicle of the lane between the ego and that point stands between.
+    # A known vehicle of the lane between the ego and that point stands between ([R, N]).
     lane_r = lane_f.index_select(0, lane_of).unsqueeze(-1)  # [R, 1]
-    ds_r = rows_of(ds)
-    occupies = (rows_of(lo_occ.squeeze(0)) <= lane_r) & (rows_of(hi_occ.squeeze(0)) >= lane_r)
-    nearer = rows_of(same) & occupies & (ds_r < 0) & (-ds_r < gap_r.unsqueeze(-1))
+    ds_r = at_egos(ds, ego_of)
+    lo_r, hi_r = at_egos(lo_occ.squeeze(0), ego_of), at_egos(hi_occ.squeeze(0), ego_of)
+    occupies = (lo_r <= lane_r) & (hi_r >= lane_r)
+    nearer = at_egos(same, ego_of) & occupies & (ds_r < 0) & (-ds_r < gap_r.unsqueeze(-1))
     valid = torch.zeros(shape, dtype=torch.bool, device=dev).view(-1)
     valid = valid.index_put((flat,), (first < count) & ~nearer.any(-1)).view(shape).unsqueeze(0)
+    # Lanes without a row keep a placeholder gap: their row is switched off (pen >= BIG / 2).
     gap = torch.full(shape, HIDDEN_STEP, dtype=ds.dtype, device=dev).view(-1)
     gap = gap.index_put((flat,), gap_r).view(shape)  # [B, A, L]
     apply = valid & changing & (lane_f == target)

@@ -22,7 +22,16 @@ from typing import NamedTuple
 import torch
 
 from safecav.safety.barriers import BIG, Rows
-from safecav.safety.context import Setting, as_index, ego, predict, trusted, veh
+from safecav.safety.context import (
+    Setting,
+    as_index,
+    at_egos,
+    ego,
+    per_ego,
+    predict,
+    trusted,
+    veh,
+)
 from safecav.safety.junction import (
     clearing_rows,
     conflict_distances,
@@ -82,15 +91,7 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     rb, ra, rm = lanes.nonzero(as_tuple=True)  # [R] rows, one per (episode, agent, lane)
     agents, num_lanes = lanes.shape[1], lanes.shape[2]
     owner = rb * agents + ra  # [R] the row's ego in [B * A]
-
-    # Gathers through index_select: advanced indexing is 2-4x slower on a CPU.
-    def of_ego(x: torch.Tensor) -> torch.Tensor:  # [B, A, ...] -> [B * A, ...]
-        return x.reshape(-1, *x.shape[2:])
-
-    def at_rows(x: torch.Tensor) -> torch.Tensor:  # [B, A, ...] -> [R, ...]
-        return of_ego(x).index_select(0, owner)
-
-    ex, ey = at_rows(ego(obs, "x")), at_rows(ego(obs, "y"))  # [R]
+    ex, ey = at_egos(ego(obs, "x"), owner), at_egos(ego(obs, "y"), owner)  # [R]
     pts = geo.points.to(ex.dtype)  # [M, P, 2]
     # Components apart: a trailing dimension of 2 makes every operation several times slower.
     lx = pts[..., 0].index_select(0, rm) - ex.unsqueeze(-1)  # [R, P]
@@ -103,7 +104,7 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         in_disc = ((pts - radar) ** 2).sum(-1) <= road.radar_range**2  # [M, P]
         pos_e = torch.stack([ego(obs, "x"), ego(obs, "y")], -1)  # [B, A, 2]
         served = ((pos_e - radar) ** 2).sum(-1) <= st.comm_range**2  # [B, A]
-        radar_seen = in_disc.index_select(0, rm) & at_rows(served).unsqueeze(-1)
+        radar_seen = in_disc.index_select(0, rm) & at_egos(served, owner).unsqueeze(-1)
     elif st.radar_view is not None:
         edge, _ = radar_edge_now(obs, st)
         edge = edge.reshape(-1).index_select(0, owner * num_lanes + rm)
@@ -141,10 +142,10 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         test = test & (index < first.unsqueeze(-1))
     if st.vehicle_occlusion:
         # Per ego [B * A, N]; first_hidden takes each row's from `owner`.
-        ox = of_ego(veh(obs, "x") - ego(obs, "x").unsqueeze(-1))
-        oy = of_ego(veh(obs, "y") - ego(obs, "y").unsqueeze(-1))
-        radius = of_ego(st.occluder_radius_factor * veh(obs, "width") + margin)
-        known = of_ego(obs["known"])
+        ox = per_ego(veh(obs, "x") - ego(obs, "x").unsqueeze(-1))
+        oy = per_ego(veh(obs, "y") - ego(obs, "y").unsqueeze(-1))
+        radius = per_ego(st.occluder_radius_factor * veh(obs, "width") + margin)
+        known = per_ego(obs["known"])
         first = torch.minimum(first, first_hidden(lx, ly, test, ox, oy, radius, known, owner))
     return out.index_put((rb, ra, rm), first)
 

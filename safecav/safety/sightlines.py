@@ -94,7 +94,7 @@ def first_hidden(
     pair = (near & known.index_select(0, own)).view(-1).nonzero().squeeze(1)  # [S]
     ir = live.index_select(0, torch.div(pair, vehicles, rounding_mode="floor"))
     # The exact test (`hides_sight_line`) on the pairs that passed, [S, P], with the same
-    # operations on the same values.
+    # arithmetic on the same values.
     px, py = lx.index_select(0, ir), ly.index_select(0, ir)
     qx = ox_r.view(-1).index_select(0, pair).unsqueeze(1)
     qy = oy_r.view(-1).index_select(0, pair).unsqueeze(1)

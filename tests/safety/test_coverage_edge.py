@@ -44,11 +44,11 @@ def test_chain_end_against_a_loop():
     assert touching.any()
 
 
-def _sorted_chain_edge(obs, st, lanes):
-    """The sorted chain `coverage_edge` computed before chain_end, [B, A, L]: stretches
-    sorted by their start, a running maximum of their ends, the first break at or after the
-    ego's own stretch. Sensors last, as it laid them out."""
-    start, end, on, s_e = _stretches(obs, st, lanes)
+def _sorted_chain_edge(start, end, on, s_e):
+    """The sorted chain `coverage_edge` computed before chain_end, [B, A, L], from its
+    stretches [C, B, A, L]: sorted by their start (sensors last, as it laid them out), a
+    running maximum of their ends, the first break at or after the ego's own stretch."""
+    start, end, on = (x.movedim(0, -1) for x in (start, end, on))
     start = torch.where(on, start, torch.inf)
     end = torch.where(on, end, -torch.inf)
     start, order = start.sort(-1)
@@ -61,25 +61,6 @@ def _sorted_chain_edge(obs, st, lanes):
     return torch.where(on[..., 0], edge, s_e.unsqueeze(-1))
 
 
-def _stretches(obs, st, lanes):
-    """coverage_edge's stretches with the sensors last, [B, A, L, C], by calling chain_end's
-    caller with chain_end replaced by a capture."""
-    seen = {}
-
-    def capture(start, end, on):
-        seen.update(start=start, end=end, on=on)
-        return torch.zeros_like(start[0])
-
-    original = relevant.chain_end
-    relevant.chain_end = capture
-    try:
-        relevant.coverage_edge(obs, st, lanes)
-    finally:
-        relevant.chain_end = original
-    start, end, on = (seen[k].movedim(0, -1) for k in ("start", "end", "on"))
-    return start, end, on, relevant.ego(obs, "s")
-
-
 @pytest.mark.parametrize(
     ("scenario", "kwargs"),
     [
@@ -89,20 +70,27 @@ def _stretches(obs, st, lanes):
         ("highway-hard", {"v2x_loss": 0.3, "v2x_latency": 0.3}),
     ],
 )
-def test_coverage_edge_equals_the_sorted_chain(scenario, kwargs):
+def test_coverage_edge_equals_the_sorted_chain(scenario, kwargs, monkeypatch):
     env = safecav.make(scenario, num_envs=64, seed=5, shield="mask", **kwargs)
     driver = random_policy(env, 5)
     obs, info = env.reset()
     st = env.shield._setting()
     lanes = torch.arange(env.shield.road.max_lanes)
+    stretches = {}  # the last call's (start, end, on), [C, B, A, L]
+
+    def recording(start, end, on):
+        stretches.update(start=start, end=end, on=on)
+        return chain_end(start, end, on)
+
+    monkeypatch.setattr(relevant, "chain_end", recording)
     grown = 0
     for _ in range(30):
         obs, _, _, _, _, info = env.step(driver(obs, info))
         got = relevant.coverage_edge(obs, st, lanes)
-        want = _sorted_chain_edge(obs, st, lanes)
+        start, end, on = stretches["start"], stretches["end"], stretches["on"]
+        want = _sorted_chain_edge(start, end, on, relevant.ego(obs, "s"))
         assert torch.equal(got, want)
-        start, end, on, _ = _stretches(obs, st, lanes)
-        grown += int((got > torch.where(on[..., 0], end[..., 0], torch.inf)).sum())
+        grown += int((got > torch.where(on[0], end[0], torch.inf)).sum())
     # Some chains reach beyond the ego's own stretch (linked CAVs extend what it knows), except
     # without communication, where the ego's stretch is all there is.
     assert (grown > 0) == env.comm

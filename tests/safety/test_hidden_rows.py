@@ -65,35 +65,33 @@ def reference_rows(obs, st, r_lo, r_hi, lo_occ, hi_occ, same, ds):
     return valid.unsqueeze(0) & changing & (lane_f == target), gap
 
 
-def mismatches(env, steps: int = 30, occlusion: bool = True) -> tuple[int, int]:
+def mismatches(env, monkeypatch, steps: int = 30, occlusion: bool = True) -> tuple[int, int]:
     """(rows where the shield's and the reference's hidden rows differ, rows that apply), over
-    a shielded random drive; the shield's rows are caught where `same_road_rows` builds them."""
+    a shielded random drive; the shield's rows (`relevant.hidden_rear_rows`, whatever it is
+    when called) are caught where `same_road_rows` builds them."""
     calls = []
+    build = relevant.hidden_rear_rows
 
     def recording(obs, st, *args):
-        rows = hidden_rear_rows(obs, st, *args)
+        rows = build(obs, st, *args)
         calls.append((obs, st, args, rows))
         return rows
 
-    hidden_rear_rows = relevant.hidden_rear_rows
+    monkeypatch.setattr(relevant, "hidden_rear_rows", recording)
     driver = random_policy(env, 9)
     obs, info = env.reset()
     wrong = applied = 0
-    relevant.hidden_rear_rows = recording
-    try:
-        for _ in range(steps):
-            st = dataclasses.replace(env.shield._setting(), vehicle_occlusion=occlusion)
-            calls.clear()
-            relevant.same_road_rows(obs, st)
-            (obs_c, st_c, args, rows) = calls[0]
-            apply, gap = reference_rows(obs_c, st_c, *args)
-            got = rows.pen < 0.5 * BIG
-            wrong += int((got != apply).sum())
-            wrong += int((apply & (rows.gap != gap.unsqueeze(0))).sum())
-            applied += int(apply.sum())
-            obs, _, _, _, _, info = env.step(driver(obs, info))
-    finally:
-        relevant.hidden_rear_rows = hidden_rear_rows
+    for _ in range(steps):
+        st = dataclasses.replace(env.shield._setting(), vehicle_occlusion=occlusion)
+        calls.clear()
+        relevant.same_road_rows(obs, st)
+        (obs_c, st_c, args, rows) = calls[0]
+        apply, gap = reference_rows(obs_c, st_c, *args)
+        got = rows.pen < 0.5 * BIG
+        wrong += int((got != apply).sum())
+        wrong += int((apply & (rows.gap != gap.unsqueeze(0))).sum())
+        applied += int(apply.sum())
+        obs, _, _, _, _, info = env.step(driver(obs, info))
     return wrong, applied
 
 
@@ -102,14 +100,14 @@ def mismatches(env, steps: int = 30, occlusion: bool = True) -> tuple[int, int]:
     [("highway-hard", {}), ("highway", {"comm": False}), ("intersection", {})],
 )
 @pytest.mark.parametrize("occlusion", [True, False], ids=["vehicles-occlude", "range-only"])
-def test_hidden_rows_equal_testing_every_point(scenario, kwargs, occlusion):
+def test_hidden_rows_equal_testing_every_point(scenario, kwargs, occlusion, monkeypatch):
     env = safecav.make(scenario, num_envs=48, seed=13, shield="mask", **kwargs)
-    wrong, applied = mismatches(env, occlusion=occlusion)
+    wrong, applied = mismatches(env, monkeypatch, occlusion=occlusion)
     assert applied > 50  # lane changes with a hidden vehicle to leave room for
     assert wrong == 0, (wrong, applied)
 
 
-def test_the_comparison_catches_rows_that_ignore_occlusion():
+def test_the_comparison_catches_rows_that_ignore_occlusion(monkeypatch):
     """Broken: the shield's rows built without vehicles hiding anything, against the reference
     with occlusion, differ somewhere on highway-hard."""
     env = safecav.make("highway-hard", num_envs=48, seed=13, shield="mask")
@@ -118,9 +116,6 @@ def test_the_comparison_catches_rows_that_ignore_occlusion():
     def blind(obs, st, *args):
         return build(obs, dataclasses.replace(st, vehicle_occlusion=False), *args)
 
-    relevant.hidden_rear_rows = blind
-    try:
-        wrong, applied = mismatches(env)
-    finally:
-        relevant.hidden_rear_rows = build
+    monkeypatch.setattr(relevant, "hidden_rear_rows", blind)
+    wrong, applied = mismatches(env, monkeypatch)
     assert applied > 50 and wrong > 0, (wrong, applied)
