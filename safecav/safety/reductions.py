@@ -1,9 +1,9 @@
 """Reductions over a short last dimension, as fast as this CPU build of torch runs them.
 
 The shield's tensors keep their points in the last dimension (25-80 long), and torch's
-`argmax` over such a dimension takes 2-3 ns per element eagerly on a CPU, against about 0.1 ns
-for a maximum over bytes or an elementwise operation (measured on the machine of
-docs/benchmarks.md, torch 2.13). `first_true` gives argmax's answer from the fast ones.
+`argmax` over such a dimension takes about 5 ns per element eagerly on a CPU, against 0.8 ns
+for `first_true`, which gives argmax's answer from a byte product and maximum
+(`python -m benchmarks.timing.op_costs`, docs/benchmarks/shield-latency.md, torch 2.13).
 Written by hand because no library offers it: the cost is a property of torch's CPU kernels,
 not of the operation. (A `min(-1)` with its index rebuilt the same way, through the dimension
 moved first, measured no faster in the shield's verdict: 1.02x on highway-hard, 0.99x at the
