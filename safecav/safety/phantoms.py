@@ -59,12 +59,12 @@ def radar_edge_now(obs, st: Setting) -> tuple[torch.Tensor, torch.Tensor]:
     return edge, view.speed.to(edge.dtype)[k]
 
 
-NEAR_POINTS = (2, 8)
-"""Where the building test of a lane's points stops and restarts (`_first_hidden`): its first 2
-points to test, nearest the junction, then up to its 8th, then the rest, each only on the
-lanes that no building hid before. From an ego on its approach the corner buildings mostly hide
-a crossing lane within a few points of the first it could see: at the intersection, B = 512,
-a third of the points tested in one pass."""
+NEAR_POINTS = (8,)
+"""Where the building test of a lane's points stops and restarts (`_first_hidden`): first its
+nearest point to test, then up to its 8th, then the rest, each only on the lanes that no
+building hid before. From an ego on its approach the corner buildings mostly hide a crossing
+lane at the first point it could see: at the intersection, B = 512, a shielded random driver,
+on every lane (12,288 of 12,288 first and second points hidden)."""
 
 
 def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
@@ -129,16 +129,33 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
     if has_buildings:
         grow = torch.tensor([-margin, -margin, margin, margin], dtype=ex.dtype)
         boxes = road.buildings.to(ex.dtype) + grow
-        # Each lane's nearest points to test first: a lane with one behind a building needs
-        # no test further out.
-        rank = test.cumsum(-1)  # 1 for a lane's first point to test
-        bounds = (0, *NEAR_POINTS, seen.shape[-1])
+        flat_pts = pts.view(-1, 2)
+
+        def behind_building(rows: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+            """Whether a building hides point `at` of lane row `rows` (both [S] long), [S]."""
+            p0 = torch.stack([ex.index_select(0, rows), ey.index_select(0, rows)], -1)
+            p1 = flat_pts.index_select(0, rm.index_select(0, rows) * pts.shape[1] + at)
+            return segment_hits_boxes(p0, p1, boxes)
+
+        # Each lane's nearest point to test first: where a building hides it, nothing further
+        # out needs a test, and the corner buildings hide it on most lanes (below).
+        nearest = first_true(test)  # [R]
+        ir = (nearest < test.shape[-1]).nonzero().squeeze(1)
+        ip = nearest.index_select(0, ir)
+        walls = behind_building(ir, ip)
+        first = first.scatter_reduce(0, ir[walls], ip[walls], reduce="amin")
+        # The lanes whose nearest point is in sight: their further points in windows by rank.
+        rest = ir[~walls]
+        rest_test = test.index_select(0, rest)
+        rest_first = first.index_select(0, rest)
+        rank = rest_test.cumsum(-1)  # 1 for a lane's nearest point to test, tested above
+        bounds = (1, *NEAR_POINTS, seen.shape[-1])
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-            now = test & (rank > lo) & (rank <= hi) & (index < first.unsqueeze(-1))
-            ir, ip = now.nonzero(as_tuple=True)
-            p0 = torch.stack([ex[ir], ey[ir]], -1)
-            walls = segment_hits_boxes(p0, pts[rm[ir], ip], boxes)
-            first = first.scatter_reduce(0, ir[walls], ip[walls], reduce="amin")
+            now = rest_test & (rank > lo) & (rank <= hi) & (index < rest_first.unsqueeze(-1))
+            jr, jp = now.nonzero(as_tuple=True)
+            walls = behind_building(rest.index_select(0, jr), jp)
+            rest_first = rest_first.scatter_reduce(0, jr[walls], jp[walls], reduce="amin")
+        first = first.index_copy(0, rest, rest_first)
         test = test & (index < first.unsqueeze(-1))
     if st.vehicle_occlusion:
         # Per ego [B * A, N]; first_hidden takes each row's from `owner`.

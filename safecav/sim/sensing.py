@@ -46,23 +46,31 @@ class Knowledge:
 def segment_hits_boxes(p0: torch.Tensor, p1: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     """Whether segments p0->p1 ([..., 2]) cross any axis-aligned box [Q, 4]; returns [...].
 
-    The slab test, one axis at a time: components apart, because a trailing dimension of 2
-    makes every operation several times slower."""
+    The slab test, one axis at a time, laid out boxes first ([Q, S] for the S segments): a
+    short last dimension (Q = 4 boxes, 2 components) makes every operation several times
+    slower on a CPU. The boxes' bounds are finite."""
     eps = 1e-9
+    shape = torch.broadcast_shapes(p0.shape, p1.shape)[:-1]
 
-    def slab(axis: int) -> tuple[torch.Tensor, torch.Tensor]:  # [..., Q] entry and exit
-        o = p0[..., axis].unsqueeze(-1)
-        d = p1[..., axis].unsqueeze(-1) - o
+    def slab(axis: int) -> tuple[torch.Tensor, torch.Tensor]:  # [Q, S] entry and exit
+        o = p0[..., axis].expand(shape).reshape(1, -1)
+        d = p1[..., axis].expand(shape).reshape(1, -1) - o
         inv = 1.0 / torch.where(d.abs() < eps, torch.full_like(d, eps), d)
-        t1 = (boxes[:, axis] - o) * inv
-        t2 = (boxes[:, 2 + axis] - o) * inv
+        t1 = (boxes[:, axis].unsqueeze(1) - o) * inv
+        t2 = (boxes[:, 2 + axis].unsqueeze(1) - o) * inv
         return torch.minimum(t1, t2), torch.maximum(t1, t2)
 
     near_x, far_x = slab(0)
     near_y, far_y = slab(1)
     t_near = torch.maximum(near_x, near_y)
     t_far = torch.minimum(far_x, far_y)
-    return ((t_near <= t_far) & (t_far >= 0) & (t_near <= 1)).any(-1)
+    # (t_near <= t_far) & (t_far >= 0) & (t_near <= 1) as one comparison, after the largest
+    # over the boxes: for finite floats y - x >= 0 exactly when x <= y. A nan comes only from
+    # a segment's own nan or infinite start, and then on every box, as every comparison was
+    # False. Comparisons cost several times what arithmetic does, and `any` over a leading
+    # dimension more still.
+    margin = torch.minimum(torch.minimum(t_far - t_near, t_far), 1.0 - t_near)
+    return (margin.amax(0) >= 0).view(shape)
 
 
 def hides_sight_line(
