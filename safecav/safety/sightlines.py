@@ -76,25 +76,28 @@ def first_hidden(
     dimension of 2 makes every operation several times slower; gathers go through
     `index_select`, four times faster than advanced indexing here."""
     rows, points = test.shape
-    vehicles = ox.shape[-1]
     # Only the lanes with a point to test are screened, each against its ego's vehicles:
-    # [R'] rows, [R', N] pairs.
+    # [R'] rows, [N, R'] pairs, vehicles first so that the lanes' values broadcast along the
+    # contiguous dimension (over [R', N] a short last dimension makes each operation 4-8x
+    # slower).
     live = test.any(-1).nonzero().squeeze(1)
+    lanes = live.shape[0]
     own = owner.index_select(0, live)
-    ox_r, oy_r = ox.index_select(0, own), oy.index_select(0, own)
-    radius_r = radius.index_select(0, own)
+    ox_r, oy_r = ox.t().index_select(1, own), oy.t().index_select(1, own)
+    radius_r = radius.t().index_select(1, own)
 
-    def end(x: torch.Tensor, at: int) -> torch.Tensor:  # [R, P] -> [R', 1]
-        return x[:, at].index_select(0, live).unsqueeze(1)
+    def end(x: torch.Tensor, at: int) -> torch.Tensor:  # [R, P] -> [1, R']
+        return x[:, at].index_select(0, live).unsqueeze(0)
 
     # The triangle of the ego and the lane's end points holds every sight line to the lane.
     near = _near_triangle(
         ox_r, oy_r, end(lx, 0), end(ly, 0), end(lx, -1), end(ly, -1), radius_r + SCREEN_MARGIN
-    )  # [R', N]
-    pair = (near & known.index_select(0, own)).view(-1).nonzero().squeeze(1)  # [S]
-    ir = live.index_select(0, torch.div(pair, vehicles, rounding_mode="floor"))
+    )  # [N, R']
+    pair = (near & known.t().index_select(1, own)).view(-1).nonzero().squeeze(1)  # [S]
+    ir = live.index_select(0, torch.remainder(pair, lanes))
     # The exact test (`hides_sight_line`) on the pairs that passed, [S, P], with the same
-    # arithmetic on the same values.
+    # arithmetic on the same values (points first measured slower: the gathers then run over
+    # a strided dimension).
     px, py = lx.index_select(0, ir), ly.index_select(0, ir)
     qx = ox_r.view(-1).index_select(0, pair).unsqueeze(1)
     qy = oy_r.view(-1).index_select(0, pair).unsqueeze(1)
