@@ -227,6 +227,19 @@ class RadarView:
         return float(gone.to(torch.int8).argmax()) * dt if bool(gone.any()) else math.inf
 
 
+def fields_first(obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """`obs` with its ego and vehicle features stored fields first: the same values and
+    shapes, so that `ego` and `veh` hand out contiguous tensors. The rows read each feature
+    many times, and over a view with the stride of the feature count every operation runs
+    several times slower on a CPU (about 2 ns per element against 0.15)."""
+    out = dict(obs)
+    for key in ("ego", "vehicles"):
+        x = obs[key]
+        last = x.dim() - 1
+        out[key] = x.movedim(last, 0).contiguous().movedim(0, last)
+    return out
+
+
 def ego(obs: dict[str, torch.Tensor], name: str) -> torch.Tensor:
     """Ego feature `name` of every agent, [B, A]."""
     return obs["ego"][..., EGO[name]]

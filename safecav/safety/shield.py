@@ -21,7 +21,7 @@ from safecav.safety.bands import BandTable, action_bands
 from safecav.safety.barriers import BIG, BarrierParams, Rows
 from safecav.safety.columns import ROW_KINDS, RowColumns
 from safecav.safety.config import ENV_SHIELD_MODES, ShieldConfig
-from safecav.safety.context import RadarView, fastest_speed
+from safecav.safety.context import RadarView, fastest_speed, fields_first
 from safecav.safety.exits import ExitCheck, exit_check
 from safecav.safety.fallback import fallback_control
 from safecav.safety.phantoms import SightMemory, empty_sight
@@ -266,6 +266,7 @@ class Shield:
         """The QPs of every agent and action incl. the emergency stop (index K), see `QPData`
         (`action_qps.py`); `sight` is the last step's memory (`ShieldResult.sight`; None:
         nothing remembered)."""
+        obs = fields_first(obs)
         front, rear, sight_next = all_rows(obs, self._setting(), sight)
         v = obs["ego"][..., EGO["speed"]]  # [B, A]
         changing = ego_changing_lanes(obs, self.road.lane_width, self.world.lane_settled)
