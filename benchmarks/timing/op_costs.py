@@ -56,6 +56,12 @@ def cases() -> list[tuple[str, Callable[[], object], int]]:
     rows = torch.randn(3, 512, 5, 13, generator=gen)
     table = torch.randn(4, 2, generator=gen)
     road = torch.randint(0, 4, (512, 5, 10), generator=gen)
+    rows_first = rows.movedim(-1, 0).contiguous()  # [13, 3, 512, 5], the row axis leading
+    pairs = torch.randn(43_000, 1, generator=gen)  # the sight lines' pairs, by a box or lane
+    per_box = torch.randn(4, generator=gen)
+    packed = torch.randn(512, 5, 10, 22, generator=gen)  # an observation's vehicle features
+    fields = packed.movedim(-1, 0).contiguous()
+    ego_x = torch.randn(512, 5, 1, generator=gen)
     n, m = a.numel(), rows.numel()
     return [
         ("`a * b`", lambda: a * b, n),
@@ -70,6 +76,20 @@ def cases() -> list[tuple[str, Callable[[], object], int]]:
         ("`first_true(mask)` (byte max, P = 25)", lambda: first_true(mask), n),
         ("`rows.min(-1)` (J = 13)", lambda: rows.min(-1), m),
         ("`rows.amin(-1)` (J = 13)", lambda: rows.amin(-1), m),
+        ("`rows_first.amin(0)` (J = 13 leading)", lambda: rows_first.amin(0), m),
+        ("`rows_first.min(0)` (J = 13 leading)", lambda: rows_first.min(0), m),
+        ("`per_box - pairs`, [43000, 1] by [4]", lambda: per_box - pairs, 4 * pairs.numel()),
+        (
+            "`per_box[:, None] - pairs.T`, [4, 1] by [1, 43000]",
+            lambda: per_box[:, None] - pairs.T,
+            4 * pairs.numel(),
+        ),
+        (
+            "`packed[..., 12] - ego_x` (a feature of [512, 5, 10, 22])",
+            lambda: packed[..., 12] - ego_x,
+            packed[..., 0].numel(),
+        ),
+        ("`fields[12] - ego_x` (the same, fields first)", lambda: fields[12] - ego_x, 25_600),
         ("`table[road]` ([4, 2] table)", lambda: table[road], road.numel()),
         (
             "`table.index_select(0, road.view(-1))`",
@@ -102,7 +122,10 @@ def main(argv: list[str] | None = None) -> None:
             f"Command: `{command_line()}`; run {utc_now()}. "
             f"{machine_line(load_before, load_average())} {memory} One thread; float32 "
             "[512, 5, 3, 25] operands (bool masks from `a > 0`), the row reductions on "
-            "[3, 512, 5, 13], the gathers of a [4, 2] table by [512, 5, 10] road indices; best "
+            "[3, 512, 5, 13] and on the same rows laid out row axis first, the broadcasts of "
+            "43,000 pairs by 4 boxes both ways round, a feature read from packed vehicle "
+            "features and from the same features stored fields first, the gathers of a [4, 2] "
+            "table by [512, 5, 10] road indices; best "
             f"of {args.repeats} timings of 50 calls.",
             "",
             *rows,
