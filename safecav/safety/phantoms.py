@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import torch
 
+from safecav.compiling import nothing_selected
 from safecav.safety.barriers import BIG, Rows
 from safecav.safety.context import (
     Setting,
@@ -146,16 +147,17 @@ def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:
         first = first.scatter_reduce(0, ir[walls], ip[walls], reduce="amin")
         # The lanes whose nearest point is in sight: their further points in windows by rank.
         rest = ir[~walls]
-        rest_test = test.index_select(0, rest)
-        rest_first = first.index_select(0, rest)
-        rank = rest_test.cumsum(-1)  # 1 for a lane's nearest point to test, tested above
-        bounds = (1, *NEAR_POINTS, seen.shape[-1])
-        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-            now = rest_test & (rank > lo) & (rank <= hi) & (index < rest_first.unsqueeze(-1))
-            jr, jp = now.nonzero(as_tuple=True)
-            walls = behind_building(rest.index_select(0, jr), jp)
-            rest_first = rest_first.scatter_reduce(0, jr[walls], jp[walls], reduce="amin")
-        first = first.index_copy(0, rest, rest_first)
+        if not nothing_selected(rest):
+            rest_test = test.index_select(0, rest)
+            rest_first = first.index_select(0, rest)
+            rank = rest_test.cumsum(-1)  # 1 for a lane's nearest point to test, tested above
+            bounds = (1, *NEAR_POINTS, seen.shape[-1])
+            for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+                now = rest_test & (rank > lo) & (rank <= hi) & (index < rest_first.unsqueeze(-1))
+                jr, jp = now.nonzero(as_tuple=True)
+                walls = behind_building(rest.index_select(0, jr), jp)
+                rest_first = rest_first.scatter_reduce(0, jr[walls], jp[walls], reduce="amin")
+            first = first.index_copy(0, rest, rest_first)
         test = test & (index < first.unsqueeze(-1))
     if st.vehicle_occlusion:
         # Per ego [B * A, N]; first_hidden takes each row's from `owner`.

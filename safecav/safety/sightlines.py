@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import torch
 
+from safecav.compiling import nothing_selected
 from safecav.safety.reductions import first_true
 
 SCREEN_MARGIN = 0.05
@@ -81,6 +82,9 @@ def first_hidden(
     # contiguous dimension (over [R', N] a short last dimension makes each operation 4-8x
     # slower).
     live = test.any(-1).nonzero().squeeze(1)
+    first = torch.full((rows,), points, dtype=torch.long, device=test.device)
+    if nothing_selected(live):
+        return first
     lanes = live.shape[0]
     own = owner.index_select(0, live)
     ox_r, oy_r = ox.t().index_select(1, own), oy.t().index_select(1, own)
@@ -111,5 +115,4 @@ def first_hidden(
     # Comparisons are several times slower than arithmetic on a CPU.
     margin = torch.minimum(torch.minimum(dot, len2 - dot), r * r * len2 - cross * cross)
     hides = (margin > 0) & test.index_select(0, ir)
-    first = torch.full((rows,), points, dtype=torch.long, device=test.device)
     return first.scatter_reduce(0, ir, first_true(hides), reduce="amin")
