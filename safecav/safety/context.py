@@ -234,9 +234,7 @@ def fields_first(obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     several times slower on a CPU (about 2 ns per element against 0.15)."""
     out = dict(obs)
     for key in ("ego", "vehicles"):
-        x = obs[key]
-        last = x.dim() - 1
-        out[key] = x.movedim(last, 0).contiguous().movedim(0, last)
+        out[key] = obs[key].movedim(-1, 0).contiguous().movedim(0, -1)
     return out
 
 

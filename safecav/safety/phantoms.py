@@ -64,8 +64,10 @@ NEAR_POINTS = (8,)
 """Where the building test of a lane's points stops and restarts (`_first_hidden`): first its
 nearest point to test, then up to its 8th, then the rest, each only on the lanes that no
 building hid before. From an ego on its approach the corner buildings mostly hide a crossing
-lane at the first point it could see: at the intersection, B = 512, a shielded random driver,
-on every lane (12,288 of 12,288 first and second points hidden)."""
+lane at the first point it could see: at the intersection, B = 512, a shielded random driver
+with communication, on every lane (6,144 of 6,144 nearest points hidden), so no later window
+runs; without communication the nearest points are in sight and the later windows do the
+work."""
 
 
 def _first_hidden(obs, st: Setting, lanes: torch.Tensor) -> torch.Tensor:

@@ -66,9 +66,9 @@ def segment_hits_boxes(p0: torch.Tensor, p1: torch.Tensor, boxes: torch.Tensor) 
     t_far = torch.minimum(far_x, far_y)
     # (t_near <= t_far) & (t_far >= 0) & (t_near <= 1) as one comparison, after the largest
     # over the boxes: for finite floats y - x >= 0 exactly when x <= y. A nan comes only from
-    # a segment's own nan or infinite start, and then on every box, as every comparison was
-    # False. Comparisons cost several times what arithmetic does, and `any` over a leading
-    # dimension more still.
+    # a segment's own coordinates (a nan at either end, an infinite start), and then on every
+    # box, where every comparison was False. Comparisons cost several times what arithmetic
+    # does, and `any` over a leading dimension more still.
     margin = torch.minimum(torch.minimum(t_far - t_near, t_far), 1.0 - t_near)
     return (margin.amax(0) >= 0).view(shape)
 
